@@ -1,0 +1,1 @@
+"""CasADi -> C code generation, the C harness and compiling (issue: code generation)."""

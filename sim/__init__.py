@@ -1,0 +1,1 @@
+"""Simulation harness, scenarios, stability analysis, plots and the command-line interface."""
