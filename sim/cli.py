@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 
 from fracjoint.derive.errors import InputError
 
@@ -39,9 +40,67 @@ def _add_derive(sub: argparse._SubParsersAction) -> Handler:
     return _cmd_derive
 
 
-# Sub-commands whose issue has not landed yet: name -> (help, what delivers it).
+def _cmd_operator(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from fracjoint.derive.operators import OPERATOR_METHODS, OperatorSpec
+
+    from . import operator_report as rep
+    from .io import write_text
+
+    methods = list(OPERATOR_METHODS) if args.method == "all" else [args.method]
+    spec = OperatorSpec(memory=args.memory, band=tuple(args.band), order=args.order,
+                        discretization=args.discretization)
+    cases = [rep.OperatorCase(m, a, replace(spec, method=m), args.dt, args.T, args.K)
+             for m in methods for a in args.alpha]
+    for case in cases:  # validate everything before anything is written
+        rep.check_case(case)
+    out = Path(args.out)
+    reports = []
+    for case in cases:
+        where = out if len(cases) == 1 else out / f"{case.method}_alpha{case.alpha:g}"
+        reports.append(rep.write_outputs(case, rep.evaluate(case), where))
+    write_text(out / "summary.md", rep.summary_table(reports))
+    if args.json:
+        print(json.dumps(reports[0] if len(reports) == 1 else {"cases": reports}, indent=2))
+    else:
+        print(rep.summary_table(reports), end="")
+    return 0
+
+
+def _add_operator(sub: argparse._SubParsersAction) -> Handler:
+    from fracjoint.derive.operators import OPERATOR_METHODS
+    from fracjoint.derive.rational import DISCRETIZATIONS
+
+    p = sub.add_parser(
+        "operator", help="inspect a fractional-operator approximation against the ideal operator",
+        description="Compare a sampled D^alpha with the exact operator: step response against "
+        "t^-alpha/Gamma(1-alpha), the relaxation y + K D^alpha y = 1 against its Mittag-Leffler "
+        "closed form, and the frequency response against (jw)^alpha. Writes step.csv, "
+        "relax.csv, bode.csv, their PNG plots and summary.md to --out (one subfolder per case "
+        "when several methods or orders are given).")
+    p.add_argument("--method", required=True, choices=[*OPERATOR_METHODS, "all"])
+    p.add_argument("--alpha", required=True, type=float, nargs="+", metavar="A",
+                   help="order(s) alpha; the controller's integrals are alpha = -lambda")
+    p.add_argument("--band", type=float, nargs=2, default=[1e-3, 1e3], metavar=("LO", "HI"),
+                   help="rational methods: fitting band in rad/s (default 1e-3 1e3)")
+    p.add_argument("--order", type=int, default=5, metavar="N",
+                   help="rational methods: 2N+1 pole/zero pairs (default 5)")
+    p.add_argument("--memory", type=float, default=1.0, metavar="SEC",
+                   help="gl-short: memory length in seconds (default 1)")
+    p.add_argument("--discretization", choices=DISCRETIZATIONS, default="tustin",
+                   help="rational methods: tustin (prewarped at the band centre) or zoh")
+    p.add_argument("--dt", type=float, default=1e-3, metavar="H", help="sample step (s)")
+    p.add_argument("--T", type=float, default=10.0, metavar="T", help="horizon (s)")
+    p.add_argument("--K", type=float, default=1.0, help="relaxation gain (default 1)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--json", action="store_true", help="print the error figures as JSON")
+    return _cmd_operator
+
+
+# Sub-commands whose issue has not landed yet: name -> help.
 _PENDING = {
-    "operator": "inspect a fractional-operator approximation against the ideal operator",
     "simulate": "run a closed-loop simulation of a scenario",
     "reproduce": "reproduce the paper's fractional vs integer study",
     "generate": "generate C sources for plant and controller",
@@ -70,7 +129,7 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
         "electrically driven robots: models, C code generation, simulation, stability.",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    handlers = {"derive": _add_derive(sub)}
+    handlers = {"derive": _add_derive(sub), "operator": _add_operator(sub)}
     for name, text in _PENDING.items():
         handlers[name] = _add_pending(sub, name, text)
     return parser, handlers
