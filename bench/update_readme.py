@@ -1,0 +1,52 @@
+"""Refresh the generated sections of README.md from the commands that produce them.
+
+    python bench/update_readme.py [--out DIR]
+
+Each section sits between ``<!-- BEGIN generated:NAME -->`` and ``<!-- END generated:NAME -->``
+and is replaced by what its command writes; nothing in the README is typed by hand.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+ALPHAS = ["-0.5", "-0.8", "0.5"]
+
+
+def operator_table(out: Path) -> str:
+    cmd = ["fracjoint", "operator", "--method", "all", "--alpha", *ALPHAS, "--out",
+           str(out / "operators")]
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    shown = " ".join([*cmd[:-1], "out/operators"])
+    return f"`{shown}` (dt = 1e-3 s, T = 10 s, K = 1, band 1e-3..1e3 rad/s, N = 5, " \
+           f"gl-short memory 1 s):\n\n" + (out / "operators" / "summary.md").read_text()
+
+
+SECTIONS = {"operator-table": operator_table}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default=str(ROOT / "out" / "readme"), help="scratch folder")
+    args = parser.parse_args()
+    readme = ROOT / "README.md"
+    text = readme.read_text()
+    for name, make in SECTIONS.items():
+        begin, end = f"<!-- BEGIN generated:{name} -->\n", f"<!-- END generated:{name} -->"
+        pattern = re.compile(f"({re.escape(begin)}).*?({re.escape(end)})", re.S)
+        if not pattern.search(text):
+            print(f"README.md has no section {name}", file=sys.stderr)
+            return 1
+        body = make(Path(args.out))
+        text = pattern.sub(lambda m, body=body: m.group(1) + body + m.group(2), text)
+    readme.write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
