@@ -49,9 +49,13 @@ class SampledOperator:
         mem = ca.MX.sym("mem", self.memory_rows, channels)
         u = ca.MX.sym("u", channels)
         c = ca.MX.sym("c", self.coefficients.size)
-        mem_next, y = self._step(mem, u, c)
+        mem_next, y = self.step_expression(mem, u, c)
         return ca.Function(f"{self.name}_step", [mem, u, c], [mem_next, y],
                            ["mem", "u", "c"], ["mem_next", "y"])
+
+    def step_expression(self, mem, u, c):
+        """(mem_next, y) as CasADi expressions of memory matrix, input column and coefficients."""
+        raise NotImplementedError
 
     def initial_memory(self, channels: int = 1) -> np.ndarray:
         """Zero history (Riemann–Liouville sense)."""
@@ -91,7 +95,7 @@ class GLOperator(SampledOperator):
         self.memory_rows = window - 1
         self.feedthrough = float(self.coefficients[0])
 
-    def _step(self, mem, u, c):
+    def step_expression(self, mem, u, c):
         y = c[0] * u + ca.mtimes(mem.T, c[1:])
         return ca.vertcat(u.T, mem[:-1, :]), y
 
@@ -132,7 +136,7 @@ class FilterOperator(SampledOperator):
                                             (self.ss.A, self.ss.B, self.ss.C, self.ss.D)])
         self.feedthrough = float(self.ss.D[0, 0])
 
-    def _step(self, mem, u, c):
+    def step_expression(self, mem, u, c):
         n = self.memory_rows
         A = ca.reshape(c[: n * n], n, n).T  # coefficients are row-major (numpy ravel)
         B, C, D = c[n * n: n * n + n], c[n * n + n: n * n + 2 * n].T, c[-1]
@@ -144,6 +148,27 @@ class FilterOperator(SampledOperator):
         for z in np.exp(1j * np.asarray(w, float) * self.h):
             out.append((ss.C @ np.linalg.solve(z * np.eye(ss.order) - ss.A, ss.B) + ss.D)[0, 0])
         return np.array(out)
+
+
+class IntegratorOperator(SampledOperator):
+    """The exact-order integral D^-1 as a running sum, h Σ_{j<=k} u_j (the integer case).
+
+    It is Grünwald–Letnikov at α = -1 (all weights 1), kept in one state per signal.
+    """
+
+    def __init__(self, h: float):
+        self.alpha, self.h, self.name = -1.0, float(h), "integrator"
+        self.coefficients = np.array([float(h)])
+        self.memory_rows = 1
+        self.feedthrough = float(h)
+
+    def step_expression(self, mem, u, c):
+        y = mem + c[0] * u.T
+        return y, y.T
+
+    def freqresp(self, w: np.ndarray) -> np.ndarray:
+        """h / (1 - 1/z) at z = e^{jωh}."""
+        return self.h / (1 - np.exp(-1j * np.asarray(w, float) * self.h))
 
 
 def make_operator(alpha: float, h: float, spec: OperatorSpec, horizon: int) -> SampledOperator:

@@ -15,6 +15,8 @@ else:  # pragma: no cover - exercised on Python 3.10 only
 
 from .errors import InputError
 
+__all__ = ["check_keys", "number", "number_list", "read_toml", "tomllib"]
+
 
 def read_toml(path: str | Path) -> dict[str, Any]:
     """Parse a TOML file; a missing file or a syntax error is an :class:`InputError`."""

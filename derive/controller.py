@@ -1,0 +1,107 @@
+"""The cascaded fractional PI^λ voltage controller of the paper, as a CasADi Function.
+
+Per joint, with estimates ĥ of the actuator parameters (DESIGN.md conventions):
+
+    e   = q_d - q,                 z1 = D^(-λ1) e
+    i_d = k̂m⁻¹ (Ĵm θ'' + B̂m θ' + K̂ θ - K̂ (q_d + K1 z1))       (13)
+    i_e = i - i_d                                               (9)
+    v   = Kp i_e + Ki D^(-λ2) i_e,   u = sat(v, ±v_max)          (17)-(20)
+
+The motor acceleration θ'' is either measured (exact, from the plant state) or estimated
+by a first-order filtered derivative of θ' (time constant ``accel_tau``, discretised
+exactly). Gains, limits and estimates are inputs (``k``), as are the operators'
+coefficients, so one Function serves every tuning; only the operator method, the number
+of joints and the acceleration source change its structure.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from .operators import SampledOperator
+
+# Layout of the controller parameter vector k: per-joint blocks of n, then accel_tau.
+GAIN_BLOCKS = ("Kp", "Ki", "K1", "v_max", "Jm_hat", "Bm_hat", "K_hat", "km_hat")
+ACCEL_SOURCES = ("exact", "filtered")
+
+
+@dataclass(frozen=True)
+class Controller:
+    """The controller step and the layout of its memory.
+
+    ``step(y, thdd, q_d, mem, k, c1, c2) -> (u, mem_next, e, i_d, i_e, v)`` where y is the
+    plant state [q, q', θ, θ', i] (the controller reads q, θ, θ', i), ``thdd`` the measured
+    motor acceleration (ignored when filtered), ``mem`` the flat controller memory
+    (outer operator, inner operator, derivative filter), ``c1``/``c2`` the coefficients of
+    the outer and inner operators.
+    """
+
+    n: int
+    step: ca.Function
+    outer: SampledOperator
+    inner: SampledOperator
+    accel: str
+
+    @property
+    def memory_size(self) -> int:
+        return (self.outer.memory_rows + self.inner.memory_rows + 1) * self.n
+
+    def initial_memory(self, thetad0: np.ndarray | None = None) -> np.ndarray:
+        """Zero operator history; the derivative filter starts at the initial motor rate."""
+        mem = np.zeros(self.memory_size)
+        if thetad0 is not None:
+            mem[-self.n:] = thetad0
+        return mem
+
+    def params(self, gains: dict[str, np.ndarray], accel_tau: float) -> np.ndarray:
+        """Pack the per-joint gains, limits and estimates into k (see GAIN_BLOCKS)."""
+        return np.concatenate([np.broadcast_to(np.asarray(gains[b], float), (self.n,))
+                               for b in GAIN_BLOCKS] + [[accel_tau]])
+
+
+def build_controller(n: int, outer: SampledOperator, inner: SampledOperator,
+                     accel: str = "exact") -> Controller:
+    """The controller for ``n`` joints with the given outer (λ1) and inner (λ2) operators."""
+    if accel not in ACCEL_SOURCES:
+        raise ValueError(f"accel must be one of {ACCEL_SOURCES}")
+    if outer.h != inner.h:
+        raise ValueError("both operators must be sampled with the same step")
+    h = outer.h
+    y = ca.MX.sym("y", 5 * n)
+    thdd_meas, q_d = ca.MX.sym("thdd", n), ca.MX.sym("q_d", n)
+    r1, r2 = outer.memory_rows, inner.memory_rows
+    mem = ca.MX.sym("mem", (r1 + r2 + 1) * n)
+    k = ca.MX.sym("k", len(GAIN_BLOCKS) * n + 1)
+    c1 = ca.MX.sym("c1", outer.coefficients.size)
+    c2 = ca.MX.sym("c2", inner.coefficients.size)
+
+    q, th, thd, cur = y[:n], y[2 * n:3 * n], y[3 * n:4 * n], y[4 * n:]
+    g = {b: k[j * n:(j + 1) * n] for j, b in enumerate(GAIN_BLOCKS)}
+    tau = k[-1]
+    m1 = ca.reshape(mem[: r1 * n], r1, n)
+    m2 = ca.reshape(mem[r1 * n:(r1 + r2) * n], r2, n)
+    filt = mem[(r1 + r2) * n:]
+
+    if accel == "exact":
+        thdd, filt_next = thdd_meas, filt
+    else:  # d/dt of θ' through 1/(τ s + 1), exact discretisation of the filter state
+        thdd = (thd - filt) / tau
+        filt_next = filt + (1 - ca.exp(-h / tau)) * (thd - filt)
+
+    e = q_d - q
+    m1_next, z1 = outer.step_expression(m1, e, c1)
+    i_d = (g["Jm_hat"] * thdd + g["Bm_hat"] * thd + g["K_hat"] * th
+           - g["K_hat"] * (q_d + g["K1"] * z1)) / g["km_hat"]
+    i_e = cur - i_d
+    m2_next, z2 = inner.step_expression(m2, i_e, c2)
+    v = g["Kp"] * i_e + g["Ki"] * z2
+    u = ca.fmin(ca.fmax(v, -g["v_max"]), g["v_max"])
+    mem_next = ca.vertcat(ca.vec(m1_next), ca.vec(m2_next), filt_next)
+    step = ca.Function("controller_step", [y, thdd_meas, q_d, mem, k, c1, c2],
+                       [u, mem_next, e, i_d, i_e, v],
+                       ["y", "thdd", "q_d", "mem", "k", "c1", "c2"],
+                       ["u", "mem_next", "e", "i_d", "i_e", "v"])
+    return Controller(n=n, step=step, outer=outer, inner=inner, accel=accel)

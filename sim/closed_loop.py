@@ -1,0 +1,106 @@
+"""The closed loop of a scenario as numbers and one CasADi step Function.
+
+Data flows one way: the scenario picks the model, the reference, the operators and the
+controller tuning; :func:`build_closed_loop` turns them into the arrays and the Function
+every backend runs (the CasADi virtual machine here, generated C in the compiled backend).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from fracjoint.derive.controller import Controller, build_controller
+from fracjoint.derive.dynamics import derive_plant, rk4_step
+from fracjoint.derive.kinematics import JointReference, circle_reference
+from fracjoint.derive.operators import IntegratorOperator, SampledOperator, make_operator
+
+from .scenario import Scenario
+
+
+@dataclass(frozen=True)
+class ClosedLoop:
+    """Everything a backend needs to run one scenario.
+
+    ``step(x, mem, q_d, p, k, c1, c2, phi, h) -> (x_next, mem_next, u, e, i_d, i_e, v)``:
+    the controller sampled at x (zero-order hold), then one RK4 plant step of length h.
+    """
+
+    scenario: Scenario
+    controller: Controller
+    step: ca.Function
+    reference: JointReference
+    x0: np.ndarray
+    mem0: np.ndarray
+    p: np.ndarray
+    k: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return self.scenario.model.n
+
+    @property
+    def c1(self) -> np.ndarray:
+        return self.controller.outer.coefficients
+
+    @property
+    def c2(self) -> np.ndarray:
+        return self.controller.inner.coefficients
+
+
+def operators(scenario: Scenario) -> tuple[SampledOperator, SampledOperator]:
+    """The outer (λ1) and inner (λ2) operators: the scenario's method, or exact integrals."""
+    ctrl, h, samples = scenario.controller, scenario.dt, scenario.steps + 1
+    if ctrl.kind == "integer":
+        return IntegratorOperator(h), IntegratorOperator(h)
+    lam1, lam2 = ctrl.orders
+    return (make_operator(-lam1, h, scenario.operator, samples),
+            make_operator(-lam2, h, scenario.operator, samples))
+
+
+def initial_state(scenario: Scenario, q0: np.ndarray) -> np.ndarray:
+    """Rest at static equilibrium holding q0: θ = q + K⁻¹ g(q), i = km⁻¹ g(q) (DESIGN.md)."""
+    model = scenario.model
+    g = np.asarray(derive_plant(model.n).gravity(q0, model.params())).ravel()
+    n = model.n
+    return np.concatenate([q0, np.zeros(n), q0 + g / np.asarray(model.K), np.zeros(n),
+                           g / np.asarray(model.km)])
+
+
+def closed_loop_step(n: int, controller_step: ca.Function) -> ca.Function:
+    """Controller at the sample (θ'' exact from the plant state), then one RK4 plant step."""
+    plant = derive_plant(n)
+    rk4 = rk4_step(plant.ode)
+    size = controller_step.size1_in
+    x, mem, q_d = ca.MX.sym("x", 5 * n), ca.MX.sym("mem", size(3)), ca.MX.sym("q_d", n)
+    p, k = ca.MX.sym("p", 11 * n + 1), ca.MX.sym("k", size(4))
+    c1, c2 = ca.MX.sym("c1", size(5)), ca.MX.sym("c2", size(6))
+    phi, h = ca.MX.sym("phi", n), ca.MX.sym("h")
+    thdd = plant.ode(x, ca.MX.zeros(n), p, ca.MX.zeros(n))[3 * n:4 * n]  # exact θ''
+    u, mem_next, e, i_d, i_e, v = controller_step(x, thdd, q_d, mem, k, c1, c2)
+    x_next = rk4(x, u, p, phi, h)
+    return ca.Function("closed_loop_step", [x, mem, q_d, p, k, c1, c2, phi, h],
+                       [x_next, mem_next, u, e, i_d, i_e, v],
+                       ["x", "mem", "q_d", "p", "k", "c1", "c2", "phi", "h"],
+                       ["x_next", "mem_next", "u", "e", "i_d", "i_e", "v"])
+
+
+def build_closed_loop(scenario: Scenario) -> ClosedLoop:
+    """Assemble reference, initial state, parameters and the step Function of a scenario."""
+    model, ctrl = scenario.model, scenario.controller
+    n = model.n
+    outer, inner = operators(scenario)
+    controller = build_controller(n, outer, inner, ctrl.accel)
+    t = np.arange(scenario.steps + 1) * scenario.dt
+    ref = circle_reference(model, scenario.circle, t, elbow=scenario.elbow)
+    x0 = initial_state(scenario, ref.q[0])
+    est = ctrl.estimates
+    gains = {"Kp": ctrl.Kp, "Ki": ctrl.Ki, "K1": ctrl.K1, "v_max": ctrl.v_max,
+             "Jm_hat": est["Jm"] * np.asarray(model.Jm), "Bm_hat": est["Bm"] * np.asarray(model.Bm),
+             "K_hat": est["K"] * np.asarray(model.K), "km_hat": est["km"] * np.asarray(model.km)}
+    return ClosedLoop(scenario=scenario, controller=controller,
+                      step=closed_loop_step(n, controller.step), reference=ref, x0=x0,
+                      mem0=controller.initial_memory(x0[3 * n:4 * n]), p=model.params(),
+                      k=controller.params(gains, ctrl.accel_tau))

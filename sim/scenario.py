@@ -1,0 +1,306 @@
+"""Scenario files: what to simulate (model, trajectory, controller, operator, horizon).
+
+The schema is DESIGN.md's; every key is optional and defaults to the packaged ``paper``
+scenario (``scenarios/paper.toml``). ``--set dotted.key=value`` overrides one key (the value
+is read as TOML, or as a bare string). Validation raises :class:`InputError` naming the
+file, the dotted key and what was expected.
+"""
+
+from __future__ import annotations
+
+import copy
+import itertools
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fracjoint.derive.errors import InputError
+from fracjoint.derive.kinematics import Circle, check_reachable
+from fracjoint.derive.model import Model, load_model, packaged_model_path
+from fracjoint.derive.operators import OPERATOR_METHODS, OperatorSpec
+from fracjoint.derive.rational import DISCRETIZATIONS
+from fracjoint.derive.tomlfile import read_toml, tomllib
+
+PAPER_SCENARIO = Path(__file__).with_name("scenarios") / "paper.toml"
+
+
+def _defaults() -> dict[str, Any]:
+    return read_toml(PAPER_SCENARIO)
+
+
+# Leaf rules: name -> (check(value) -> bool, what is expected).
+def _finite(v: object) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _pos(v: object) -> bool:
+    return _finite(v) and v > 0
+
+
+def _gain(v: object) -> bool:
+    return _pos(v) or (isinstance(v, list) and len(v) > 0 and all(_pos(x) for x in v))
+
+
+def _choice(*options: object):
+    return (lambda v: v in options), "one of " + ", ".join(repr(o) for o in options)
+
+
+RULES: dict[str, dict[str, tuple]] = {
+    "model": {"file": (lambda v: isinstance(v, str) and v != "", "a model file path or name")},
+    "trajectory": {
+        "kind": _choice("circle"),
+        "center": (lambda v: isinstance(v, list) and len(v) == 2 and all(map(_finite, v)),
+                   "a list of 2 finite numbers (m)"),
+        "radius": (_pos, "a finite positive radius (m)"),
+        "period": (_pos, "a finite positive period (s)"),
+        "elbow": _choice(1, -1),
+    },
+    "controller": {
+        "kind": _choice("fractional", "integer"),
+        "Kp": (_gain, "a finite positive number or a list of them, one per joint"),
+        "Ki": (_gain, "a finite positive number or a list of them, one per joint"),
+        "K1": (_gain, "a finite positive number or a list of them, one per joint"),
+        "lambda1": (lambda v: _finite(v) and 0 < v <= 1, "an order in (0, 1]"),
+        "lambda2": (lambda v: _finite(v) and 0 < v <= 1, "an order in (0, 1]"),
+        "v_max": (_gain, "a finite positive voltage (V) or one per joint"),
+        "accel": _choice("exact", "filtered"),
+        "accel_tau": (_pos, "a finite positive time constant (s)"),
+    },
+    "controller.estimates": {k: (_pos, "a finite positive factor on the true value")
+                             for k in ("Jm", "Bm", "K", "km")},
+    "operator": {
+        "method": _choice(*OPERATOR_METHODS),
+        "memory": (_pos, "a finite positive memory length (s)"),
+        "band": (lambda v: isinstance(v, list) and len(v) == 2 and all(map(_pos, v))
+                 and v[0] < v[1], "[LO, HI] with 0 < LO < HI (rad/s)"),
+        "order": (lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 1,
+                  "an integer N >= 1"),
+        "discretization": _choice(*DISCRETIZATIONS),
+    },
+    "simulation": {"T": (_pos, "a finite positive horizon (s)"),
+                   "dt": (_pos, "a finite positive step (s)")},
+}
+OPTIONAL = {"controller.v_max"}  # default: the model's actuators.v_max
+KEYS = [f"{section}.{key}" for section, keys in RULES.items() for key in keys]
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Validated controller settings; per-joint values are arrays of length n."""
+
+    kind: str
+    Kp: np.ndarray
+    Ki: np.ndarray
+    K1: np.ndarray
+    lambda1: float
+    lambda2: float
+    v_max: np.ndarray
+    accel: str
+    accel_tau: float
+    estimates: dict[str, float]
+
+    @property
+    def orders(self) -> tuple[float, float]:
+        """(λ1, λ2) as used: 1 and 1 for the integer controller."""
+        return (1.0, 1.0) if self.kind == "integer" else (self.lambda1, self.lambda2)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario; ``table`` is the full merged TOML table it came from."""
+
+    model: Model
+    circle: Circle
+    elbow: int
+    controller: ControllerConfig
+    operator: OperatorSpec
+    T: float
+    dt: float
+    source: str
+    table: dict
+
+    @property
+    def steps(self) -> int:
+        """Number of RK4 steps; samples are steps + 1 (k = 0..steps)."""
+        return round(self.T / self.dt)
+
+
+def parse_assignment(text: str, source: str = "--set") -> tuple[str, Any]:
+    """``dotted.key=value`` -> (key, value); the value is TOML, else a bare string."""
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise InputError(source, text, "KEY=VALUE with a dotted scenario key")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return key, value
+
+
+def set_key(table: dict, key: str, value: Any, source: str = "--set") -> None:
+    """Set a dotted key in a nested table; the key must exist in the schema."""
+    if key not in KEYS:
+        raise InputError(source, key, "a scenario key (one of " + ", ".join(KEYS) + ")")
+    section, leaf = key.rsplit(".", 1)
+    node = table
+    for part in section.split("."):
+        node = node.setdefault(part, {})
+    node[leaf] = value
+
+
+def load_scenario(path: str | Path | None = None, overrides: Iterable[str] = ()) -> Scenario:
+    """Load a scenario file (default: the packaged paper scenario) with ``--set`` overrides."""
+    path = Path(path) if path is not None else PAPER_SCENARIO
+    user = read_toml(path)
+    source = str(path)
+    _check_structure(user, source)
+    table = _merge(_defaults(), user)
+    overrides = list(overrides)
+    for text in overrides:
+        set_key(table, *parse_assignment(text))
+    return scenario_from_table(table, source + (" (with --set)" if overrides else ""),
+                               path.parent)
+
+
+def scenario_from_table(table: dict, source: str, base: Path | None = None) -> Scenario:
+    """Validate a full (merged) scenario table."""
+    _check_structure(table, source)
+    for section, rules in RULES.items():
+        node = _node(table, section)
+        for key, (ok, expected) in rules.items():
+            if f"{section}.{key}" in OPTIONAL and key not in node:
+                continue
+            if not ok(node[key]):
+                raise InputError(source, f"{section}.{key}", expected, node[key])
+
+    model = _resolve_model(table["model"]["file"], source, base)
+    n = model.n
+    ctrl = table["controller"]
+    per_joint = {}
+    ctrl.setdefault("v_max", list(model.v_max))
+    for key in ("Kp", "Ki", "K1", "v_max"):
+        value = np.broadcast_to(np.asarray(ctrl[key], float), (n,)) if _pos(ctrl[key]) else None
+        if value is None and len(ctrl[key]) != n:
+            raise InputError(source, f"controller.{key}", f"a number or a list of {n} (one per "
+                             "joint)", ctrl[key])
+        per_joint[key] = np.array(value if value is not None else ctrl[key], float)
+    op = table["operator"]
+    spec = OperatorSpec(method=op["method"], memory=float(op["memory"]),
+                        band=(float(op["band"][0]), float(op["band"][1])), order=op["order"],
+                        discretization=op["discretization"])
+    sim = table["simulation"]
+    if sim["T"] < sim["dt"]:
+        raise InputError(source, "simulation.T", f"a horizon of at least one step dt = "
+                         f"{sim['dt']}", sim["T"])
+    if ctrl["kind"] == "fractional" and spec.method not in ("gl", "gl-short"):
+        for key in ("lambda1", "lambda2"):
+            if ctrl[key] >= 1:
+                raise InputError(source, f"controller.{key}", f"an order below 1 for the "
+                                 f"rational method {spec.method} (use kind = 'integer' for "
+                                 "order 1)", ctrl[key])
+    if spec.method == "gl-short" and spec.memory < 2 * sim["dt"]:
+        raise InputError(source, "operator.memory", "at least two steps of memory (s)",
+                         spec.memory)
+    if ctrl["accel"] == "filtered" and ctrl["accel_tau"] < sim["dt"]:
+        raise InputError(source, "controller.accel_tau", f"a time constant of at least one "
+                         f"step dt = {sim['dt']}", ctrl["accel_tau"])
+
+    traj = table["trajectory"]
+    circle = Circle(center=(float(traj["center"][0]), float(traj["center"][1])),
+                    radius=float(traj["radius"]), period=float(traj["period"]))
+    angles = np.linspace(0, 2 * np.pi, 721)
+    ring = np.column_stack([circle.center[0] + circle.radius * np.cos(angles),
+                            circle.center[1] + circle.radius * np.sin(angles)])
+    try:
+        check_reachable(model, ring)
+    except InputError as exc:
+        raise InputError(source, "trajectory", exc.expected, exc.got) from None
+
+    controller = ControllerConfig(
+        kind=ctrl["kind"], lambda1=float(ctrl["lambda1"]), lambda2=float(ctrl["lambda2"]),
+        accel=ctrl["accel"], accel_tau=float(ctrl["accel_tau"]),
+        estimates={k: float(v) for k, v in ctrl["estimates"].items()}, **per_joint)
+    return Scenario(model=model, circle=circle, elbow=traj["elbow"], controller=controller,
+                    operator=spec, T=float(sim["T"]), dt=float(sim["dt"]), source=source,
+                    table=table)
+
+
+def parse_sweep(texts: Iterable[str]) -> list[list[tuple[str, Any]]]:
+    """``KEY=LO:HI:N`` (or ``KEY=a,b,c``) for each text -> the grid of override lists."""
+    axes = []
+    for text in texts:
+        key, sep, spec = text.partition("=")
+        if key not in KEYS or not sep:
+            raise InputError("--sweep", key or text, "KEY=LO:HI:N with a scenario key")
+        parts = spec.split(":")
+        try:
+            if len(parts) == 3:
+                values = list(np.linspace(float(parts[0]), float(parts[1]), int(parts[2])))
+                if int(parts[2]) < 1 or not all(map(math.isfinite, values)):
+                    raise ValueError
+            else:
+                values = [parse_assignment(f"{key}={v}")[1] for v in spec.split(",")]
+        except ValueError:
+            raise InputError("--sweep", key, "LO:HI:N (finite numbers, N >= 1) or a,b,c",
+                             spec) from None
+        axes.append([(key, float(v) if isinstance(v, np.floating) else v) for v in values])
+    return [list(point) for point in itertools.product(*axes)]
+
+
+def _check_structure(table: dict, source: str) -> None:
+    """Unknown sections and keys, and tables where values belong (or the reverse)."""
+    sections = {s.split(".")[0] for s in RULES}
+    for name, node in table.items():
+        if name not in sections:
+            raise InputError(source, name, "a scenario section (one of "
+                             + ", ".join(sorted(sections)) + ")")
+        if not isinstance(node, dict):
+            raise InputError(source, name, "a table", node)
+        for key, value in node.items():
+            dotted = f"{name}.{key}"
+            if dotted in RULES:
+                if not isinstance(value, dict):
+                    raise InputError(source, dotted, "a table", value)
+                for leaf in value:
+                    if leaf not in RULES[dotted]:
+                        raise InputError(source, f"{dotted}.{leaf}", "a known key (one of "
+                                         + ", ".join(RULES[dotted]) + ")")
+            elif key not in RULES[name]:
+                raise InputError(source, dotted, "a known key (one of "
+                                 + ", ".join([*RULES[name], *(s.split(".", 1)[1] for s in RULES
+                                              if s.startswith(name + "."))]) + ")")
+
+
+def _node(table: dict, dotted: str) -> dict:
+    for part in dotted.split("."):
+        table = table[part]
+    return table
+
+
+def _merge(base: dict, top: dict) -> dict:
+    out = copy.deepcopy(base)
+    for key, value in top.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def _resolve_model(name: str, source: str, base: Path | None) -> Model:
+    candidates = [Path(name)] if Path(name).is_absolute() else []
+    if base is not None and not candidates:
+        candidates.append(base / name)
+    stem = Path(name).stem
+    packaged = packaged_model_path(stem)
+    candidates.append(packaged)
+    for path in candidates:
+        if path.is_file():
+            return load_model(path)
+    raise InputError(source, "model.file", "an existing model file (relative to the scenario) "
+                     "or a packaged model name (two_link_paper, three_link)", name)
