@@ -99,10 +99,102 @@ def _add_operator(sub: argparse._SubParsersAction) -> Handler:
     return _cmd_operator
 
 
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from .scenario import load_scenario, parse_sweep
+    from .simulate import simulate
+
+    if args.sweep:
+        return _sweep(args, parse_sweep(args.sweep))
+    result = simulate(load_scenario(args.scenario, args.set), args.backend)
+    if args.out:
+        result.save(Path(args.out))
+    print(json.dumps(result.metrics, indent=None if args.json else 2))
+    return 1 if args.assert_stable and result.diverged else 0
+
+
+def _sweep(args: argparse.Namespace, grid: list) -> int:
+    import json
+    from pathlib import Path
+
+    from .batch import job, run_batch
+    from .io import write_csv, write_json
+
+    jobs = [job(args.scenario, [*args.set, *(f"{k}={json.dumps(v)}" for k, v in point)])
+            for point in grid]
+    results = run_batch(jobs, args.backend, workers=args.workers)
+    rows = [{**{k: v for k, v in point}, **res.metrics} for point, res in zip(grid, results,
+                                                                            strict=True)]
+    if args.out:
+        out = Path(args.out)
+        keys = [k for k, _ in grid[0]]
+        numeric = [k for k, v in rows[0].items() if isinstance(v, int | float)]
+        write_csv(out / "sweep.csv", {k: [float(r[k]) for r in rows] for k in numeric})
+        write_json(out / "sweep.json", {"keys": keys, "runs": rows})
+    print(json.dumps({"runs": rows}, indent=None if args.json else 2))
+    diverged = any(r["diverged"] for r in rows)
+    return 1 if args.assert_stable and diverged else 0
+
+
+def _scenario_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", metavar="FILE", help="scenario TOML (default: the paper's)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one scenario key by its dotted path (repeatable), e.g. "
+                   "controller.kind=integer")
+    p.add_argument("--backend", choices=["casadi", "compiled"], default="casadi",
+                   help="simulation backend (default casadi)")
+
+
+def _add_simulate(sub: argparse._SubParsersAction) -> Handler:
+    p = sub.add_parser("simulate", help="run a closed-loop simulation of a scenario",
+                       description="Simulate the cascaded PI^lambda voltage control loop of a "
+                       "scenario (fixed-step RK4 plant, controller sampled with zero-order hold) "
+                       "and print its metrics; --out saves result.npz, result.csv and "
+                       "metrics.json.")
+    _scenario_options(p)
+    p.add_argument("--out", metavar="DIR", help="folder for the results")
+    p.add_argument("--json", action="store_true", help="print the metrics as one JSON line")
+    p.add_argument("--sweep", action="append", default=[], metavar="KEY=LO:HI:N",
+                   help="run a batch over a grid (repeat for a product; KEY=a,b,c lists "
+                   "values); writes sweep.csv and sweep.json with one metrics row per run")
+    p.add_argument("--workers", type=int, default=None, help="sweep processes (default: cores)")
+    p.add_argument("--assert-stable", action="store_true",
+                   help="exit 1 when a run diverges")
+    return _cmd_simulate
+
+
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from .reproduce import metrics_table, reproduce
+
+    metrics = reproduce(Path(args.out), args.scenario, tuple(args.set), args.backend)
+    if args.json:
+        print(json.dumps(metrics))
+    else:
+        print(metrics_table(metrics))
+        print(f"\nwrote figures, metrics.json and report.md to {args.out} "
+              f"in {metrics['wall_s']:.1f} s")
+    return 0
+
+
+def _add_reproduce(sub: argparse._SubParsersAction) -> Handler:
+    p = sub.add_parser("reproduce", help="reproduce the paper's fractional vs integer study",
+                       description="Simulate fractional and integer order for actuator "
+                       "estimates 0.2 and 1.8 x (Jm, Bm, K) and exact estimates; write the "
+                       "paper's Figs 2-6, metrics.json and report.md.")
+    _scenario_options(p)
+    p.add_argument("--out", default="out/reproduce", metavar="DIR",
+                   help="output folder (default out/reproduce)")
+    p.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    return _cmd_reproduce
+
+
 # Sub-commands whose issue has not landed yet: name -> help.
 _PENDING = {
-    "simulate": "run a closed-loop simulation of a scenario",
-    "reproduce": "reproduce the paper's fractional vs integer study",
     "generate": "generate C sources for plant and controller",
     "build": "compile the generated C into a library and an executable",
     "stability": "stability check, region and sensitivity analysis",
@@ -129,7 +221,8 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
         "electrically driven robots: models, C code generation, simulation, stability.",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    handlers = {"derive": _add_derive(sub), "operator": _add_operator(sub)}
+    handlers = {"derive": _add_derive(sub), "operator": _add_operator(sub),
+                "simulate": _add_simulate(sub), "reproduce": _add_reproduce(sub)}
     for name, text in _PENDING.items():
         handlers[name] = _add_pending(sub, name, text)
     return parser, handlers

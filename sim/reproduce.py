@@ -1,0 +1,102 @@
+"""`fracjoint reproduce`: the paper's study, fractional against integer order.
+
+Three actuator-model cases (estimates 0.2 and 1.8 x true on Jm, Bm and K with km exact,
+and exact estimates), each simulated with both controllers; the paper's Figs 2-6, the
+metrics and a report that says plainly where the fractional controller tracks better.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from .batch import job, run_batch
+from .figures import paper_figures
+from .io import write_json, write_text
+from .simulate import SimResult
+
+CASES = (("estimates 0.2 x (Jm, Bm, K)", 0.2), ("estimates 1.8 x (Jm, Bm, K)", 1.8),
+         ("exact estimates", 1.0))
+KINDS = ("fractional", "integer")
+TABLE_KEYS = ("diverged", "t_end", "e_rms", "e_max", "e_final", "task_max", "u_max", "ie_max")
+
+
+def case_overrides(factor: float, kind: str) -> list[str]:
+    return [f"controller.kind={kind!r}".replace("'", '"'), "controller.estimates.km=1.0",
+            *(f"controller.estimates.{p}={factor}" for p in ("Jm", "Bm", "K"))]
+
+
+def reproduce(out: Path, scenario: str | None = None, overrides: tuple[str, ...] = (),
+              backend: str = "casadi") -> dict:
+    """Run the study, write figures, ``metrics.json`` and ``report.md``; return the metrics."""
+    start = time.perf_counter()
+    jobs = [job(scenario, [*overrides, *case_overrides(f, k)]) for _, f in CASES for k in KINDS]
+    results = run_batch(jobs, backend)
+    grouped = [(title, results[2 * c: 2 * c + 2]) for c, (title, _) in enumerate(CASES)]
+    figures = paper_figures(grouped, out)
+    sc = results[0].scenario
+    metrics = {
+        "scenario": sc.source,
+        "operator": sc.operator.method,
+        "backend": backend,
+        "cases": [{"case": title, "factor": factor,
+                   **{res.scenario.controller.kind: res.metrics for res in runs}}
+                  for (title, factor), (_, runs) in zip(CASES, grouped, strict=True)],
+    }
+    metrics["wall_s"] = time.perf_counter() - start
+    write_json(out / "metrics.json", metrics)
+    write_text(out / "report.md", report(grouped, metrics, [f.name for f in figures]))
+    return metrics
+
+
+def verdict(frac: SimResult, integer: SimResult) -> tuple[str | None, str]:
+    """Which controller tracks better (None: neither finished) and a sentence saying why."""
+    mf, mi = frac.metrics, integer.metrics
+    if mf["diverged"] and mi["diverged"]:
+        return None, "both controllers diverge, so neither tracks"
+    if mf["diverged"] != mi["diverged"]:
+        winner = "integer" if mf["diverged"] else "fractional"
+        loser = "fractional" if winner == "integer" else "integer"
+        t = (mf if mf["diverged"] else mi)["t_end"]
+        return winner, f"the {loser} controller diverges at t = {t:.3g} s"
+    better_rms = "fractional" if mf["e_rms"] < mi["e_rms"] else "integer"
+    better_max = "fractional" if mf["e_max"] < mi["e_max"] else "integer"
+    ratio = mi["e_rms"] / mf["e_rms"]
+    text = (f"e_rms {mf['e_rms']:.3g} rad (fractional) against {mi['e_rms']:.3g} rad "
+            f"(integer), a ratio of {ratio:.3g}; e_max {mf['e_max']:.3g} against "
+            f"{mi['e_max']:.3g} rad")
+    if better_rms != better_max:
+        text += f" (mixed: {better_rms} has the lower rms error, {better_max} the lower peak)"
+    return better_rms, text
+
+
+def report(grouped, metrics: dict, figures: list[str]) -> str:
+    """The Markdown report: metrics table, a verdict per case and the figures."""
+    lines = ["# Reproduction: fractional against integer order", "",
+             f"Scenario `{metrics['scenario']}`, operator `{metrics['operator']}`, backend "
+             f"`{metrics['backend']}`; the integer controller has λ1 = λ2 = 1 and the same "
+             "gains. Estimates scale Jm, Bm and K (km exact).", "", metrics_table(metrics), "",
+             "## Does the fractional controller track better?", ""]
+    holds, fails = [], []
+    for title, (frac, integer) in grouped:
+        winner, text = verdict(frac, integer)
+        lines.append(f"- **{title}**: {'no verdict' if winner is None else winner + ' better'}"
+                     f"; {text}.")
+        (holds if winner == "fractional" else fails).append(title)
+    lines += ["", "The paper claims the fractional controller tracks better. "
+              + (f"It holds for {', '.join(holds)}" if holds else "It holds in no case")
+              + (f"; it does not for {', '.join(fails)}." if fails else ".")]
+    lines += ["", "## Figures", ""] + [f"![{f}]({f})" for f in figures]
+    return "\n".join(lines) + "\n"
+
+
+def metrics_table(metrics: dict) -> str:
+    head = "| case | controller | " + " | ".join(TABLE_KEYS) + " |"
+    rows = [head, "|---|---|" + "---:|" * len(TABLE_KEYS)]
+    for case in metrics["cases"]:
+        for kind in KINDS:
+            m = case[kind]
+            cells = [("yes" if m[k] else "no") if k == "diverged" else f"{m[k]:.4g}"
+                     for k in TABLE_KEYS]
+            rows.append(f"| {case['case']} | {kind} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)

@@ -1,0 +1,97 @@
+"""Controller and closed-loop simulation against the paper's algebra and invariants."""
+
+import numpy as np
+import pytest
+
+from fracjoint.derive.dynamics import derive_plant
+from fracjoint.sim.closed_loop import operators
+from fracjoint.sim.figures import paper_figures
+from fracjoint.sim.scenario import load_scenario
+from fracjoint.sim.simulate import simulate
+
+SHORT = ["simulation.T=2.0"]
+
+
+def _estimates(f):
+    return [f"controller.estimates.{p}={f}" for p in ("Jm", "Bm", "K")]
+
+
+def _run(*overrides):
+    return simulate(load_scenario(overrides=[*SHORT, *overrides]), progress=False)
+
+
+@pytest.mark.parametrize("method", ["gl", "oustaloup"])
+@pytest.mark.parametrize("factor", [1.0, 0.2, 1.8])
+def test_loop_equation_16_holds(method, factor):
+    """e + K1 D^-λ1 e - K̂⁻¹ k̂m i_e + δ1 = 0 at every sample, with the same operator."""
+    res = _run(f'operator.method="{method}"', *_estimates(factor))
+    sc, s = res.scenario, res.signals
+    model, est, n = sc.model, sc.controller.estimates, sc.model.n
+    outer, _ = operators(sc)
+    z1 = outer.apply(s["e"])
+    x = np.column_stack([s["q"], s["qdot"], s["theta"], s["thetadot"], s["i"]])
+    thdd = np.asarray(derive_plant(n).ode(x.T, 0, model.params(), 0)).T[:, 3 * n:4 * n]
+    Jm, Bm, K, km = (np.asarray(getattr(model, k)) for k in ("Jm", "Bm", "K", "km"))
+    Jh, Bh, Kh, kmh = Jm * est["Jm"], Bm * est["Bm"], K * est["K"], km * est["km"]
+    dJ, dB, dK = Jm / km - Jh / kmh, Bm / km - Bh / kmh, K / km - Kh / kmh   # (15)
+    delta1 = kmh / Kh * (dJ * thdd + dB * s["thetadot"] + dK * (s["theta"] - s["q"]))  # (14)
+    residual = s["e"] + sc.controller.K1 * z1 - kmh / Kh * s["i_e"] + delta1
+    scale = np.abs(s["e"]).max() + np.abs(kmh / Kh * s["i_e"]).max()
+    assert np.abs(residual).max() < 1e-11 * scale
+    if factor == 1.0:
+        assert np.abs(delta1).max() < 1e-12
+
+
+def test_unit_order_fractional_path_equals_integer_controller():
+    frac = _run("controller.lambda1=1.0", "controller.lambda2=1.0")
+    integer = _run('controller.kind="integer"')
+    for name in ("q", "theta", "i", "u", "e", "i_e"):
+        a, b = frac.signals[name], integer.signals[name]
+        assert np.allclose(a, b, rtol=1e-9, atol=1e-12 * np.abs(b).max()), name
+
+
+def test_saturation_is_exercised_and_respected():
+    res = _run("controller.v_max=0.5")
+    u, v = res.signals["u"], res.signals["v"]
+    assert np.abs(u).max() <= 0.5
+    assert np.any(np.abs(v) > 0.5)  # the saturation branch (19) was taken
+    active = np.abs(v) > 0.5
+    assert np.allclose(u[active], 0.5 * np.sign(v[active]))
+    assert np.array_equal(u[~active], v[~active])
+
+
+def test_initial_condition_is_static_equilibrium():
+    res = _run()
+    sc = res.scenario
+    model, n = sc.model, sc.model.n
+    x0 = np.concatenate([res.signals[k][0] for k in ("q", "qdot", "theta", "thetadot", "i")])
+    xdot = np.asarray(derive_plant(n).ode(x0, 0, model.params(), 0)).ravel()
+    assert np.allclose(xdot[:4 * n], 0, atol=1e-10)  # link and motor at rest and in balance
+    assert np.allclose(res.signals["e"][0], 0) and np.allclose(res.signals["q"][0],
+                                                               res.signals["q_d"][0])
+
+
+def test_halving_dt_changes_e_max_by_less_than_2_percent():
+    coarse = simulate(load_scenario(), progress=False).metrics["e_max"]
+    fine = simulate(load_scenario(overrides=["simulation.dt=5e-4"]), progress=False)
+    assert abs(fine.metrics["e_max"] - coarse) / coarse < 0.02
+
+
+def test_diverging_run_is_reported_and_plotted(tmp_path):
+    """Kp above R makes the current loop unstable; without a voltage limit the state blows up."""
+    res = _run("controller.Kp=5.0", "controller.v_max=1e12", 'controller.kind="integer"')
+    assert res.diverged and res.metrics["diverged"]
+    assert 0 < res.t_end < 2.0 and res.steps == round(res.t_end / res.scenario.dt)
+    assert np.all(np.isfinite(res.signals["q"]))
+    ok = _run()
+    written = paper_figures([("case", [ok, res])], tmp_path)
+    assert len(written) == 5 and all(p.stat().st_size > 0 for p in written)
+    res.save(tmp_path / "diverged")
+    assert (tmp_path / "diverged" / "metrics.json").exists()
+
+
+def test_filtered_acceleration_tracks_close_to_exact():
+    exact = _run()
+    filt = _run('controller.accel="filtered"', "controller.accel_tau=0.002")
+    assert not filt.diverged
+    assert filt.metrics["e_max"] < 2 * exact.metrics["e_max"]
