@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -27,7 +28,22 @@ def operator_table(out: Path) -> str:
            f"gl-short memory 1 s):\n\n" + (out / "operators" / "summary.md").read_text()
 
 
-SECTIONS = {"operator-table": operator_table}
+def reproduce_section(out: Path) -> str:
+    target = out / "reproduce"
+    subprocess.run(["fracjoint", "reproduce", "--out", str(target)], check=True,
+                   stdout=subprocess.DEVNULL)
+    figures = ROOT / "docs" / "figures" / "reproduce"
+    figures.mkdir(parents=True, exist_ok=True)
+    for png in sorted(target.glob("*.png")):
+        shutil.copyfile(png, figures / png.name)
+    report = (target / "report.md").read_text()
+    body = report.split("\n", 2)[2].split("## Figures")[0].replace("## ", "#### ")
+    images = "\n".join(f"![{p.stem}](docs/figures/reproduce/{p.name})"
+                        for p in sorted(figures.glob("*.png")))
+    return f"`fracjoint reproduce --out out/reproduce`:\n\n{body.strip()}\n\n{images}\n"
+
+
+SECTIONS = {"operator-table": operator_table, "reproduce": reproduce_section}
 
 
 def main() -> int:

@@ -36,7 +36,7 @@ def reproduce(out: Path, scenario: str | None = None, overrides: tuple[str, ...]
     figures = paper_figures(grouped, out)
     sc = results[0].scenario
     metrics = {
-        "scenario": sc.source,
+        "scenario": scenario or "paper (packaged)",
         "operator": sc.operator.method,
         "backend": backend,
         "cases": [{"case": title, "factor": factor,

@@ -1,5 +1,7 @@
 """Controller and closed-loop simulation against the paper's algebra and invariants."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -95,3 +97,21 @@ def test_filtered_acceleration_tracks_close_to_exact():
     filt = _run('controller.accel="filtered"', "controller.accel_tau=0.002")
     assert not filt.diverged
     assert filt.metrics["e_max"] < 2 * exact.metrics["e_max"]
+
+
+def test_reproduce_writes_figures_metrics_and_report(tmp_path, capsys):
+    from fracjoint.sim.cli import main
+
+    assert main(["reproduce", "--out", str(tmp_path), "--set", 'operator.method="oustaloup"',
+                 "--json"]) == 0
+    metrics = json.loads(capsys.readouterr().out)
+    assert [c["factor"] for c in metrics["cases"]] == [0.2, 1.8, 1.0]
+    for case in metrics["cases"]:
+        assert {"fractional", "integer"} <= case.keys()
+        assert case["fractional"]["steps"] == 10000
+    for name in ("fig2_joint_angles", "fig3_task_space", "fig4_error_norm", "fig5_voltage",
+                 "fig6_current_error"):
+        assert (tmp_path / f"{name}.png").read_bytes()[:4] == b"\x89PNG"
+    report = (tmp_path / "report.md").read_text()
+    assert "The paper claims the fractional controller tracks better." in report
+    assert report.count("| fractional |") == 3 and report.count("| integer |") == 3
