@@ -1,4 +1,4 @@
-"""The cascaded fractional PI^λ voltage controller of the paper, as a CasADi Function.
+"""The cascaded fractional PI^λ voltage controller of the paper, as CasADi Functions.
 
 Per joint, with estimates ĥ of the actuator parameters (DESIGN.md conventions):
 
@@ -26,6 +26,45 @@ from .operators import SampledOperator
 # Layout of the controller parameter vector k: per-joint blocks of n, then accel_tau.
 GAIN_BLOCKS = ("Kp", "Ki", "K1", "v_max", "Jm_hat", "Bm_hat", "K_hat", "km_hat")
 ACCEL_SOURCES = ("exact", "filtered")
+
+
+def controller_core(n: int, accel: str = "exact") -> ca.Function:
+    """The controller's algebra for one sample, with the operators' memory outside.
+
+    ``controller_core(y, thdd, q_d, hist1, hist2, gain1, gain2, filt, k, h)
+    -> (u, e, i_d, i_e, v, filt_next)``: ``hist`` is what each operator's memory contributes
+    and ``gain`` its weight on the current sample, so D^-λ1 e = gain1 e + hist1 and
+    D^-λ2 i_e = gain2 i_e + hist2; ``filt`` is the derivative filter's state. Memoryless
+    otherwise, so the same Function serves every operator method (SX, flat C code).
+    """
+    if accel not in ACCEL_SOURCES:
+        raise ValueError(f"accel must be one of {ACCEL_SOURCES}")
+    y, thdd_meas, q_d = ca.SX.sym("y", 5 * n), ca.SX.sym("thdd", n), ca.SX.sym("q_d", n)
+    hist1, hist2 = ca.SX.sym("hist1", n), ca.SX.sym("hist2", n)
+    gain1, gain2 = ca.SX.sym("gain1"), ca.SX.sym("gain2")
+    filt, k, h = ca.SX.sym("filt", n), ca.SX.sym("k", len(GAIN_BLOCKS) * n + 1), ca.SX.sym("h")
+
+    q, th, thd, cur = y[:n], y[2 * n:3 * n], y[3 * n:4 * n], y[4 * n:]
+    g = {b: k[j * n:(j + 1) * n] for j, b in enumerate(GAIN_BLOCKS)}
+    tau = k[-1]
+    if accel == "exact":
+        thdd, filt_next = thdd_meas, filt
+    else:  # d/dt of θ' through 1/(τ s + 1), exact discretisation of the filter state
+        thdd = (thd - filt) / tau
+        filt_next = filt + (1 - ca.exp(-h / tau)) * (thd - filt)
+
+    e = q_d - q
+    z1 = gain1 * e + hist1
+    i_d = (g["Jm_hat"] * thdd + g["Bm_hat"] * thd + g["K_hat"] * th
+           - g["K_hat"] * (q_d + g["K1"] * z1)) / g["km_hat"]
+    i_e = cur - i_d
+    v = g["Kp"] * i_e + g["Ki"] * (gain2 * i_e + hist2)
+    u = ca.fmin(ca.fmax(v, -g["v_max"]), g["v_max"])
+    names_in = ["y", "thdd", "q_d", "hist1", "hist2", "gain1", "gain2", "filt", "k", "h"]
+    return ca.Function(f"controller_core_{accel}",
+                       [y, thdd_meas, q_d, hist1, hist2, gain1, gain2, filt, k, h],
+                       [u, e, i_d, i_e, v, filt_next], names_in,
+                       ["u", "e", "i_d", "i_e", "v", "filt_next"], {"cse": True})
 
 
 @dataclass(frozen=True)
@@ -64,43 +103,25 @@ class Controller:
 
 def build_controller(n: int, outer: SampledOperator, inner: SampledOperator,
                      accel: str = "exact") -> Controller:
-    """The controller for ``n`` joints with the given outer (λ1) and inner (λ2) operators."""
-    if accel not in ACCEL_SOURCES:
-        raise ValueError(f"accel must be one of {ACCEL_SOURCES}")
+    """The controller for ``n`` joints: :func:`controller_core` with the operators' memory."""
     if outer.h != inner.h:
         raise ValueError("both operators must be sampled with the same step")
-    h = outer.h
-    y = ca.MX.sym("y", 5 * n)
-    thdd_meas, q_d = ca.MX.sym("thdd", n), ca.MX.sym("q_d", n)
+    core = controller_core(n, accel)
+    y, thdd, q_d = ca.MX.sym("y", 5 * n), ca.MX.sym("thdd", n), ca.MX.sym("q_d", n)
     r1, r2 = outer.memory_rows, inner.memory_rows
     mem = ca.MX.sym("mem", (r1 + r2 + 1) * n)
-    k = ca.MX.sym("k", len(GAIN_BLOCKS) * n + 1)
+    k = ca.MX.sym("k", core.size1_in(8))
     c1 = ca.MX.sym("c1", outer.coefficients.size)
     c2 = ca.MX.sym("c2", inner.coefficients.size)
-
-    q, th, thd, cur = y[:n], y[2 * n:3 * n], y[3 * n:4 * n], y[4 * n:]
-    g = {b: k[j * n:(j + 1) * n] for j, b in enumerate(GAIN_BLOCKS)}
-    tau = k[-1]
     m1 = ca.reshape(mem[: r1 * n], r1, n)
     m2 = ca.reshape(mem[r1 * n:(r1 + r2) * n], r2, n)
     filt = mem[(r1 + r2) * n:]
-
-    if accel == "exact":
-        thdd, filt_next = thdd_meas, filt
-    else:  # d/dt of θ' through 1/(τ s + 1), exact discretisation of the filter state
-        thdd = (thd - filt) / tau
-        filt_next = filt + (1 - ca.exp(-h / tau)) * (thd - filt)
-
-    e = q_d - q
-    m1_next, z1 = outer.step_expression(m1, e, c1)
-    i_d = (g["Jm_hat"] * thdd + g["Bm_hat"] * thd + g["K_hat"] * th
-           - g["K_hat"] * (q_d + g["K1"] * z1)) / g["km_hat"]
-    i_e = cur - i_d
-    m2_next, z2 = inner.step_expression(m2, i_e, c2)
-    v = g["Kp"] * i_e + g["Ki"] * z2
-    u = ca.fmin(ca.fmax(v, -g["v_max"]), g["v_max"])
-    mem_next = ca.vertcat(ca.vec(m1_next), ca.vec(m2_next), filt_next)
-    step = ca.Function("controller_step", [y, thdd_meas, q_d, mem, k, c1, c2],
+    u, e, i_d, i_e, v, filt_next = core(
+        y, thdd, q_d, outer.history_expression(m1, c1), inner.history_expression(m2, c2),
+        outer.gain_expression(c1), inner.gain_expression(c2), filt, k, outer.h)
+    mem_next = ca.vertcat(ca.vec(outer.update_expression(m1, e, c1)),
+                          ca.vec(inner.update_expression(m2, i_e, c2)), filt_next)
+    step = ca.Function("controller_step", [y, thdd, q_d, mem, k, c1, c2],
                        [u, mem_next, e, i_d, i_e, v],
                        ["y", "thdd", "q_d", "mem", "k", "c1", "c2"],
                        ["u", "mem_next", "e", "i_d", "i_e", "v"])

@@ -19,7 +19,7 @@ import casadi as ca
 import numpy as np
 
 from .gl import GLStream, gl_apply, gl_weights
-from .rational import DISCRETIZATIONS, METHODS, RationalApprox, rational_approx
+from .rational import DISCRETIZATIONS, METHODS, RationalApprox, StateSpace, rational_approx
 
 OPERATOR_METHODS = ("gl", "gl-short", *METHODS)
 
@@ -36,13 +36,40 @@ class OperatorSpec:
 
 
 class SampledOperator:
-    """D^α at sample step ``h``: ``step(mem, u, c) -> (mem_next, y)`` for ``channels`` signals."""
+    """D^α at sample step ``h`` as a linear state machine on ``channels`` signals.
+
+    Its output splits into what the current sample adds and what the memory holds,
+    ``y = gain(c) u + history(mem, c)``, and the memory moves on by ``update(mem, u, c)``.
+    The split is what lets the controller solve for its own input sample (the relaxation
+    below) and lets the C harness keep the memory itself (a ring buffer for GL).
+    """
 
     alpha: float
     h: float
+    name: str
     memory_rows: int  # rows of the memory matrix (one column per channel)
     coefficients: np.ndarray
-    feedthrough: float  # dy/du at the current instant
+
+    def gain_expression(self, c):
+        """dy/du at the current instant, from the coefficients."""
+        raise NotImplementedError
+
+    def history_expression(self, mem, c):
+        """What the memory contributes to y (a column, one entry per channel)."""
+        raise NotImplementedError
+
+    def update_expression(self, mem, u, c):
+        """The next memory matrix after input column ``u``."""
+        raise NotImplementedError
+
+    def step_expression(self, mem, u, c):
+        """(mem_next, y) as CasADi expressions of memory matrix, input column and coefficients."""
+        y = self.gain_expression(c) * u + self.history_expression(mem, c)
+        return self.update_expression(mem, u, c), y
+
+    @property
+    def feedthrough(self) -> float:
+        return float(ca.evalf(self.gain_expression(ca.DM(self.coefficients))))
 
     def step_function(self, channels: int = 1) -> ca.Function:
         """The CasADi step Function (memory matrix in and out; MX, code-generatable)."""
@@ -52,10 +79,6 @@ class SampledOperator:
         mem_next, y = self.step_expression(mem, u, c)
         return ca.Function(f"{self.name}_step", [mem, u, c], [mem_next, y],
                            ["mem", "u", "c"], ["mem_next", "y"])
-
-    def step_expression(self, mem, u, c):
-        """(mem_next, y) as CasADi expressions of memory matrix, input column and coefficients."""
-        raise NotImplementedError
 
     def initial_memory(self, channels: int = 1) -> np.ndarray:
         """Zero history (Riemann–Liouville sense)."""
@@ -84,7 +107,11 @@ class SampledOperator:
 
 
 class GLOperator(SampledOperator):
-    """Grünwald–Letnikov with a ``window``-sample memory (a shift register of past inputs)."""
+    """Grünwald–Letnikov with a ``window``-sample memory (a shift register of past inputs).
+
+    Coefficients: c_j = h^(-α) w_j, j = 0..window-1; memory: the last window-1 inputs,
+    newest first.
+    """
 
     def __init__(self, alpha: float, h: float, window: int, full: bool = True):
         if window < 2:
@@ -93,11 +120,15 @@ class GLOperator(SampledOperator):
         self.name = "gl" if full else "gl_short"
         self.coefficients = gl_weights(alpha, window) * h ** (-alpha)
         self.memory_rows = window - 1
-        self.feedthrough = float(self.coefficients[0])
 
-    def step_expression(self, mem, u, c):
-        y = c[0] * u + ca.mtimes(mem.T, c[1:])
-        return ca.vertcat(u.T, mem[:-1, :]), y
+    def gain_expression(self, c):
+        return c[0]
+
+    def history_expression(self, mem, c):
+        return ca.mtimes(mem.T, c[1:])
+
+    def update_expression(self, mem, u, c):
+        return ca.vertcat(u.T, mem[:-1, :])
 
     def apply(self, u: np.ndarray) -> np.ndarray:
         """D^α of the samples ``u`` by FFT convolution (same sum as the step, faster)."""
@@ -108,7 +139,7 @@ class GLOperator(SampledOperator):
         stream = GLStream(self.alpha, self.h, self.memory_rows + 1)
         out = np.empty(steps)
         for k in range(steps):
-            out[k] = (1.0 - K * stream.memory_term()[0]) / (1.0 + K * self.feedthrough)
+            out[k] = (1.0 - K * stream.memory_term()[0]) / (1.0 + K * self.coefficients[0])
             stream.step(out[k])
         return out
 
@@ -125,22 +156,49 @@ class GLOperator(SampledOperator):
 
 
 class FilterOperator(SampledOperator):
-    """A discretised rational approximation: x+ = Ad x + Bd u, y = Cd x + Dd u."""
+    """A sampled linear filter x+ = A x + B u, y = C x + D u (one state vector per channel).
 
-    def __init__(self, approx: RationalApprox, h: float, discretization: str = "tustin"):
-        self.approx, self.alpha, self.h = approx, approx.alpha, float(h)
-        self.name = approx.method.replace("-", "_")
-        self.ss = approx.discretize(h, discretization)
-        self.memory_rows = self.ss.order
-        self.coefficients = np.concatenate([m.ravel() for m in
-                                            (self.ss.A, self.ss.B, self.ss.C, self.ss.D)])
-        self.feedthrough = float(self.ss.D[0, 0])
+    Coefficients: A (row-major), B, C, D.
+    """
 
-    def step_expression(self, mem, u, c):
+    def __init__(self, ss: StateSpace, alpha: float, h: float, name: str,
+                 approx: RationalApprox | None = None):
+        self.ss, self.alpha, self.h, self.name, self.approx = ss, float(alpha), float(h), name, \
+            approx
+        self.memory_rows = ss.order
+        self.coefficients = np.concatenate([m.ravel() for m in (ss.A, ss.B, ss.C, ss.D)])
+
+    @classmethod
+    def rational(cls, approx: RationalApprox, h: float, discretization: str = "tustin"
+                 ) -> FilterOperator:
+        """A rational approximation of s^α discretised for step ``h``."""
+        return cls(approx.discretize(h, discretization), approx.alpha, h,
+                   approx.method.replace("-", "_"), approx)
+
+    @classmethod
+    def integrator(cls, h: float) -> FilterOperator:
+        """The exact-order integral D^-1 as a running sum h Σ_{j<=k} u_j (the integer case).
+
+        It equals Grünwald–Letnikov at α = -1 (all weights 1) in a single state.
+        """
+        one = np.ones((1, 1))
+        return cls(StateSpace(one, h * one, one, h * one), -1.0, h, "integrator")
+
+    def _matrices(self, c):
         n = self.memory_rows
         A = ca.reshape(c[: n * n], n, n).T  # coefficients are row-major (numpy ravel)
-        B, C, D = c[n * n: n * n + n], c[n * n + n: n * n + 2 * n].T, c[-1]
-        return ca.mtimes(A, mem) + ca.mtimes(B, u.T), (ca.mtimes(C, mem) + D * u.T).T
+        return A, c[n * n: n * n + n], c[n * n + n: n * n + 2 * n].T, c[-1]
+
+    def gain_expression(self, c):
+        return c[-1]
+
+    def history_expression(self, mem, c):
+        _, _, C, _ = self._matrices(c)
+        return ca.mtimes(C, mem).T
+
+    def update_expression(self, mem, u, c):
+        A, B, _, _ = self._matrices(c)
+        return ca.mtimes(A, mem) + ca.mtimes(B, u.T)
 
     def freqresp(self, w: np.ndarray) -> np.ndarray:
         """Response of the sampled filter at z = e^{jωh}."""
@@ -148,27 +206,6 @@ class FilterOperator(SampledOperator):
         for z in np.exp(1j * np.asarray(w, float) * self.h):
             out.append((ss.C @ np.linalg.solve(z * np.eye(ss.order) - ss.A, ss.B) + ss.D)[0, 0])
         return np.array(out)
-
-
-class IntegratorOperator(SampledOperator):
-    """The exact-order integral D^-1 as a running sum, h Σ_{j<=k} u_j (the integer case).
-
-    It is Grünwald–Letnikov at α = -1 (all weights 1), kept in one state per signal.
-    """
-
-    def __init__(self, h: float):
-        self.alpha, self.h, self.name = -1.0, float(h), "integrator"
-        self.coefficients = np.array([float(h)])
-        self.memory_rows = 1
-        self.feedthrough = float(h)
-
-    def step_expression(self, mem, u, c):
-        y = mem + c[0] * u.T
-        return y, y.T
-
-    def freqresp(self, w: np.ndarray) -> np.ndarray:
-        """h / (1 - 1/z) at z = e^{jωh}."""
-        return self.h / (1 - np.exp(-1j * np.asarray(w, float) * self.h))
 
 
 def make_operator(alpha: float, h: float, spec: OperatorSpec, horizon: int) -> SampledOperator:
@@ -180,6 +217,6 @@ def make_operator(alpha: float, h: float, spec: OperatorSpec, horizon: int) -> S
     if spec.method in METHODS:
         if spec.discretization not in DISCRETIZATIONS:
             raise ValueError(f"discretization must be one of {DISCRETIZATIONS}")
-        return FilterOperator(rational_approx(spec.method, alpha, spec.band, spec.order), h,
-                              spec.discretization)
+        return FilterOperator.rational(rational_approx(spec.method, alpha, spec.band,
+                                                       spec.order), h, spec.discretization)
     raise ValueError(f"method must be one of {OPERATOR_METHODS}")

@@ -15,7 +15,7 @@ import numpy as np
 from fracjoint.derive.controller import Controller, build_controller
 from fracjoint.derive.dynamics import derive_plant, rk4_step
 from fracjoint.derive.kinematics import JointReference, circle_reference
-from fracjoint.derive.operators import IntegratorOperator, SampledOperator, make_operator
+from fracjoint.derive.operators import FilterOperator, SampledOperator, make_operator
 
 from .scenario import Scenario
 
@@ -54,7 +54,7 @@ def operators(scenario: Scenario) -> tuple[SampledOperator, SampledOperator]:
     """The outer (λ1) and inner (λ2) operators: the scenario's method, or exact integrals."""
     ctrl, h, samples = scenario.controller, scenario.dt, scenario.steps + 1
     if ctrl.kind == "integer":
-        return IntegratorOperator(h), IntegratorOperator(h)
+        return FilterOperator.integrator(h), FilterOperator.integrator(h)
     lam1, lam2 = ctrl.orders
     return (make_operator(-lam1, h, scenario.operator, samples),
             make_operator(-lam2, h, scenario.operator, samples))
