@@ -58,7 +58,8 @@ class Plant:
     ``ode(x, u, p, phi) -> xdot``; ``mass(q, p) -> D``; ``coriolis(q, qd, p) -> C`` (the
     Christoffel-symbol matrix, so that D' - 2C is skew); ``coriolis_force(q, qd, p) -> C q'``;
     ``gravity(q, p) -> g``; ``fk(q, p) -> tip (x, y)``; ``jacobian(q, p) -> d tip / dq``;
-    ``energy(x, p) ->`` link kinetic + potential + motor kinetic + spring energy.
+    ``energy(x, p) ->`` link kinetic + potential + motor kinetic + spring energy;
+    ``motor_accel(x, p) -> θ''`` (what the controller measures; independent of u and φ).
     """
 
     n: int
@@ -70,6 +71,7 @@ class Plant:
     fk: ca.Function
     jacobian: ca.Function
     energy: ca.Function
+    motor_accel: ca.Function
 
     @property
     def nx(self) -> int:
@@ -145,6 +147,7 @@ def derive_plant(n: int) -> Plant:
         jacobian=ca.Function("fk_jacobian", [q, p], [ca.jacobian(tip, q)], ["q", "p"], ["J"],
                              _CSE),
         energy=ca.Function("energy", [x, p], [energy], ["x", "p"], ["E"], _CSE),
+        motor_accel=ca.Function("motor_accel", [x, p], [thdd], ["x", "p"], ["thdd"], _CSE),
     )
 
 

@@ -80,13 +80,14 @@ def numerical_ik(model: Model, target, q_rest=None, q_guess=None) -> np.ndarray:
     """Joint angles reaching ``target`` that are closest to ``q_rest`` (any number of links)."""
     target = np.asarray(target, dtype=float).reshape(2)
     check_reachable(model, target[None, :], "target")
-    q_rest = _rest(model, q_rest)
+    q_rest = rest_posture(model, q_rest)
     guess = q_rest if q_guess is None else np.asarray(q_guess, float)
     z = _kkt_solver(model.n)(np.r_[guess, 0.0, 0.0], np.r_[target, q_rest, model.params()])
     return np.asarray(z).ravel()[: model.n]
 
 
-def _rest(model: Model, q_rest) -> np.ndarray:
+def rest_posture(model: Model, q_rest=None) -> np.ndarray:
+    """The rest posture of the n-link inverse kinematics (default 0.5 rad at every joint)."""
     return np.full(model.n, 0.5) if q_rest is None else np.asarray(q_rest, float).reshape(model.n)
 
 
@@ -118,7 +119,7 @@ def circle_reference(model: Model, circle: Circle, t, elbow: int = 1, q_rest=Non
         fun = ca.Function("ref", [ts], [q, ca.jacobian(q, ts), ca.jacobian(ca.jacobian(q, ts), ts)])
         q, qd, qdd = (np.asarray(v).T for v in fun(t[None, :]))
     else:
-        q, qd, qdd = _numerical_reference(model, xd, ts, t, _rest(model, q_rest))
+        q, qd, qdd = _numerical_reference(model, xd, ts, t, rest_posture(model, q_rest))
     return JointReference(t=t, x=points, q=np.unwrap(q, axis=0), qd=qd, qdd=qdd)
 
 

@@ -50,6 +50,22 @@ class ClosedLoop:
         return self.controller.inner.coefficients
 
 
+@dataclass
+class Trace:
+    """Signals at samples k = 0..K (K = steps, or the last sample before divergence)."""
+
+    x: np.ndarray  # (K+1, 5n) plant state
+    u: np.ndarray  # (K+1, n) applied voltage
+    e: np.ndarray
+    i_d: np.ndarray
+    i_e: np.ndarray
+    v: np.ndarray  # unsaturated voltage
+    diverged: bool
+    t_end: float  # end of the run, or the time the state diverged
+    steps: int  # RK4 steps taken
+    wall_s: float
+
+
 def operators(scenario: Scenario) -> tuple[SampledOperator, SampledOperator]:
     """The outer (λ1) and inner (λ2) operators: the scenario's method, or exact integrals."""
     ctrl, h, samples = scenario.controller, scenario.dt, scenario.steps + 1
@@ -78,7 +94,7 @@ def closed_loop_step(n: int, controller_step: ca.Function) -> ca.Function:
     p, k = ca.MX.sym("p", 11 * n + 1), ca.MX.sym("k", size(4))
     c1, c2 = ca.MX.sym("c1", size(5)), ca.MX.sym("c2", size(6))
     phi, h = ca.MX.sym("phi", n), ca.MX.sym("h")
-    thdd = plant.ode(x, ca.MX.zeros(n), p, ca.MX.zeros(n))[3 * n:4 * n]  # exact θ''
+    thdd = plant.motor_accel(x, p)  # measured exactly
     u, mem_next, e, i_d, i_e, v = controller_step(x, thdd, q_d, mem, k, c1, c2)
     x_next = rk4(x, u, p, phi, h)
     return ca.Function("closed_loop_step", [x, mem, q_d, p, k, c1, c2, phi, h],

@@ -19,28 +19,12 @@ import numpy as np
 from fracjoint.derive.dynamics import derive_plant
 from fracjoint.derive.errors import InputError
 
-from .closed_loop import ClosedLoop, build_closed_loop
+from .closed_loop import ClosedLoop, Trace, build_closed_loop
 from .io import write_csv, write_json
 from .scenario import Scenario
 
 DIVERGENCE_LIMIT = 1e6
 SIGNALS = ("q", "q_d", "qdot", "theta", "thetadot", "i", "i_d", "i_e", "u", "v", "e")
-
-
-@dataclass
-class Trace:
-    """Signals at samples k = 0..K (K = steps, or the last sample before divergence)."""
-
-    x: np.ndarray  # (K+1, 5n) plant state
-    u: np.ndarray  # (K+1, n) applied voltage
-    e: np.ndarray
-    i_d: np.ndarray
-    i_e: np.ndarray
-    v: np.ndarray  # unsaturated voltage
-    diverged: bool
-    t_end: float  # end of the run, or the time the state diverged
-    steps: int  # RK4 steps taken
-    wall_s: float
 
 
 @dataclass
@@ -130,14 +114,20 @@ def run_casadi(loop: ClosedLoop, progress: bool = True) -> Trace:
                  wall_s=wall, **{k: v[keep] for k, v in out.items()})
 
 
-BACKENDS: dict[str, Callable[[ClosedLoop, bool], Trace]] = {"casadi": run_casadi}
+def _run_compiled(loop: ClosedLoop, progress: bool = True) -> Trace:
+    from .compiled import run_compiled
+
+    return run_compiled(loop, progress)
+
+
+BACKENDS: dict[str, Callable[[ClosedLoop, bool], Trace]] = {"casadi": run_casadi,
+                                                             "compiled": _run_compiled}
 
 
 def simulate(scenario: Scenario, backend: str = "casadi", progress: bool = True) -> SimResult:
     """Run ``scenario`` on ``backend`` and return the result with its metrics."""
     if backend not in BACKENDS:
-        raise InputError("--backend", "backend", "one of " + ", ".join(BACKENDS)
-                         + " (the compiled backend needs the code-generation issue)", backend)
+        raise InputError("--backend", "backend", "one of " + ", ".join(BACKENDS), backend)
     loop = build_closed_loop(scenario)
     trace = BACKENDS[backend](loop, progress)
     n = scenario.model.n

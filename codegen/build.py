@@ -1,0 +1,137 @@
+"""`fracjoint build`: compile generated sources and the C harness with the system compiler.
+
+Gives a shared library for the ``compiled`` simulation backend, whose file name carries a
+content hash of everything that went into it (so a rebuilt library is never confused with
+a stale one already loaded), and the standalone ``fracjoint_sim`` executable.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import tempfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from fracjoint.derive.errors import InputError
+
+HARNESS_DIR = Path(__file__).with_name("c")
+HARNESS = ("fj_operator.c", "fj_closed_loop.c")
+MAIN = "fj_sim_main.c"
+GENERATED = ("fj_model.c", "fj_model.h", "fj_config.h")
+STRICT = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic"]
+OPTIMIZE = ["-O2"]
+SANITIZE = ["-O1", "-g", "-fno-omit-frame-pointer", "-fsanitize=address,undefined",
+            "-fno-sanitize-recover=all"]
+
+
+@dataclass(frozen=True)
+class Build:
+    """A finished build, described by ``build.json`` beside its files."""
+
+    library: str
+    executable: str
+    digest: str
+    links: int
+    precision: str
+    sanitize: bool
+    compiler: str
+    model_sha256: str
+
+    @property
+    def folder(self) -> Path:
+        return Path(self.library).parent
+
+
+def cache_dir() -> Path:
+    """Where builds go by default: $FRACJOINT_CACHE, else ~/.cache/fracjoint/build."""
+    root = os.environ.get("FRACJOINT_CACHE")
+    return Path(root) if root else Path.home() / ".cache" / "fracjoint" / "build"
+
+
+def compiler() -> str:
+    """The C compiler ($CC, else cc or gcc); a missing one is an input error."""
+    for name in filter(None, (os.environ.get("CC"), "cc", "gcc")):
+        path = shutil.which(name)
+        if path:
+            return path
+    raise InputError("environment", "CC", "a C compiler on PATH (set CC, or install gcc)",
+                     os.environ.get("CC", "none found"))
+
+
+def _manifest(generated: Path) -> dict:
+    path = generated / "manifest.json"
+    missing = [name for name in (*GENERATED, "manifest.json") if not (generated / name).is_file()]
+    if missing:
+        raise InputError(generated, missing[0], "the output of `fracjoint generate` "
+                         "(run it first, or pass --generated DIR)")
+    return json.loads(path.read_text())
+
+
+def build(generated: Path, out: Path | None = None, sanitize: bool = False) -> Build:
+    """Compile ``generated`` with the harness into ``out`` (default: the cache)."""
+    generated = Path(generated)
+    manifest = _manifest(generated)
+    cc = compiler()
+    version = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout
+    flags = STRICT + (SANITIZE if sanitize else OPTIMIZE)
+    sources = [generated / name for name in GENERATED] + [HARNESS_DIR / name for name in
+                                                          (*HARNESS, MAIN, "fj_operator.h",
+                                                           "fj_closed_loop.h")]
+    h = hashlib.sha256()
+    for part in [version, " ".join(flags)] + [p.read_bytes() for p in sources]:
+        h.update(part if isinstance(part, bytes) else part.encode())
+    digest = h.hexdigest()[:16]
+    out = Path(out) if out is not None else cache_dir() / digest
+    out.mkdir(parents=True, exist_ok=True)
+    library = out / f"libfracjoint-{digest}.so"
+    executable = out / "fracjoint_sim"
+
+    with tempfile.TemporaryDirectory(dir=out) as tmp:
+        tmp = Path(tmp)
+        include = ["-I", str(generated), "-I", str(HARNESS_DIR)]
+        objects = []
+        for src, extra in [(generated / "fj_model.c", ["-Wno-unused-parameter"])] + \
+                [(HARNESS_DIR / name, []) for name in HARNESS]:
+            obj = tmp / (src.stem + ".o")
+            _run([cc, *flags, *extra, "-fPIC", *include, "-c", str(src), "-o", str(obj)])
+            objects.append(str(obj))
+        main_obj = tmp / "fj_sim_main.o"
+        _run([cc, *flags, *include, "-c", str(HARNESS_DIR / MAIN), "-o", str(main_obj)])
+        lib_flags = ["-shared"] + (["-fsanitize=address,undefined"] if sanitize else [])
+        _run([cc, *lib_flags, "-o", str(tmp / library.name), *objects, "-lm"])
+        _run([cc, *flags, "-o", str(tmp / executable.name), *objects, str(main_obj), "-lm"])
+        os.replace(tmp / library.name, library)
+        os.replace(tmp / executable.name, executable)
+    result = Build(library=str(library), executable=str(executable), digest=digest,
+                   links=int(manifest["model"]["links"]), precision=manifest["precision"],
+                   sanitize=sanitize, compiler=version.splitlines()[0] if version else cc,
+                   model_sha256=manifest["model"]["sha256"])
+    (out / "build.json").write_text(json.dumps(asdict(result), indent=2) + "\n")
+    return result
+
+
+def _run(cmd: list[str]) -> None:
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise InputError(cmd[-3] if "-c" in cmd else cmd[-1], "(compile)",
+                         f"sources that compile with {' '.join(cmd[1:6])}",
+                         proc.stderr.strip()[-2000:])
+
+
+def find_build(links: int, root: Path | None = None) -> Build | None:
+    """The newest double-precision, unsanitised build for ``links`` links under ``root``."""
+    root = Path(root) if root is not None else cache_dir()
+    found = []
+    for path in root.glob("*/build.json") if root.is_dir() else []:
+        try:
+            b = Build(**json.loads(path.read_text()))
+        except (json.JSONDecodeError, TypeError):
+            continue
+        if (b.links == links and b.precision == "double" and not b.sanitize
+                and Path(b.library).is_file()):
+            found.append((path.stat().st_mtime, b))
+    return max(found, key=lambda item: item[0])[1] if found else None

@@ -1,0 +1,124 @@
+/* The fracjoint closed loop in C: see fj_closed_loop.h. */
+#include <math.h>
+
+#include "fj_closed_loop.h"
+
+#define FJ_PI 3.14159265358979323846
+
+/* Largest work arrays of the generated functions used here. */
+#define FJ_MAX(a, b) ((a) > (b) ? (a) : (b))
+#define FJ_SZ_W FJ_MAX(FJ_MAX(fj_plant_rk4_SZ_W, fj_motor_accel_SZ_W), \
+                       FJ_MAX(FJ_MAX(fj_controller_exact_SZ_W, fj_controller_filtered_SZ_W), \
+                              fj_reference_SZ_W))
+#define FJ_SZ_IW FJ_MAX(FJ_MAX(fj_plant_rk4_SZ_IW, fj_motor_accel_SZ_IW), \
+                        FJ_MAX(FJ_MAX(fj_controller_exact_SZ_IW, fj_controller_filtered_SZ_IW), \
+                               fj_reference_SZ_IW))
+
+long fj_workspace_size(const fj_problem *pb)
+{
+    return fj_operator_memory_size(&pb->outer, FJ_N) + fj_operator_memory_size(&pb->inner, FJ_N)
+           + FJ_SZ_W + 1;
+}
+
+/* Call a generated function with its fixed-size argument arrays. */
+typedef int (*fj_generated)(const casadi_real **, casadi_real **, casadi_int *, casadi_real *,
+                            int);
+
+static int call(fj_generated f, const casadi_real **arg, casadi_real **res, casadi_real *w)
+{
+    casadi_int iw[FJ_SZ_IW + 1];
+    return f(arg, res, iw, w, 0);
+}
+
+static int finite_and_bounded(const fj_real *x)
+{
+    int i;
+    for (i = 0; i < FJ_NX; ++i) {
+        if (!(fabs(x[i]) <= FJ_DIVERGENCE_LIMIT)) return 0;  /* false for NaN too */
+    }
+    return 1;
+}
+
+/* q_d(t_k): from the caller's table, or the circle with angles unwrapped against q_prev. */
+static int reference(const fj_problem *pb, long k, fj_real *z, fj_real *q_prev, fj_real *q_d,
+                     fj_real *w)
+{
+    int j;
+    if (pb->q_ref != NULL) {
+        for (j = 0; j < FJ_N; ++j) q_d[j] = pb->q_ref[k * FJ_N + j];
+        return 0;
+    } else {
+        fj_real t = k * pb->dt, x_d[2], z_next[FJ_NZ];
+        const casadi_real *arg[fj_reference_SZ_ARG];
+        casadi_real *res[fj_reference_SZ_RES];
+        arg[0] = &t; arg[1] = pb->traj; arg[2] = z; arg[3] = pb->p;
+        res[0] = q_d; res[1] = x_d; res[2] = z_next;
+        if (call(fj_reference, arg, res, w)) return 1;
+        for (j = 0; j < FJ_NZ; ++j) z[j] = z_next[j];
+        for (j = 0; j < FJ_N && k > 0; ++j) {
+            q_d[j] += 2 * FJ_PI * floor((q_prev[j] - q_d[j]) / (2 * FJ_PI) + 0.5);
+        }
+        for (j = 0; j < FJ_N; ++j) q_prev[j] = q_d[j];
+        return 0;
+    }
+}
+
+long fj_run(const fj_problem *pb, fj_real *work, fj_real *out, int *diverged)
+{
+    fj_real x[FJ_NX], x_next[FJ_NX], thdd[FJ_N], q_d[FJ_N], q_prev[FJ_N], z[FJ_NZ];
+    fj_real hist1[FJ_N], hist2[FJ_N], filt[FJ_N], filt_next[FJ_N], zero[FJ_N];
+    fj_real gain1 = fj_operator_gain(&pb->outer), gain2 = fj_operator_gain(&pb->inner);
+    fj_real *mem1 = work, *mem2 = mem1 + fj_operator_memory_size(&pb->outer, FJ_N);
+    fj_real *w = mem2 + fj_operator_memory_size(&pb->inner, FJ_N);
+    fj_generated controller = pb->accel_filtered ? fj_controller_filtered : fj_controller_exact;
+    long head1, head2, k;
+    int j;
+
+    fj_operator_reset(&pb->outer, mem1, &head1, FJ_N);
+    fj_operator_reset(&pb->inner, mem2, &head2, FJ_N);
+    for (j = 0; j < FJ_NX; ++j) x[j] = pb->x0[j];
+    for (j = 0; j < FJ_NZ; ++j) z[j] = pb->z0[j];
+    for (j = 0; j < FJ_N; ++j) {
+        filt[j] = x[3 * FJ_N + j];  /* the derivative filter starts at the motor rate */
+        zero[j] = 0;
+        q_prev[j] = 0;
+    }
+    *diverged = 0;
+
+    for (k = 0; k <= pb->steps; ++k) {
+        fj_real *row = out + k * FJ_NCOLS;
+        fj_real *u = row + FJ_NX, *e = u + FJ_N, *i_d = e + FJ_N, *i_e = i_d + FJ_N;
+        fj_real *v = i_e + FJ_N;
+        const casadi_real *arg[FJ_MAX(fj_plant_rk4_SZ_ARG, fj_controller_exact_SZ_ARG)];
+        casadi_real *res[FJ_MAX(fj_plant_rk4_SZ_RES, fj_controller_exact_SZ_RES)];
+
+        if (reference(pb, k, z, q_prev, q_d, w)) return -1;
+        /* measured motor acceleration: the plant's own theta'' at x_k */
+        arg[0] = x; arg[1] = pb->p;
+        res[0] = thdd;
+        if (call(fj_motor_accel, arg, res, w)) return -1;
+
+        fj_operator_history(&pb->outer, mem1, head1, FJ_N, hist1);
+        fj_operator_history(&pb->inner, mem2, head2, FJ_N, hist2);
+        arg[0] = x; arg[1] = thdd; arg[2] = q_d; arg[3] = hist1; arg[4] = hist2;
+        arg[5] = &gain1; arg[6] = &gain2; arg[7] = filt; arg[8] = pb->k; arg[9] = &pb->dt;
+        res[0] = u; res[1] = e; res[2] = i_d; res[3] = i_e; res[4] = v; res[5] = filt_next;
+        if (call(controller, arg, res, w)) return -1;
+        for (j = 0; j < FJ_NX; ++j) row[j] = x[j];
+        if (k == pb->steps) break;
+
+        fj_operator_update(&pb->outer, mem1, &head1, FJ_N, e);
+        fj_operator_update(&pb->inner, mem2, &head2, FJ_N, i_e);
+        for (j = 0; j < FJ_N; ++j) filt[j] = filt_next[j];
+
+        arg[0] = x; arg[1] = u; arg[2] = pb->p; arg[3] = zero; arg[4] = &pb->dt;
+        res[0] = x_next;
+        if (call(fj_plant_rk4, arg, res, w)) return -1;
+        if (!finite_and_bounded(x_next)) {
+            *diverged = 1;
+            return k + 1;
+        }
+        for (j = 0; j < FJ_NX; ++j) x[j] = x_next[j];
+    }
+    return pb->steps + 1;
+}

@@ -1,0 +1,187 @@
+"""Code generation, building and the compiled backend."""
+
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fracjoint.codegen import generate as gen
+from fracjoint.codegen.build import build, find_build
+from fracjoint.derive import load_model, packaged_model_path
+from fracjoint.sim.cli import main
+from fracjoint.sim.scenario import load_scenario
+from fracjoint.sim.simulate import simulate
+
+METHODS = ["gl", "gl-short", "oustaloup", "oustaloup-refined", "matsuda"]
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    """A private build cache, so tests never pick up a user's builds."""
+    root = tmp_path_factory.mktemp("cache")
+    old = os.environ.get("FRACJOINT_CACHE")
+    os.environ["FRACJOINT_CACHE"] = str(root)
+    yield root
+    if old is None:
+        del os.environ["FRACJOINT_CACHE"]
+    else:
+        os.environ["FRACJOINT_CACHE"] = old
+
+
+@pytest.fixture(scope="module")
+def built(cache):
+    """The packaged generated/ sources compiled with the strict flags of DESIGN.md."""
+    return build(gen.default_generated_dir(), cache / "default")
+
+
+def test_committed_sources_are_current():
+    result = gen.check(load_model(), gen.default_generated_dir())
+    assert not result.stale, ("generated/ is stale: run `fracjoint generate` and commit "
+                              f"(differs: {result.stale})")
+
+
+def test_generation_is_deterministic_across_processes(tmp_path):
+    a = gen.render(load_model())
+    code = ("import sys; from fracjoint.codegen.generate import generate;"
+            "from fracjoint.derive import load_model; generate(load_model(), sys.argv[1])")
+    subprocess.run([sys.executable, "-c", code, str(tmp_path / "b")], check=True)
+    b = {p.name: p.read_bytes() for p in (tmp_path / "b").iterdir()}
+    assert a == b
+
+
+def test_check_reports_an_edited_model(tmp_path, capsys):
+    model = tmp_path / "edited.toml"
+    model.write_text(packaged_model_path().read_text().replace("Jm    = [0.02, 0.01]",
+                                                               "Jm    = [0.03, 0.01]"))
+    assert main(["generate", "--check", "--model", str(model)]) == 1
+    err = capsys.readouterr().err
+    assert "manifest.json" in err and "to fix: fracjoint generate --model" in err
+    assert "casadi 3.8.2" in err
+    assert main(["generate", "--check"]) == 0
+
+
+def test_interrupted_generation_keeps_previous_output(tmp_path, monkeypatch):
+    out = tmp_path / "gen"
+    gen.generate(load_model(), out)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    calls = {"n": 0}
+    original = Path.write_bytes
+
+    def failing(self, data):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise OSError("disk full (simulated)")
+        return original(self, data)
+
+    monkeypatch.setattr(Path, "write_bytes", failing)
+    with pytest.raises(OSError):
+        gen.generate(load_model(packaged_model_path("three_link")), out)
+    monkeypatch.undo()
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert [p.name for p in tmp_path.iterdir()] == ["gen"]  # no temporary folders left
+
+
+def test_manifest_describes_the_functions():
+    m = json.loads((gen.default_generated_dir() / "manifest.json").read_text())
+    assert m["model"]["links"] == 2 and m["model"]["sha256"] == load_model().digest()
+    assert m["versions"]["casadi"] == "3.8.2"
+    names = [f["name"] for f in m["functions"]]
+    assert {"fj_plant_ode", "fj_plant_rk4", "fj_controller_exact", "fj_fk"} <= set(names)
+    ctrl = next(f for f in m["functions"] if f["name"] == "fj_controller_exact")
+    assert ctrl["operations"] > 0 and ctrl["work"]["sz_w"] >= 0
+    assert [i["name"] for i in ctrl["inputs"]][:3] == ["y", "thdd", "q_d"]
+
+
+def test_build_names_library_by_content_hash(built):
+    assert re.fullmatch(r"libfracjoint-[0-9a-f]{16}\.so", Path(built.library).name)
+    assert built.digest in built.library and Path(built.executable).is_file()
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_compiled_agrees_with_casadi(built, method):
+    sc = load_scenario(overrides=[f'operator.method="{method}"'])
+    a, b = simulate(sc, "casadi", progress=False), simulate(sc, "compiled", progress=False)
+    assert b.metrics["backend"] == "compiled"
+    for key in ("t_end", "steps", "e_rms", "e_max", "e_final", "task_max", "u_max", "ie_max"):
+        assert b.metrics[key] == pytest.approx(a.metrics[key], rel=1e-9, abs=0), key
+    for name, ref in a.signals.items():
+        scale = np.abs(ref).max()
+        assert np.abs(b.signals[name] - ref).max() <= 1e-9 * scale, name
+
+
+def test_compiled_reports_divergence_like_casadi(built):
+    sc = load_scenario(overrides=["simulation.T=1.0", "controller.Kp=5.0",
+                                  "controller.v_max=1e12", 'controller.kind="integer"'])
+    a, b = simulate(sc, "casadi", progress=False), simulate(sc, "compiled", progress=False)
+    assert a.diverged and b.diverged
+    assert (a.steps, a.t_end) == (b.steps, b.t_end)
+
+
+def test_standalone_executable_under_sanitizers(cache, tmp_path, capsys):
+    out = cache / "sanitized"
+    assert main(["build", "--sanitize", "--out", str(out), "--set", "simulation.T=0.5",
+                 "--set", 'operator.method="oustaloup"']) == 0
+    capsys.readouterr()
+    run = subprocess.run([str(out / "fracjoint_sim"), str(out / "run.txt"),
+                          str(tmp_path / "r.csv")], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    assert "runtime error" not in run.stderr and "AddressSanitizer" not in run.stderr
+    rows = np.genfromtxt(tmp_path / "r.csv", delimiter=",", names=True)
+    assert rows.size == 501
+    ref = simulate(load_scenario(overrides=["simulation.T=0.5", 'operator.method="oustaloup"']),
+                   progress=False)
+    # the executable computes the circle reference in C: same run to round-off
+    assert np.allclose(rows["q_1"], ref.signals["q"][:, 0], rtol=1e-9, atol=1e-12)
+    assert np.allclose(rows["u_2"], ref.signals["u"][:, 1], rtol=1e-9, atol=1e-12)
+
+
+def test_float_precision_sources_compile(cache, tmp_path):
+    gen.generate(load_model(), tmp_path / "gen", precision="float")
+    b = build(tmp_path / "gen", cache / "float")
+    assert b.precision == "float" and Path(b.library).is_file()
+    assert find_build(2, cache).precision == "double"  # never picked by the backend
+
+
+def test_three_link_workflow(cache, tmp_path, capsys):
+    """Edit a model (three links), generate, build, simulate --backend compiled."""
+    model = tmp_path / "arm3.toml"
+    model.write_text(packaged_model_path("three_link").read_text())
+    scenario = tmp_path / "arm3_scenario.toml"
+    scenario.write_text('[model]\nfile = "arm3.toml"\n[trajectory]\ncenter = [0.7, 0.6]\n'
+                        '[operator]\nmethod = "oustaloup"\n[simulation]\nT = 1.0\n')
+    assert main(["generate", "--model", str(model), "--out", str(tmp_path / "gen3")]) == 0
+    assert main(["build", "--generated", str(tmp_path / "gen3"), "--out",
+                 str(cache / "arm3"), "--scenario", str(scenario)]) == 0
+    capsys.readouterr()
+    assert main(["simulate", "--scenario", str(scenario), "--backend", "compiled",
+                 "--json"]) == 0
+    compiled = json.loads(capsys.readouterr().out)
+    assert compiled["backend"] == "compiled" and not compiled["diverged"]
+    assert main(["simulate", "--scenario", str(scenario), "--json"]) == 0
+    reference = json.loads(capsys.readouterr().out)
+    assert compiled["e_max"] == pytest.approx(reference["e_max"], rel=1e-9)
+    run = subprocess.run([str(cache / "arm3" / "fracjoint_sim"), str(cache / "arm3" / "run.txt"),
+                          str(tmp_path / "r3.csv")], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    rows = np.genfromtxt(tmp_path / "r3.csv", delimiter=",", names=True)
+    e = np.sqrt(rows["e_1"] ** 2 + rows["e_2"] ** 2 + rows["e_3"] ** 2)
+    assert e.max() == pytest.approx(reference["e_max"], rel=1e-6)  # C Newton reference
+
+
+def test_bad_model_and_missing_compiler_exit_2(tmp_path, capsys, monkeypatch):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(packaged_model_path().read_text().replace("K     = [1000.0, 1000.0]",
+                                                             "K     = [1000.0]"))
+    assert main(["generate", "--model", str(bad), "--out", str(tmp_path / "g")]) == 2
+    assert "actuators.K: expected a list of 2" in capsys.readouterr().err
+    assert not (tmp_path / "g").exists()
+    monkeypatch.setenv("PATH", str(tmp_path))
+    monkeypatch.delenv("CC", raising=False)
+    assert main(["build", "--out", str(tmp_path / "b")]) == 2
+    assert "a C compiler on PATH" in capsys.readouterr().err
+    assert main(["build", "--generated", str(tmp_path), "--out", str(tmp_path / "b")]) == 2
