@@ -1,3 +1,5 @@
+import os
+
 import numpy as np
 import pytest
 
@@ -17,3 +19,16 @@ def three_link_model():
 @pytest.fixture
 def rng():
     return np.random.default_rng(20261214)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def build_cache(tmp_path_factory):
+    """Builds go to a private cache: tests never use or touch a user's builds."""
+    root = tmp_path_factory.mktemp("build-cache")
+    old = os.environ.get("FRACJOINT_CACHE")
+    os.environ["FRACJOINT_CACHE"] = str(root)
+    yield root
+    if old is None:
+        os.environ.pop("FRACJOINT_CACHE", None)
+    else:
+        os.environ["FRACJOINT_CACHE"] = old

@@ -1,7 +1,6 @@
 """Code generation, building and the compiled backend."""
 
 import json
-import os
 import re
 import subprocess
 import sys
@@ -21,16 +20,8 @@ METHODS = ["gl", "gl-short", "oustaloup", "oustaloup-refined", "matsuda"]
 
 
 @pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    """A private build cache, so tests never pick up a user's builds."""
-    root = tmp_path_factory.mktemp("cache")
-    old = os.environ.get("FRACJOINT_CACHE")
-    os.environ["FRACJOINT_CACHE"] = str(root)
-    yield root
-    if old is None:
-        del os.environ["FRACJOINT_CACHE"]
-    else:
-        os.environ["FRACJOINT_CACHE"] = old
+def cache(build_cache):
+    return build_cache
 
 
 @pytest.fixture(scope="module")

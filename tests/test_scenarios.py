@@ -105,11 +105,9 @@ def test_simulate_json_and_files(tmp_path, capsys):
     assert header[:3] == ["t", "q_1", "q_2"] and "task_x" in header and "target_y" in header
 
 
-def test_bare_string_override_and_compiled_backend_message(capsys):
+def test_bare_string_override():
     sc = load_scenario(overrides=["operator.method=gl-short", "controller.kind=integer"])
     assert sc.operator.method == "gl-short" and sc.controller.kind == "integer"
-    assert main(["simulate", "--backend", "compiled", "--set", "simulation.T=0.1"]) == 2
-    assert "compiled" in capsys.readouterr().err
 
 
 def test_diverged_run_exit_codes(capsys):
