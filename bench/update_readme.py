@@ -9,6 +9,7 @@ and is replaced by what its command writes; nothing in the README is typed by ha
 from __future__ import annotations
 
 import argparse
+import json
 import re
 import shutil
 import subprocess
@@ -43,7 +44,31 @@ def reproduce_section(out: Path) -> str:
     return f"`fracjoint reproduce --out out/reproduce`:\n\n{body.strip()}\n\n{images}\n"
 
 
-SECTIONS = {"operator-table": operator_table, "reproduce": reproduce_section}
+def manifest_table(out: Path) -> str:
+    manifest = json.loads((ROOT / "generated" / "manifest.json").read_text())
+    rows = ["| function | inputs (sizes) | outputs (sizes) | operations | work (arg, res, iw, w) |",
+            "|---|---|---|---:|---|"]
+    for f in manifest["functions"]:
+        io = [", ".join(f"{a['name']} ({a['size']})" for a in f[k]) for k in ("inputs", "outputs")]
+        w = f["work"]
+        rows.append(f"| `{f['name']}` | {io[0]} | {io[1]} | {f['operations']} | "
+                    f"{w['sz_arg']}, {w['sz_res']}, {w['sz_iw']}, {w['sz_w']} |")
+    model = manifest["model"]
+    return (f"From `generated/manifest.json` (model `{model['name']}`, {model['links']} links, "
+            f"CasADi {manifest['versions']['casadi']}):\n\n" + "\n".join(rows) + "\n")
+
+
+def bench_table(out: Path) -> str:
+    proc = subprocess.run(["fracjoint", "bench", "--json"], check=True, capture_output=True,
+                          text=True)
+    from fracjoint.sim.bench import table
+
+    return ("`fracjoint bench` on this project's machine (2 cores; one core per run):\n\n"
+            + table(json.loads(proc.stdout)))
+
+
+SECTIONS = {"operator-table": operator_table, "reproduce": reproduce_section,
+            "manifest": manifest_table, "bench": bench_table}
 
 
 def main() -> int:

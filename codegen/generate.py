@@ -13,6 +13,7 @@ import filecmp
 import hashlib
 import json
 import os
+import re
 import shutil
 import tempfile
 from dataclasses import dataclass
@@ -53,9 +54,23 @@ def _io(f: ca.Function, inputs: bool) -> list[dict]:
     return [{"name": name(k), "size": int(size(k))} for k in range(n)]
 
 
+def _work_sizes(header: str, name: str) -> dict[str, int]:
+    """The work-array sizes the generated C declares (``NAME_SZ_ARG`` ... macros)."""
+    sizes = {}
+    for key in ("ARG", "RES", "IW", "W"):
+        match = re.search(rf"#define {name}_SZ_{key} (\d+)", header)
+        sizes[f"sz_{key.lower()}"] = int(match.group(1)) if match else -1
+    return sizes
+
+
 def manifest(model: Model, functions: list[ca.Function], precision: str,
              files: dict[str, bytes]) -> dict:
-    """What was generated, for whom, by which versions, with sizes and operation counts."""
+    """What was generated, for whom, by which versions, with sizes and operation counts.
+
+    Work sizes are those of the generated C (SX code keeps its temporaries on the stack,
+    so its ``w`` array is empty); operations count the arithmetic instructions.
+    """
+    header = files[f"{SOURCE}.h"].decode()
     return {
         "model": {"name": model.name, "links": model.n, "sha256": model.digest()},
         "versions": versions(),
@@ -65,8 +80,7 @@ def manifest(model: Model, functions: list[ca.Function], precision: str,
             "name": f.name(),
             "inputs": _io(f, True),
             "outputs": _io(f, False),
-            "work": {"sz_arg": int(f.sz_arg()), "sz_res": int(f.sz_res()),
-                     "sz_iw": int(f.sz_iw()), "sz_w": int(f.sz_w())},
+            "work": _work_sizes(header, f.name()),
             "operations": _operation_count(f),
         } for f in functions],
         "files": {name: hashlib.sha256(data).hexdigest() for name, data in sorted(files.items())},

@@ -278,10 +278,29 @@ def _add_build(sub: argparse._SubParsersAction) -> Handler:
     return _cmd_build
 
 
+def _cmd_bench(args: argparse.Namespace) -> int:
+    import json
+
+    from .bench import bench, table
+
+    report = bench()
+    print(json.dumps(report) if args.json else table(report), end="\n" if args.json else "")
+    return 0
+
+
+def _add_bench(sub: argparse._SubParsersAction) -> Handler:
+    p = sub.add_parser("bench", help="benchmarks (steps per second, generation and build time)",
+                       description="Closed-loop steps per second of the compiled backend, the "
+                       "CasADi backend and a plain NumPy loop on the paper scenario (gl-short "
+                       "and oustaloup operators), side by side in one run, with generation "
+                       "and build times.")
+    p.add_argument("--json", action="store_true", help="print the figures as JSON")
+    return _cmd_bench
+
+
 # Sub-commands whose issue has not landed yet: name -> help.
 _PENDING = {
     "stability": "stability check, region and sensitivity analysis",
-    "bench": "benchmarks (steps per second, generation and build time)",
 }
 
 
@@ -306,7 +325,8 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     handlers = {"derive": _add_derive(sub), "operator": _add_operator(sub),
                 "simulate": _add_simulate(sub), "reproduce": _add_reproduce(sub),
-                "generate": _add_generate(sub), "build": _add_build(sub)}
+                "generate": _add_generate(sub), "build": _add_build(sub),
+                "bench": _add_bench(sub)}
     for name, text in _PENDING.items():
         handlers[name] = _add_pending(sub, name, text)
     return parser, handlers

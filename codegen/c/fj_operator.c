@@ -28,12 +28,11 @@ void fj_operator_history(const fj_operator *op, const fj_real *mem, long head, i
         const fj_real *m = mem + ch * r;
         fj_real sum = 0;
         if (op->kind == FJ_GL) {
-            /* newest input sits at `head`, the one before at head-1, ... (ring) */
-            for (j = 1; j <= r; ++j) {
-                long slot = head - (j - 1);
-                if (slot < 0) slot += r;
-                sum += op->c[j] * m[slot];
-            }
+            /* c_j weighs the input j steps back: the newest sits at `head`, older ones at
+             * head-1 .. 0 and then wrap round from r-1 down to head+1 (ring buffer) */
+            const fj_real *c = op->c;
+            for (j = head; j >= 0; --j) sum += c[1 + head - j] * m[j];
+            for (j = r - 1; j > head; --j) sum += c[1 + head + r - j] * m[j];
         } else {
             const fj_real *C = op->c + r * r + r;
             for (j = 0; j < r; ++j) sum += C[j] * m[j];

@@ -1,0 +1,145 @@
+"""`fracjoint bench`: closed-loop speed of the backends side by side, in one run.
+
+The same paper scenario on the compiled backend, the CasADi backend and a plain NumPy
+loop (the plant from the SymPy rendering of the same equations, numpy.linalg.solve for
+the link accelerations), for the gl-short and oustaloup operators; plus the time to
+generate and to build the C sources. Figures, not pass/fail: speed is never asserted in
+tests.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import sympy as sp
+
+from fracjoint.derive.gl import GLStream
+from fracjoint.derive.model import PARAM_BLOCKS
+from fracjoint.derive.operators import GLOperator
+
+from .closed_loop import ClosedLoop, build_closed_loop
+from .scenario import load_scenario
+from .simulate import BACKENDS
+
+METHODS = ("gl-short", "oustaloup")
+
+
+def _steps_per_s(loop: ClosedLoop, backend: str, repeats: int) -> float:
+    best = min(BACKENDS[backend](loop, False).wall_s for _ in range(repeats))
+    return loop.scenario.steps / best
+
+
+class NumpyLoop:
+    """The closed loop in plain NumPy (one joint vector per array, no CasADi)."""
+
+    def __init__(self, loop: ClosedLoop):
+        from fracjoint.derive.render import symbolic_dynamics
+
+        self.loop, n = loop, loop.n
+        eqs = symbolic_dynamics(n)
+        q, dq = sp.symbols(f"q1:{n + 1}"), sp.symbols(f"dq1:{n + 1}")
+        params = [sp.Symbol("g")] + [sp.Symbol(f"{k}{j + 1}") for k in PARAM_BLOCKS
+                                     for j in range(n)]
+        self.D = sp.lambdify([q, params], eqs["D"], "numpy")
+        self.h = sp.lambdify([q, dq, params], eqs["Cqd"] + eqs["g"], "numpy")
+        p = loop.p
+        self.params = list(p)
+        blocks = {k: p[1 + j * n:1 + (j + 1) * n] for j, k in enumerate(PARAM_BLOCKS)}
+        self.K, self.Jm, self.Bm, self.km = blocks["K"], blocks["Jm"], blocks["Bm"], blocks["km"]
+        self.R, self.L, self.kb = blocks["R"], blocks["L"], blocks["kb"]
+
+    def ode(self, x, u):
+        n = self.loop.n
+        q, qd, th, thd, i = x[:n], x[n:2 * n], x[2 * n:3 * n], x[3 * n:4 * n], x[4 * n:]
+        spring = self.K * (th - q)
+        qdd = np.linalg.solve(np.array(self.D(q, self.params), float),
+                              spring - np.array(self.h(q, qd, self.params), float).ravel())
+        thdd = (self.km * i - self.Bm * thd - spring) / self.Jm
+        return np.concatenate([qd, qdd, thd, thdd, (u - self.R * i - self.kb * thd) / self.L])
+
+    def run(self, steps: int) -> float:
+        """Wall time of ``steps`` closed-loop steps."""
+        loop, n = self.loop, self.loop.n
+        k = loop.k
+        Kp, Ki, K1, vmax = (k[j * n:(j + 1) * n] for j in range(4))
+        Jh, Bh, Kh, kmh = (k[j * n:(j + 1) * n] for j in range(4, 8))
+        ops = [_NumpyOperator(op, n) for op in (loop.controller.outer, loop.controller.inner)]
+        x, h = loop.x0.copy(), loop.scenario.dt
+        start = time.perf_counter()
+        for step in range(steps):
+            q, th, thd, i = x[:n], x[2 * n:3 * n], x[3 * n:4 * n], x[4 * n:]
+            thdd = (self.km * i - self.Bm * thd - self.K * (th - q)) / self.Jm
+            e = loop.reference.q[step] - q
+            z1 = ops[0].output(e)
+            i_d = (Jh * thdd + Bh * thd + Kh * th - Kh * (loop.reference.q[step] + K1 * z1)) / kmh
+            i_e = i - i_d
+            u = np.clip(Kp * i_e + Ki * ops[1].output(i_e), -vmax, vmax)
+            k1 = self.ode(x, u)
+            k2 = self.ode(x + h / 2 * k1, u)
+            k3 = self.ode(x + h / 2 * k2, u)
+            k4 = self.ode(x + h * k3, u)
+            x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return time.perf_counter() - start
+
+
+class _NumpyOperator:
+    """Output and memory update of a sampled operator on numpy arrays."""
+
+    def __init__(self, op, n: int):
+        self.gl = isinstance(op, GLOperator)
+        if self.gl:
+            self.stream = GLStream(op.alpha, op.h, op.memory_rows + 1, n)
+        else:
+            self.ss, self.x = op.ss, np.zeros((op.memory_rows, n))
+
+    def output(self, u):
+        if self.gl:
+            return self.stream.step(u)
+        y = (self.ss.C @ self.x).ravel() + self.ss.D[0, 0] * u
+        self.x = self.ss.A @ self.x + self.ss.B @ u[None, :]
+        return y
+
+
+def bench(numpy_steps: int = 1000) -> dict:
+    """Run every figure; returns the JSON report of ``fracjoint bench --json``."""
+    from fracjoint.codegen.build import build
+    from fracjoint.codegen.generate import default_generated_dir, render
+    from fracjoint.derive.model import load_model
+
+    report: dict = {"compiled_steps_per_s": {}, "casadi_steps_per_s": {},
+                    "numpy_steps_per_s": {}}
+    start = time.perf_counter()
+    render(load_model())
+    report["generate_s"] = time.perf_counter() - start
+    with tempfile.TemporaryDirectory() as tmp:
+        start = time.perf_counter()
+        build(default_generated_dir(), Path(tmp))
+        report["build_s"] = time.perf_counter() - start
+    for method in METHODS:
+        loop = build_closed_loop(load_scenario(overrides=[f'operator.method="{method}"']))
+        report["compiled_steps_per_s"][method] = _steps_per_s(loop, "compiled", 7)
+        report["casadi_steps_per_s"][method] = _steps_per_s(loop, "casadi", 1)
+        report["numpy_steps_per_s"][method] = numpy_steps / NumpyLoop(loop).run(numpy_steps)
+    report["compiled_over_casadi"] = {m: report["compiled_steps_per_s"][m]
+                                      / report["casadi_steps_per_s"][m] for m in METHODS}
+    report["compiled_over_numpy"] = {m: report["compiled_steps_per_s"][m]
+                                     / report["numpy_steps_per_s"][m] for m in METHODS}
+    return report
+
+
+def table(report: dict) -> str:
+    """The figures as a Markdown table."""
+    rows = ["| operator | compiled [steps/s] | CasADi [steps/s] | NumPy [steps/s] | "
+            "compiled / CasADi | compiled / NumPy |", "|---|---:|---:|---:|---:|---:|"]
+    for m in METHODS:
+        rows.append(f"| {m} | {report['compiled_steps_per_s'][m]:.3g} | "
+                    f"{report['casadi_steps_per_s'][m]:.3g} | {report['numpy_steps_per_s'][m]:.3g}"
+                    f" | {report['compiled_over_casadi'][m]:.0f} | "
+                    f"{report['compiled_over_numpy'][m]:.0f} |")
+    rows.append("")
+    rows.append(f"Generating the C sources took {report['generate_s']:.2f} s, building them "
+                f"{report['build_s']:.2f} s.")
+    return "\n".join(rows) + "\n"
