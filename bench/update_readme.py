@@ -54,8 +54,13 @@ def manifest_table(out: Path) -> str:
         rows.append(f"| `{f['name']}` | {io[0]} | {io[1]} | {f['operations']} | "
                     f"{w['sz_arg']}, {w['sz_res']}, {w['sz_iw']}, {w['sz_w']} |")
     model = manifest["model"]
+    ex = manifest["embedded_controller"]["example_oustaloup_N5_bytes"]
     return (f"From `generated/manifest.json` (model `{model['name']}`, {model['links']} links, "
-            f"CasADi {manifest['versions']['casadi']}):\n\n" + "\n".join(rows) + "\n")
+            f"CasADi {manifest['versions']['casadi']}):\n\n" + "\n".join(rows) + "\n\n"
+            f"Its `embedded_controller` entry: with two Oustaloup (N = 5) operators the step "
+            f"needs {ex['memory']} bytes of operator memory, {ex['coefficients']} bytes of "
+            f"coefficients, {ex['derivative_filter_state']} bytes of filter state and "
+            f"{ex['controller_parameters']} bytes of parameters, besides its arguments.\n")
 
 
 def bench_table(out: Path) -> str:

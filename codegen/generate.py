@@ -83,7 +83,26 @@ def manifest(model: Model, functions: list[ca.Function], precision: str,
             "work": _work_sizes(header, f.name()),
             "operations": _operation_count(f),
         } for f in functions],
+        "embedded_controller": _footprint(model.n, precision),
         "files": {name: hashlib.sha256(data).hexdigest() for name, data in sorted(files.items())},
+    }
+
+
+def _footprint(n: int, precision: str) -> dict:
+    """Memory the embedded controller step needs besides its arguments, per operator."""
+    size = 8 if precision == "double" else 4
+    states = 2 * 5 + 1  # Oustaloup N = 5
+    filter_reals = 2 * n * states  # states and update scratch, per operator
+    coefficients = states * states + 2 * states + 1
+    return {
+        "step": "fj_controller_exact / fj_controller_filtered: no heap, no static state",
+        "operator_memory_reals": {
+            "filter (oustaloup, oustaloup-refined, matsuda, integrator)": "2 * n * states",
+            "gl, gl-short (ring buffer of an L-sample window)": "n * (L - 1)"},
+        "operator_coefficient_reals": {"filter": "states^2 + 2 * states + 1", "gl": "L"},
+        "example_oustaloup_N5_bytes": {
+            "memory": 2 * filter_reals * size, "coefficients": 2 * coefficients * size,
+            "derivative_filter_state": n * size, "controller_parameters": (8 * n + 1) * size},
     }
 
 
