@@ -13,6 +13,8 @@ from dataclasses import replace
 
 from fracjoint.derive.errors import InputError
 
+from .stability_cli import add_stability
+
 Handler = Callable[[argparse.Namespace], int]
 
 
@@ -138,13 +140,14 @@ def _sweep(args: argparse.Namespace, grid: list) -> int:
     return 1 if args.assert_stable and diverged else 0
 
 
-def _scenario_options(p: argparse.ArgumentParser) -> None:
+def _scenario_options(p: argparse.ArgumentParser, backend: bool = True) -> None:
     p.add_argument("--scenario", metavar="FILE", help="scenario TOML (default: the paper's)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override one scenario key by its dotted path (repeatable), e.g. "
                    "controller.kind=integer")
-    p.add_argument("--backend", choices=["casadi", "compiled"], default="casadi",
-                   help="simulation backend (default casadi)")
+    if backend:
+        p.add_argument("--backend", choices=["casadi", "compiled"], default="casadi",
+                       help="simulation backend (default casadi)")
 
 
 def _add_simulate(sub: argparse._SubParsersAction) -> Handler:
@@ -299,9 +302,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> Handler:
 
 
 # Sub-commands whose issue has not landed yet: name -> help.
-_PENDING = {
-    "stability": "stability check, region and sensitivity analysis",
-}
+_PENDING: dict[str, str] = {}
 
 
 def _add_pending(sub: argparse._SubParsersAction, name: str, text: str) -> Handler:
@@ -326,7 +327,7 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
     handlers = {"derive": _add_derive(sub), "operator": _add_operator(sub),
                 "simulate": _add_simulate(sub), "reproduce": _add_reproduce(sub),
                 "generate": _add_generate(sub), "build": _add_build(sub),
-                "bench": _add_bench(sub)}
+                "bench": _add_bench(sub), "stability": add_stability(sub, _scenario_options)}
     for name, text in _PENDING.items():
         handlers[name] = _add_pending(sub, name, text)
     return parser, handlers

@@ -77,7 +77,10 @@ def operators(scenario: Scenario) -> tuple[SampledOperator, SampledOperator]:
 
 
 def initial_state(scenario: Scenario, q0: np.ndarray) -> np.ndarray:
-    """Rest at static equilibrium holding q0: θ = q + K⁻¹ g(q), i = km⁻¹ g(q) (DESIGN.md)."""
+    """Rest at static equilibrium holding q0: θ = q + K⁻¹ g(q), i = km⁻¹ g(q) (DESIGN.md).
+
+    ``q0`` is the reference's start plus the scenario's ``simulation.q0_offset``.
+    """
     model = scenario.model
     g = np.asarray(derive_plant(model.n).gravity(q0, model.params())).ravel()
     n = model.n
@@ -111,7 +114,7 @@ def build_closed_loop(scenario: Scenario) -> ClosedLoop:
     controller = build_controller(n, outer, inner, ctrl.accel)
     t = np.arange(scenario.steps + 1) * scenario.dt
     ref = circle_reference(model, scenario.circle, t, elbow=scenario.elbow)
-    x0 = initial_state(scenario, ref.q[0])
+    x0 = initial_state(scenario, ref.q[0] + scenario.q0_offset)
     est = ctrl.estimates
     gains = {"Kp": ctrl.Kp, "Ki": ctrl.Ki, "K1": ctrl.K1, "v_max": ctrl.v_max,
              "Jm_hat": est["Jm"] * np.asarray(model.Jm), "Bm_hat": est["Bm"] * np.asarray(model.Bm),

@@ -82,7 +82,10 @@ RULES: dict[str, dict[str, tuple]] = {
         "discretization": _choice(*DISCRETIZATIONS),
     },
     "simulation": {"T": (_pos, "a finite positive horizon (s)"),
-                   "dt": (_pos, "a finite positive step (s)")},
+                   "dt": (_pos, "a finite positive step (s)"),
+                   "q0_offset": (lambda v: _finite(v) or (isinstance(v, list) and len(v) > 0
+                                                         and all(map(_finite, v))),
+                                 "a finite angle (rad) or a list of them, one per joint")},
 }
 OPTIONAL = {"controller.v_max"}  # default: the model's actuators.v_max
 KEYS = [f"{section}.{key}" for section, keys in RULES.items() for key in keys]
@@ -120,6 +123,7 @@ class Scenario:
     operator: OperatorSpec
     T: float
     dt: float
+    q0_offset: np.ndarray
     source: str
     table: dict
 
@@ -194,6 +198,10 @@ def scenario_from_table(table: dict, source: str, base: Path | None = None) -> S
                         band=(float(op["band"][0]), float(op["band"][1])), order=op["order"],
                         discretization=op["discretization"])
     sim = table["simulation"]
+    offset = sim["q0_offset"]
+    if isinstance(offset, list) and len(offset) != n:
+        raise InputError(source, "simulation.q0_offset", f"a number or a list of {n} (one per "
+                         "joint)", offset)
     if sim["T"] < sim["dt"]:
         raise InputError(source, "simulation.T", f"a horizon of at least one step dt = "
                          f"{sim['dt']}", sim["T"])
@@ -226,7 +234,9 @@ def scenario_from_table(table: dict, source: str, base: Path | None = None) -> S
         accel=ctrl["accel"], accel_tau=float(ctrl["accel_tau"]),
         estimates={k: float(v) for k, v in ctrl["estimates"].items()}, **per_joint)
     return Scenario(model=model, circle=circle, elbow=traj["elbow"], controller=controller,
-                    operator=spec, T=float(sim["T"]), dt=float(sim["dt"]), source=source,
+                    operator=spec, T=float(sim["T"]), dt=float(sim["dt"]),
+                    q0_offset=np.broadcast_to(np.asarray(offset, float), (n,)).copy(),
+                    source=source,
                     table=table)
 
 

@@ -1,0 +1,189 @@
+"""The linearised closed loop in the frequency domain, as CasADi expressions in real arithmetic.
+
+About an operating pose q* held at static equilibrium (rates zero, θ* = q* + K⁻¹ g(q*),
+i* = km⁻¹ g(q*)), with the fractional integrals as exact s^-λ on the principal sheet and no
+saturation, the loop is linear in the deviations (δq, δθ, δi). Per joint (diagonal
+matrices), with P(s) = Jm s² + Bm s + K, P̂(s) = Ĵm s² + B̂m s + K̂, C(s) = Kp + Ki s^-λ2:
+
+    (D s² + G + K) δq - K δθ = 0                  (G = ∂g/∂q at q*, the gravity gradient)
+    -K δq + P δθ - km δi = 0
+    (C K̂ K1 s^-λ1 / k̂m) δq + (kb s + C P̂ / k̂m) δθ + (L s + R - C) δi = 0
+
+Its characteristic function, with each joint's third row multiplied by s^(λ1+λ2) so that it
+is finite at s = 0, is Δ(s) = det(Q(s)) Π_j f_j(s) (θ and i eliminated joint by joint,
+f_j the determinant of the joint's θ-i block). Every model and controller parameter is a
+symbolic input; complex numbers are (re, im) pairs and (jω)^a = ω^a (cos aπ/2 + j sin aπ/2).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import casadi as ca
+
+from .controller import GAIN_BLOCKS
+from .dynamics import derive_plant
+from .model import PARAM_BLOCKS
+
+
+@dataclass(frozen=True)
+class Cx:
+    """A complex CasADi expression as a real and an imaginary part."""
+
+    re: ca.SX
+    im: ca.SX
+
+    def __add__(self, o):
+        o = _cx(o)
+        return Cx(self.re + o.re, self.im + o.im)
+
+    __radd__ = __add__
+
+    def __sub__(self, o):
+        o = _cx(o)
+        return Cx(self.re - o.re, self.im - o.im)
+
+    def __rsub__(self, o):
+        return _cx(o) - self
+
+    def __neg__(self):
+        return Cx(-self.re, -self.im)
+
+    def __mul__(self, o):
+        o = _cx(o)
+        return Cx(self.re * o.re - self.im * o.im, self.re * o.im + self.im * o.re)
+
+    __rmul__ = __mul__
+
+    def __truediv__(self, o):
+        o = _cx(o)
+        d = o.re**2 + o.im**2
+        return Cx((self.re * o.re + self.im * o.im) / d, (self.im * o.re - self.re * o.im) / d)
+
+    def __rtruediv__(self, o):
+        return _cx(o) / self
+
+
+def _cx(v) -> Cx:
+    return v if isinstance(v, Cx) else Cx(v, ca.SX(0))
+
+
+def jw_power(w: ca.SX, a) -> Cx:
+    """(jω)^a on the principal branch, ω > 0."""
+    mag = w**a
+    return Cx(mag * ca.cos(a * ca.pi / 2), mag * ca.sin(a * ca.pi / 2))
+
+
+def det(M: list[list[Cx]]) -> Cx:
+    """Determinant by cofactor expansion (the matrices here are n x n with small n)."""
+    n = len(M)
+    if n == 1:
+        return M[0][0]
+    total = Cx(ca.SX(0), ca.SX(0))
+    for j in range(n):
+        minor = [row[:j] + row[j + 1:] for row in M[1:]]
+        term = M[0][j] * det(minor)
+        total = total + term if j % 2 == 0 else total - term
+    return total
+
+
+@dataclass(frozen=True)
+class LoopSymbols:
+    """Inputs of the frequency-domain Functions: ω and the parameter vector θ.
+
+    θ = [p (plant, 11n+1), k (controller, 8n+1), λ1, λ2, q* (n)].
+    """
+
+    w: ca.SX
+    theta: ca.SX
+    n: int
+
+    @property
+    def p(self):
+        return self.theta[: 11 * self.n + 1]
+
+    @property
+    def k(self):
+        return self.theta[11 * self.n + 1: 19 * self.n + 2]
+
+    @property
+    def lambdas(self):
+        return self.theta[19 * self.n + 2], self.theta[19 * self.n + 3]
+
+    @property
+    def q(self):
+        return self.theta[19 * self.n + 4:]
+
+
+def theta_names(n: int) -> list[str]:
+    """Names of the entries of θ, e.g. ``p.Jm[0]``, ``k.Kp[1]``, ``lambda1``, ``q[0]``."""
+    p = ["p.gravity", *(f"p.{b}[{j}]" for b in PARAM_BLOCKS for j in range(n))]
+    k = [*(f"k.{b}[{j}]" for b in GAIN_BLOCKS for j in range(n)), "k.accel_tau"]
+    return [*p, *k, "lambda1", "lambda2", *(f"q[{j}]" for j in range(n))]
+
+
+@lru_cache(maxsize=8)
+def loop_functions(n: int) -> dict[str, ca.Function]:
+    """Frequency-domain Functions of ``(w, theta)`` for n joints.
+
+    ``delta``: (re, im) of the MIMO Δ(jω) (full inertia matrix and gravity gradient);
+    ``delta_joint``: (re, im) of each joint's decoupled Δ_j(jω) (its own D_jj and G_jj),
+    n-vectors; ``loop``: (re, im) of each joint's decoupled loop gain L_j(jω), broken at
+    the voltage (1 + L_j = 0 on the stability boundary), n-vectors.
+    """
+    S = LoopSymbols(ca.SX.sym("w"), ca.SX.sym("theta", 19 * n + 4 + n), n)
+    plant = derive_plant(n)
+    p, k, (lam1, lam2), q = S.p, S.k, S.lambdas, S.q
+    blk = {b: p[1 + j * n: 1 + (j + 1) * n] for j, b in enumerate(PARAM_BLOCKS)}
+    g = {b: k[j * n:(j + 1) * n] for j, b in enumerate(GAIN_BLOCKS)}
+    D = plant.mass(q, p)
+    G = ca.jacobian(plant.gravity(q, p), q)
+    s = Cx(ca.SX(0), S.w)
+    s2 = s * s
+
+    def joint_terms(j):
+        K, Jm, Bm, km = blk["K"][j], blk["Jm"][j], blk["Bm"][j], blk["km"][j]
+        P = Jm * s2 + Bm * s + K
+        P_hat = g["Jm_hat"][j] * s2 + g["Bm_hat"][j] * s + g["K_hat"][j]
+        sl1, sl2 = jw_power(S.w, lam1), jw_power(S.w, lam2)
+        C_scaled = g["Kp"][j] * sl2 + g["Ki"][j]             # C s^λ2
+        a3 = C_scaled * (g["K_hat"][j] * g["K1"][j] / g["km_hat"][j])  # (C K̂K1 s^-λ1/k̂m) s^(λ1+λ2)
+        b3 = blk["kb"][j] * s * sl1 * sl2 + C_scaled * sl1 * P_hat / g["km_hat"][j]
+        e3 = (blk["L"][j] * s + blk["R"][j]) * sl1 * sl2 - C_scaled * sl1
+        f = P * e3 + km * b3                                 # det of the θ-i block
+        correction = K * (K * f - km * (a3 * P + b3 * K)) / (P * f)  # K P⁻¹ (K - km F)
+        return f, correction
+
+    terms = [joint_terms(j) for j in range(n)]
+    Q = [[Cx(D[r, c], ca.SX(0)) * s2 + Cx(G[r, c] + (blk["K"][r] if r == c else 0), ca.SX(0))
+          for c in range(n)] for r in range(n)]
+    for j, (_, corr) in enumerate(terms):
+        Q[j][j] = Q[j][j] - corr
+    delta = det(Q)
+    for f, _ in terms:
+        delta = delta * f
+    joint = [(Q[j][j]) * terms[j][0] for j in range(n)]
+    loops = [_loop_gain(S, blk, g, D, G, j, s, s2) for j in range(n)]
+    out = {}
+    for name, values in (("delta_joint", joint), ("loop", loops)):
+        out[name] = ca.Function(name, [S.w, S.theta], [ca.vertcat(*(v.re for v in values)),
+                                                      ca.vertcat(*(v.im for v in values))],
+                                ["w", "theta"], ["re", "im"], {"cse": True})
+    out["delta"] = ca.Function("delta", [S.w, S.theta], [delta.re, delta.im], ["w", "theta"],
+                               ["re", "im"], {"cse": True})
+    return out
+
+
+def _loop_gain(S, blk, g, D, G, j, s, s2) -> Cx:
+    """L_j = -C G_ie for joint j alone: u -> i -> θ -> q -> i_e, then i_e -> u through C."""
+    K, Jm, Bm, km = blk["K"][j], blk["Jm"][j], blk["Bm"][j], blk["km"][j]
+    lam1, lam2 = S.lambdas
+    H = K / (D[j, j] * s2 + G[j, j] + K)                      # δq / δθ
+    W = km / (Jm * s2 + Bm * s + K - K * H)                   # δθ / δi
+    P_hat = g["Jm_hat"][j] * s2 + g["Bm_hat"][j] * s + g["K_hat"][j]
+    outer = g["K_hat"][j] * g["K1"][j] / jw_power(S.w, lam1) * H
+    G_ie = (1 - W * (P_hat + outer) / g["km_hat"][j]) / (blk["L"][j] * s + blk["R"][j]
+                                                        + blk["kb"][j] * s * W)
+    C = g["Kp"][j] + g["Ki"][j] / jw_power(S.w, lam2)
+    return -(C * G_ie)

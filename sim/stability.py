@@ -1,0 +1,264 @@
+"""Stability of the linearised fractional loop: argument principle, Matignon, margins.
+
+Built on :mod:`fracjoint.derive.stability` (Δ(jω) and the loop gains as CasADi Functions):
+
+- the argument principle on the principal sheet counts the zeros of Δ in Re s >= 0 from the
+  winding of Δ(jω), for any real orders: Z = d/2 - Δarg/π, with d = n (5 + λ1 + λ2) the
+  degree of Δ's leading term (positive real coefficient det(D) Π Jm L) and Δarg the change of
+  arg Δ(jω) from ω = 0 to ∞;
+- Matignon's condition for commensurate orders λ = p/m: with w = s^(1/m), Δ(s) Π P_j(s) is
+  a polynomial in w, stable iff all its roots have |arg w| > π/(2m) (the extra factors P_j
+  are the stable motor polynomials, so the count is unchanged);
+- per joint, the decoupled loop gain L_j(jω): crossover where |L_j| = 1, phase margin
+  180° + arg L_j there (the smallest over all crossovers).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from fractions import Fraction
+from functools import lru_cache
+
+import numpy as np
+from numpy.polynomial import Polynomial
+
+from fracjoint.derive.controller import GAIN_BLOCKS
+from fracjoint.derive.kinematics import circle_reference
+from fracjoint.derive.model import PARAM_BLOCKS
+from fracjoint.derive.stability import loop_functions
+
+from .scenario import Scenario
+
+W_MIN, W_MAX, POINTS = 1e-6, 1e7, 1500
+
+
+@dataclass(frozen=True)
+class LinearLoop:
+    """The numbers θ of a scenario's linearised loop (layout of LoopSymbols)."""
+
+    n: int
+    theta: np.ndarray
+    pose: np.ndarray
+
+    @property
+    def lambdas(self) -> tuple[float, float]:
+        return float(self.theta[19 * self.n + 2]), float(self.theta[19 * self.n + 3])
+
+
+def linear_loop(scenario: Scenario, pose: np.ndarray | None = None) -> LinearLoop:
+    """θ for a scenario about ``pose`` (default: the trajectory's start pose)."""
+    model, ctrl = scenario.model, scenario.controller
+    n = model.n
+    if pose is None:
+        pose = circle_reference(model, scenario.circle, [0.0], elbow=scenario.elbow).q[0]
+    est = ctrl.estimates
+    gains = {"Kp": ctrl.Kp, "Ki": ctrl.Ki, "K1": ctrl.K1, "v_max": ctrl.v_max,
+             "Jm_hat": est["Jm"] * np.asarray(model.Jm), "Bm_hat": est["Bm"] * np.asarray(model.Bm),
+             "K_hat": est["K"] * np.asarray(model.K), "km_hat": est["km"] * np.asarray(model.km)}
+    k = np.concatenate([np.broadcast_to(np.asarray(gains[b], float), (n,)) for b in GAIN_BLOCKS]
+                       + [[ctrl.accel_tau]])
+    lam1, lam2 = ctrl.orders
+    theta = np.concatenate([model.params(), k, [lam1, lam2], np.asarray(pose, float)])
+    return LinearLoop(n=n, theta=theta, pose=np.asarray(pose, float))
+
+
+@lru_cache(maxsize=4)
+def _mapped(n: int, name: str, points: int):
+    return loop_functions(n)[name].map(points)
+
+
+def frequency_response(loop: LinearLoop, name: str, w: np.ndarray) -> np.ndarray:
+    """Complex values of ``delta`` (shape (N,)) or ``delta_joint``/``loop`` (shape (n, N))."""
+    f = _mapped(loop.n, name, w.size)
+    re, im = f(w[None, :], loop.theta)
+    out = np.asarray(re) + 1j * np.asarray(im)
+    return out.ravel() if name == "delta" else out
+
+
+@dataclass(frozen=True)
+class Winding:
+    """Zeros of Δ in the closed right half-plane from the argument principle."""
+
+    unstable_roots: int
+    raw: float  # the count before rounding (an integer up to numerical error)
+
+    @property
+    def stable(self) -> bool:
+        return self.unstable_roots == 0
+
+
+def _grid() -> np.ndarray:
+    return np.logspace(math.log10(W_MIN), math.log10(W_MAX), POINTS)
+
+
+def winding(values: np.ndarray, degree: float) -> np.ndarray:
+    """Z = d/2 - Δarg/π from Δ(jω) on :func:`_grid` (frequencies along the last axis)."""
+    phase = np.unwrap(np.angle(values), axis=-1)
+    # beyond the grid the leading term takes over: arg -> degree π/2 (mod 2π)
+    tail = np.angle(np.exp(1j * (degree * np.pi / 2 - phase[..., -1])))
+    head = np.angle(values[..., 0])  # Δ(0) is real: the phase at ω -> 0 is 0 or π
+    start = np.where(np.abs(head) < np.pi / 2, 0.0, np.pi * np.sign(head))
+    change = phase[..., -1] + tail - (phase[..., 0] - head + start)
+    return degree / 2 - change / np.pi
+
+
+def count(raw: float) -> Winding:
+    return Winding(unstable_roots=round(float(raw)), raw=float(raw))
+
+
+def argument_principle(loop: LinearLoop) -> tuple[Winding, list[Winding]]:
+    """(MIMO, [per joint]) zero counts in Re s >= 0."""
+    lam1, lam2 = loop.lambdas
+    w = _grid()
+    mimo = winding(frequency_response(loop, "delta", w), loop.n * (5 + lam1 + lam2))
+    joints = winding(frequency_response(loop, "delta_joint", w), 5 + lam1 + lam2)
+    return count(mimo), [count(z) for z in joints]
+
+
+def margins(loop: LinearLoop) -> list[dict]:
+    """Per joint: crossover frequency and phase margin of the decoupled loop gain."""
+    from scipy.optimize import brentq
+
+    w = _grid()
+    L = frequency_response(loop, "loop", w)
+    out = []
+    for j in range(loop.n):
+        with np.errstate(divide="ignore"):
+            logmag = np.log(np.abs(L[j]))
+        crossings = np.flatnonzero(np.sign(logmag[:-1]) != np.sign(logmag[1:]))
+        best = None
+        for c in crossings:
+            wc = brentq(lambda x, j=j: np.log(abs(_loop_at(loop, x)[j])), w[c], w[c + 1],
+                        xtol=1e-14, rtol=1e-14)
+            pm = 180.0 + math.degrees(np.angle(_loop_at(loop, wc)[j]))
+            pm = (pm + 180.0) % 360.0 - 180.0
+            if best is None or pm < best[0]:
+                best = (pm, wc)
+        out.append({"phase_margin_deg": None if best is None else best[0],
+                    "crossover_rad_s": None if best is None else best[1],
+                    "crossovers": int(crossings.size)})
+    return out
+
+
+def _loop_at(loop: LinearLoop, w: float) -> np.ndarray:
+    re, im = loop_functions(loop.n)["loop"](w, loop.theta)
+    return np.asarray(re).ravel() + 1j * np.asarray(im).ravel()
+
+
+def commensurate(lam1: float, lam2: float, max_den: int = 20) -> int | None:
+    """The common denominator m of the orders, if both are p/m with small m."""
+    fracs = [Fraction(x).limit_denominator(max_den) for x in (lam1, lam2)]
+    if any(abs(float(f) - x) > 1e-12 for f, x in zip(fracs, (lam1, lam2), strict=True)):
+        return None
+    return math.lcm(*(f.denominator for f in fracs))
+
+
+def matignon(loop: LinearLoop, mimo: bool = True, max_degree: int = 200) -> dict | None:
+    """Matignon's condition for commensurate orders, or None when they are not."""
+    lam1, lam2 = loop.lambdas
+    m = commensurate(lam1, lam2)
+    if m is None:
+        return None
+    polys = _w_polynomials(loop, m)
+    out = []
+    for poly in ([polys["mimo"]] if mimo else polys["joints"]):
+        if poly.degree() > max_degree:
+            out.append({"degree": poly.degree(), "skipped": "degree too high"})
+            continue
+        roots = poly.roots()
+        args = np.abs(np.angle(roots))
+        bound = np.pi / (2 * m)
+        out.append({"degree": poly.degree(), "m": m, "unstable_roots": int(np.sum(args <= bound)),
+                    "min_abs_arg_w": float(args.min()), "bound": bound,
+                    "stable": bool(np.all(args > bound))})
+    return {"m": m, "results": out}
+
+
+def _w_polynomials(loop: LinearLoop, m: int) -> dict:
+    """Δ Π P_j (MIMO) and Δ_j P_j (per joint) as polynomials in w = s^(1/m)."""
+    from fracjoint.derive.dynamics import derive_plant
+
+    n, th = loop.n, loop.theta
+    p, k = th[: 11 * n + 1], th[11 * n + 1: 19 * n + 2]
+    lam1, lam2 = loop.lambdas
+    p1, p2 = round(lam1 * m), round(lam2 * m)
+    blk = {b: p[1 + j * n: 1 + (j + 1) * n] for j, b in enumerate(PARAM_BLOCKS)}
+    g = {b: k[j * n:(j + 1) * n] for j, b in enumerate(GAIN_BLOCKS)}
+    plant = derive_plant(n)
+    D = np.asarray(plant.mass(loop.pose, p))
+    import casadi as ca
+
+    q = ca.SX.sym("q", n)
+    G = np.asarray(ca.Function("G", [q], [ca.jacobian(plant.gravity(q, p), q)])(loop.pose))
+
+    def mono(power: int, coef: float = 1.0) -> Polynomial:
+        c = np.zeros(power + 1)
+        c[power] = coef
+        return Polynomial(c)
+
+    s, s2 = mono(m), mono(2 * m)
+    rows, joints = [], []
+    for j in range(n):
+        K, km = blk["K"][j], blk["km"][j]
+        P = blk["Jm"][j] * s2 + blk["Bm"][j] * s + K
+        P_hat = g["Jm_hat"][j] * s2 + g["Bm_hat"][j] * s + g["K_hat"][j]
+        Cs = mono(p2, g["Kp"][j]) + g["Ki"][j]
+        a3 = Cs * (g["K_hat"][j] * g["K1"][j] / g["km_hat"][j])
+        b3 = blk["kb"][j] * s * mono(p1 + p2) + Cs * mono(p1) * P_hat / g["km_hat"][j]
+        e3 = (blk["L"][j] * s + blk["R"][j]) * mono(p1 + p2) - Cs * mono(p1)
+        f = P * e3 + km * b3
+        corr = K * (K * f - km * (a3 * P + b3 * K))  # times 1/P in Q; here Q row j times P f
+        row = [P * f * (D[j, c] * s2 + (G[j, c] + (K if c == j else 0))) - (corr if c == j else 0)
+               for c in range(n)]
+        rows.append(row)
+        joints.append(P * f * (D[j, j] * s2 + G[j, j] + K) - corr)
+    return {"mimo": _poly_det(rows), "joints": joints}
+
+
+def _poly_det(M: list[list[Polynomial]]) -> Polynomial:
+    if len(M) == 1:
+        return M[0][0]
+    total = Polynomial([0.0])
+    for j in range(len(M)):
+        minor = [row[:j] + row[j + 1:] for row in M[1:]]
+        term = M[0][j] * _poly_det(minor)
+        total = total + term if j % 2 == 0 else total - term
+    return total
+
+
+def check(scenario: Scenario, pose: np.ndarray | None = None) -> dict:
+    """The JSON report of ``fracjoint stability check``."""
+    loop = linear_loop(scenario, pose)
+    mimo, joints = argument_principle(loop)
+    marg = margins(loop)
+    lam1, lam2 = loop.lambdas
+    report = {
+        "stable": mimo.stable,
+        "method": "argument principle on the principal sheet (winding of Delta(jw))",
+        "pose": loop.pose.tolist(),
+        "orders": [lam1, lam2],
+        "mimo": {"stable": mimo.stable, "unstable_roots": mimo.unstable_roots,
+                 "winding_raw": mimo.raw},
+        "joints": [{"joint": j + 1, "stable": z.stable, "unstable_roots": z.unstable_roots,
+                    **marg[j]} for j, z in enumerate(joints)],
+        "paper_lemma": paper_lemma(scenario),
+    }
+    mat = matignon(loop)
+    if mat is not None:
+        report["matignon"] = {"m": mat["m"], **mat["results"][0]}
+    return report
+
+
+def paper_lemma(scenario: Scenario) -> dict:
+    """What the printed lemma (29)/(32), -arg(-1/K1) > λπ/2, would say (for comparison only).
+
+    For K1 > 0, arg(-1/K1) = π, so it reads -π > λπ/2: false for every positive gain and
+    order; the printed condition cannot certify any design (DESIGN.md).
+    """
+    ctrl = scenario.controller
+    lam1 = ctrl.orders[0]
+    K1 = float(np.min(ctrl.K1))
+    lhs = -math.atan2(0.0, -1.0 / K1)
+    return {"condition": "-arg(-1/K1) > lambda1*pi/2", "lhs": lhs, "rhs": lam1 * math.pi / 2,
+            "satisfied": bool(lhs > lam1 * math.pi / 2), "note": "printed lemma, not a valid test"}

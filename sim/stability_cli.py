@@ -1,0 +1,95 @@
+"""`fracjoint stability check|agreement|region|sensitivity`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Callable
+
+import numpy as np
+
+from fracjoint.derive.errors import InputError
+
+from .scenario import load_scenario
+
+AGREEMENT_FACTORS = (0.2, 0.6, 1.0, 1.4, 1.8)
+
+
+def _pose(text: str | None, n: int) -> np.ndarray | None:
+    if text is None:
+        return None
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != n or not all(np.isfinite(values)):
+        raise InputError("--pose", "--pose", f"{n} finite joint angles q1,...,q{n} (rad)", text)
+    return np.array(values)
+
+
+def _cmd_check(args: argparse.Namespace) -> int:
+    from .stability import check
+
+    scenario = load_scenario(args.scenario, args.set)
+    report = check(scenario, _pose(args.pose, scenario.model.n))
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(f"MIMO: {'stable' if report['stable'] else 'UNSTABLE'} "
+              f"({report['mimo']['unstable_roots']} zeros of Delta in Re s >= 0)")
+        for j in report["joints"]:
+            pm, wc = j["phase_margin_deg"], j["crossover_rad_s"]
+            margin = "no crossover" if pm is None else f"phase margin {pm:.3g} deg at {wc:.4g} rad/s"
+            print(f"joint {j['joint']}: {'stable' if j['stable'] else 'UNSTABLE'} "
+                  f"({j['unstable_roots']} zeros), {margin}")
+        if "matignon" in report:
+            m = report["matignon"]
+            if "stable" in m:
+                print(f"Matignon (m = {m['m']}): {'stable' if m['stable'] else 'UNSTABLE'}, "
+                      f"min |arg w| = {m['min_abs_arg_w']:.4g} against pi/2m = {m['bound']:.4g}")
+        lemma = "satisfied" if report["paper_lemma"]["satisfied"] else "not satisfied"
+        print(f"paper's lemma (29)/(32): {lemma} (the printed condition, not a valid test)")
+    return 1 if args.assert_stable and not report["stable"] else 0
+
+
+def _cmd_agreement(args: argparse.Namespace) -> int:
+    from .agreement import agreement, agreement_table
+
+    rows = agreement(args.scenario, tuple(args.set), args.factors)
+    print(json.dumps({"points": rows}) if args.json else agreement_table(rows), end="")
+    if args.json:
+        print()
+    return 1 if any(not r["agree"] for r in rows) else 0
+
+
+def add_stability(sub: argparse._SubParsersAction, scenario_options) -> Callable:
+    p = sub.add_parser("stability", help="stability check, region and sensitivity analysis",
+                       description="Stability of the linearised closed loop (argument principle "
+                       "on the principal sheet; Matignon for commensurate orders).")
+    actions = p.add_subparsers(dest="action", required=True, metavar="ACTION")
+    handlers = {}
+
+    c = actions.add_parser("check", help="is the loop stable about a pose, with margins",
+                           description="Stability verdict of the MIMO linearised loop and of each "
+                           "joint's decoupled loop, with phase margins and crossovers.")
+    scenario_options(c, backend=False)
+    c.add_argument("--pose", metavar="q1,q2,...", help="operating pose (default: the "
+                   "trajectory's start pose, held at static equilibrium)")
+    c.add_argument("--assert-stable", action="store_true", help="exit 1 when unstable")
+    c.add_argument("--json", action="store_true", help="print the report as JSON")
+    handlers["check"] = _cmd_check
+
+    a = actions.add_parser("agreement", help="linear prediction beside the nonlinear simulation",
+                           description="Along the estimate factor on (Jm, Bm, K), for both "
+                           "controllers: the predicted verdict beside a nonlinear simulation "
+                           "holding the start pose (no voltage limit, 0.01 rad initial error).")
+    scenario_options(a, backend=False)
+    a.add_argument("--factors", type=float, nargs="+", default=list(AGREEMENT_FACTORS),
+                   metavar="F", help="estimate factors (default 0.2 0.6 1.0 1.4 1.8)")
+    a.add_argument("--json", action="store_true", help="print the rows as JSON")
+    handlers["agreement"] = _cmd_agreement
+
+    def handler(args: argparse.Namespace) -> int:
+        return handlers[args.action](args)
+
+    return handler
