@@ -39,7 +39,8 @@ def _cmd_check(args: argparse.Namespace) -> int:
               f"({report['mimo']['unstable_roots']} zeros of Delta in Re s >= 0)")
         for j in report["joints"]:
             pm, wc = j["phase_margin_deg"], j["crossover_rad_s"]
-            margin = "no crossover" if pm is None else f"phase margin {pm:.3g} deg at {wc:.4g} rad/s"
+            margin = ("no crossover" if pm is None
+                      else f"phase margin {pm:.3g} deg at {wc:.4g} rad/s")
             print(f"joint {j['joint']}: {'stable' if j['stable'] else 'UNSTABLE'} "
                   f"({j['unstable_roots']} zeros), {margin}")
         if "matignon" in report:
@@ -60,6 +61,32 @@ def _cmd_agreement(args: argparse.Namespace) -> int:
     if args.json:
         print()
     return 1 if any(not r["agree"] for r in rows) else 0
+
+
+def _cmd_region(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from .region import parse_axis, region
+
+    x, y = parse_axis(args.x, "--x"), parse_axis(args.y, "--y")
+    summary = region(args.scenario, tuple(args.set), x, y, Path(args.out), args.workers)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"{summary['points']} points, {100 * summary['stable_fraction']:.1f}% stable; "
+              f"wrote region.png, region.csv and region.json to {args.out}")
+    return 0
+
+
+def _cmd_sensitivity(args: argparse.Namespace) -> int:
+    from .sensitivity import sensitivity, sensitivity_table
+
+    scenario = load_scenario(args.scenario, args.set)
+    report = sensitivity(scenario, _pose(args.pose, scenario.model.n))
+    print(json.dumps(report) if args.json else sensitivity_table(report, args.rows), end="")
+    if args.json:
+        print()
+    return 0
 
 
 def add_stability(sub: argparse._SubParsersAction, scenario_options) -> Callable:
@@ -88,6 +115,31 @@ def add_stability(sub: argparse._SubParsersAction, scenario_options) -> Callable
                    metavar="F", help="estimate factors (default 0.2 0.6 1.0 1.4 1.8)")
     a.add_argument("--json", action="store_true", help="print the rows as JSON")
     handlers["agreement"] = _cmd_agreement
+
+    r = actions.add_parser("region", help="stability map over two scenario keys",
+                           description="Classify a grid over two scenario keys (MIMO argument "
+                           "principle, parallel over cores); D-decomposition boundary curves of "
+                           "each joint's decoupled loop where the keys enter linearly; writes "
+                           "region.png (operating point marked), region.csv, region.json.")
+    scenario_options(r, backend=False)
+    r.add_argument("--x", required=True, metavar="KEY=LO:HI:N",
+                   help="horizontal axis; join keys with + to move them together")
+    r.add_argument("--y", required=True, metavar="KEY=LO:HI:N", help="vertical axis")
+    r.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    r.add_argument("--workers", type=int, default=None, help="processes (default: cores)")
+    r.add_argument("--json", action="store_true", help="print the summary as JSON")
+    handlers["region"] = _cmd_region
+
+    z = actions.add_parser("sensitivity", help="exact derivatives of the margins",
+                           description="Phase margin and crossover of each joint with their "
+                           "derivatives with respect to every model and controller parameter "
+                           "(CasADi AD through a rootfinder), and the distance to the stability "
+                           "boundary along each parameter; a ranked table or JSON.")
+    scenario_options(z, backend=False)
+    z.add_argument("--pose", metavar="q1,q2,...", help="operating pose (default: start pose)")
+    z.add_argument("--rows", type=int, default=15, help="rows of the ranked table (default 15)")
+    z.add_argument("--json", action="store_true", help="print the report as JSON")
+    handlers["sensitivity"] = _cmd_sensitivity
 
     def handler(args: argparse.Namespace) -> int:
         return handlers[args.action](args)

@@ -1,0 +1,203 @@
+"""`fracjoint stability region`: the stability map over two scenario keys.
+
+Each axis is ``KEY=LO:HI:N``; ``KEY`` may join several keys with ``+`` to move them together
+(``controller.estimates.Jm+controller.estimates.Bm+controller.estimates.K`` is the shared
+actuator-estimate factor of the paper's study). Every grid point is classified by the
+argument principle on the MIMO Δ (parallel over cores); where the two keys enter a joint's
+decoupled Δ_j linearly (gains, for instance), the boundary curve of that joint comes from
+D-decomposition: Δ_j(jω) = A + x B + y C = 0 solved for (x, y) at each ω.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from fracjoint.derive.errors import InputError
+
+from .io import save_figure, write_csv, write_json
+from .scenario import KEYS, load_scenario
+from .stability import _grid, frequency_response, linear_loop, winding
+
+
+@dataclass(frozen=True)
+class Axis:
+    keys: tuple[str, ...]
+    values: np.ndarray
+
+    @property
+    def label(self) -> str:
+        return "+".join(self.keys)
+
+
+def parse_axis(text: str, flag: str) -> Axis:
+    """``KEY[+KEY...]=LO:HI:N``."""
+    key, sep, spec = text.partition("=")
+    keys = tuple(k for k in key.split("+") if k)
+    bad = [k for k in keys if k not in KEYS]
+    if not sep or not keys or bad:
+        raise InputError(flag, (bad or [key or text])[0], "KEY=LO:HI:N with scenario keys (join "
+                         "several with +)")
+    try:
+        lo, hi, n = spec.split(":")
+        lo, hi, n = float(lo), float(hi), int(n)
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi and n >= 2):
+            raise ValueError
+    except ValueError:
+        raise InputError(flag, key, "LO:HI:N with finite LO < HI and N >= 2", spec) from None
+    return Axis(keys, np.linspace(lo, hi, n))
+
+
+def _overrides(axis: Axis, value: float) -> list[str]:
+    return [f"{k}={float(value)!r}" for k in axis.keys]
+
+
+def _thetas(scenario: str | None, sets: tuple[str, ...], x: Axis, y: Axis) -> np.ndarray:
+    """θ at every grid point, shape (Ny, Nx, len θ); affine keys are interpolated."""
+    def theta(xv, yv):
+        return linear_loop(load_scenario(scenario, [*sets, *_overrides(x, xv),
+                                                    *_overrides(y, yv)])).theta
+
+    x0, x1, y0, y1 = x.values[0], x.values[-1], y.values[0], y.values[-1]
+    t00, t10, t01 = theta(x0, y0), theta(x1, y0), theta(x0, y1)
+    dx, dy = (t10 - t00) / (x1 - x0), (t01 - t00) / (y1 - y0)
+    xm, ym = 0.37 * x0 + 0.63 * x1, 0.71 * y0 + 0.29 * y1
+    probe = theta(xm, ym)
+    if np.allclose(probe, t00 + (xm - x0) * dx + (ym - y0) * dy, rtol=1e-12, atol=1e-14):
+        return (t00[None, None, :] + (x.values[None, :, None] - x0) * dx[None, None, :]
+                + (y.values[:, None, None] - y0) * dy[None, None, :])
+    return np.array([[theta(xv, yv) for xv in x.values] for yv in y.values])
+
+
+def _classify(args) -> list[int]:
+    n, thetas = args
+    from .stability import LinearLoop
+
+    w = _grid()
+    out = []
+    for th in thetas:
+        loop = LinearLoop(n=n, theta=th, pose=th[-n:])
+        lam1, lam2 = loop.lambdas
+        raw = winding(frequency_response(loop, "delta", w), n * (5 + lam1 + lam2))
+        out.append(round(float(raw)))
+    return out
+
+
+def d_decomposition(delta: Callable[[np.ndarray, float, float], np.ndarray], w: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray] | None:
+    """Boundary (x(ω), y(ω)) of Δ(jω; x, y) = 0 when Δ is linear in (x, y), else None."""
+    A = delta(w, 0.0, 0.0)
+    B, C = delta(w, 1.0, 0.0) - A, delta(w, 0.0, 1.0) - A
+    for px, py in ((0.37, -1.3), (2.1, 0.8)):
+        if not np.allclose(delta(w, px, py), A + px * B + py * C, rtol=1e-9,
+                           atol=1e-12 * np.abs(A).max()):
+            return None
+    det = B.real * C.imag - C.real * B.imag
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xs = (-A.real * C.imag + C.real * A.imag) / det
+        ys = (-B.real * A.imag + A.real * B.imag) / det
+    return xs, ys
+
+
+def region(scenario: str | None, sets: tuple[str, ...], x: Axis, y: Axis, out: Path,
+           workers: int | None = None, progress: bool = True) -> dict:
+    """Classify the grid, find boundary curves, write region.csv, region.png, region.json."""
+    base = load_scenario(scenario, sets)
+    for axis in (x, y):
+        load_scenario(scenario, [*sets, *_overrides(axis, axis.values[0])])
+    n = base.model.n
+    thetas = _thetas(scenario, sets, x, y)
+    flat = thetas.reshape(-1, thetas.shape[-1])
+    workers = max(1, workers or os.cpu_count() or 1)
+    chunks = [(n, c) for c in np.array_split(flat, max(1, min(len(flat), workers * 8)))]
+    bar = None
+    if progress and sys.stderr.isatty():
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(flat), unit="point", leave=False, file=sys.stderr)
+    counts: list[int] = []
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        for part, (_, chunk) in zip(pool.map(_classify, chunks), chunks, strict=True):
+            counts += part
+            if bar is not None:
+                bar.update(len(chunk))
+    if bar is not None:
+        bar.close()
+    Z = np.array(counts).reshape(len(y.values), len(x.values))
+    curves = _boundaries(base, scenario, sets, x, y)
+    operating = [_value(base.table, x.keys[0]), _value(base.table, y.keys[0])]
+    X, Y = np.meshgrid(x.values, y.values)
+    write_csv(out / "region.csv", {"x": X.ravel(), "y": Y.ravel(),
+                                   "stable": (Z.ravel() == 0).astype(float),
+                                   "unstable_roots": Z.ravel().astype(float)})
+    summary = {"x": x.label, "y": y.label, "points": int(Z.size),
+               "stable_fraction": float(np.mean(Z == 0)), "operating_point": operating,
+               "boundary_curves": {f"joint {j + 1}": int(np.isfinite(c[0]).sum())
+                                   for j, c in curves.items()}}
+    for j, (cx, cy) in curves.items():
+        write_csv(out / f"boundary_joint{j + 1}.csv", {"x": cx, "y": cy})
+    _plot(out / "region.png", x, y, Z, curves, operating)
+    write_json(out / "region.json", summary)
+    return summary
+
+
+def _value(table: dict, key: str) -> float | None:
+    node = table
+    for part in key.split("."):
+        node = node.get(part, {}) if isinstance(node, dict) else {}
+    return float(node) if isinstance(node, int | float) else None
+
+
+def _boundaries(base, scenario, sets, x: Axis, y: Axis) -> dict[int, tuple]:
+    """Per joint, the D-decomposition curve when the keys enter Δ_j linearly."""
+    w = np.logspace(-4, 6, 4000)
+    (x0, x1), (y0, y1) = x.values[[0, -1]], y.values[[0, -1]]
+
+    def theta(xv, yv):
+        return linear_loop(load_scenario(scenario, [*sets, *_overrides(x, xv),
+                                                    *_overrides(y, yv)])).theta
+
+    tb, tx, ty = theta(x0, y0), theta(x1, y0), theta(x0, y1)
+    n = base.model.n
+    from .stability import LinearLoop
+
+    curves = {}
+    for j in range(n):
+        def delta(wv, xv, yv, j=j):
+            th = tb + xv * (tx - tb) + yv * (ty - tb)
+            loop = LinearLoop(n=n, theta=th, pose=th[-n:])
+            return frequency_response(loop, "delta_joint", wv)[j]
+
+        found = d_decomposition(delta, w)  # in units of the axis spans
+        if found is not None:
+            xs, ys = found
+            curves[j] = (x0 + xs * (x1 - x0), y0 + ys * (y1 - y0))
+    return curves
+
+
+def _plot(path: Path, x: Axis, y: Axis, Z, curves, operating) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import ListedColormap
+
+    fig, ax = plt.subplots(figsize=(6.4, 5.0))
+    ax.pcolormesh(x.values, y.values, (Z == 0).astype(float), shading="nearest",
+                  cmap=ListedColormap(["#f4c7c3", "#c8e6c9"]), vmin=0, vmax=1)
+    for j, (cx, cy) in curves.items():
+        ax.plot(cx, cy, lw=1.4, label=f"joint {j + 1} decoupled boundary (D-decomposition)")
+    if None not in operating:
+        ax.plot(*operating, "k*", ms=13, label="scenario's operating point")
+    ax.set(xlim=(x.values[0], x.values[-1]), ylim=(y.values[0], y.values[-1]),
+           xlabel=x.label, ylabel=y.label,
+           title="MIMO stability (green: stable, red: unstable)")
+    ax.legend(fontsize=8, loc="best")
+    save_figure(path, fig)
