@@ -72,8 +72,36 @@ def bench_table(out: Path) -> str:
             + table(json.loads(proc.stdout)))
 
 
+def stability_section(out: Path) -> str:
+    target = out / "stability"
+    figures = ROOT / "docs" / "figures" / "stability"
+    figures.mkdir(parents=True, exist_ok=True)
+    maps = [("kp_ki", "controller.Kp=0.02:0.6:100", "controller.Ki=0.05:2.0:100"),
+            ("estimate_lambda2",
+             "controller.estimates.Jm+controller.estimates.Bm+controller.estimates.K=0.1:2.0:80",
+             "controller.lambda2=0.3:1.0:60")]
+    shown = []
+    for name, x, y in maps:
+        cmd = ["fracjoint", "stability", "region", "--x", x, "--y", y, "--out",
+               str(target / name)]
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+        shutil.copyfile(target / name / "region.png", figures / f"region_{name}.png")
+        shown.append(f"`fracjoint stability region --x {x} --y {y} --out DIR`:\n\n"
+                     f"![region {name}](docs/figures/stability/region_{name}.png)\n")
+    check = subprocess.run(["fracjoint", "stability", "check"], check=True, capture_output=True,
+                           text=True).stdout
+    sens = subprocess.run(["fracjoint", "stability", "sensitivity"], check=True,
+                          capture_output=True, text=True).stdout
+    agree = subprocess.run(["fracjoint", "stability", "agreement"], capture_output=True,
+                           text=True).stdout
+    return ("`fracjoint stability check` on the paper scenario:\n\n```\n" + check + "```\n\n"
+            + "\n".join(shown) + "\n`fracjoint stability sensitivity`:\n\n" + sens
+            + "\n`fracjoint stability agreement` (the linear verdict beside the nonlinear "
+            "simulation):\n\n" + agree)
+
+
 SECTIONS = {"operator-table": operator_table, "reproduce": reproduce_section,
-            "manifest": manifest_table, "bench": bench_table}
+            "manifest": manifest_table, "bench": bench_table, "stability": stability_section}
 
 
 def main() -> int:

@@ -1,5 +1,7 @@
 """`fracjoint bench`: closed-loop speed of the backends side by side, in one run.
 
+Also the time of a 100 x 100 stability region.
+
 The same paper scenario on the compiled backend, the CasADi backend and a plain NumPy
 loop (the plant from the SymPy rendering of the same equations, numpy.linalg.solve for
 the link accelerations), for the gl-short and oustaloup operators; plus the time to
@@ -123,6 +125,13 @@ def bench(numpy_steps: int = 1000) -> dict:
         report["compiled_steps_per_s"][method] = _steps_per_s(loop, "compiled", 7)
         report["casadi_steps_per_s"][method] = _steps_per_s(loop, "casadi", 1)
         report["numpy_steps_per_s"][method] = numpy_steps / NumpyLoop(loop).run(numpy_steps)
+    from .region import parse_axis, region
+
+    with tempfile.TemporaryDirectory() as tmp:
+        start = time.perf_counter()
+        region(None, (), parse_axis("controller.Kp=0.02:0.6:100", "--x"),
+               parse_axis("controller.Ki=0.05:2.0:100", "--y"), Path(tmp), progress=False)
+        report["region_100x100_s"] = time.perf_counter() - start
     report["compiled_over_casadi"] = {m: report["compiled_steps_per_s"][m]
                                       / report["casadi_steps_per_s"][m] for m in METHODS}
     report["compiled_over_numpy"] = {m: report["compiled_steps_per_s"][m]
@@ -141,5 +150,6 @@ def table(report: dict) -> str:
                     f"{report['compiled_over_numpy'][m]:.0f} |")
     rows.append("")
     rows.append(f"Generating the C sources took {report['generate_s']:.2f} s, building them "
-                f"{report['build_s']:.2f} s.")
+                f"{report['build_s']:.2f} s; a 100 x 100 stability region (Kp x Ki) "
+                f"{report['region_100x100_s']:.1f} s on all cores.")
     return "\n".join(rows) + "\n"

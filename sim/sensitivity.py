@@ -19,9 +19,7 @@ import numpy as np
 from fracjoint.derive.stability import loop_functions, theta_names
 
 from .scenario import Scenario
-from .stability import LinearLoop, argument_principle, linear_loop, margins
-
-SCAN = (0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0)
+from .stability import LinearLoop, argument_principle, boundary_distance, linear_loop, margins
 
 
 def margin_functions(n: int, joint: int) -> ca.Function:
@@ -76,46 +74,8 @@ def sensitivity(scenario: Scenario, pose: np.ndarray | None = None) -> dict:
 
 def boundary_distances(loop: LinearLoop, names: list[str]) -> dict[str, float | None]:
     """Per parameter: the relative change (signed, nearest) that changes the MIMO verdict."""
-    base = argument_principle(loop)[0].unstable_roots
-    out = {}
-    for i, name in enumerate(names):
-        v = loop.theta[i]
-        if v == 0 or name.startswith("q[") or name in ("p.gravity",):
-            out[name] = None if v == 0 else _nearest(loop, i, base)
-            continue
-        out[name] = _nearest(loop, i, base)
-    return out
-
-
-def _verdict(loop: LinearLoop, i: int, t: float) -> int:
-    th = loop.theta.copy()
-    th[i] *= 1 + t
-    return argument_principle(LinearLoop(loop.n, th, th[-loop.n:]))[0].unstable_roots
-
-
-def _nearest(loop: LinearLoop, i: int, base: int) -> float | None:
-    best = None
-    for sign in (1.0, -1.0):
-        prev = 0.0
-        for t in SCAN:
-            t = sign * t
-            if t <= -0.99:
-                t = -0.99
-            if _verdict(loop, i, t) != base:
-                lo, hi = prev, t
-                for _ in range(30):
-                    mid = 0.5 * (lo + hi)
-                    if _verdict(loop, i, mid) != base:
-                        hi = mid
-                    else:
-                        lo = mid
-                if best is None or abs(hi) < abs(best):
-                    best = hi
-                break
-            prev = t
-            if t == -0.99:
-                break
-    return best
+    return {name: boundary_distance(loop, [i]) if loop.theta[i] != 0 else None
+            for i, name in enumerate(names)}
 
 
 def sensitivity_table(report: dict, rows: int = 15) -> str:

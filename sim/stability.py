@@ -227,6 +227,45 @@ def _poly_det(M: list[list[Polynomial]]) -> Polynomial:
     return total
 
 
+SCAN = (0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0)  # relative changes tried before bisecting
+
+
+def roots_after_scaling(loop: LinearLoop, indices: list[int], t: float) -> int:
+    """Zeros of the MIMO Δ in Re s >= 0 with θ[indices] scaled by (1 + t)."""
+    th = loop.theta.copy()
+    th[indices] *= 1 + t
+    return argument_principle(LinearLoop(loop.n, th, th[-loop.n:]))[0].unstable_roots
+
+
+def boundary_distance(loop: LinearLoop, indices: list[int]) -> float | None:
+    """The smallest relative change of θ[indices] (together) that changes the MIMO verdict.
+
+    Signed (the nearer direction wins); None when no change within -99% .. +1000% does.
+    Found by scanning :data:`SCAN` each way and bisecting to 1e-9.
+    """
+    base = roots_after_scaling(loop, indices, 0.0)
+    best = None
+    for sign in (1.0, -1.0):
+        prev = 0.0
+        for step in SCAN:
+            t = max(sign * step, -0.99)
+            if roots_after_scaling(loop, indices, t) != base:
+                lo, hi = prev, t
+                for _ in range(30):
+                    mid = 0.5 * (lo + hi)
+                    if roots_after_scaling(loop, indices, mid) != base:
+                        hi = mid
+                    else:
+                        lo = mid
+                if best is None or abs(hi) < abs(best):
+                    best = hi
+                break
+            if t == -0.99:
+                break
+            prev = t
+    return best
+
+
 def check(scenario: Scenario, pose: np.ndarray | None = None) -> dict:
     """The JSON report of ``fracjoint stability check``."""
     loop = linear_loop(scenario, pose)
@@ -239,7 +278,9 @@ def check(scenario: Scenario, pose: np.ndarray | None = None) -> dict:
         "pose": loop.pose.tolist(),
         "orders": [lam1, lam2],
         "mimo": {"stable": mimo.stable, "unstable_roots": mimo.unstable_roots,
-                 "winding_raw": mimo.raw},
+                 "winding_raw": mimo.raw,
+                 "margins": {"voltage_gain_change_to_boundary": boundary_distance(
+                     loop, voltage_gain_indices(loop.n))}},
         "joints": [{"joint": j + 1, "stable": z.stable, "unstable_roots": z.unstable_roots,
                     **marg[j]} for j, z in enumerate(joints)],
         "paper_lemma": paper_lemma(scenario),
@@ -248,6 +289,12 @@ def check(scenario: Scenario, pose: np.ndarray | None = None) -> dict:
     if mat is not None:
         report["matignon"] = {"m": mat["m"], **mat["results"][0]}
     return report
+
+
+def voltage_gain_indices(n: int) -> list[int]:
+    """Where Kp and Ki of every joint sit in θ (scaling them together scales C(s))."""
+    start = 11 * n + 1
+    return list(range(start, start + 2 * n))
 
 
 def paper_lemma(scenario: Scenario) -> dict:

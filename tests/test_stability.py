@@ -148,6 +148,8 @@ def test_check_cli_json_and_assert(capsys):
     assert report["joints"][0]["phase_margin_deg"] > 0
     assert report["matignon"]["m"] == 10 and report["matignon"]["stable"] is True
     assert report["paper_lemma"]["satisfied"] is False
+    change = report["mimo"]["margins"]["voltage_gain_change_to_boundary"]
+    assert change is not None and abs(change) < 1
     unstable = ["stability", "check", "--set", 'controller.kind="integer"', "--assert-stable"]
     assert main(unstable) == 1
     assert "UNSTABLE" in capsys.readouterr().out
@@ -181,10 +183,10 @@ def test_sensitivity_report():
     # the distance found really is the boundary: just short of it stable, just past it not
     i = theta_names(2).index(top["parameter"])
     loop = linear_loop(load_scenario())
-    from fracjoint.sim.sensitivity import _verdict
+    from fracjoint.sim.stability import roots_after_scaling
 
-    assert _verdict(loop, i, 0.98 * top["boundary_distance"]) == 0
-    assert _verdict(loop, i, 1.02 * top["boundary_distance"]) > 0
+    assert roots_after_scaling(loop, [i], 0.98 * top["boundary_distance"]) == 0
+    assert roots_after_scaling(loop, [i], 1.02 * top["boundary_distance"]) > 0
 
 
 @pytest.mark.parametrize(("args", "words"), [
