@@ -301,21 +301,6 @@ def _add_bench(sub: argparse._SubParsersAction) -> Handler:
     return _cmd_bench
 
 
-# Sub-commands whose issue has not landed yet: name -> help.
-_PENDING: dict[str, str] = {}
-
-
-def _add_pending(sub: argparse._SubParsersAction, name: str, text: str) -> Handler:
-    p = sub.add_parser(name, help=f"{text} (not yet available)", description=text)
-    p.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
-
-    def handler(args: argparse.Namespace) -> int:
-        print(f"fracjoint {name}: not yet available in this version", file=sys.stderr)
-        return 1
-
-    return handler
-
-
 def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
     """The argument parser and the handler of each sub-command."""
     parser = argparse.ArgumentParser(
@@ -328,8 +313,6 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
                 "simulate": _add_simulate(sub), "reproduce": _add_reproduce(sub),
                 "generate": _add_generate(sub), "build": _add_build(sub),
                 "bench": _add_bench(sub), "stability": add_stability(sub, _scenario_options)}
-    for name, text in _PENDING.items():
-        handlers[name] = _add_pending(sub, name, text)
     return parser, handlers
 
 

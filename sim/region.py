@@ -24,7 +24,7 @@ from fracjoint.derive.errors import InputError
 
 from .io import save_figure, write_csv, write_json
 from .scenario import KEYS, load_scenario
-from .stability import _grid, frequency_response, linear_loop, winding
+from .stability import LinearLoop, frequency_grid, frequency_response, linear_loop, winding
 
 
 @dataclass(frozen=True)
@@ -78,9 +78,7 @@ def _thetas(scenario: str | None, sets: tuple[str, ...], x: Axis, y: Axis) -> np
 
 def _classify(args) -> list[int]:
     n, thetas = args
-    from .stability import LinearLoop
-
-    w = _grid()
+    w = frequency_grid()
     out = []
     for th in thetas:
         loop = LinearLoop(n=n, theta=th, pose=th[-n:])
@@ -166,8 +164,6 @@ def _boundaries(base, scenario, sets, x: Axis, y: Axis) -> dict[int, tuple]:
 
     tb, tx, ty = theta(x0, y0), theta(x1, y0), theta(x0, y1)
     n = base.model.n
-    from .stability import LinearLoop
-
     curves = {}
     for j in range(n):
         def delta(wv, xv, yv, j=j):

@@ -20,10 +20,13 @@ from dataclasses import dataclass
 from fractions import Fraction
 from functools import lru_cache
 
+import casadi as ca
 import numpy as np
 from numpy.polynomial import Polynomial
+from scipy.optimize import brentq
 
 from fracjoint.derive.controller import GAIN_BLOCKS
+from fracjoint.derive.dynamics import derive_plant
 from fracjoint.derive.kinematics import circle_reference
 from fracjoint.derive.model import PARAM_BLOCKS
 from fracjoint.derive.stability import loop_functions
@@ -88,12 +91,12 @@ class Winding:
         return self.unstable_roots == 0
 
 
-def _grid() -> np.ndarray:
+def frequency_grid() -> np.ndarray:
     return np.logspace(math.log10(W_MIN), math.log10(W_MAX), POINTS)
 
 
 def winding(values: np.ndarray, degree: float) -> np.ndarray:
-    """Z = d/2 - Δarg/π from Δ(jω) on :func:`_grid` (frequencies along the last axis)."""
+    """Z = d/2 - Δarg/π from Δ(jω) on :func:`frequency_grid` (frequencies along the last axis)."""
     phase = np.unwrap(np.angle(values), axis=-1)
     # beyond the grid the leading term takes over: arg -> degree π/2 (mod 2π)
     tail = np.angle(np.exp(1j * (degree * np.pi / 2 - phase[..., -1])))
@@ -110,7 +113,7 @@ def count(raw: float) -> Winding:
 def argument_principle(loop: LinearLoop) -> tuple[Winding, list[Winding]]:
     """(MIMO, [per joint]) zero counts in Re s >= 0."""
     lam1, lam2 = loop.lambdas
-    w = _grid()
+    w = frequency_grid()
     mimo = winding(frequency_response(loop, "delta", w), loop.n * (5 + lam1 + lam2))
     joints = winding(frequency_response(loop, "delta_joint", w), 5 + lam1 + lam2)
     return count(mimo), [count(z) for z in joints]
@@ -118,9 +121,7 @@ def argument_principle(loop: LinearLoop) -> tuple[Winding, list[Winding]]:
 
 def margins(loop: LinearLoop) -> list[dict]:
     """Per joint: crossover frequency and phase margin of the decoupled loop gain."""
-    from scipy.optimize import brentq
-
-    w = _grid()
+    w = frequency_grid()
     L = frequency_response(loop, "loop", w)
     out = []
     for j in range(loop.n):
@@ -177,8 +178,6 @@ def matignon(loop: LinearLoop, mimo: bool = True, max_degree: int = 200) -> dict
 
 def _w_polynomials(loop: LinearLoop, m: int) -> dict:
     """Δ Π P_j (MIMO) and Δ_j P_j (per joint) as polynomials in w = s^(1/m)."""
-    from fracjoint.derive.dynamics import derive_plant
-
     n, th = loop.n, loop.theta
     p, k = th[: 11 * n + 1], th[11 * n + 1: 19 * n + 2]
     lam1, lam2 = loop.lambdas
@@ -187,8 +186,6 @@ def _w_polynomials(loop: LinearLoop, m: int) -> dict:
     g = {b: k[j * n:(j + 1) * n] for j, b in enumerate(GAIN_BLOCKS)}
     plant = derive_plant(n)
     D = np.asarray(plant.mass(loop.pose, p))
-    import casadi as ca
-
     q = ca.SX.sym("q", n)
     G = np.asarray(ca.Function("G", [q], [ca.jacobian(plant.gravity(q, p), q)])(loop.pose))
 

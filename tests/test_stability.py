@@ -69,7 +69,7 @@ def test_argument_principle_agrees_with_matignon(rng):
     assert seen == {True, False}  # both verdicts were exercised
 
 
-def test_delta_is_the_determinant_of_the_linearised_loop(paper_model):
+def test_delta_is_the_determinant_of_the_linearised_loop():
     """Δ(jω) from the Schur form equals det M(jω) built directly from the three equations."""
     sc = load_scenario()
     loop = linear_loop(sc)
