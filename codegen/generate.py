@@ -195,8 +195,8 @@ def check(model: Model, out: Path, precision: str = "double") -> CheckResult:
     with tempfile.TemporaryDirectory() as tmp:
         fresh = Path(tmp) / "fresh"
         generate(model, fresh, precision)
-        names = {p.name for p in fresh.iterdir()} | ({p.name for p in out.iterdir()}
-                                                      if out.is_dir() else set())
+        names = {p.name for p in fresh.iterdir()} | (  # files only: __pycache__ is not ours
+            {p.name for p in out.iterdir() if p.is_file()} if out.is_dir() else set())
         stale = sorted(name for name in names
                        if not (out / name).is_file() or not (fresh / name).is_file()
                        or not filecmp.cmp(out / name, fresh / name, shallow=False))

@@ -56,6 +56,17 @@ def test_check_reports_an_edited_model(tmp_path, capsys):
     assert main(["generate", "--check"]) == 0
 
 
+def test_check_ignores_bytecode_and_finds_missing_files(tmp_path):
+    out = tmp_path / "gen"
+    gen.generate(load_model(), out)
+    (out / "__pycache__").mkdir()
+    (out / "__pycache__" / "__init__.cpython-311.pyc").write_bytes(b"x")
+    assert gen.check(load_model(), out).stale == []
+    (out / "fj_config.h").unlink()
+    (out / "extra.c").write_text("/* not generated */\n")
+    assert gen.check(load_model(), out).stale == ["extra.c", "fj_config.h"]
+
+
 def test_interrupted_generation_keeps_previous_output(tmp_path, monkeypatch):
     out = tmp_path / "gen"
     gen.generate(load_model(), out)
