@@ -20,7 +20,7 @@ import numpy as np
 
 from fracjoint.derive.errors import InputError
 from fracjoint.derive.kinematics import Circle, check_reachable
-from fracjoint.derive.model import Model, load_model, packaged_model_path
+from fracjoint.derive.model import PARAM_BLOCKS, Model, load_model, packaged_model_path
 from fracjoint.derive.operators import OPERATOR_METHODS, OperatorSpec
 from fracjoint.derive.rational import DISCRETIZATIONS
 from fracjoint.derive.tomlfile import read_toml, tomllib
@@ -51,6 +51,8 @@ def _choice(*options: object):
 
 RULES: dict[str, dict[str, tuple]] = {
     "model": {"file": (lambda v: isinstance(v, str) and v != "", "a model file path or name")},
+    "model.scale": {k: (_pos, "a finite positive factor on the model file's value")
+                    for k in ("gravity", *PARAM_BLOCKS)},
     "trajectory": {
         "kind": _choice("circle"),
         "center": (lambda v: isinstance(v, list) and len(v) == 2 and all(map(_finite, v)),
@@ -182,7 +184,7 @@ def scenario_from_table(table: dict, source: str, base: Path | None = None) -> S
             if not ok(node[key]):
                 raise InputError(source, f"{section}.{key}", expected, node[key])
 
-    model = _resolve_model(table["model"]["file"], source, base)
+    model = _scaled(_resolve_model(table["model"]["file"], source, base), table["model"]["scale"])
     n = model.n
     ctrl = table["controller"]
     per_joint = {}
@@ -284,6 +286,18 @@ def _check_structure(table: dict, source: str) -> None:
                 raise InputError(source, dotted, "a known key (one of "
                                  + ", ".join([*RULES[name], *(s.split(".", 1)[1] for s in RULES
                                               if s.startswith(name + "."))]) + ")")
+
+
+def _scaled(model: Model, scale: dict[str, float]) -> Model:
+    """The model with ``[model.scale]`` factors applied (the plant that is simulated)."""
+    changes = {k: np.asarray(getattr(model, k)) * f for k, f in scale.items()
+               if k != "gravity" and f != 1.0}
+    scaled = model.replace(**changes, gravity=model.gravity * scale.get("gravity", 1.0))
+    for j, (lc, l) in enumerate(zip(scaled.lc, scaled.l, strict=True)):
+        if lc > l:
+            raise InputError(model.source, f"links.lc[{j}]", f"a value in [0, l[{j}]] after "
+                             "[model.scale] (scale lc no more than l)", lc)
+    return scaled
 
 
 def _node(table: dict, dotted: str) -> dict:

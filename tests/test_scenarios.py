@@ -19,6 +19,9 @@ CASES = [
     ("model-missing", '[model]\nfile = "nope.toml"', "model.file", "existing model file"),
     ("model-type", "[model]\nfile = 3", "model.file", "model file path"),
     ("bad-model-file", '[model]\nfile = "bad_model.toml"', "links.m[0]", "positive"),
+    ("scale-negative", "[model.scale]\nK = -1.0", "model.scale.K", "positive factor"),
+    ("scale-unknown", "[model.scale]\nv_max = 2.0", "model.scale.v_max", "known key"),
+    ("scale-lc-beyond-l", "[model.scale]\nlc = 2.5", "links.lc[0]", "after [model.scale]"),
     ("trajectory-kind", '[trajectory]\nkind = "square"', "trajectory.kind", "'circle'"),
     ("center-length", "[trajectory]\ncenter = [0.8]", "trajectory.center", "list of 2"),
     ("radius-zero", "[trajectory]\nradius = 0.0", "trajectory.radius", "positive"),
@@ -103,6 +106,16 @@ def test_simulate_json_and_files(tmp_path, capsys):
     assert json.loads((out / "metrics.json").read_text())["e_max"] == m["e_max"]
     header = (out / "result.csv").read_text().splitlines()[0].split(",")
     assert header[:3] == ["t", "q_1", "q_2"] and "task_x" in header and "target_y" in header
+
+
+def test_model_scale_changes_the_simulated_plant():
+    base = load_scenario()
+    scaled = load_scenario(overrides=["model.scale.K=0.5", "model.scale.m=2.0"])
+    assert np.allclose(scaled.model.K, 0.5 * np.asarray(base.model.K))
+    assert np.allclose(scaled.model.m, 2.0 * np.asarray(base.model.m))
+    assert scaled.model.Jm == base.model.Jm
+    # the controller's estimates are factors on the plant that is simulated
+    assert scaled.controller.estimates == base.controller.estimates
 
 
 def test_bare_string_override():

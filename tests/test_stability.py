@@ -175,6 +175,20 @@ def test_region_cli(tmp_path, capsys):
     assert (out / "boundary_joint1.csv").exists()
 
 
+def test_region_over_a_model_parameter(tmp_path):
+    """Model parameters move the pose (nonlinearly): the exact per-point path is taken."""
+    from fracjoint.sim.region import parse_axis, region
+
+    summary = region(None, (), parse_axis("model.scale.l=1.0:1.2:3", "--x"),
+                     parse_axis("model.scale.K=0.5:2.0:3", "--y"), tmp_path, workers=1)
+    grid = np.genfromtxt(tmp_path / "region.csv", delimiter=",", names=True)
+    for row in grid[[0, 4, 8]]:
+        single = check(load_scenario(overrides=[f"model.scale.l={float(row['x'])!r}",
+                                                f"model.scale.K={float(row['y'])!r}"]))
+        assert bool(row["stable"]) == single["stable"]
+    assert summary["operating_point"] == [1.0, 1.0]
+
+
 def test_sensitivity_report():
     report = sensitivity(load_scenario())
     assert report["stable"] and report["weakest_joint"] == 1
