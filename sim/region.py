@@ -24,7 +24,7 @@ from fracjoint.derive.errors import InputError
 
 from .io import save_figure, write_csv, write_json
 from .scenario import KEYS, load_scenario
-from .stability import LinearLoop, frequency_grid, frequency_response, linear_loop, winding
+from .stability import LinearLoop, frequency_response, linear_loop, refined_response, winding
 
 
 @dataclass(frozen=True)
@@ -77,14 +77,14 @@ def _thetas(scenario: str | None, sets: tuple[str, ...], x: Axis, y: Axis) -> np
 
 
 def _classify(args) -> list[int]:
+    """MIMO zero counts of a chunk of grid points (same refined test as the check)."""
     n, thetas = args
-    w = frequency_grid()
     out = []
     for th in thetas:
         loop = LinearLoop(n=n, theta=th, pose=th[-n:])
         lam1, lam2 = loop.lambdas
-        raw = winding(frequency_response(loop, "delta", w), n * (5 + lam1 + lam2))
-        out.append(round(float(raw)))
+        out.append(round(float(winding(refined_response(loop, "delta")[1],
+                                       n * (5 + lam1 + lam2)))))
     return out
 
 

@@ -6,7 +6,8 @@ ln|L_j(j e^u; θ)| = 0, found by a CasADi rootfinder; the phase margin is
 function theorem), giving ∂ω_c/∂θ and ∂PM/∂θ for every model and controller parameter at
 once. The distance to the stability boundary along each parameter (the smallest relative
 change of that parameter alone that changes the MIMO verdict) is found by scanning and
-bisection on the argument principle.
+bisection on the argument principle, then made exact by Newton on Δ(jω) = 0, which also
+gives its derivatives with respect to every parameter (implicit-function theorem).
 """
 
 from __future__ import annotations
@@ -19,7 +20,15 @@ import numpy as np
 from fracjoint.derive.stability import loop_functions, theta_names
 
 from .scenario import Scenario
-from .stability import LinearLoop, argument_principle, boundary_distance, linear_loop, margins
+from .stability import (
+    LinearLoop,
+    argument_principle,
+    boundary_distance,
+    frequency_grid,
+    frequency_response,
+    linear_loop,
+    margins,
+)
 
 
 def margin_functions(n: int, joint: int) -> ca.Function:
@@ -58,6 +67,15 @@ def sensitivity(scenario: Scenario, pose: np.ndarray | None = None) -> dict:
     weakest = min((j for j in joints if j.get("phase_margin_deg") is not None),
                   key=lambda j: j["phase_margin_deg"], default=None)
     distances = boundary_distances(loop, names)
+    gradients = {}
+    for i, name in enumerate(names):
+        if distances[name] is not None:
+            exact = refine_boundary(loop, i, distances[name])
+            if exact is not None:
+                distances[name] = exact["t"]
+                gradients[name] = {"omega_rad_s": exact["omega"],
+                                   "d_distance": dict(zip(names, exact["gradient"].tolist(),
+                                                          strict=True))}
     ranked = []
     if weakest is not None:
         for i, name in enumerate(names):
@@ -69,13 +87,70 @@ def sensitivity(scenario: Scenario, pose: np.ndarray | None = None) -> dict:
                            "boundary_distance": distances[name]})
         ranked.sort(key=lambda r: -abs(r["pm_per_relative_change"]))
     return {"stable": argument_principle(loop)[0].stable, "joints": joints,
-            "weakest_joint": None if weakest is None else weakest["joint"], "ranked": ranked}
+            "weakest_joint": None if weakest is None else weakest["joint"], "ranked": ranked,
+            "boundary": gradients}
 
 
 def boundary_distances(loop: LinearLoop, names: list[str]) -> dict[str, float | None]:
     """Per parameter: the relative change (signed, nearest) that changes the MIMO verdict."""
     return {name: boundary_distance(loop, [i]) if loop.theta[i] != 0 else None
             for i, name in enumerate(names)}
+
+
+def boundary_function(n: int, i: int, crossing_at_zero: bool) -> ca.Function:
+    """``(z0, theta) -> (t, omega, dt/dtheta)`` on the MIMO boundary along θ_i.
+
+    Scaling θ_i by (1 + t) moves a zero of Δ onto the imaginary axis at ω: Δ(jω) = 0, two
+    real equations in z = (ln ω, t) solved by Newton, or for a real zero crossing at s = 0
+    one equation Re Δ(0) = 0 in t. The implicit-function theorem (CasADi differentiating
+    through the rootfinder) gives the derivative of the distance t with respect to every
+    parameter.
+    """
+    delta = loop_functions(n)["delta"]
+    size = delta.size1_in(1)
+    th = ca.SX.sym("theta", size)
+    scale = ca.SX.ones(size)
+    if crossing_at_zero:
+        t = ca.SX.sym("t")
+        scale[i] = 1 + t
+        re, _ = delta(1e-9, th * scale)
+        z, residual, omega = t, re, ca.SX(0)
+    else:
+        z = ca.SX.sym("z", 2)
+        scale[i] = 1 + z[1]
+        re, im = delta(ca.exp(z[0]), th * scale)
+        residual, omega = ca.vertcat(re, im), ca.exp(z[0])
+    rf = ca.rootfinder("boundary", "newton", ca.Function("r", [z, th], [residual]),
+                       {"abstol": 1e-10, "max_iter": 80})
+    z0, thm = ca.MX.sym("z0", z.numel()), ca.MX.sym("theta", size)
+    zs = rf(z0, thm)
+    t_star = zs[-1]
+    w_star = ca.Function("w", [z, th], [omega])(zs, thm)
+    return ca.Function("boundary", [z0, thm], [t_star, w_star, ca.jacobian(t_star, thm)],
+                       ["z0", "theta"], ["t", "omega", "dt_dtheta"])
+
+
+def refine_boundary(loop: LinearLoop, i: int, t_guess: float) -> dict | None:
+    """Exact boundary distance along θ_i near ``t_guess``, with its gradient."""
+    th_b = loop.theta.copy()
+    th_b[i] *= 1 + t_guess
+    th_off = loop.theta.copy()
+    th_off[i] *= 1 + 1.05 * t_guess
+    w = frequency_grid()
+    on = np.abs(frequency_response(LinearLoop(loop.n, th_b, th_b[-loop.n:]), "delta", w))
+    off = np.abs(frequency_response(LinearLoop(loop.n, th_off, th_off[-loop.n:]), "delta", w))
+    k = int(np.argmin(on / off))  # the zero on the axis shows as a deep dip
+    at_zero = k == 0
+    f = boundary_function(loop.n, i, at_zero)
+    z0 = [t_guess] if at_zero else [math.log(w[k]), t_guess]
+    try:
+        t, omega, grad = f(z0, loop.theta)
+    except RuntimeError:
+        return None
+    t = float(t)
+    if abs(t - t_guess) > 1e-3 * abs(t_guess):
+        return None  # Newton found another boundary point: keep the bisection value only
+    return {"t": t, "omega": float(omega), "gradient": np.asarray(grad).ravel()}
 
 
 def sensitivity_table(report: dict, rows: int = 15) -> str:

@@ -96,7 +96,7 @@ def frequency_grid() -> np.ndarray:
 
 
 def winding(values: np.ndarray, degree: float) -> np.ndarray:
-    """Z = d/2 - Δarg/π from Δ(jω) on :func:`frequency_grid` (frequencies along the last axis)."""
+    """Z = d/2 - Δarg/π from Δ(jω) from W_MIN to W_MAX (frequencies along the last axis)."""
     phase = np.unwrap(np.angle(values), axis=-1)
     # beyond the grid the leading term takes over: arg -> degree π/2 (mod 2π)
     tail = np.angle(np.exp(1j * (degree * np.pi / 2 - phase[..., -1])))
@@ -110,12 +110,34 @@ def count(raw: float) -> Winding:
     return Winding(unstable_roots=round(float(raw)), raw=float(raw))
 
 
-def argument_principle(loop: LinearLoop) -> tuple[Winding, list[Winding]]:
-    """(MIMO, [per joint]) zero counts in Re s >= 0."""
-    lam1, lam2 = loop.lambdas
+def refined_response(loop: LinearLoop, name: str, passes: int = 6
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Δ(jω) on a grid refined wherever the phase moves more than π/4 between points.
+
+    Near the stability boundary a zero sits close to the axis and the phase turns by almost
+    π within a narrow band; unrefined, the unwrap could take the turn the wrong way.
+    """
     w = frequency_grid()
-    mimo = winding(frequency_response(loop, "delta", w), loop.n * (5 + lam1 + lam2))
-    joints = winding(frequency_response(loop, "delta_joint", w), 5 + lam1 + lam2)
+    values = frequency_response(loop, name, w)
+    for _ in range(passes):
+        step = np.abs(np.diff(np.unwrap(np.angle(values), axis=-1), axis=-1))
+        rough = np.flatnonzero(np.max(step.reshape(-1, step.shape[-1]), axis=0) > np.pi / 4)
+        if rough.size == 0:
+            break
+        extra = np.concatenate([np.geomspace(w[k], w[k + 1], 18)[1:-1] for k in rough])
+        w_new = np.concatenate([w, extra])
+        order = np.argsort(w_new)
+        values = np.concatenate([values, frequency_response(loop, name, extra)],
+                                axis=-1)[..., order]
+        w = w_new[order]
+    return w, values
+
+
+def argument_principle(loop: LinearLoop) -> tuple[Winding, list[Winding]]:
+    """(MIMO, [per joint]) zero counts in Re s >= 0, on adaptively refined grids."""
+    lam1, lam2 = loop.lambdas
+    mimo = winding(refined_response(loop, "delta")[1], loop.n * (5 + lam1 + lam2))
+    joints = winding(refined_response(loop, "delta_joint")[1], 5 + lam1 + lam2)
     return count(mimo), [count(z) for z in joints]
 
 

@@ -128,6 +128,31 @@ def test_sensitivities_match_central_differences():
         assert value[0] == pytest.approx(marg[j]["crossover_rad_s"], rel=1e-10)
 
 
+def test_boundary_distance_and_its_gradient():
+    """Newton on Δ(jω) = 0 agrees with the bisection; its IFT gradient with differences."""
+    import math
+
+    from fracjoint.sim.sensitivity import boundary_function, refine_boundary
+    from fracjoint.sim.stability import boundary_distance
+
+    loop = linear_loop(load_scenario())
+    names = theta_names(loop.n)
+    i = names.index("k.Kp[0]")
+    t = boundary_distance(loop, [i])
+    exact = refine_boundary(loop, i, t)
+    assert exact["t"] == pytest.approx(t, rel=1e-7, abs=1e-9)
+    f = boundary_function(loop.n, i, crossing_at_zero=False)
+    z0 = [math.log(exact["omega"]), exact["t"]]
+    for name in ("lambda2", "p.km[0]", "k.Ki[0]", "p.m[1]"):
+        j = names.index(name)
+        h = 1e-4 * abs(loop.theta[j])
+        up, down = loop.theta.copy(), loop.theta.copy()
+        up[j] += h
+        down[j] -= h
+        fd = (float(f(z0, up)[0]) - float(f(z0, down)[0])) / (2 * h)
+        assert exact["gradient"][j] == pytest.approx(fd, rel=1e-5), name
+
+
 def test_linear_prediction_agrees_with_simulation():
     """Six points well away from the boundary, on both sides of it, for both controllers."""
     rows = agreement(None, (), [0.2, 0.6, 1.8])
