@@ -28,6 +28,18 @@ GAIN_BLOCKS = ("Kp", "Ki", "K1", "v_max", "Jm_hat", "Bm_hat", "K_hat", "km_hat")
 ACCEL_SOURCES = ("exact", "filtered")
 
 
+def split_gains(k, n: int) -> dict:
+    """Named views into a controller parameter vector k (numpy or CasADi)."""
+    return {"accel_tau": k[len(GAIN_BLOCKS) * n],
+            **{b: k[j * n:(j + 1) * n] for j, b in enumerate(GAIN_BLOCKS)}}
+
+
+def pack_gains(n: int, gains: dict, accel_tau: float) -> np.ndarray:
+    """The controller parameter vector k from per-joint gains (numbers broadcast)."""
+    return np.concatenate([np.broadcast_to(np.asarray(gains[b], float), (n,))
+                           for b in GAIN_BLOCKS] + [[accel_tau]])
+
+
 def controller_core(n: int, accel: str = "exact") -> ca.Function:
     """The controller's algebra for one sample, with the operators' memory outside.
 
@@ -45,8 +57,8 @@ def controller_core(n: int, accel: str = "exact") -> ca.Function:
     filt, k, h = ca.SX.sym("filt", n), ca.SX.sym("k", len(GAIN_BLOCKS) * n + 1), ca.SX.sym("h")
 
     q, th, thd, cur = y[:n], y[2 * n:3 * n], y[3 * n:4 * n], y[4 * n:]
-    g = {b: k[j * n:(j + 1) * n] for j, b in enumerate(GAIN_BLOCKS)}
-    tau = k[-1]
+    g = split_gains(k, n)
+    tau = g["accel_tau"]
     if accel == "exact":
         thdd, filt_next = thdd_meas, filt
     else:  # d/dt of θ' through 1/(τ s + 1), exact discretisation of the filter state
@@ -94,11 +106,6 @@ class Controller:
         if thetad0 is not None:
             mem[-self.n:] = thetad0
         return mem
-
-    def params(self, gains: dict[str, np.ndarray], accel_tau: float) -> np.ndarray:
-        """Pack the per-joint gains, limits and estimates into k (see GAIN_BLOCKS)."""
-        return np.concatenate([np.broadcast_to(np.asarray(gains[b], float), (self.n,))
-                               for b in GAIN_BLOCKS] + [[accel_tau]])
 
 
 def build_controller(n: int, outer: SampledOperator, inner: SampledOperator,

@@ -81,6 +81,12 @@ class Model:
 _PER_JOINT = set(LINK_KEYS) | set(ACTUATOR_KEYS)
 
 
+def split_params(p, n: int) -> dict:
+    """Named views into a parameter vector p (numpy or CasADi): gravity and per-joint blocks."""
+    return {"gravity": p[0], **{b: p[1 + j * n:1 + (j + 1) * n]
+                                for j, b in enumerate(PARAM_BLOCKS)}}
+
+
 def param_names(n: int) -> list[str]:
     """Names of the entries of :meth:`Model.params`, e.g. ``['gravity', 'l[0]', ...]``."""
     return ["gravity", *(f"{k}[{j}]" for k in PARAM_BLOCKS for j in range(n))]

@@ -22,9 +22,9 @@ from functools import lru_cache
 
 import casadi as ca
 
-from .controller import GAIN_BLOCKS
+from .controller import GAIN_BLOCKS, split_gains
 from .dynamics import derive_plant
-from .model import PARAM_BLOCKS
+from .model import PARAM_BLOCKS, split_params
 
 
 @dataclass(frozen=True)
@@ -135,8 +135,7 @@ def loop_functions(n: int) -> dict[str, ca.Function]:
     S = LoopSymbols(ca.SX.sym("w"), ca.SX.sym("theta", 19 * n + 4 + n), n)
     plant = derive_plant(n)
     p, k, (lam1, lam2), q = S.p, S.k, S.lambdas, S.q
-    blk = {b: p[1 + j * n: 1 + (j + 1) * n] for j, b in enumerate(PARAM_BLOCKS)}
-    g = {b: k[j * n:(j + 1) * n] for j, b in enumerate(GAIN_BLOCKS)}
+    blk, g = split_params(p, n), split_gains(k, n)
     D = plant.mass(q, p)
     G = ca.jacobian(plant.gravity(q, p), q)
     s = Cx(ca.SX(0), S.w)

@@ -19,7 +19,7 @@ import numpy as np
 import sympy as sp
 
 from fracjoint.derive.gl import GLStream
-from fracjoint.derive.model import PARAM_BLOCKS
+from fracjoint.derive.model import PARAM_BLOCKS, split_params
 from fracjoint.derive.operators import GLOperator
 
 from .closed_loop import ClosedLoop, build_closed_loop
@@ -49,7 +49,7 @@ class NumpyLoop:
         self.h = sp.lambdify([q, dq, params], eqs["Cqd"] + eqs["g"], "numpy")
         p = loop.p
         self.params = list(p)
-        blocks = {k: p[1 + j * n:1 + (j + 1) * n] for j, k in enumerate(PARAM_BLOCKS)}
+        blocks = split_params(p, n)
         self.K, self.Jm, self.Bm, self.km = blocks["K"], blocks["Jm"], blocks["Bm"], blocks["km"]
         self.R, self.L, self.kb = blocks["R"], blocks["L"], blocks["kb"]
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from fracjoint.derive.controller import Controller, build_controller
+from fracjoint.derive.controller import Controller, build_controller, pack_gains
 from fracjoint.derive.dynamics import derive_plant, rk4_step
 from fracjoint.derive.kinematics import JointReference, circle_reference
 from fracjoint.derive.operators import FilterOperator, SampledOperator, make_operator
@@ -106,6 +106,16 @@ def closed_loop_step(n: int, controller_step: ca.Function) -> ca.Function:
                        ["x_next", "mem_next", "u", "e", "i_d", "i_e", "v"])
 
 
+def controller_parameters(scenario: Scenario) -> np.ndarray:
+    """The controller parameter vector k of a scenario: gains, limits, estimated actuator."""
+    model, ctrl = scenario.model, scenario.controller
+    est = ctrl.estimates
+    gains = {"Kp": ctrl.Kp, "Ki": ctrl.Ki, "K1": ctrl.K1, "v_max": ctrl.v_max,
+             **{f"{p}_hat": est[p] * np.asarray(getattr(model, p))
+                for p in ("Jm", "Bm", "K", "km")}}
+    return pack_gains(model.n, gains, ctrl.accel_tau)
+
+
 def build_closed_loop(scenario: Scenario) -> ClosedLoop:
     """Assemble reference, initial state, parameters and the step Function of a scenario."""
     model, ctrl = scenario.model, scenario.controller
@@ -115,11 +125,7 @@ def build_closed_loop(scenario: Scenario) -> ClosedLoop:
     t = np.arange(scenario.steps + 1) * scenario.dt
     ref = circle_reference(model, scenario.circle, t, elbow=scenario.elbow)
     x0 = initial_state(scenario, ref.q[0] + scenario.q0_offset)
-    est = ctrl.estimates
-    gains = {"Kp": ctrl.Kp, "Ki": ctrl.Ki, "K1": ctrl.K1, "v_max": ctrl.v_max,
-             "Jm_hat": est["Jm"] * np.asarray(model.Jm), "Bm_hat": est["Bm"] * np.asarray(model.Bm),
-             "K_hat": est["K"] * np.asarray(model.K), "km_hat": est["km"] * np.asarray(model.km)}
     return ClosedLoop(scenario=scenario, controller=controller,
                       step=closed_loop_step(n, controller.step), reference=ref, x0=x0,
                       mem0=controller.initial_memory(x0[3 * n:4 * n]), p=model.params(),
-                      k=controller.params(gains, ctrl.accel_tau))
+                      k=controller_parameters(scenario))

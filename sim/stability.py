@@ -25,12 +25,13 @@ import numpy as np
 from numpy.polynomial import Polynomial
 from scipy.optimize import brentq
 
-from fracjoint.derive.controller import GAIN_BLOCKS
+from fracjoint.derive.controller import split_gains
 from fracjoint.derive.dynamics import derive_plant
 from fracjoint.derive.kinematics import circle_reference
-from fracjoint.derive.model import PARAM_BLOCKS
+from fracjoint.derive.model import split_params
 from fracjoint.derive.stability import loop_functions
 
+from .closed_loop import controller_parameters
 from .scenario import Scenario
 
 W_MIN, W_MAX, POINTS = 1e-6, 1e7, 1500
@@ -55,13 +56,8 @@ def linear_loop(scenario: Scenario, pose: np.ndarray | None = None) -> LinearLoo
     n = model.n
     if pose is None:
         pose = circle_reference(model, scenario.circle, [0.0], elbow=scenario.elbow).q[0]
-    est = ctrl.estimates
-    gains = {"Kp": ctrl.Kp, "Ki": ctrl.Ki, "K1": ctrl.K1, "v_max": ctrl.v_max,
-             "Jm_hat": est["Jm"] * np.asarray(model.Jm), "Bm_hat": est["Bm"] * np.asarray(model.Bm),
-             "K_hat": est["K"] * np.asarray(model.K), "km_hat": est["km"] * np.asarray(model.km)}
-    k = np.concatenate([np.broadcast_to(np.asarray(gains[b], float), (n,)) for b in GAIN_BLOCKS]
-                       + [[ctrl.accel_tau]])
     lam1, lam2 = ctrl.orders
+    k = controller_parameters(scenario)
     theta = np.concatenate([model.params(), k, [lam1, lam2], np.asarray(pose, float)])
     return LinearLoop(n=n, theta=theta, pose=np.asarray(pose, float))
 
@@ -204,8 +200,7 @@ def _w_polynomials(loop: LinearLoop, m: int) -> dict:
     p, k = th[: 11 * n + 1], th[11 * n + 1: 19 * n + 2]
     lam1, lam2 = loop.lambdas
     p1, p2 = round(lam1 * m), round(lam2 * m)
-    blk = {b: p[1 + j * n: 1 + (j + 1) * n] for j, b in enumerate(PARAM_BLOCKS)}
-    g = {b: k[j * n:(j + 1) * n] for j, b in enumerate(GAIN_BLOCKS)}
+    blk, g = split_params(p, n), split_gains(k, n)
     plant = derive_plant(n)
     D = np.asarray(plant.mass(loop.pose, p))
     q = ca.SX.sym("q", n)
