@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import sympy as sp
 
+from fracjoint.derive.controller import split_gains
 from fracjoint.derive.gl import GLStream
 from fracjoint.derive.model import PARAM_BLOCKS, split_params
 from fracjoint.derive.operators import GLOperator
@@ -65,9 +66,9 @@ class NumpyLoop:
     def run(self, steps: int) -> float:
         """Wall time of ``steps`` closed-loop steps."""
         loop, n = self.loop, self.loop.n
-        k = loop.k
-        Kp, Ki, K1, vmax = (k[j * n:(j + 1) * n] for j in range(4))
-        Jh, Bh, Kh, kmh = (k[j * n:(j + 1) * n] for j in range(4, 8))
+        g = split_gains(loop.k, n)
+        Kp, Ki, K1, vmax = g["Kp"], g["Ki"], g["K1"], g["v_max"]
+        Jh, Bh, Kh, kmh = g["Jm_hat"], g["Bm_hat"], g["K_hat"], g["km_hat"]
         ops = [_NumpyOperator(op, n) for op in (loop.controller.outer, loop.controller.inner)]
         x, h = loop.x0.copy(), loop.scenario.dt
         start = time.perf_counter()

@@ -59,21 +59,32 @@ def _overrides(axis: Axis, value: float) -> list[str]:
     return [f"{k}={float(value)!r}" for k in axis.keys]
 
 
-def _thetas(scenario: str | None, sets: tuple[str, ...], x: Axis, y: Axis) -> np.ndarray:
-    """θ at every grid point, shape (Ny, Nx, len θ); affine keys are interpolated."""
-    def theta(xv, yv):
-        return linear_loop(load_scenario(scenario, [*sets, *_overrides(x, xv),
-                                                    *_overrides(y, yv)])).theta
+def _theta(scenario: str | None, sets: tuple[str, ...], x: Axis, y: Axis, xv: float,
+           yv: float) -> np.ndarray:
+    """θ of the scenario with the x keys at ``xv`` and the y keys at ``yv``."""
+    return linear_loop(load_scenario(scenario, [*sets, *_overrides(x, xv),
+                                                *_overrides(y, yv)])).theta
 
-    x0, x1, y0, y1 = x.values[0], x.values[-1], y.values[0], y.values[-1]
-    t00, t10, t01 = theta(x0, y0), theta(x1, y0), theta(x0, y1)
+
+def _corners(scenario, sets, x: Axis, y: Axis) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """θ at (x0, y0), (x1, y0) and (x0, y1): the basis for interpolation and boundaries."""
+    (x0, x1), (y0, y1) = x.values[[0, -1]], y.values[[0, -1]]
+    return (_theta(scenario, sets, x, y, x0, y0), _theta(scenario, sets, x, y, x1, y0),
+            _theta(scenario, sets, x, y, x0, y1))
+
+
+def _thetas(scenario, sets, x: Axis, y: Axis, corners) -> np.ndarray:
+    """θ at every grid point, shape (Ny, Nx, len θ); affine keys are interpolated."""
+    (x0, x1), (y0, y1) = x.values[[0, -1]], y.values[[0, -1]]
+    t00, t10, t01 = corners
     dx, dy = (t10 - t00) / (x1 - x0), (t01 - t00) / (y1 - y0)
     xm, ym = 0.37 * x0 + 0.63 * x1, 0.71 * y0 + 0.29 * y1
-    probe = theta(xm, ym)
+    probe = _theta(scenario, sets, x, y, xm, ym)
     if np.allclose(probe, t00 + (xm - x0) * dx + (ym - y0) * dy, rtol=1e-12, atol=1e-14):
         return (t00[None, None, :] + (x.values[None, :, None] - x0) * dx[None, None, :]
                 + (y.values[:, None, None] - y0) * dy[None, None, :])
-    return np.array([[theta(xv, yv) for xv in x.values] for yv in y.values])
+    return np.array([[_theta(scenario, sets, x, y, xv, yv) for xv in x.values]
+                     for yv in y.values])
 
 
 def _classify(args) -> list[int]:
@@ -81,7 +92,7 @@ def _classify(args) -> list[int]:
     n, thetas = args
     out = []
     for th in thetas:
-        loop = LinearLoop(n=n, theta=th, pose=th[-n:])
+        loop = LinearLoop(n=n, theta=th)
         lam1, lam2 = loop.lambdas
         out.append(round(float(winding(refined_response(loop, "delta")[1],
                                        n * (5 + lam1 + lam2)))))
@@ -108,10 +119,9 @@ def region(scenario: str | None, sets: tuple[str, ...], x: Axis, y: Axis, out: P
            workers: int | None = None, progress: bool = True) -> dict:
     """Classify the grid, find boundary curves, write region.csv, region.png, region.json."""
     base = load_scenario(scenario, sets)
-    for axis in (x, y):
-        load_scenario(scenario, [*sets, *_overrides(axis, axis.values[0])])
     n = base.model.n
-    thetas = _thetas(scenario, sets, x, y)
+    corners = _corners(scenario, sets, x, y)  # validates both axes before anything is written
+    thetas = _thetas(scenario, sets, x, y, corners)
     flat = thetas.reshape(-1, thetas.shape[-1])
     workers = max(1, workers or os.cpu_count() or 1)
     chunks = [(n, c) for c in np.array_split(flat, max(1, min(len(flat), workers * 8)))]
@@ -129,7 +139,7 @@ def region(scenario: str | None, sets: tuple[str, ...], x: Axis, y: Axis, out: P
     if bar is not None:
         bar.close()
     Z = np.array(counts).reshape(len(y.values), len(x.values))
-    curves = _boundaries(base, scenario, sets, x, y)
+    curves = _boundaries(n, x, y, corners)
     operating = [_value(base.table, x.keys[0]), _value(base.table, y.keys[0])]
     X, Y = np.meshgrid(x.values, y.values)
     write_csv(out / "region.csv", {"x": X.ravel(), "y": Y.ravel(),
@@ -153,23 +163,16 @@ def _value(table: dict, key: str) -> float | None:
     return float(node) if isinstance(node, int | float) else None
 
 
-def _boundaries(base, scenario, sets, x: Axis, y: Axis) -> dict[int, tuple]:
+def _boundaries(n: int, x: Axis, y: Axis, corners) -> dict[int, tuple]:
     """Per joint, the D-decomposition curve when the keys enter Δ_j linearly."""
     w = np.logspace(-4, 6, 4000)
     (x0, x1), (y0, y1) = x.values[[0, -1]], y.values[[0, -1]]
-
-    def theta(xv, yv):
-        return linear_loop(load_scenario(scenario, [*sets, *_overrides(x, xv),
-                                                    *_overrides(y, yv)])).theta
-
-    tb, tx, ty = theta(x0, y0), theta(x1, y0), theta(x0, y1)
-    n = base.model.n
+    tb, tx, ty = corners
     curves = {}
     for j in range(n):
         def delta(wv, xv, yv, j=j):
             th = tb + xv * (tx - tb) + yv * (ty - tb)
-            loop = LinearLoop(n=n, theta=th, pose=th[-n:])
-            return frequency_response(loop, "delta_joint", wv)[j]
+            return frequency_response(LinearLoop(n=n, theta=th), "delta_joint", wv)[j]
 
         found = d_decomposition(delta, w)  # in units of the axis spans
         if found is not None:

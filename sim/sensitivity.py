@@ -137,8 +137,8 @@ def refine_boundary(loop: LinearLoop, i: int, t_guess: float) -> dict | None:
     th_off = loop.theta.copy()
     th_off[i] *= 1 + 1.05 * t_guess
     w = frequency_grid()
-    on = np.abs(frequency_response(LinearLoop(loop.n, th_b, th_b[-loop.n:]), "delta", w))
-    off = np.abs(frequency_response(LinearLoop(loop.n, th_off, th_off[-loop.n:]), "delta", w))
+    on = np.abs(frequency_response(LinearLoop(loop.n, th_b), "delta", w))
+    off = np.abs(frequency_response(LinearLoop(loop.n, th_off), "delta", w))
     k = int(np.argmin(on / off))  # the zero on the axis shows as a deep dip
     at_zero = k == 0
     f = boundary_function(loop.n, i, at_zero)

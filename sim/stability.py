@@ -43,7 +43,11 @@ class LinearLoop:
 
     n: int
     theta: np.ndarray
-    pose: np.ndarray
+
+    @property
+    def pose(self) -> np.ndarray:
+        """The operating pose q* (the last n entries of θ)."""
+        return self.theta[-self.n:]
 
     @property
     def lambdas(self) -> tuple[float, float]:
@@ -59,7 +63,7 @@ def linear_loop(scenario: Scenario, pose: np.ndarray | None = None) -> LinearLoo
     lam1, lam2 = ctrl.orders
     k = controller_parameters(scenario)
     theta = np.concatenate([model.params(), k, [lam1, lam2], np.asarray(pose, float)])
-    return LinearLoop(n=n, theta=theta, pose=np.asarray(pose, float))
+    return LinearLoop(n=n, theta=theta)
 
 
 @lru_cache(maxsize=4)
@@ -248,7 +252,7 @@ def roots_after_scaling(loop: LinearLoop, indices: list[int], t: float) -> int:
     """Zeros of the MIMO Δ in Re s >= 0 with θ[indices] scaled by (1 + t)."""
     th = loop.theta.copy()
     th[indices] *= 1 + t
-    return argument_principle(LinearLoop(loop.n, th, th[-loop.n:]))[0].unstable_roots
+    return argument_principle(LinearLoop(loop.n, th))[0].unstable_roots
 
 
 def boundary_distance(loop: LinearLoop, indices: list[int]) -> float | None:
