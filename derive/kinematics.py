@@ -27,11 +27,10 @@ class Circle:
     center: tuple[float, float] = (0.8, 1.0)
     radius: float = 0.2
     period: float = 10.0
-    start_angle: float = 0.0
 
     def point(self, t: ca.SX | ca.MX | float) -> ca.SX | ca.MX:
         """Task-space target x_d(t) as a CasADi expression of t."""
-        a = self.start_angle + 2 * np.pi * t / self.period
+        a = 2 * np.pi * t / self.period  # starts at angle 0, like the generated reference
         return ca.vertcat(self.center[0] + self.radius * ca.cos(a),
                           self.center[1] + self.radius * ca.sin(a))
 

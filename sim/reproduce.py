@@ -22,7 +22,7 @@ TABLE_KEYS = ("diverged", "t_end", "e_rms", "e_max", "e_final", "task_max", "u_m
 
 
 def case_overrides(factor: float, kind: str) -> list[str]:
-    return [f"controller.kind={kind!r}".replace("'", '"'), "controller.estimates.km=1.0",
+    return [f'controller.kind="{kind}"', "controller.estimates.km=1.0",
             *(f"controller.estimates.{p}={factor}" for p in ("Jm", "Bm", "K"))]
 
 

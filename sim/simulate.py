@@ -20,7 +20,7 @@ from fracjoint.derive.dynamics import derive_plant
 from fracjoint.derive.errors import InputError
 
 from .closed_loop import ClosedLoop, Trace, build_closed_loop
-from .io import write_csv, write_json
+from .io import write_atomic, write_csv, write_json
 from .scenario import Scenario
 
 DIVERGENCE_LIMIT = 1e6
@@ -71,9 +71,7 @@ class SimResult:
             columns[f"{name}_x"], columns[f"{name}_y"] = xy[:, 0], xy[:, 1]
         write_csv(out / "result.csv", columns)
         arrays = {"t": self.t, "task": self.task, "target": self.target, **self.signals}
-        from .io import write_atomic
-
-        write_atomic(out / "result.npz", lambda tmp: np.savez(tmp.open("wb"), **arrays))
+        write_atomic(out / "result.npz", lambda tmp: np.savez(tmp, **arrays))  # tmp ends .npz
         write_json(out / "metrics.json", self.metrics)
 
 
