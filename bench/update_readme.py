@@ -1,9 +1,12 @@
 """Refresh the generated sections of README.md from the commands that produce them.
 
-    python bench/update_readme.py [--out DIR]
+    python bench/update_readme.py [--out DIR] [--only NAME ...]
+    python bench/update_readme.py --check
 
 Each section sits between ``<!-- BEGIN generated:NAME -->`` and ``<!-- END generated:NAME -->``
 and is replaced by what its command writes; nothing in the README is typed by hand.
+``--check`` recomputes the deterministic sections (those that hold no timings) and exits 1
+when the README differs, naming them; CI runs it.
 """
 
 from __future__ import annotations
@@ -17,13 +20,18 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(cmd: list[str], **kwargs) -> subprocess.CompletedProcess:
+    """Run a ``fracjoint ...`` command line with this interpreter's fracjoint."""
+    return subprocess.run([sys.executable, "-m", "fracjoint.sim.cli", *cmd[1:]], **kwargs)
 ALPHAS = ["-0.5", "-0.8", "0.5"]
 
 
 def operator_table(out: Path) -> str:
     cmd = ["fracjoint", "operator", "--method", "all", "--alpha", *ALPHAS, "--out",
            str(out / "operators")]
-    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    _run(cmd, check=True, stdout=subprocess.DEVNULL)
     shown = " ".join([*cmd[:-1], "out/operators"])
     return f"`{shown}` (dt = 1e-3 s, T = 10 s, K = 1, band 1e-3..1e3 rad/s, N = 5, " \
            f"gl-short memory 1 s):\n\n" + (out / "operators" / "summary.md").read_text()
@@ -31,7 +39,7 @@ def operator_table(out: Path) -> str:
 
 def reproduce_section(out: Path) -> str:
     target = out / "reproduce"
-    subprocess.run(["fracjoint", "reproduce", "--out", str(target)], check=True,
+    _run(["fracjoint", "reproduce", "--out", str(target)], check=True,
                    stdout=subprocess.DEVNULL)
     figures = ROOT / "docs" / "figures" / "reproduce"
     figures.mkdir(parents=True, exist_ok=True)
@@ -54,19 +62,27 @@ def manifest_table(out: Path) -> str:
         rows.append(f"| `{f['name']}` | {io[0]} | {io[1]} | {f['operations']} | "
                     f"{w['sz_arg']}, {w['sz_res']}, {w['sz_iw']}, {w['sz_w']} |")
     model = manifest["model"]
-    ex = manifest["embedded_controller"]["example_oustaloup_N5_bytes"]
+    emb = manifest["embedded_controller"]
+    ops = ["| operator | states | memory per operator [bytes] | coefficients [bytes] |",
+           "|---|---:|---:|---:|"]
+    for name, op in emb["per_operator_bytes"].items():
+        ops.append(f"| {name} | {op['states']} | {op['memory']} | {op['coefficients']} |")
+    gl = emb["gl_window_bytes"]
     return (f"From `generated/manifest.json` (model `{model['name']}`, {model['links']} links, "
             f"CasADi {manifest['versions']['casadi']}):\n\n" + "\n".join(rows) + "\n\n"
-            f"Its `embedded_controller` entry: with two Oustaloup (N = 5) operators the step "
-            f"needs {ex['memory']} bytes of operator memory, {ex['coefficients']} bytes of "
-            f"coefficients, {ex['derivative_filter_state']} bytes of filter state and "
-            f"{ex['controller_parameters']} bytes of parameters, besides its arguments.\n")
+            f"Its `embedded_controller` entry: what the controller step needs besides its "
+            f"arguments, per operator (rational methods at the default order N = "
+            f"{emb['order']}; two operators per controller), plus "
+            f"{emb['derivative_filter_state_bytes']} bytes of derivative-filter state and "
+            f"{emb['controller_parameters_bytes']} bytes of parameters:\n\n" + "\n".join(ops)
+            + f"\n\nA Grünwald–Letnikov window of L samples takes {gl['memory']} bytes of memory "
+            f"and {gl['coefficients']} bytes of coefficients.\n")
 
 
 def bench_table(out: Path) -> str:
-    proc = subprocess.run(["fracjoint", "bench", "--json"], check=True, capture_output=True,
+    proc = _run(["fracjoint", "bench", "--json"], check=True, capture_output=True,
                           text=True)
-    from fracjoint.sim.bench import table
+    from fracjoint.sim.studies.bench import table
 
     return ("`fracjoint bench` on this project's machine (2 cores; one core per run):\n\n"
             + table(json.loads(proc.stdout)))
@@ -84,40 +100,67 @@ def stability_section(out: Path) -> str:
     for name, x, y in maps:
         cmd = ["fracjoint", "stability", "region", "--x", x, "--y", y, "--out",
                str(target / name)]
-        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+        _run(cmd, check=True, stdout=subprocess.DEVNULL)
         shutil.copyfile(target / name / "region.png", figures / f"region_{name}.png")
         shown.append(f"`fracjoint stability region --x {x} --y {y} --out DIR`:\n\n"
                      f"![region {name}](docs/figures/stability/region_{name}.png)\n")
-    check = subprocess.run(["fracjoint", "stability", "check"], check=True, capture_output=True,
-                           text=True).stdout
-    sens = subprocess.run(["fracjoint", "stability", "sensitivity"], check=True,
+    check = stability_check_text()
+    sens = _run(["fracjoint", "stability", "sensitivity"], check=True,
                           capture_output=True, text=True).stdout
-    agree = subprocess.run(["fracjoint", "stability", "agreement"], capture_output=True,
+    agree = _run(["fracjoint", "stability", "agreement"], capture_output=True,
                            text=True).stdout
-    return ("`fracjoint stability check` on the paper scenario:\n\n```\n" + check + "```\n\n"
-            + "\n".join(shown) + "\n`fracjoint stability sensitivity`:\n\n" + sens
+    return (check + "\n".join(shown) + "\n`fracjoint stability sensitivity`:\n\n" + sens
             + "\n`fracjoint stability agreement` (the linear verdict beside the nonlinear "
             "simulation):\n\n" + agree)
 
 
+def stability_check_text(out: Path | None = None) -> str:
+    check = _run(["fracjoint", "stability", "check"], check=True, capture_output=True,
+                           text=True).stdout
+    return "`fracjoint stability check` on the paper scenario:\n\n```\n" + check + "```\n\n"
+
+
 SECTIONS = {"operator-table": operator_table, "reproduce": reproduce_section,
-            "manifest": manifest_table, "bench": bench_table, "stability": stability_section}
+            "manifest": manifest_table, "bench": bench_table, "stability": stability_section,
+            "stability-check": stability_check_text}
+DETERMINISTIC = ("manifest", "stability-check")  # no timings: --check compares them
+
+
+def _pattern(name: str) -> re.Pattern:
+    begin, end = f"<!-- BEGIN generated:{name} -->\n", f"<!-- END generated:{name} -->"
+    return re.compile(f"({re.escape(begin)})(.*?)({re.escape(end)})", re.S)
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default=str(ROOT / "out" / "readme"), help="scratch folder")
+    parser.add_argument("--only", nargs="+", choices=list(SECTIONS), help="sections to refresh")
+    parser.add_argument("--check", action="store_true",
+                        help="compare the deterministic sections; exit 1 when stale")
     args = parser.parse_args()
     readme = ROOT / "README.md"
     text = readme.read_text()
-    for name, make in SECTIONS.items():
-        begin, end = f"<!-- BEGIN generated:{name} -->\n", f"<!-- END generated:{name} -->"
-        pattern = re.compile(f"({re.escape(begin)}).*?({re.escape(end)})", re.S)
-        if not pattern.search(text):
+    names = DETERMINISTIC if args.check else (args.only or list(SECTIONS))
+    stale = []
+    for name in names:
+        pattern = _pattern(name)
+        found = pattern.search(text)
+        if not found:
             print(f"README.md has no section {name}", file=sys.stderr)
             return 1
-        body = make(Path(args.out))
-        text = pattern.sub(lambda m, body=body: m.group(1) + body + m.group(2), text)
+        body = SECTIONS[name](Path(args.out))
+        if args.check:
+            if found.group(2) != body:
+                stale.append(name)
+            continue
+        text = pattern.sub(lambda m, body=body: m.group(1) + body + m.group(3), text)
+    if args.check:
+        if stale:
+            print("README.md is stale in: " + ", ".join(stale) + "; run "
+                  "python bench/update_readme.py --only " + " ".join(stale), file=sys.stderr)
+            return 1
+        print("README.md: generated sections up to date")
+        return 0
     readme.write_text(text)
     return 0
 

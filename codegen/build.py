@@ -16,7 +16,7 @@ import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from fracjoint.derive.errors import InputError
+from fracjoint.derive.errors import EnvironmentFailure, InputError
 
 HARNESS_DIR = Path(__file__).with_name("c")
 HARNESS = ("fj_operator.c", "fj_closed_loop.c")
@@ -52,14 +52,23 @@ def cache_dir() -> Path:
     return Path(root) if root else Path.home() / ".cache" / "fracjoint" / "build"
 
 
+INSTALL_CC = "install one (e.g. apt-get install gcc) or set CC to a C compiler"
+
+
 def compiler() -> str:
-    """The C compiler ($CC, else cc or gcc); a missing one is an input error."""
-    for name in filter(None, (os.environ.get("CC"), "cc", "gcc")):
+    """The C compiler: $CC when set (it must exist), else cc or gcc on PATH."""
+    named = os.environ.get("CC")
+    if named:
+        path = shutil.which(named)
+        if path is None:
+            raise EnvironmentFailure(f"the C compiler CC={named!r} was not found",
+                                     "set CC to an installed compiler, or unset it to use cc")
+        return path
+    for name in ("cc", "gcc"):
         path = shutil.which(name)
         if path:
             return path
-    raise InputError("environment", "CC", "a C compiler on PATH (set CC, or install gcc)",
-                     os.environ.get("CC", "none found"))
+    raise EnvironmentFailure("no C compiler (cc or gcc) on PATH", INSTALL_CC)
 
 
 def _manifest(generated: Path) -> dict:
@@ -117,9 +126,11 @@ def build(generated: Path, out: Path | None = None, sanitize: bool = False) -> B
 def _run(cmd: list[str]) -> None:
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
-        raise InputError(cmd[-3] if "-c" in cmd else cmd[-1], "(compile)",
-                         f"sources that compile with {' '.join(cmd[1:6])}",
-                         proc.stderr.strip()[-2000:])
+        what = cmd[-3] if "-c" in cmd else cmd[-1]
+        raise EnvironmentFailure(f"the C compiler {cmd[0]} failed on {what}",
+                                 "check the compiler installation (and CC); if the generated "
+                                 "sources were edited, regenerate them with fracjoint generate",
+                                 proc.stderr.strip()[-2000:])
 
 
 def find_build(links: int, root: Path | None = None) -> Build | None:

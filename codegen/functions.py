@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import casadi as ca
 
+from fracjoint.derive import layout
 from fracjoint.derive.controller import ACCEL_SOURCES, controller_core
 from fracjoint.derive.dynamics import derive_plant, rk4_step
 from fracjoint.derive.kinematics import ik_two_link
@@ -30,13 +31,17 @@ def reference_function(n: int) -> ca.Function:
     are not unwrapped here; the harness does that sample by sample.
     """
     plant = derive_plant(n)
-    t, traj = ca.SX.sym("t"), ca.SX.sym("traj", 5)
-    z0, p = ca.SX.sym("z_guess", 2 * n + 2), ca.SX.sym("p", 11 * n + 1)
-    a = 2 * ca.pi * t / traj[3]
-    x_d = ca.vertcat(traj[0] + traj[2] * ca.cos(a), traj[1] + traj[2] * ca.sin(a))
+    t, traj = ca.SX.sym("t"), ca.SX.sym("traj", layout.trajectory_params().size)
+    z0 = ca.SX.sym("z_guess", layout.reference_state(n).size)
+    p = ca.SX.sym("p", layout.plant_params(n).size)
+    c = layout.trajectory_params().split(traj)
+    a = 2 * ca.pi * t / c["period"]
+    x_d = ca.vertcat(c["center"][0] + c["radius"] * ca.cos(a),
+                     c["center"][1] + c["radius"] * ca.sin(a))
     if n == 2:
-        l1, l2 = p[1], p[2]
-        q_d = ca.if_else(traj[4] > 0, ik_two_link(x_d, l1, l2, 1), ik_two_link(x_d, l1, l2, -1))
+        l = layout.plant_params(n).split(p)["l"]
+        q_d = ca.if_else(c["elbow"] > 0, ik_two_link(x_d, l[0], l[1], 1),
+                         ik_two_link(x_d, l[0], l[1], -1))
         z = z0
     else:
         zs, target, rest = ca.SX.sym("z", n + 2), ca.SX.sym("target", 2), ca.SX.sym("rest", n)
@@ -44,7 +49,8 @@ def reference_function(n: int) -> ca.Function:
         G = ca.vertcat(q - rest + plant.jacobian(q, p).T @ lam, plant.fk(q, p) - target)
         newton = ca.Function("newton", [zs, target, rest, p],
                              [zs - ca.solve(ca.jacobian(G, zs), G)])
-        q_rest, z = z0[n + 2:], z0[: n + 2]
+        zl = layout.reference_state(n)
+        q_rest, z = z0[zl.slice("q_rest")], z0[: zl.offset("q_rest")]
         for _ in range(IK_ITERATIONS):
             z = newton(z, x_d, q_rest, p)
         q_d, z = z[:n], ca.vertcat(z, q_rest)

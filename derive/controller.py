@@ -1,6 +1,6 @@
 """The cascaded fractional PI^λ voltage controller of the paper, as CasADi Functions.
 
-Per joint, with estimates ĥ of the actuator parameters (DESIGN.md conventions):
+Per joint, with estimates ĥ of the actuator parameters (equations of the paper):
 
     e   = q_d - q,                 z1 = D^(-λ1) e
     i_d = k̂m⁻¹ (Ĵm θ'' + B̂m θ' + K̂ θ - K̂ (q_d + K1 z1))       (13)
@@ -21,23 +21,10 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from .layout import controller_params, state
 from .operators import SampledOperator
 
-# Layout of the controller parameter vector k: per-joint blocks of n, then accel_tau.
-GAIN_BLOCKS = ("Kp", "Ki", "K1", "v_max", "Jm_hat", "Bm_hat", "K_hat", "km_hat")
 ACCEL_SOURCES = ("exact", "filtered")
-
-
-def split_gains(k, n: int) -> dict:
-    """Named views into a controller parameter vector k (numpy or CasADi)."""
-    return {"accel_tau": k[len(GAIN_BLOCKS) * n],
-            **{b: k[j * n:(j + 1) * n] for j, b in enumerate(GAIN_BLOCKS)}}
-
-
-def pack_gains(n: int, gains: dict, accel_tau: float) -> np.ndarray:
-    """The controller parameter vector k from per-joint gains (numbers broadcast)."""
-    return np.concatenate([np.broadcast_to(np.asarray(gains[b], float), (n,))
-                           for b in GAIN_BLOCKS] + [[accel_tau]])
 
 
 def controller_core(n: int, accel: str = "exact") -> ca.Function:
@@ -51,13 +38,14 @@ def controller_core(n: int, accel: str = "exact") -> ca.Function:
     """
     if accel not in ACCEL_SOURCES:
         raise ValueError(f"accel must be one of {ACCEL_SOURCES}")
-    y, thdd_meas, q_d = ca.SX.sym("y", 5 * n), ca.SX.sym("thdd", n), ca.SX.sym("q_d", n)
+    y, thdd_meas, q_d = ca.SX.sym("y", state(n).size), ca.SX.sym("thdd", n), ca.SX.sym("q_d", n)
     hist1, hist2 = ca.SX.sym("hist1", n), ca.SX.sym("hist2", n)
     gain1, gain2 = ca.SX.sym("gain1"), ca.SX.sym("gain2")
-    filt, k, h = ca.SX.sym("filt", n), ca.SX.sym("k", len(GAIN_BLOCKS) * n + 1), ca.SX.sym("h")
+    filt, k, h = ca.SX.sym("filt", n), ca.SX.sym("k", controller_params(n).size), ca.SX.sym("h")
 
-    q, th, thd, cur = y[:n], y[2 * n:3 * n], y[3 * n:4 * n], y[4 * n:]
-    g = split_gains(k, n)
+    x = state(n).split(y)
+    q, th, thd, cur = x["q"], x["theta"], x["thetadot"], x["i"]
+    g = controller_params(n).split(k)
     tau = g["accel_tau"]
     if accel == "exact":
         thdd, filt_next = thdd_meas, filt
@@ -114,7 +102,7 @@ def build_controller(n: int, outer: SampledOperator, inner: SampledOperator,
     if outer.h != inner.h:
         raise ValueError("both operators must be sampled with the same step")
     core = controller_core(n, accel)
-    y, thdd, q_d = ca.MX.sym("y", 5 * n), ca.MX.sym("thdd", n), ca.MX.sym("q_d", n)
+    y, thdd, q_d = ca.MX.sym("y", state(n).size), ca.MX.sym("thdd", n), ca.MX.sym("q_d", n)
     r1, r2 = outer.memory_rows, inner.memory_rows
     mem = ca.MX.sym("mem", (r1 + r2 + 1) * n)
     k = ca.MX.sym("k", core.size1_in(8))

@@ -2,16 +2,15 @@
 
 The link dynamics come from the Lagrangian of a planar serial chain of revolute joints
 (relative joint angles, gravity along -y); the actuators follow the paper's (6)-(8) with
-the back-EMF on the motor *rate* (DESIGN.md):
+the back-EMF on the motor *rate* (the paper prints kb θ in (7); (25) has kb θ'):
 
     D(q) q'' + C(q, q') q' + g(q) = K (θ - q)
     Jm θ'' + Bm θ' + K (θ - q) = km i
     L i' + R i + kb θ' + φ = u
 
-State order (5n): ``x = [q, q', θ, θ', i]``, each block of length n (link angles, link rates,
-motor angles, motor rates, armature currents). Every physical parameter is a symbolic input
-``p`` (layout: :meth:`fracjoint.derive.model.Model.params`), so one derivation serves every
-parameter set; only the number of links needs a new one.
+State ``x = [q, q', θ, θ', i]`` and parameters ``p`` follow :mod:`.layout` (``state`` and
+``plant_params``). Every physical parameter is a symbolic input, so one derivation serves
+every parameter set; only the number of links needs a new one.
 """
 
 from __future__ import annotations
@@ -21,7 +20,7 @@ from functools import lru_cache
 
 import casadi as ca
 
-from .model import PARAM_BLOCKS
+from .layout import plant_params, state
 
 _CSE = {"cse": True}
 
@@ -42,13 +41,12 @@ class ParamSymbols:
 
 def param_symbols(n: int) -> ParamSymbols:
     """One scalar SX symbol per parameter, named like the model file (``l_1``, ``Jm_2``...)."""
-    scalars = [ca.SX.sym("gravity")]
-    blocks = {"gravity": scalars[0]}
-    for key in PARAM_BLOCKS:
-        syms = [ca.SX.sym(f"{key}_{j + 1}") for j in range(n)]
-        scalars += syms
-        blocks[key] = ca.vertcat(*syms)
-    return ParamSymbols(ca.vertcat(*scalars), blocks)
+    scalars = []
+    for b in plant_params(n).blocks:
+        scalars += [ca.SX.sym(b.name)] if b.scalar else [ca.SX.sym(f"{b.name}_{j + 1}")
+                                                         for j in range(n)]
+    p = ca.vertcat(*scalars)
+    return ParamSymbols(p, plant_params(n).split(p))
 
 
 @dataclass(frozen=True)
@@ -75,7 +73,7 @@ class Plant:
 
     @property
     def nx(self) -> int:
-        return 5 * self.n
+        return state(self.n).size
 
 
 def chain_points(q: ca.SX, l: ca.SX, lc: ca.SX) -> tuple[list[ca.SX], list[ca.SX], ca.SX]:
@@ -102,7 +100,7 @@ def derive_plant(n: int) -> Plant:
     q, qd = ca.SX.sym("q", n), ca.SX.sym("qd", n)
     th, thd, cur = ca.SX.sym("theta", n), ca.SX.sym("thetad", n), ca.SX.sym("i", n)
     u, phi = ca.SX.sym("u", n), ca.SX.sym("phi", n)
-    x = ca.vertcat(q, qd, th, thd, cur)
+    x = ca.vertcat(q, qd, th, thd, cur)  # the order of layout.STATE_BLOCKS
 
     coms, angles, tip = chain_points(q, P.l, P.lc)
     D = ca.SX.zeros(n, n)

@@ -1,8 +1,15 @@
-"""The one error type for bad user input (model files, scenarios, CLI values)."""
+"""The two error types the command line turns into exit codes.
+
+:class:`InputError` is bad user input (exit 2): a model file, a scenario, a CLI value.
+:class:`EnvironmentFailure` is a machine that cannot do the job (exit 3): no C compiler, a
+compiler that rejects the generated code, a missing optional extra.
+"""
 
 from __future__ import annotations
 
+import importlib
 from pathlib import Path
+from types import ModuleType
 
 _UNSET = object()
 
@@ -23,3 +30,23 @@ class InputError(Exception):
         if got is not _UNSET:
             text += f", got {got!r}"
         super().__init__(text)
+
+
+class EnvironmentFailure(Exception):
+    """Something the machine lacks: what is missing and how to get it (exit code 3)."""
+
+    def __init__(self, missing: str, remedy: str, detail: str = ""):
+        self.missing, self.remedy, self.detail = missing, remedy, detail
+        text = f"{missing}; {remedy}"
+        if detail:
+            text += f"\n{detail}"
+        super().__init__(text)
+
+
+def require(module: str, extra: str) -> ModuleType:
+    """Import an optional dependency, or fail naming the extra that installs it."""
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        raise EnvironmentFailure(f"the optional package '{module}' is not installed",
+                                 f"install it with: pip install 'fracjoint[{extra}]'") from None

@@ -1,4 +1,4 @@
-"""Grünwald–Letnikov fractional operator D^α (the reference discretisation of DESIGN.md).
+"""Grünwald–Letnikov fractional operator D^α (fracjoint's reference discretisation).
 
     D^α f(t_k) ≈ h^(-α) Σ_{j=0..k} w_j f(t_{k-j}),   w_0 = 1,  w_j = w_{j-1} (1 - (1+α)/j)
 

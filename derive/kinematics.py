@@ -17,12 +17,13 @@ import numpy as np
 
 from .dynamics import derive_plant
 from .errors import InputError
+from .layout import plant_params
 from .model import Model
 
 
 @dataclass(frozen=True)
 class Circle:
-    """A circle traversed once counter-clockwise at a constant rate (DESIGN.md)."""
+    """A circle traversed once counter-clockwise at a constant rate, from angle 0."""
 
     center: tuple[float, float] = (0.8, 1.0)
     radius: float = 0.2
@@ -67,7 +68,8 @@ def _kkt_solver(n: int) -> ca.Function:
     """Newton solver of the KKT system of min |q - q_rest|^2 s.t. fk(q) = target."""
     plant = derive_plant(n)
     z = ca.SX.sym("z", n + 2)
-    target, q_rest, p = ca.SX.sym("target", 2), ca.SX.sym("q_rest", n), ca.SX.sym("p", 11 * n + 1)
+    target, q_rest = ca.SX.sym("target", 2), ca.SX.sym("q_rest", n)
+    p = ca.SX.sym("p", plant_params(n).size)
     q, lam = z[:n], z[n:]
     residual = ca.vertcat(q - q_rest + plant.jacobian(q, p).T @ lam, plant.fk(q, p) - target)
     g = ca.Function("ik_kkt", [z, ca.vertcat(target, q_rest, p)], [residual])

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .layout import plant_params
 from .tomlfile import check_keys, number, number_list, read_toml
 
 DEFAULT_MODEL = "two_link_paper"
@@ -31,9 +32,6 @@ ACTUATOR_KEYS = {
     "kb": "nonnegative",
     "v_max": "positive",
 }
-# The physical parameter vector p of the plant ODE: gravity, then these per-joint blocks.
-# (v_max is a controller limit, not plant physics, so it is not in p.)
-PARAM_BLOCKS = ("l", "lc", "m", "I", "Jm", "Bm", "K", "km", "R", "L", "kb")
 
 
 @dataclass(frozen=True)
@@ -62,8 +60,9 @@ class Model:
         return len(self.l)
 
     def params(self) -> np.ndarray:
-        """The parameter vector p = [gravity, l, lc, m, I, Jm, Bm, K, km, R, L, kb] (11n + 1)."""
-        return np.concatenate([[self.gravity], *(getattr(self, k) for k in PARAM_BLOCKS)])
+        """The plant parameter vector p (layout :func:`~fracjoint.derive.layout.plant_params`)."""
+        layout = plant_params(self.n)
+        return layout.pack({b.name: getattr(self, b.name) for b in layout.blocks})
 
     def replace(self, **changes: object) -> Model:
         """A copy with some fields changed (values as tuples or arrays), e.g. ``Bm=(0, 0)``."""
@@ -79,17 +78,6 @@ class Model:
 
 
 _PER_JOINT = set(LINK_KEYS) | set(ACTUATOR_KEYS)
-
-
-def split_params(p, n: int) -> dict:
-    """Named views into a parameter vector p (numpy or CasADi): gravity and per-joint blocks."""
-    return {"gravity": p[0], **{b: p[1 + j * n:1 + (j + 1) * n]
-                                for j, b in enumerate(PARAM_BLOCKS)}}
-
-
-def param_names(n: int) -> list[str]:
-    """Names of the entries of :meth:`Model.params`, e.g. ``['gravity', 'l[0]', ...]``."""
-    return ["gravity", *(f"{k}[{j}]" for k in PARAM_BLOCKS for j in range(n))]
 
 
 def packaged_model_path(name: str = DEFAULT_MODEL) -> Path:

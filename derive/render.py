@@ -10,7 +10,7 @@ import casadi as ca
 import sympy as sp
 
 from .dynamics import derive_plant
-from .model import PARAM_BLOCKS
+from .layout import PLANT_BLOCKS
 
 _UNARY = {
     ca.OP_NEG: lambda a: -a, ca.OP_SQ: lambda a: a**2, ca.OP_TWICE: lambda a: 2 * a,
@@ -64,7 +64,7 @@ def symbolic_dynamics(n: int) -> dict[str, sp.Matrix]:
     plant = derive_plant(n)
     q = list(sp.symbols(f"q1:{n + 1}"))
     qd = list(sp.symbols(f"dq1:{n + 1}"))
-    params = [sp.Symbol("g")] + [sp.Symbol(f"{k}{j + 1}") for k in PARAM_BLOCKS for j in range(n)]
+    params = [sp.Symbol("g")] + [sp.Symbol(f"{k}{j + 1}") for k in PLANT_BLOCKS for j in range(n)]
     (D,) = to_sympy(plant.mass, [q, params])
     (Cqd,) = to_sympy(plant.coriolis_force, [q, qd, params])
     (g,) = to_sympy(plant.gravity, [q, params])

@@ -22,9 +22,8 @@ from functools import lru_cache
 
 import casadi as ca
 
-from .controller import GAIN_BLOCKS, split_gains
 from .dynamics import derive_plant
-from .model import PARAM_BLOCKS, split_params
+from .layout import loop_params
 
 
 @dataclass(frozen=True)
@@ -88,41 +87,6 @@ def det(M: list[list[Cx]]) -> Cx:
     return total
 
 
-@dataclass(frozen=True)
-class LoopSymbols:
-    """Inputs of the frequency-domain Functions: ω and the parameter vector θ.
-
-    θ = [p (plant, 11n+1), k (controller, 8n+1), λ1, λ2, q* (n)].
-    """
-
-    w: ca.SX
-    theta: ca.SX
-    n: int
-
-    @property
-    def p(self):
-        return self.theta[: 11 * self.n + 1]
-
-    @property
-    def k(self):
-        return self.theta[11 * self.n + 1: 19 * self.n + 2]
-
-    @property
-    def lambdas(self):
-        return self.theta[19 * self.n + 2], self.theta[19 * self.n + 3]
-
-    @property
-    def q(self):
-        return self.theta[19 * self.n + 4:]
-
-
-def theta_names(n: int) -> list[str]:
-    """Names of the entries of θ, e.g. ``p.Jm[0]``, ``k.Kp[1]``, ``lambda1``, ``q[0]``."""
-    p = ["p.gravity", *(f"p.{b}[{j}]" for b in PARAM_BLOCKS for j in range(n))]
-    k = [*(f"k.{b}[{j}]" for b in GAIN_BLOCKS for j in range(n)), "k.accel_tau"]
-    return [*p, *k, "lambda1", "lambda2", *(f"q[{j}]" for j in range(n))]
-
-
 @lru_cache(maxsize=8)
 def loop_functions(n: int) -> dict[str, ca.Function]:
     """Frequency-domain Functions of ``(w, theta)`` for n joints.
@@ -132,20 +96,22 @@ def loop_functions(n: int) -> dict[str, ca.Function]:
     n-vectors; ``loop``: (re, im) of each joint's decoupled loop gain L_j(jω), broken at
     the voltage (1 + L_j = 0 on the stability boundary), n-vectors.
     """
-    S = LoopSymbols(ca.SX.sym("w"), ca.SX.sym("theta", 19 * n + 4 + n), n)
+    layout = loop_params(n)
+    w, theta = ca.SX.sym("w"), ca.SX.sym("theta", layout.size)
+    th = layout.split(theta)
     plant = derive_plant(n)
-    p, k, (lam1, lam2), q = S.p, S.k, S.lambdas, S.q
-    blk, g = split_params(p, n), split_gains(k, n)
+    p, k, lam1, lam2, q = th["p"], th["k"], th["lambda1"], th["lambda2"], th["q"]
+    blk, g = layout.block("p").inner.split(p), layout.block("k").inner.split(k)
     D = plant.mass(q, p)
     G = ca.jacobian(plant.gravity(q, p), q)
-    s = Cx(ca.SX(0), S.w)
+    s = Cx(ca.SX(0), w)
     s2 = s * s
 
     def joint_terms(j):
         K, Jm, Bm, km = blk["K"][j], blk["Jm"][j], blk["Bm"][j], blk["km"][j]
         P = Jm * s2 + Bm * s + K
         P_hat = g["Jm_hat"][j] * s2 + g["Bm_hat"][j] * s + g["K_hat"][j]
-        sl1, sl2 = jw_power(S.w, lam1), jw_power(S.w, lam2)
+        sl1, sl2 = jw_power(w, lam1), jw_power(w, lam2)
         C_scaled = g["Kp"][j] * sl2 + g["Ki"][j]             # C s^λ2
         a3 = C_scaled * (g["K_hat"][j] * g["K1"][j] / g["km_hat"][j])  # (C K̂K1 s^-λ1/k̂m) s^(λ1+λ2)
         b3 = blk["kb"][j] * s * sl1 * sl2 + C_scaled * sl1 * P_hat / g["km_hat"][j]
@@ -163,26 +129,25 @@ def loop_functions(n: int) -> dict[str, ca.Function]:
     for f, _ in terms:
         delta = delta * f
     joint = [(Q[j][j]) * terms[j][0] for j in range(n)]
-    loops = [_loop_gain(S, blk, g, D, G, j, s, s2) for j in range(n)]
+    loops = [_loop_gain(w, lam1, lam2, blk, g, D, G, j, s, s2) for j in range(n)]
     out = {}
     for name, values in (("delta_joint", joint), ("loop", loops)):
-        out[name] = ca.Function(name, [S.w, S.theta], [ca.vertcat(*(v.re for v in values)),
+        out[name] = ca.Function(name, [w, theta], [ca.vertcat(*(v.re for v in values)),
                                                       ca.vertcat(*(v.im for v in values))],
                                 ["w", "theta"], ["re", "im"], {"cse": True})
-    out["delta"] = ca.Function("delta", [S.w, S.theta], [delta.re, delta.im], ["w", "theta"],
+    out["delta"] = ca.Function("delta", [w, theta], [delta.re, delta.im], ["w", "theta"],
                                ["re", "im"], {"cse": True})
     return out
 
 
-def _loop_gain(S, blk, g, D, G, j, s, s2) -> Cx:
+def _loop_gain(w, lam1, lam2, blk, g, D, G, j, s, s2) -> Cx:
     """L_j = -C G_ie for joint j alone: u -> i -> θ -> q -> i_e, then i_e -> u through C."""
     K, Jm, Bm, km = blk["K"][j], blk["Jm"][j], blk["Bm"][j], blk["km"][j]
-    lam1, lam2 = S.lambdas
     H = K / (D[j, j] * s2 + G[j, j] + K)                      # δq / δθ
     W = km / (Jm * s2 + Bm * s + K - K * H)                   # δθ / δi
     P_hat = g["Jm_hat"][j] * s2 + g["Bm_hat"][j] * s + g["K_hat"][j]
-    outer = g["K_hat"][j] * g["K1"][j] / jw_power(S.w, lam1) * H
+    outer = g["K_hat"][j] * g["K1"][j] / jw_power(w, lam1) * H
     G_ie = (1 - W * (P_hat + outer) / g["km_hat"][j]) / (blk["L"][j] * s + blk["R"][j]
                                                         + blk["kb"][j] * s * W)
-    C = g["Kp"][j] + g["Ki"][j] / jw_power(S.w, lam2)
+    C = g["Kp"][j] + g["Ki"][j] / jw_power(w, lam2)
     return -(C * G_ie)

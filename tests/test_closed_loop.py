@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from fracjoint.derive.dynamics import derive_plant
-from fracjoint.sim.closed_loop import operators
-from fracjoint.sim.figures import paper_figures
-from fracjoint.sim.scenario import load_scenario
-from fracjoint.sim.simulate import simulate
+from fracjoint.sim.core.closed_loop import operators
+from fracjoint.sim.core.scenario import load_scenario
+from fracjoint.sim.core.simulate import simulate
+from fracjoint.sim.studies.figures import paper_figures
 
 SHORT = ["simulation.T=2.0"]
 
@@ -73,6 +73,7 @@ def test_initial_condition_is_static_equilibrium():
                                                                res.signals["q_d"][0])
 
 
+@pytest.mark.slow
 def test_halving_dt_changes_e_max_by_less_than_2_percent():
     coarse = simulate(load_scenario(), progress=False).metrics["e_max"]
     fine = simulate(load_scenario(overrides=["simulation.dt=5e-4"]), progress=False)
@@ -99,6 +100,7 @@ def test_filtered_acceleration_tracks_close_to_exact():
     assert filt.metrics["e_max"] < 2 * exact.metrics["e_max"]
 
 
+@pytest.mark.slow
 def test_reproduce_writes_figures_metrics_and_report(tmp_path, capsys):
     from fracjoint.sim.cli import main
 

@@ -13,8 +13,8 @@ from fracjoint.codegen import generate as gen
 from fracjoint.codegen.build import build, find_build
 from fracjoint.derive import load_model, packaged_model_path
 from fracjoint.sim.cli import main
-from fracjoint.sim.scenario import load_scenario
-from fracjoint.sim.simulate import simulate
+from fracjoint.sim.core.scenario import load_scenario
+from fracjoint.sim.core.simulate import simulate
 
 METHODS = ["gl", "gl-short", "oustaloup", "oustaloup-refined", "matsuda"]
 
@@ -26,7 +26,7 @@ def cache(build_cache):
 
 @pytest.fixture(scope="module")
 def built(cache):
-    """The packaged generated/ sources compiled with the strict flags of DESIGN.md."""
+    """The packaged generated/ sources compiled with the strict flags of the project."""
     return build(gen.default_generated_dir(), cache / "default")
 
 
@@ -175,7 +175,7 @@ def test_three_link_workflow(cache, tmp_path, capsys):
     assert e.max() == pytest.approx(reference["e_max"], rel=1e-6)  # C Newton reference
 
 
-def test_bad_model_and_missing_compiler_exit_2(tmp_path, capsys, monkeypatch):
+def test_bad_model_exits_2_and_missing_compiler_exits_3(tmp_path, capsys, monkeypatch):
     bad = tmp_path / "bad.toml"
     bad.write_text(packaged_model_path().read_text().replace("K     = [1000.0, 1000.0]",
                                                              "K     = [1000.0]"))
@@ -184,6 +184,23 @@ def test_bad_model_and_missing_compiler_exit_2(tmp_path, capsys, monkeypatch):
     assert not (tmp_path / "g").exists()
     monkeypatch.setenv("PATH", str(tmp_path))
     monkeypatch.delenv("CC", raising=False)
-    assert main(["build", "--out", str(tmp_path / "b")]) == 2
-    assert "a C compiler on PATH" in capsys.readouterr().err
+    assert main(["build", "--out", str(tmp_path / "b")]) == 3
+    err = capsys.readouterr().err
+    assert "no C compiler" in err and "apt-get install gcc" in err
     assert main(["build", "--generated", str(tmp_path), "--out", str(tmp_path / "b")]) == 2
+
+
+def test_a_named_compiler_that_is_missing_exits_3(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("CC", "no-such-cc-4711")
+    assert main(["build", "--out", str(tmp_path / "b")]) == 3
+    assert "CC='no-such-cc-4711' was not found" in capsys.readouterr().err
+    assert not (tmp_path / "b").exists()
+
+
+def test_a_compiler_error_exits_3_with_its_message(tmp_path, capsys):
+    gen.generate(load_model(), tmp_path / "gen")
+    source = tmp_path / "gen" / "fj_model.c"
+    source.write_text(source.read_text() + "\nint broken(void) { return }\n")
+    assert main(["build", "--generated", str(tmp_path / "gen"), "--out", str(tmp_path / "b")]) == 3
+    err = capsys.readouterr().err
+    assert "failed on" in err and "fj_model.c" in err and "error" in err

@@ -1,5 +1,6 @@
 """`fracjoint derive`: the printed equations are the paper's (44), in text and LaTeX."""
 
+import pytest
 import sympy as sp
 
 from fracjoint.derive.render import symbolic_dynamics
@@ -30,6 +31,7 @@ def test_derive_prints_text_and_latex(capsys):
     assert r"\cos{\left(q_{2} \right)}" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_derive_three_link_model(capsys):
     from fracjoint.derive import packaged_model_path
 

@@ -7,7 +7,7 @@ import pytest
 import sympy as sp
 
 from fracjoint.derive import derive_plant, rk4_step
-from fracjoint.derive.model import PARAM_BLOCKS
+from fracjoint.derive.layout import PLANT_BLOCKS
 
 
 def _random_model(model, rng):
@@ -18,7 +18,7 @@ def _random_model(model, rng):
 
 
 def _blocks(model):
-    return {k: np.asarray(getattr(model, k)) for k in PARAM_BLOCKS}
+    return {k: np.asarray(getattr(model, k)) for k in PLANT_BLOCKS}
 
 
 def test_two_link_matches_paper_closed_form(paper_model, rng):

@@ -13,7 +13,7 @@ from scipy.special import binom
 from fracjoint.derive.gl import GLStream, gl_apply, gl_weights
 from fracjoint.derive.operators import OPERATOR_METHODS, OperatorSpec, make_operator
 from fracjoint.derive.rational import METHODS, rational_approx
-from fracjoint.sim.operator_report import exact_relaxation
+from fracjoint.sim.studies.operator_report import exact_relaxation
 
 LAMBDAS = (0.5, 0.8)
 

@@ -6,13 +6,12 @@ import json
 import numpy as np
 import pytest
 
-from fracjoint.derive.stability import Cx, jw_power, theta_names
-from fracjoint.sim.agreement import agreement
-from fracjoint.sim.cli import main
-from fracjoint.sim.region import d_decomposition
-from fracjoint.sim.scenario import load_scenario
-from fracjoint.sim.sensitivity import margin_functions, sensitivity
-from fracjoint.sim.stability import (
+from fracjoint.derive.layout import loop_params
+from fracjoint.derive.stability import Cx, jw_power
+from fracjoint.sim.analysis.agreement import agreement
+from fracjoint.sim.analysis.region import d_decomposition
+from fracjoint.sim.analysis.sensitivity import margin_functions, sensitivity
+from fracjoint.sim.analysis.stability import (
     argument_principle,
     check,
     frequency_response,
@@ -20,6 +19,8 @@ from fracjoint.sim.stability import (
     margins,
     matignon,
 )
+from fracjoint.sim.cli import main
+from fracjoint.sim.core.scenario import load_scenario
 
 
 def test_d_decomposition_closed_form():
@@ -106,7 +107,7 @@ def test_delta_is_the_determinant_of_the_linearised_loop():
 
 def test_sensitivities_match_central_differences():
     loop = linear_loop(load_scenario())
-    names = theta_names(loop.n)
+    names = loop_params(loop.n).names()
     marg = margins(loop)
     for j in range(loop.n):
         f = margin_functions(loop.n, j)
@@ -132,11 +133,11 @@ def test_boundary_distance_and_its_gradient():
     """Newton on Δ(jω) = 0 agrees with the bisection; its IFT gradient with differences."""
     import math
 
-    from fracjoint.sim.sensitivity import boundary_function, refine_boundary
-    from fracjoint.sim.stability import boundary_distance
+    from fracjoint.sim.analysis.sensitivity import boundary_function, refine_boundary
+    from fracjoint.sim.analysis.stability import boundary_distance
 
     loop = linear_loop(load_scenario())
-    names = theta_names(loop.n)
+    names = loop_params(loop.n).names()
     i = names.index("k.Kp[0]")
     t = boundary_distance(loop, [i])
     exact = refine_boundary(loop, i, t)
@@ -153,9 +154,10 @@ def test_boundary_distance_and_its_gradient():
         assert exact["gradient"][j] == pytest.approx(fd, rel=1e-5), name
 
 
+@pytest.mark.slow
 def test_linear_prediction_agrees_with_simulation():
     """Six points well away from the boundary, on both sides of it, for both controllers."""
-    rows = agreement(None, (), [0.2, 0.6, 1.8])
+    rows = agreement(load_scenario(), [0.2, 0.6, 1.8])
     assert len(rows) == 6
     for r in rows:
         assert r["agree"], r
@@ -202,9 +204,9 @@ def test_region_cli(tmp_path, capsys):
 
 def test_region_over_a_model_parameter(tmp_path):
     """Model parameters move the pose (nonlinearly): the exact per-point path is taken."""
-    from fracjoint.sim.region import parse_axis, region
+    from fracjoint.sim.analysis.region import parse_axis, region
 
-    summary = region(None, (), parse_axis("model.scale.l=1.0:1.2:3", "--x"),
+    summary = region(load_scenario(), parse_axis("model.scale.l=1.0:1.2:3", "--x"),
                      parse_axis("model.scale.K=0.5:2.0:3", "--y"), tmp_path, workers=1)
     grid = np.genfromtxt(tmp_path / "region.csv", delimiter=",", names=True)
     for row in grid[[0, 4, 8]]:
@@ -214,15 +216,16 @@ def test_region_over_a_model_parameter(tmp_path):
     assert summary["operating_point"] == [1.0, 1.0]
 
 
+@pytest.mark.slow
 def test_sensitivity_report():
     report = sensitivity(load_scenario())
     assert report["stable"] and report["weakest_joint"] == 1
     top = report["ranked"][0]
     assert top["boundary_distance"] is not None
     # the distance found really is the boundary: just short of it stable, just past it not
-    i = theta_names(2).index(top["parameter"])
+    i = loop_params(2).names().index(top["parameter"])
     loop = linear_loop(load_scenario())
-    from fracjoint.sim.stability import roots_after_scaling
+    from fracjoint.sim.analysis.stability import roots_after_scaling
 
     assert roots_after_scaling(loop, [i], 0.98 * top["boundary_distance"]) == 0
     assert roots_after_scaling(loop, [i], 1.02 * top["boundary_distance"]) > 0

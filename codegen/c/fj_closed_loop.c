@@ -1,5 +1,6 @@
 /* The fracjoint closed loop in C: see fj_closed_loop.h. */
 #include <math.h>
+#include <stddef.h>
 
 #include "fj_closed_loop.h"
 
@@ -13,6 +14,24 @@
 #define FJ_SZ_IW FJ_MAX(FJ_MAX(fj_plant_rk4_SZ_IW, fj_motor_accel_SZ_IW), \
                         FJ_MAX(FJ_MAX(fj_controller_exact_SZ_IW, fj_controller_filtered_SZ_IW), \
                                fj_reference_SZ_IW))
+
+long fj_abi_problem(long *offsets)
+{
+    long i = 0;
+#define FJ_OFFSET(member) offsets[i++] = (long)offsetof(fj_problem, member);
+    FJ_PROBLEM_FIELDS(FJ_OFFSET)
+#undef FJ_OFFSET
+    return (long)sizeof(fj_problem);
+}
+
+long fj_abi_operator(long *offsets)
+{
+    long i = 0;
+#define FJ_OFFSET(member) offsets[i++] = (long)offsetof(fj_operator, member);
+    FJ_OPERATOR_FIELDS(FJ_OFFSET)
+#undef FJ_OFFSET
+    return (long)sizeof(fj_operator);
+}
 
 long fj_workspace_size(const fj_problem *pb)
 {
@@ -87,8 +106,8 @@ long fj_run(const fj_problem *pb, fj_real *work, fj_real *out, int *diverged)
 
     for (k = 0; k <= pb->steps; ++k) {
         fj_real *row = out + k * FJ_NCOLS;
-        fj_real *u = row + FJ_NX, *e = u + FJ_N, *i_d = e + FJ_N, *i_e = i_d + FJ_N;
-        fj_real *v = i_e + FJ_N;
+        fj_real *u = row + FJ_COL_U, *e = row + FJ_COL_E, *i_d = row + FJ_COL_I_D;
+        fj_real *i_e = row + FJ_COL_I_E, *v = row + FJ_COL_V;
         const casadi_real *arg[FJ_MAX(fj_plant_rk4_SZ_ARG, fj_controller_exact_SZ_ARG)];
         casadi_real *res[FJ_MAX(fj_plant_rk4_SZ_RES, fj_controller_exact_SZ_RES)];
 
@@ -104,7 +123,7 @@ long fj_run(const fj_problem *pb, fj_real *work, fj_real *out, int *diverged)
         arg[5] = &gain1; arg[6] = &gain2; arg[7] = filt; arg[8] = pb->k; arg[9] = &pb->dt;
         res[0] = u; res[1] = e; res[2] = i_d; res[3] = i_e; res[4] = v; res[5] = filt_next;
         if (call(controller, arg, res, w)) return -1;
-        for (j = 0; j < FJ_NX; ++j) row[j] = x[j];
+        for (j = 0; j < FJ_NX; ++j) row[FJ_COL_Q + j] = x[j];
         if (k == pb->steps) break;
 
         fj_operator_update(&pb->outer, mem1, &head1, FJ_N, e);

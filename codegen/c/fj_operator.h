@@ -1,7 +1,7 @@
 /* Sampled fractional operators D^alpha for the fracjoint C harness.
  *
  * Every operator is linear: y_k = gain * u_k + history(memory), then the memory takes u_k.
- * Two kinds cover every method of fracjoint.derive.operators:
+ * Two kinds (fj_operator in fj_config.h) cover every method of fracjoint.derive.operators:
  *   FJ_GL      Grunwald-Letnikov: coefficients c_0..c_{L-1}; memory is a ring buffer of
  *              the last L-1 inputs per channel (full memory: L = number of samples).
  *   FJ_FILTER  a sampled linear filter x+ = A x + B u, y = C x + D u (Oustaloup, refined
@@ -13,17 +13,7 @@
 #ifndef FJ_OPERATOR_H
 #define FJ_OPERATOR_H
 
-#include "fj_model.h"
-
-typedef casadi_real fj_real;
-
-enum { FJ_GL = 0, FJ_FILTER = 1 };
-
-typedef struct {
-    int kind;           /* FJ_GL or FJ_FILTER */
-    int rows;           /* GL: L-1 remembered inputs; filter: number of states */
-    const fj_real *c;   /* coefficients, as described above */
-} fj_operator;
+#include "fj_config.h"
 
 /* Reals of memory an operator needs for `channels` signals (scratch included). */
 long fj_operator_memory_size(const fj_operator *op, int channels);

@@ -14,9 +14,8 @@
 
 #include "fj_closed_loop.h"
 
-/* Column blocks of an output row, FJ_N columns each (fj_closed_loop.h). */
-static const char *const COLUMNS[10] = {"q", "qdot", "theta", "thetadot", "i",
-                                        "u", "e", "i_d", "i_e", "v"};
+/* Column blocks of an output row, FJ_N columns each (fj_config.h). */
+static const char *const COLUMNS[FJ_NBLOCKS] = {FJ_COLUMN_BLOCKS};
 
 static int fail(const char *what, const char *name)
 {
@@ -86,7 +85,7 @@ int main(int argc, char **argv)
     p = dt ? read_field(in, "p", FJ_NP, &count) : NULL;
     k = p ? read_field(in, "k", FJ_NK, &count) : NULL;
     x0 = k ? read_field(in, "x0", FJ_NX, &count) : NULL;
-    traj = x0 ? read_field(in, "traj", 5, &count) : NULL;
+    traj = x0 ? read_field(in, "traj", FJ_NTRAJ, &count) : NULL;
     z0 = traj ? read_field(in, "z0", FJ_NZ, &count) : NULL;
     accel = z0 ? read_field(in, "accel_filtered", 1, &count) : NULL;
     if (accel == NULL || read_operator(in, "outer", &pb.outer, &c1)
@@ -102,7 +101,7 @@ int main(int argc, char **argv)
     pb.k = k;
     pb.x0 = x0;
     pb.q_ref = NULL;
-    for (i = 0; i < 5; ++i) pb.traj[i] = traj[i];
+    for (i = 0; i < FJ_NTRAJ; ++i) pb.traj[i] = traj[i];
     for (i = 0; i < FJ_NZ; ++i) pb.z0[i] = z0[i];
     pb.accel_filtered = *accel != 0;
 

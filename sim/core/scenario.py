@@ -1,6 +1,6 @@
 """Scenario files: what to simulate (model, trajectory, controller, operator, horizon).
 
-The schema is DESIGN.md's; every key is optional and defaults to the packaged ``paper``
+The schema is in docs/design.md; every key is optional and defaults to the packaged ``paper``
 scenario (``scenarios/paper.toml``). ``--set dotted.key=value`` overrides one key (the value
 is read as TOML, or as a bare string). Validation raises :class:`InputError` naming the
 file, the dotted key and what was expected.
@@ -11,8 +11,9 @@ from __future__ import annotations
 import copy
 import itertools
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -20,12 +21,13 @@ import numpy as np
 
 from fracjoint.derive.errors import InputError
 from fracjoint.derive.kinematics import Circle, check_reachable
-from fracjoint.derive.model import PARAM_BLOCKS, Model, load_model, packaged_model_path
+from fracjoint.derive.layout import PLANT_BLOCKS
+from fracjoint.derive.model import Model, load_model, packaged_model_path
 from fracjoint.derive.operators import OPERATOR_METHODS, OperatorSpec
 from fracjoint.derive.rational import DISCRETIZATIONS
 from fracjoint.derive.tomlfile import read_toml, tomllib
 
-PAPER_SCENARIO = Path(__file__).with_name("scenarios") / "paper.toml"
+PAPER_SCENARIO = Path(__file__).parents[1] / "scenarios" / "paper.toml"
 
 
 def _defaults() -> dict[str, Any]:
@@ -52,7 +54,7 @@ def _choice(*options: object):
 RULES: dict[str, dict[str, tuple]] = {
     "model": {"file": (lambda v: isinstance(v, str) and v != "", "a model file path or name")},
     "model.scale": {k: (_pos, "a finite positive factor on the model file's value")
-                    for k in ("gravity", *PARAM_BLOCKS)},
+                    for k in ("gravity", *PLANT_BLOCKS)},
     "trajectory": {
         "kind": _choice("circle"),
         "center": (lambda v: isinstance(v, list) and len(v) == 2 and all(map(_finite, v)),
@@ -128,11 +130,26 @@ class Scenario:
     q0_offset: np.ndarray
     source: str
     table: dict
+    base: Path | None = None  # folder that relative model paths are resolved against
 
     @property
     def steps(self) -> int:
         """Number of RK4 steps; samples are steps + 1 (k = 0..steps)."""
         return round(self.T / self.dt)
+
+    def updated(self, values: Mapping[str, Any]) -> Scenario:
+        """This scenario with some dotted keys set (``{"controller.Kp": 0.2}``), validated."""
+        table = copy.deepcopy(self.table)
+        for key, value in values.items():
+            set_key(table, key, value, self.source)
+        return scenario_from_table(table, self.source, self.base)
+
+    def value(self, key: str) -> Any:
+        """The value of a dotted key in the merged table (None when it is not set)."""
+        node: Any = self.table
+        for part in key.split("."):
+            node = node.get(part) if isinstance(node, dict) else None
+        return node
 
 
 def parse_assignment(text: str, source: str = "--set") -> tuple[str, Any]:
@@ -238,8 +255,7 @@ def scenario_from_table(table: dict, source: str, base: Path | None = None) -> S
     return Scenario(model=model, circle=circle, elbow=traj["elbow"], controller=controller,
                     operator=spec, T=float(sim["T"]), dt=float(sim["dt"]),
                     q0_offset=np.broadcast_to(np.asarray(offset, float), (n,)).copy(),
-                    source=source,
-                    table=table)
+                    source=source, table=table, base=base)
 
 
 def parse_sweep(texts: Iterable[str]) -> list[list[tuple[str, Any]]]:
@@ -316,6 +332,12 @@ def _merge(base: dict, top: dict) -> dict:
     return out
 
 
+@lru_cache(maxsize=32)
+def _load_model(path: str, mtime_ns: int) -> Model:
+    """A model file read once per version (sweeps and tuners re-validate scenarios often)."""
+    return load_model(path)
+
+
 def _resolve_model(name: str, source: str, base: Path | None) -> Model:
     candidates = [Path(name)] if Path(name).is_absolute() else []
     if base is not None and not candidates:
@@ -325,6 +347,6 @@ def _resolve_model(name: str, source: str, base: Path | None) -> Model:
     candidates.append(packaged)
     for path in candidates:
         if path.is_file():
-            return load_model(path)
+            return _load_model(str(path.resolve()), path.stat().st_mtime_ns)
     raise InputError(source, "model.file", "an existing model file (relative to the scenario) "
                      "or a packaged model name (two_link_paper, three_link)", name)

@@ -10,7 +10,7 @@ import numpy as np
 
 from fracjoint.derive.errors import InputError
 
-from .scenario import load_scenario
+from ..core.scenario import load_scenario
 
 AGREEMENT_FACTORS = (0.2, 0.6, 1.0, 1.4, 1.8)
 
@@ -28,7 +28,7 @@ def _pose(text: str | None, n: int) -> np.ndarray | None:
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
-    from .stability import check
+    from ..analysis.stability import check
 
     scenario = load_scenario(args.scenario, args.set)
     report = check(scenario, _pose(args.pose, scenario.model.n))
@@ -54,9 +54,9 @@ def _cmd_check(args: argparse.Namespace) -> int:
 
 
 def _cmd_agreement(args: argparse.Namespace) -> int:
-    from .agreement import agreement, agreement_table
+    from ..analysis.agreement import agreement, agreement_table
 
-    rows = agreement(args.scenario, tuple(args.set), args.factors)
+    rows = agreement(load_scenario(args.scenario, args.set), args.factors)
     print(json.dumps({"points": rows}) if args.json else agreement_table(rows), end="")
     if args.json:
         print()
@@ -66,10 +66,10 @@ def _cmd_agreement(args: argparse.Namespace) -> int:
 def _cmd_region(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from .region import parse_axis, region
+    from ..analysis.region import parse_axis, region
 
     x, y = parse_axis(args.x, "--x"), parse_axis(args.y, "--y")
-    summary = region(args.scenario, tuple(args.set), x, y, Path(args.out), args.workers)
+    summary = region(load_scenario(args.scenario, args.set), x, y, Path(args.out), args.workers)
     if args.json:
         print(json.dumps(summary))
     else:
@@ -79,7 +79,7 @@ def _cmd_region(args: argparse.Namespace) -> int:
 
 
 def _cmd_sensitivity(args: argparse.Namespace) -> int:
-    from .sensitivity import sensitivity, sensitivity_table
+    from ..analysis.sensitivity import sensitivity, sensitivity_table
 
     scenario = load_scenario(args.scenario, args.set)
     report = sensitivity(scenario, _pose(args.pose, scenario.model.n))

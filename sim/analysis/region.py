@@ -22,19 +22,25 @@ import numpy as np
 
 from fracjoint.derive.errors import InputError
 
-from .io import save_figure, write_csv, write_json
-from .scenario import KEYS, load_scenario
+from ..core.io import save_figure, write_csv, write_json
+from ..core.scenario import KEYS, Scenario
 from .stability import LinearLoop, frequency_response, linear_loop, refined_response, winding
 
 
 @dataclass(frozen=True)
 class Axis:
+    """Scenario keys that move together over a grid of values."""
+
     keys: tuple[str, ...]
-    values: np.ndarray
+    grid: np.ndarray
 
     @property
     def label(self) -> str:
         return "+".join(self.keys)
+
+    def assignments(self, value: float) -> dict[str, float]:
+        """Every key of the axis at ``value``."""
+        return {k: float(value) for k in self.keys}
 
 
 def parse_axis(text: str, flag: str) -> Axis:
@@ -55,36 +61,30 @@ def parse_axis(text: str, flag: str) -> Axis:
     return Axis(keys, np.linspace(lo, hi, n))
 
 
-def _overrides(axis: Axis, value: float) -> list[str]:
-    return [f"{k}={float(value)!r}" for k in axis.keys]
-
-
-def _theta(scenario: str | None, sets: tuple[str, ...], x: Axis, y: Axis, xv: float,
-           yv: float) -> np.ndarray:
+def _theta(scenario: Scenario, x: Axis, y: Axis, xv: float, yv: float) -> np.ndarray:
     """θ of the scenario with the x keys at ``xv`` and the y keys at ``yv``."""
-    return linear_loop(load_scenario(scenario, [*sets, *_overrides(x, xv),
-                                                *_overrides(y, yv)])).theta
+    return linear_loop(scenario.updated({**x.assignments(xv), **y.assignments(yv)})).theta
 
 
-def _corners(scenario, sets, x: Axis, y: Axis) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _corners(scenario: Scenario, x: Axis, y: Axis) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """θ at (x0, y0), (x1, y0) and (x0, y1): the basis for interpolation and boundaries."""
-    (x0, x1), (y0, y1) = x.values[[0, -1]], y.values[[0, -1]]
-    return (_theta(scenario, sets, x, y, x0, y0), _theta(scenario, sets, x, y, x1, y0),
-            _theta(scenario, sets, x, y, x0, y1))
+    (x0, x1), (y0, y1) = x.grid[[0, -1]], y.grid[[0, -1]]
+    return (_theta(scenario, x, y, x0, y0), _theta(scenario, x, y, x1, y0),
+            _theta(scenario, x, y, x0, y1))
 
 
-def _thetas(scenario, sets, x: Axis, y: Axis, corners) -> np.ndarray:
+def _thetas(scenario: Scenario, x: Axis, y: Axis, corners) -> np.ndarray:
     """θ at every grid point, shape (Ny, Nx, len θ); affine keys are interpolated."""
-    (x0, x1), (y0, y1) = x.values[[0, -1]], y.values[[0, -1]]
+    (x0, x1), (y0, y1) = x.grid[[0, -1]], y.grid[[0, -1]]
     t00, t10, t01 = corners
     dx, dy = (t10 - t00) / (x1 - x0), (t01 - t00) / (y1 - y0)
     xm, ym = 0.37 * x0 + 0.63 * x1, 0.71 * y0 + 0.29 * y1
-    probe = _theta(scenario, sets, x, y, xm, ym)
+    probe = _theta(scenario, x, y, xm, ym)
     if np.allclose(probe, t00 + (xm - x0) * dx + (ym - y0) * dy, rtol=1e-12, atol=1e-14):
-        return (t00[None, None, :] + (x.values[None, :, None] - x0) * dx[None, None, :]
-                + (y.values[:, None, None] - y0) * dy[None, None, :])
-    return np.array([[_theta(scenario, sets, x, y, xv, yv) for xv in x.values]
-                     for yv in y.values])
+        return (t00[None, None, :] + (x.grid[None, :, None] - x0) * dx[None, None, :]
+                + (y.grid[:, None, None] - y0) * dy[None, None, :])
+    return np.array([[_theta(scenario, x, y, xv, yv) for xv in x.grid]
+                     for yv in y.grid])
 
 
 def _classify(args) -> list[int]:
@@ -115,13 +115,12 @@ def d_decomposition(delta: Callable[[np.ndarray, float, float], np.ndarray], w: 
     return xs, ys
 
 
-def region(scenario: str | None, sets: tuple[str, ...], x: Axis, y: Axis, out: Path,
-           workers: int | None = None, progress: bool = True) -> dict:
+def region(scenario: Scenario, x: Axis, y: Axis, out: Path, workers: int | None = None,
+           progress: bool = True) -> dict:
     """Classify the grid, find boundary curves, write region.csv, region.png, region.json."""
-    base = load_scenario(scenario, sets)
-    n = base.model.n
-    corners = _corners(scenario, sets, x, y)  # validates both axes before anything is written
-    thetas = _thetas(scenario, sets, x, y, corners)
+    n = scenario.model.n
+    corners = _corners(scenario, x, y)  # validates both axes before anything is written
+    thetas = _thetas(scenario, x, y, corners)
     flat = thetas.reshape(-1, thetas.shape[-1])
     workers = max(1, workers or os.cpu_count() or 1)
     chunks = [(n, c) for c in np.array_split(flat, max(1, min(len(flat), workers * 8)))]
@@ -138,10 +137,10 @@ def region(scenario: str | None, sets: tuple[str, ...], x: Axis, y: Axis, out: P
                 bar.update(len(chunk))
     if bar is not None:
         bar.close()
-    Z = np.array(counts).reshape(len(y.values), len(x.values))
+    Z = np.array(counts).reshape(len(y.grid), len(x.grid))
     curves = _boundaries(n, x, y, corners)
-    operating = [_value(base.table, x.keys[0]), _value(base.table, y.keys[0])]
-    X, Y = np.meshgrid(x.values, y.values)
+    operating = [_number(scenario.value(x.keys[0])), _number(scenario.value(y.keys[0]))]
+    X, Y = np.meshgrid(x.grid, y.grid)
     write_csv(out / "region.csv", {"x": X.ravel(), "y": Y.ravel(),
                                    "stable": (Z.ravel() == 0).astype(float),
                                    "unstable_roots": Z.ravel().astype(float)})
@@ -156,17 +155,14 @@ def region(scenario: str | None, sets: tuple[str, ...], x: Axis, y: Axis, out: P
     return summary
 
 
-def _value(table: dict, key: str) -> float | None:
-    node = table
-    for part in key.split("."):
-        node = node.get(part, {}) if isinstance(node, dict) else {}
-    return float(node) if isinstance(node, int | float) else None
+def _number(value: object) -> float | None:
+    return float(value) if isinstance(value, int | float) else None
 
 
 def _boundaries(n: int, x: Axis, y: Axis, corners) -> dict[int, tuple]:
     """Per joint, the D-decomposition curve when the keys enter Δ_j linearly."""
     w = np.logspace(-4, 6, 4000)
-    (x0, x1), (y0, y1) = x.values[[0, -1]], y.values[[0, -1]]
+    (x0, x1), (y0, y1) = x.grid[[0, -1]], y.grid[[0, -1]]
     tb, tx, ty = corners
     curves = {}
     for j in range(n):
@@ -189,13 +185,13 @@ def _plot(path: Path, x: Axis, y: Axis, Z, curves, operating) -> None:
     from matplotlib.colors import ListedColormap
 
     fig, ax = plt.subplots(figsize=(6.4, 5.0))
-    ax.pcolormesh(x.values, y.values, (Z == 0).astype(float), shading="nearest",
+    ax.pcolormesh(x.grid, y.grid, (Z == 0).astype(float), shading="nearest",
                   cmap=ListedColormap(["#f4c7c3", "#c8e6c9"]), vmin=0, vmax=1)
     for j, (cx, cy) in curves.items():
         ax.plot(cx, cy, lw=1.4, label=f"joint {j + 1} decoupled boundary (D-decomposition)")
     if None not in operating:
         ax.plot(*operating, "k*", ms=13, label="scenario's operating point")
-    ax.set(xlim=(x.values[0], x.values[-1]), ylim=(y.values[0], y.values[-1]),
+    ax.set(xlim=(x.grid[0], x.grid[-1]), ylim=(y.grid[0], y.grid[-1]),
            xlabel=x.label, ylabel=y.label,
            title="MIMO stability (green: stable, red: unstable)")
     ax.legend(fontsize=8, loc="best")

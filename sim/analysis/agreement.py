@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from .scenario import load_scenario
-from .simulate import simulate
+from ..core.scenario import Scenario
+from ..core.simulate import simulate
 from .stability import check
 
-HOLD = ("trajectory.period=1e9", "controller.v_max=1e9", "simulation.q0_offset=0.01",
-        "simulation.T=12.0", 'operator.method="oustaloup"')
+HOLD = {"trajectory.period": 1e9, "controller.v_max": 1e9, "simulation.q0_offset": 0.01,
+        "simulation.T": 12.0, "operator.method": "oustaloup"}
 
 
 def outcome(result) -> str:
@@ -30,14 +30,15 @@ def outcome(result) -> str:
     return "stable" if e[2 * third:].max() < e[third:2 * third].max() else "unstable"
 
 
-def agreement(scenario: str | None, overrides: tuple[str, ...], factors) -> list[dict]:
+def agreement(scenario: Scenario, factors) -> list[dict]:
+    """For both controllers and each estimate factor on (Jm, Bm, K): prediction and outcome."""
     rows = []
     for kind in ("fractional", "integer"):
         for f in factors:
-            sets = [*overrides, f'controller.kind="{kind}"',
-                    *(f"controller.estimates.{p}={f}" for p in ("Jm", "Bm", "K"))]
-            predicted = check(load_scenario(scenario, sets))
-            result = simulate(load_scenario(scenario, [*sets, *HOLD]), progress=False)
+            values = {"controller.kind": kind,
+                      **{f"controller.estimates.{p}": f for p in ("Jm", "Bm", "K")}}
+            predicted = check(scenario.updated(values))
+            result = simulate(scenario.updated({**values, **HOLD}), progress=False)
             sim = outcome(result)
             pm = min((j["phase_margin_deg"] for j in predicted["joints"]
                       if j["phase_margin_deg"] is not None), default=None)

@@ -25,7 +25,7 @@ from fracjoint.derive.operators import (
 )
 from fracjoint.derive.rational import DISCRETIZATIONS
 
-from .io import save_figure, write_csv
+from ..core.io import save_figure, write_csv
 
 
 @dataclass(frozen=True)

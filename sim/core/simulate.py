@@ -16,6 +16,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from fracjoint.derive import layout
 from fracjoint.derive.dynamics import derive_plant
 from fracjoint.derive.errors import InputError
 
@@ -29,7 +30,7 @@ SIGNALS = ("q", "q_d", "qdot", "theta", "thetadot", "i", "i_d", "i_e", "u", "v",
 
 @dataclass
 class SimResult:
-    """A finished run: the signals, the reference and the metrics of DESIGN.md."""
+    """A finished run: the signals, the reference and the metrics (docs/design.md)."""
 
     scenario: Scenario
     backend: str
@@ -81,8 +82,7 @@ def run_casadi(loop: ClosedLoop, progress: bool = True) -> Trace:
     n, steps, h = loop.n, sc.steps, sc.dt
     fun = loop.step
     q_d = loop.reference.q
-    nx = 5 * n
-    x = np.empty((steps + 1, nx))
+    x = np.empty((steps + 1, layout.state(n).size))
     out = {k: np.empty((steps + 1, n)) for k in ("u", "e", "i_d", "i_e", "v")}
     x[0], mem = loop.x0, ca.DM(loop.mem0)
     # Convert the constant inputs once: numpy -> DM conversion would dominate each call.
@@ -120,23 +120,24 @@ def _run_compiled(loop: ClosedLoop, progress: bool = True) -> Trace:
 
 BACKENDS: dict[str, Callable[[ClosedLoop, bool], Trace]] = {"casadi": run_casadi,
                                                              "compiled": _run_compiled}
+DEFAULT_BACKEND = "casadi"
 
 
-def simulate(scenario: Scenario, backend: str = "casadi", progress: bool = True) -> SimResult:
+def simulate(scenario: Scenario, backend: str = DEFAULT_BACKEND, progress: bool = True
+             ) -> SimResult:
     """Run ``scenario`` on ``backend`` and return the result with its metrics."""
     if backend not in BACKENDS:
-        raise InputError("--backend", "backend", "one of " + ", ".join(BACKENDS), backend)
+        raise InputError(None, "backend", "one of " + ", ".join(BACKENDS), backend)
     loop = build_closed_loop(scenario)
     trace = BACKENDS[backend](loop, progress)
     n = scenario.model.n
     samples = trace.x.shape[0]
     t = np.arange(samples) * scenario.dt
-    x = trace.x
-    signals = {"q": x[:, :n], "qdot": x[:, n:2 * n], "theta": x[:, 2 * n:3 * n],
-               "thetadot": x[:, 3 * n:4 * n], "i": x[:, 4 * n:],
+    x = layout.state(n).split(trace.x.T)
+    signals = {**{name: x[name].T for name in layout.STATE_BLOCKS},
                "q_d": loop.reference.q[:samples], "u": trace.u, "v": trace.v, "e": trace.e,
                "i_d": trace.i_d, "i_e": trace.i_e}
-    task = np.asarray(derive_plant(n).fk(x[:, :n].T, loop.p)).T
+    task = np.asarray(derive_plant(n).fk(x["q"], loop.p)).T
     return SimResult(scenario=scenario, backend=backend, t=t, signals=signals, task=task,
                      target=loop.reference.x[:samples], diverged=trace.diverged,
                      t_end=trace.t_end, steps=trace.steps, wall_s=trace.wall_s)

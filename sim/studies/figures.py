@@ -11,8 +11,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from .io import save_figure
-from .simulate import SimResult
+from ..core.io import save_figure
+from ..core.simulate import SimResult
 
 STYLE = {"fractional": dict(color="C0", lw=1.3), "integer": dict(color="C3", lw=1.1, ls="--")}
 FIGURES = {

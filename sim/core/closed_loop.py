@@ -12,7 +12,8 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from fracjoint.derive.controller import Controller, build_controller, pack_gains
+from fracjoint.derive import layout
+from fracjoint.derive.controller import Controller, build_controller
 from fracjoint.derive.dynamics import derive_plant, rk4_step
 from fracjoint.derive.kinematics import JointReference, circle_reference
 from fracjoint.derive.operators import FilterOperator, SampledOperator, make_operator
@@ -77,15 +78,14 @@ def operators(scenario: Scenario) -> tuple[SampledOperator, SampledOperator]:
 
 
 def initial_state(scenario: Scenario, q0: np.ndarray) -> np.ndarray:
-    """Rest at static equilibrium holding q0: θ = q + K⁻¹ g(q), i = km⁻¹ g(q) (DESIGN.md).
+    """Rest at static equilibrium holding q0: θ = q + K⁻¹ g(q), i = km⁻¹ g(q).
 
     ``q0`` is the reference's start plus the scenario's ``simulation.q0_offset``.
     """
     model = scenario.model
     g = np.asarray(derive_plant(model.n).gravity(q0, model.params())).ravel()
-    n = model.n
-    return np.concatenate([q0, np.zeros(n), q0 + g / np.asarray(model.K), np.zeros(n),
-                           g / np.asarray(model.km)])
+    return layout.state(model.n).pack({"q": q0, "qdot": 0.0, "theta": q0 + g / np.asarray(model.K),
+                                       "thetadot": 0.0, "i": g / np.asarray(model.km)})
 
 
 def closed_loop_step(n: int, controller_step: ca.Function) -> ca.Function:
@@ -93,8 +93,8 @@ def closed_loop_step(n: int, controller_step: ca.Function) -> ca.Function:
     plant = derive_plant(n)
     rk4 = rk4_step(plant.ode)
     size = controller_step.size1_in
-    x, mem, q_d = ca.MX.sym("x", 5 * n), ca.MX.sym("mem", size(3)), ca.MX.sym("q_d", n)
-    p, k = ca.MX.sym("p", 11 * n + 1), ca.MX.sym("k", size(4))
+    x, mem, q_d = ca.MX.sym("x", plant.nx), ca.MX.sym("mem", size(3)), ca.MX.sym("q_d", n)
+    p, k = ca.MX.sym("p", layout.plant_params(n).size), ca.MX.sym("k", size(4))
     c1, c2 = ca.MX.sym("c1", size(5)), ca.MX.sym("c2", size(6))
     phi, h = ca.MX.sym("phi", n), ca.MX.sym("h")
     thdd = plant.motor_accel(x, p)  # measured exactly
@@ -111,9 +111,9 @@ def controller_parameters(scenario: Scenario) -> np.ndarray:
     model, ctrl = scenario.model, scenario.controller
     est = ctrl.estimates
     gains = {"Kp": ctrl.Kp, "Ki": ctrl.Ki, "K1": ctrl.K1, "v_max": ctrl.v_max,
-             **{f"{p}_hat": est[p] * np.asarray(getattr(model, p))
-                for p in ("Jm", "Bm", "K", "km")}}
-    return pack_gains(model.n, gains, ctrl.accel_tau)
+             "accel_tau": ctrl.accel_tau, **{f"{p}_hat": est[p] * np.asarray(getattr(model, p))
+                                             for p in ("Jm", "Bm", "K", "km")}}
+    return layout.controller_params(model.n).pack(gains)
 
 
 def build_closed_loop(scenario: Scenario) -> ClosedLoop:
@@ -127,5 +127,6 @@ def build_closed_loop(scenario: Scenario) -> ClosedLoop:
     x0 = initial_state(scenario, ref.q[0] + scenario.q0_offset)
     return ClosedLoop(scenario=scenario, controller=controller,
                       step=closed_loop_step(n, controller.step), reference=ref, x0=x0,
-                      mem0=controller.initial_memory(x0[3 * n:4 * n]), p=model.params(),
+                      mem0=controller.initial_memory(layout.state(n).split(x0)["thetadot"]),
+                      p=model.params(),
                       k=controller_parameters(scenario))

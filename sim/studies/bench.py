@@ -18,14 +18,13 @@ from pathlib import Path
 import numpy as np
 import sympy as sp
 
-from fracjoint.derive.controller import split_gains
+from fracjoint.derive import layout
 from fracjoint.derive.gl import GLStream
-from fracjoint.derive.model import PARAM_BLOCKS, split_params
 from fracjoint.derive.operators import GLOperator
 
-from .closed_loop import ClosedLoop, build_closed_loop
-from .scenario import load_scenario
-from .simulate import BACKENDS
+from ..core.closed_loop import ClosedLoop, build_closed_loop
+from ..core.scenario import load_scenario
+from ..core.simulate import BACKENDS
 
 METHODS = ("gl-short", "oustaloup")
 
@@ -44,19 +43,19 @@ class NumpyLoop:
         self.loop, n = loop, loop.n
         eqs = symbolic_dynamics(n)
         q, dq = sp.symbols(f"q1:{n + 1}"), sp.symbols(f"dq1:{n + 1}")
-        params = [sp.Symbol("g")] + [sp.Symbol(f"{k}{j + 1}") for k in PARAM_BLOCKS
+        params = [sp.Symbol("g")] + [sp.Symbol(f"{k}{j + 1}") for k in layout.PLANT_BLOCKS
                                      for j in range(n)]
         self.D = sp.lambdify([q, params], eqs["D"], "numpy")
         self.h = sp.lambdify([q, dq, params], eqs["Cqd"] + eqs["g"], "numpy")
         p = loop.p
         self.params = list(p)
-        blocks = split_params(p, n)
+        blocks = layout.plant_params(n).split(p)
         self.K, self.Jm, self.Bm, self.km = blocks["K"], blocks["Jm"], blocks["Bm"], blocks["km"]
         self.R, self.L, self.kb = blocks["R"], blocks["L"], blocks["kb"]
 
     def ode(self, x, u):
-        n = self.loop.n
-        q, qd, th, thd, i = x[:n], x[n:2 * n], x[2 * n:3 * n], x[3 * n:4 * n], x[4 * n:]
+        s = layout.state(self.loop.n).split(x)
+        q, qd, th, thd, i = (s[name] for name in layout.STATE_BLOCKS)
         spring = self.K * (th - q)
         qdd = np.linalg.solve(np.array(self.D(q, self.params), float),
                               spring - np.array(self.h(q, qd, self.params), float).ravel())
@@ -66,14 +65,15 @@ class NumpyLoop:
     def run(self, steps: int) -> float:
         """Wall time of ``steps`` closed-loop steps."""
         loop, n = self.loop, self.loop.n
-        g = split_gains(loop.k, n)
+        g = layout.controller_params(n).split(loop.k)
         Kp, Ki, K1, vmax = g["Kp"], g["Ki"], g["K1"], g["v_max"]
         Jh, Bh, Kh, kmh = g["Jm_hat"], g["Bm_hat"], g["K_hat"], g["km_hat"]
         ops = [_NumpyOperator(op, n) for op in (loop.controller.outer, loop.controller.inner)]
         x, h = loop.x0.copy(), loop.scenario.dt
         start = time.perf_counter()
         for step in range(steps):
-            q, th, thd, i = x[:n], x[2 * n:3 * n], x[3 * n:4 * n], x[4 * n:]
+            s = layout.state(n).split(x)
+            q, th, thd, i = s["q"], s["theta"], s["thetadot"], s["i"]
             thdd = (self.km * i - self.Bm * thd - self.K * (th - q)) / self.Jm
             e = loop.reference.q[step] - q
             z1 = ops[0].output(e)
@@ -126,11 +126,11 @@ def bench(numpy_steps: int = 1000) -> dict:
         report["compiled_steps_per_s"][method] = _steps_per_s(loop, "compiled", 7)
         report["casadi_steps_per_s"][method] = _steps_per_s(loop, "casadi", 1)
         report["numpy_steps_per_s"][method] = numpy_steps / NumpyLoop(loop).run(numpy_steps)
-    from .region import parse_axis, region
+    from ..analysis.region import parse_axis, region
 
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
-        region(None, (), parse_axis("controller.Kp=0.02:0.6:100", "--x"),
+        region(load_scenario(), parse_axis("controller.Kp=0.02:0.6:100", "--x"),
                parse_axis("controller.Ki=0.05:2.0:100", "--y"), Path(tmp), progress=False)
         report["region_100x100_s"] = time.perf_counter() - start
     report["compiled_over_casadi"] = {m: report["compiled_steps_per_s"][m]

@@ -10,10 +10,11 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from .batch import job, run_batch
+from ..core.batch import run_batch
+from ..core.io import write_json, write_text
+from ..core.scenario import Scenario
+from ..core.simulate import DEFAULT_BACKEND, SimResult
 from .figures import paper_figures
-from .io import write_json, write_text
-from .simulate import SimResult
 
 CASES = (("estimates 0.2 x (Jm, Bm, K)", 0.2), ("estimates 1.8 x (Jm, Bm, K)", 1.8),
          ("exact estimates", 1.0))
@@ -21,22 +22,26 @@ KINDS = ("fractional", "integer")
 TABLE_KEYS = ("diverged", "t_end", "e_rms", "e_max", "e_final", "task_max", "u_max", "ie_max")
 
 
-def case_overrides(factor: float, kind: str) -> list[str]:
-    return [f'controller.kind="{kind}"', "controller.estimates.km=1.0",
-            *(f"controller.estimates.{p}={factor}" for p in ("Jm", "Bm", "K"))]
+def case_values(factor: float, kind: str) -> dict:
+    """The scenario keys of one case: the controller kind and the estimate factors."""
+    return {"controller.kind": kind, "controller.estimates.km": 1.0,
+            **{f"controller.estimates.{p}": factor for p in ("Jm", "Bm", "K")}}
 
 
-def reproduce(out: Path, scenario: str | None = None, overrides: tuple[str, ...] = (),
-              backend: str = "casadi") -> dict:
-    """Run the study, write figures, ``metrics.json`` and ``report.md``; return the metrics."""
+def reproduce(out: Path, scenario: Scenario, backend: str = DEFAULT_BACKEND,
+              label: str = "paper (packaged)") -> dict:
+    """Run the study, write figures, ``metrics.json`` and ``report.md``; return the metrics.
+
+    ``label`` names the scenario in the report and the metrics.
+    """
     start = time.perf_counter()
-    jobs = [job(scenario, [*overrides, *case_overrides(f, k)]) for _, f in CASES for k in KINDS]
-    results = run_batch(jobs, backend)
+    results = run_batch([scenario.updated(case_values(f, k)) for _, f in CASES for k in KINDS],
+                        backend)
     grouped = [(title, results[2 * c: 2 * c + 2]) for c, (title, _) in enumerate(CASES)]
     figures = paper_figures(grouped, out)
     sc = results[0].scenario
     metrics = {
-        "scenario": scenario or "paper (packaged)",
+        "scenario": label,
         "operator": sc.operator.method,
         "backend": backend,
         "cases": [{"case": title, "factor": factor,

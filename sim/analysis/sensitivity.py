@@ -17,9 +17,10 @@ import math
 import casadi as ca
 import numpy as np
 
-from fracjoint.derive.stability import loop_functions, theta_names
+from fracjoint.derive import layout
+from fracjoint.derive.stability import loop_functions
 
-from .scenario import Scenario
+from ..core.scenario import Scenario
 from .stability import (
     LinearLoop,
     argument_principle,
@@ -50,7 +51,7 @@ def margin_functions(n: int, joint: int) -> ca.Function:
 def sensitivity(scenario: Scenario, pose: np.ndarray | None = None) -> dict:
     """Margins, their derivatives and the distances to the boundary (JSON report)."""
     loop = linear_loop(scenario, pose)
-    names = theta_names(loop.n)
+    names = layout.loop_params(loop.n).names()
     joints = []
     for j, m in enumerate(margins(loop)):
         if m["crossover_rad_s"] is None:

@@ -1,7 +1,8 @@
-"""The ``fracjoint`` command line: one sub-command per job (DESIGN.md, CLI contract).
+"""The ``fracjoint`` command line: one sub-command per job (CLI contract: docs/design.md).
 
 Exit codes: 0 success, 1 the check or analysis says "no", 2 bad input (a one-line message
-naming the file, key and what was expected; never a traceback).
+naming the file, key and what was expected; never a traceback), 3 the environment lacks
+something (a C compiler, an optional extra; the message says how to install it).
 """
 
 from __future__ import annotations
@@ -11,9 +12,13 @@ import sys
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 
-from fracjoint.derive.errors import InputError
+from fracjoint.codegen.generate import PRECISIONS
+from fracjoint.derive.errors import EnvironmentFailure, InputError
+from fracjoint.derive.operators import OPERATOR_METHODS, OperatorSpec
+from fracjoint.derive.rational import DISCRETIZATIONS
 
-from .stability_cli import add_stability
+from ..core.simulate import BACKENDS, DEFAULT_BACKEND
+from .stability import add_stability
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -46,10 +51,8 @@ def _cmd_operator(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from fracjoint.derive.operators import OPERATOR_METHODS, OperatorSpec
-
-    from . import operator_report as rep
-    from .io import write_text
+    from ..core.io import write_text
+    from ..studies import operator_report as rep
 
     methods = list(OPERATOR_METHODS) if args.method == "all" else [args.method]
     spec = OperatorSpec(memory=args.memory, band=tuple(args.band), order=args.order,
@@ -72,9 +75,7 @@ def _cmd_operator(args: argparse.Namespace) -> int:
 
 
 def _add_operator(sub: argparse._SubParsersAction) -> Handler:
-    from fracjoint.derive.operators import OPERATOR_METHODS
-    from fracjoint.derive.rational import DISCRETIZATIONS
-
+    spec = OperatorSpec()
     p = sub.add_parser(
         "operator", help="inspect a fractional-operator approximation against the ideal operator",
         description="Compare a sampled D^alpha with the exact operator: step response against "
@@ -85,14 +86,15 @@ def _add_operator(sub: argparse._SubParsersAction) -> Handler:
     p.add_argument("--method", required=True, choices=[*OPERATOR_METHODS, "all"])
     p.add_argument("--alpha", required=True, type=float, nargs="+", metavar="A",
                    help="order(s) alpha; the controller's integrals are alpha = -lambda")
-    p.add_argument("--band", type=float, nargs=2, default=[1e-3, 1e3], metavar=("LO", "HI"),
-                   help="rational methods: fitting band in rad/s (default 1e-3 1e3)")
-    p.add_argument("--order", type=int, default=5, metavar="N",
-                   help="rational methods: 2N+1 pole/zero pairs (default 5)")
-    p.add_argument("--memory", type=float, default=1.0, metavar="SEC",
-                   help="gl-short: memory length in seconds (default 1)")
-    p.add_argument("--discretization", choices=DISCRETIZATIONS, default="tustin",
-                   help="rational methods: tustin (prewarped at the band centre) or zoh")
+    p.add_argument("--band", type=float, nargs=2, default=list(spec.band), metavar=("LO", "HI"),
+                   help="rational methods: fitting band in rad/s (default %(default)s)")
+    p.add_argument("--order", type=int, default=spec.order, metavar="N",
+                   help="rational methods: 2N+1 pole/zero pairs (default %(default)s)")
+    p.add_argument("--memory", type=float, default=spec.memory, metavar="SEC",
+                   help="gl-short: memory length in seconds (default %(default)s)")
+    p.add_argument("--discretization", choices=DISCRETIZATIONS, default=spec.discretization,
+                   help="rational methods: tustin (prewarped at the band centre) or zoh "
+                   "(default %(default)s)")
     p.add_argument("--dt", type=float, default=1e-3, metavar="H", help="sample step (s)")
     p.add_argument("--T", type=float, default=10.0, metavar="T", help="horizon (s)")
     p.add_argument("--K", type=float, default=1.0, help="relaxation gain (default 1)")
@@ -105,28 +107,28 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from .scenario import load_scenario, parse_sweep
-    from .simulate import simulate
+    from ..core.scenario import load_scenario, parse_sweep
+    from ..core.simulate import simulate
 
+    scenario = load_scenario(args.scenario, args.set)
     if args.sweep:
-        return _sweep(args, parse_sweep(args.sweep))
-    result = simulate(load_scenario(args.scenario, args.set), args.backend)
+        return _sweep(args, scenario, parse_sweep(args.sweep))
+    result = simulate(scenario, args.backend)
     if args.out:
         result.save(Path(args.out))
     print(json.dumps(result.metrics, indent=None if args.json else 2))
     return 1 if args.assert_stable and result.diverged else 0
 
 
-def _sweep(args: argparse.Namespace, grid: list) -> int:
+def _sweep(args: argparse.Namespace, scenario, grid: list) -> int:
     import json
     from pathlib import Path
 
-    from .batch import job, run_batch
-    from .io import write_csv, write_json
+    from ..core.batch import run_batch
+    from ..core.io import write_csv, write_json
 
-    jobs = [job(args.scenario, [*args.set, *(f"{k}={json.dumps(v)}" for k, v in point)])
-            for point in grid]
-    results = run_batch(jobs, args.backend, workers=args.workers)
+    scenarios = [scenario.updated(dict(point)) for point in grid]  # all validated first
+    results = run_batch(scenarios, args.backend, workers=args.workers)
     rows = [{**{k: v for k, v in point}, **res.metrics} for point, res in zip(grid, results,
                                                                             strict=True)]
     if args.out:
@@ -146,8 +148,8 @@ def _scenario_options(p: argparse.ArgumentParser, backend: bool = True) -> None:
                    help="override one scenario key by its dotted path (repeatable), e.g. "
                    "controller.kind=integer")
     if backend:
-        p.add_argument("--backend", choices=["casadi", "compiled"], default="casadi",
-                       help="simulation backend (default casadi)")
+        p.add_argument("--backend", choices=list(BACKENDS), default=DEFAULT_BACKEND,
+                       help="simulation backend (default %(default)s)")
 
 
 def _add_simulate(sub: argparse._SubParsersAction) -> Handler:
@@ -172,9 +174,12 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from .reproduce import metrics_table, reproduce
+    from ..core.scenario import load_scenario
+    from ..studies.reproduce import metrics_table, reproduce
 
-    metrics = reproduce(Path(args.out), args.scenario, tuple(args.set), args.backend)
+    label = (args.scenario or "paper (packaged)") + (" (with --set)" if args.set else "")
+    metrics = reproduce(Path(args.out), load_scenario(args.scenario, args.set), args.backend,
+                        label)
     if args.json:
         print(json.dumps(metrics))
     else:
@@ -204,6 +209,10 @@ def _cmd_generate(args: argparse.Namespace) -> int:
 
     model = load_model(args.model)
     out = Path(args.out) if args.out else gen.default_generated_dir()
+    if not args.out and not args.check and not gen.is_source_checkout(out):
+        raise InputError("command line", "--out", "an output folder: without --out, generate "
+                         "writes the generated/ folder of a source checkout only, and this "
+                         f"installation's ({out}) is an installed package")
     if args.check:
         result = gen.check(model, out, args.precision)
         if not result.stale:
@@ -230,12 +239,12 @@ def _add_generate(sub: argparse._SubParsersAction) -> Handler:
                        "acceleration, forward kinematics, controller, reference) and "
                        "manifest.json for a model. Deterministic and atomic.")
     p.add_argument("--model", metavar="FILE", help="model TOML file (default: the paper's robot)")
-    p.add_argument("--out", metavar="DIR", help="output folder (default: the package's "
-                   "generated/ folder, the repository's in a checkout)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default: generated/ of the "
+                   "source checkout; an installed package needs --out)")
     p.add_argument("--check", action="store_true",
                    help="regenerate in a temporary folder and compare; exit 1 if stale")
-    p.add_argument("--precision", choices=["double", "float"], default="double",
-                   help="floating-point type of the generated code (default double)")
+    p.add_argument("--precision", choices=PRECISIONS, default=PRECISIONS[0],
+                   help="floating-point type of the generated code (default %(default)s)")
     return _cmd_generate
 
 
@@ -250,9 +259,9 @@ def _cmd_build(args: argparse.Namespace) -> int:
     generated = Path(args.generated) if args.generated else default_generated_dir()
     result = build(generated, Path(args.out) if args.out else None, sanitize=args.sanitize)
     if args.scenario or args.set:
-        from .closed_loop import build_closed_loop
-        from .compiled import write_run_file
-        from .scenario import load_scenario
+        from ..core.closed_loop import build_closed_loop
+        from ..core.compiled import write_run_file
+        from ..core.scenario import load_scenario
 
         scenario = load_scenario(args.scenario, args.set)
         if scenario.model.n != result.links:
@@ -284,7 +293,7 @@ def _add_build(sub: argparse._SubParsersAction) -> Handler:
 def _cmd_bench(args: argparse.Namespace) -> int:
     import json
 
-    from .bench import bench, table
+    from ..studies.bench import bench, table
 
     report = bench()
     print(json.dumps(report) if args.json else table(report), end="\n" if args.json else "")
@@ -325,6 +334,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except InputError as exc:
         print(f"fracjoint {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except EnvironmentFailure as exc:
+        print(f"fracjoint {args.command}: environment: {exc}", file=sys.stderr)
+        return 3
 
 
 def run() -> None:

@@ -25,33 +25,38 @@ import numpy as np
 from numpy.polynomial import Polynomial
 from scipy.optimize import brentq
 
-from fracjoint.derive.controller import split_gains
+from fracjoint.derive import layout
 from fracjoint.derive.dynamics import derive_plant
 from fracjoint.derive.kinematics import circle_reference
-from fracjoint.derive.model import split_params
 from fracjoint.derive.stability import loop_functions
 
-from .closed_loop import controller_parameters
-from .scenario import Scenario
+from ..core.closed_loop import controller_parameters
+from ..core.scenario import Scenario
 
 W_MIN, W_MAX, POINTS = 1e-6, 1e7, 1500
 
 
 @dataclass(frozen=True)
 class LinearLoop:
-    """The numbers θ of a scenario's linearised loop (layout of LoopSymbols)."""
+    """The numbers θ of a scenario's linearised loop (layout :func:`layout.loop_params`)."""
 
     n: int
     theta: np.ndarray
 
     @property
+    def parts(self) -> dict:
+        """Named views into θ: ``p``, ``k``, ``lambda1``, ``lambda2``, ``q``."""
+        return layout.loop_params(self.n).split(self.theta)
+
+    @property
     def pose(self) -> np.ndarray:
-        """The operating pose q* (the last n entries of θ)."""
-        return self.theta[-self.n:]
+        """The operating pose q*."""
+        return self.parts["q"]
 
     @property
     def lambdas(self) -> tuple[float, float]:
-        return float(self.theta[19 * self.n + 2]), float(self.theta[19 * self.n + 3])
+        parts = self.parts
+        return float(parts["lambda1"]), float(parts["lambda2"])
 
 
 def linear_loop(scenario: Scenario, pose: np.ndarray | None = None) -> LinearLoop:
@@ -61,8 +66,8 @@ def linear_loop(scenario: Scenario, pose: np.ndarray | None = None) -> LinearLoo
     if pose is None:
         pose = circle_reference(model, scenario.circle, [0.0], elbow=scenario.elbow).q[0]
     lam1, lam2 = ctrl.orders
-    k = controller_parameters(scenario)
-    theta = np.concatenate([model.params(), k, [lam1, lam2], np.asarray(pose, float)])
+    theta = layout.loop_params(n).pack({"p": model.params(), "k": controller_parameters(scenario),
+                                        "lambda1": lam1, "lambda2": lam2, "q": pose})
     return LinearLoop(n=n, theta=theta)
 
 
@@ -200,11 +205,11 @@ def matignon(loop: LinearLoop, mimo: bool = True, max_degree: int = 200) -> dict
 
 def _w_polynomials(loop: LinearLoop, m: int) -> dict:
     """Δ Π P_j (MIMO) and Δ_j P_j (per joint) as polynomials in w = s^(1/m)."""
-    n, th = loop.n, loop.theta
-    p, k = th[: 11 * n + 1], th[11 * n + 1: 19 * n + 2]
+    n, parts = loop.n, loop.parts
+    p = parts["p"]
     lam1, lam2 = loop.lambdas
     p1, p2 = round(lam1 * m), round(lam2 * m)
-    blk, g = split_params(p, n), split_gains(k, n)
+    blk, g = layout.plant_params(n).split(p), layout.controller_params(n).split(parts["k"])
     plant = derive_plant(n)
     D = np.asarray(plant.mass(loop.pose, p))
     q = ca.SX.sym("q", n)
@@ -311,15 +316,15 @@ def check(scenario: Scenario, pose: np.ndarray | None = None) -> dict:
 
 def voltage_gain_indices(n: int) -> list[int]:
     """Where Kp and Ki of every joint sit in θ (scaling them together scales C(s))."""
-    start = 11 * n + 1
-    return list(range(start, start + 2 * n))
+    start, k = layout.loop_params(n).offset("k"), layout.controller_params(n)
+    return [start + k.index(name, j) for name in ("Kp", "Ki") for j in range(n)]
 
 
 def paper_lemma(scenario: Scenario) -> dict:
     """What the printed lemma (29)/(32), -arg(-1/K1) > λπ/2, would say (for comparison only).
 
     For K1 > 0, arg(-1/K1) = π, so it reads -π > λπ/2: false for every positive gain and
-    order; the printed condition cannot certify any design (DESIGN.md).
+    order; the printed condition cannot certify any design (docs/design.md).
     """
     ctrl = scenario.controller
     lam1 = ctrl.orders[0]

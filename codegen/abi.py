@@ -1,0 +1,117 @@
+"""The C ABI of the harness, described once.
+
+The ``fj_operator`` and ``fj_problem`` structs, the operator kinds and the columns of an
+output row are listed here; ``fracjoint generate`` writes them into ``fj_config.h`` and
+the ctypes binding of the compiled backend is built from the same lists. The library
+exports ``sizeof`` and ``offsetof`` of both structs (``fj_abi_problem``,
+``fj_abi_operator``) so that a test can hold the two sides together.
+"""
+
+from __future__ import annotations
+
+import ctypes
+from dataclasses import dataclass
+from functools import cache
+
+from fracjoint.derive import layout
+
+#: Operator kinds as the harness knows them (C enum ``FJ_GL``, ``FJ_FILTER``).
+OPERATOR_KINDS = {"gl": 0, "filter": 1}
+
+
+@dataclass(frozen=True)
+class Field:
+    """A struct member: C type (``int``, ``long``, ``real``, ``real*``, ``operator``)."""
+
+    name: str
+    ctype: str
+    comment: str
+    count: int | None = None  # a fixed array of this many
+
+
+OPERATOR_FIELDS = (
+    Field("kind", "int", "FJ_GL or FJ_FILTER"),
+    Field("rows", "int", "GL: L-1 remembered inputs; filter: number of states"),
+    Field("c", "real*", "coefficients (see fj_operator.h)"),
+)
+
+
+@cache
+def problem_fields(n: int) -> tuple[Field, ...]:
+    """Members of ``fj_problem`` for ``n`` links."""
+    return (
+        Field("steps", "long", "RK4 steps; samples are steps + 1"),
+        Field("dt", "real", "controller sample = RK4 step (s)"),
+        Field("p", "real*", "plant parameters (FJ_NP)"),
+        Field("k", "real*", "controller parameters (FJ_NK)"),
+        Field("x0", "real*", "initial state (FJ_NX)"),
+        Field("q_ref", "real*", "reference, (steps+1) x FJ_N row-major, or NULL: the circle"),
+        Field("traj", "real", "circle: cx, cy, radius, period, elbow (+1 / -1)",
+              layout.trajectory_params().size),
+        Field("z0", "real", "reference solver seed (n != 2: [q, 0, 0, q_rest])",
+              layout.reference_state(n).size),
+        Field("outer", "operator", "D^-lambda1 on e"),
+        Field("inner", "operator", "D^-lambda2 on i_e"),
+        Field("accel_filtered", "int", "0: measured theta'', 1: filtered derivative of theta'"),
+    )
+
+
+_C_TYPES = {"int": "int", "long": "long", "real": "fj_real", "real*": "const fj_real *",
+            "operator": "fj_operator"}
+
+
+def _struct(name: str, fields: tuple[Field, ...]) -> list[str]:
+    lines = ["typedef struct {"]
+    for f in fields:
+        ctype = _C_TYPES[f.ctype]
+        sep = "" if ctype.endswith("*") else " "
+        decl = f"{ctype}{sep}{f.name}" + (f"[{f.count}]" if f.count else "") + ";"
+        lines.append(f"    {decl:<28}/* {f.comment} */")
+    lines.append(f"}} {name};")
+    lines.append(f"#define {name.upper()}_FIELDS(X) " + " ".join(f"X({f.name})" for f in fields))
+    return lines
+
+
+def c_declarations(n: int) -> list[str]:
+    """The ABI part of ``fj_config.h``: sizes, operator kinds, structs, output columns."""
+    row = layout.output_row(n)
+    lines = [
+        f"#define FJ_N {n}  /* links = joints */",
+        f"#define FJ_NX {layout.state(n).size}  /* plant state [q, q', theta, theta', i] */",
+        f"#define FJ_NP {layout.plant_params(n).size}  /* plant parameters */",
+        f"#define FJ_NK {layout.controller_params(n).size}  /* controller parameters */",
+        f"#define FJ_NZ {layout.reference_state(n).size}  /* reference solver state */",
+        f"#define FJ_NTRAJ {layout.trajectory_params().size}  /* circle parameters */",
+        "", "typedef casadi_real fj_real;", "",
+        "enum { " + ", ".join(f"FJ_{k.upper()} = {v}" for k, v in OPERATOR_KINDS.items())
+        + " };", ""]
+    lines += [*_struct("fj_operator", OPERATOR_FIELDS), ""]
+    lines += [*_struct("fj_problem", problem_fields(n)), ""]
+    lines.append(f"/* One output row per sample: {', '.join(b.name for b in row.blocks)} "
+                 "(FJ_N reals each). */")
+    lines.append(f"#define FJ_NCOLS {row.size}")
+    lines += [f"#define FJ_COL_{b.name.upper()} {row.offset(b.name)}" for b in row.blocks]
+    lines.append(f"#define FJ_NBLOCKS {len(row.blocks)}")
+    lines.append("#define FJ_COLUMN_BLOCKS " + ", ".join(f'"{b.name}"' for b in row.blocks))
+    return lines
+
+
+def ctypes_operator(real: type = ctypes.c_double) -> type[ctypes.Structure]:
+    """The ``fj_operator`` struct as a ctypes Structure (one class per real type)."""
+    return _ctypes_struct("fj_operator", OPERATOR_FIELDS, real)
+
+
+def ctypes_problem(n: int, real: type = ctypes.c_double) -> type[ctypes.Structure]:
+    """The ``fj_problem`` struct for ``n`` links as a ctypes Structure."""
+    return _ctypes_struct("fj_problem", problem_fields(n), real)
+
+
+@cache
+def _ctypes_struct(name: str, fields: tuple[Field, ...], real: type) -> type[ctypes.Structure]:
+    types = {"int": ctypes.c_int, "long": ctypes.c_long, "real": real,
+             "real*": ctypes.POINTER(real)}
+    members = []
+    for f in fields:
+        t = ctypes_operator(real) if f.ctype == "operator" else types[f.ctype]
+        members.append((f.name, t * f.count if f.count else t))
+    return type(name, (ctypes.Structure,), {"_fields_": members})
