@@ -15,8 +15,8 @@ from functools import cache
 
 from fracjoint.derive import layout
 
-#: Operator kinds as the harness knows them (C enum ``FJ_GL``, ``FJ_FILTER``).
-OPERATOR_KINDS = {"gl": 0, "filter": 1}
+#: Operator kinds as the harness knows them (C enum ``FJ_GL``, ``FJ_FILTER``, ...).
+OPERATOR_KINDS = {"gl": 0, "filter": 1, "gl_full": 2, "gl_soe": 3}
 
 
 @dataclass(frozen=True)
@@ -30,8 +30,9 @@ class Field:
 
 
 OPERATOR_FIELDS = (
-    Field("kind", "int", "FJ_GL or FJ_FILTER"),
-    Field("rows", "int", "GL: L-1 remembered inputs; filter: number of states"),
+    Field("kind", "int", "FJ_GL, FJ_FILTER, FJ_GL_FULL or FJ_GL_SOE"),
+    Field("rows", "int", "GL kinds: weights - 1; filter: number of states"),
+    Field("terms", "int", "GL_FULL: direct block; GL_SOE: exponentials"),
     Field("c", "real*", "coefficients (see fj_operator.h)"),
 )
 
@@ -45,7 +46,8 @@ def problem_fields(n: int) -> tuple[Field, ...]:
         Field("p", "real*", "plant parameters (FJ_NP)"),
         Field("k", "real*", "controller parameters (FJ_NK)"),
         Field("x0", "real*", "initial state (FJ_NX)"),
-        Field("q_ref", "real*", "reference, (steps+1) x FJ_N row-major, or NULL: the circle"),
+        Field("q_ref", "real*", "reference rows x FJ_N row-major from ref_first, or NULL"),
+        Field("ref_first", "long", "sample of q_ref's first row (chunked runs)"),
         Field("traj", "real", "circle: cx, cy, radius, period, elbow (+1 / -1)",
               layout.trajectory_params().size),
         Field("z0", "real", "reference solver seed (n != 2: [q, 0, 0, q_rest])",
@@ -53,6 +55,7 @@ def problem_fields(n: int) -> tuple[Field, ...]:
         Field("outer", "operator", "D^-lambda1 on e"),
         Field("inner", "operator", "D^-lambda2 on i_e"),
         Field("accel_filtered", "int", "0: measured theta'', 1: filtered derivative of theta'"),
+        Field("record_every", "long", "output rows: every record_every-th sample and the last"),
     )
 
 

@@ -5,8 +5,12 @@ current input sample and a flat coefficient vector go in; the next memory and D^
 current instant come out. Coefficients are data, not constants baked into the expression,
 so one generated step serves every order α and step h.
 
-- ``gl``: Grünwald–Letnikov, full memory (the reference): a window as long as the run.
+- ``gl``: Grünwald–Letnikov, full memory (the reference): a window as long as the run. Its
+  CasADi step is the plain shift register; a closed loop keeps the history outside the step
+  instead (:meth:`SampledOperator.closed_loop_form`) and sums it by block convolution.
 - ``gl-short``: Grünwald–Letnikov with the last ``memory`` seconds (memory principle).
+- ``gl-soe``: Grünwald–Letnikov, full memory in fixed memory: the first weights exact, the
+  tail a sum of exponentials within ``tolerance`` over ``horizon`` (see :mod:`.soe`).
 - ``oustaloup``, ``oustaloup-refined``, ``matsuda``: a rational approximation over
   ``band`` (see :mod:`.rational`), discretised by Tustin (prewarped) or ZOH.
 """
@@ -17,11 +21,14 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
+from scipy import signal
 
-from .gl import GLStream, gl_apply, gl_weights
+from .gl import BlockConvolution, GLStream, gl_apply, gl_weights
 from .rational import DISCRETIZATIONS, METHODS, RationalApprox, StateSpace, rational_approx
+from .soe import ExpSum, fit_tail
 
-OPERATOR_METHODS = ("gl", "gl-short", *METHODS)
+OPERATOR_METHODS = ("gl", "gl-short", "gl-soe", *METHODS)
+SOE_WINDOW = 8  # exact weights w_0 .. w_7 of gl-soe
 
 
 @dataclass(frozen=True)
@@ -33,6 +40,8 @@ class OperatorSpec:
     band: tuple[float, float] = (1e-3, 1e3)  # rad/s, rational methods
     order: int = 5  # N: 2N+1 pole/zero pairs (rational methods)
     discretization: str = "tustin"  # rational methods: tustin (prewarped) or zoh
+    tolerance: float = 1e-6  # gl-soe: error relative to Σ|w_j| max|u|
+    horizon: float | None = None  # gl-soe: seconds the bound holds for (None: the run)
 
 
 class SampledOperator:
@@ -84,6 +93,11 @@ class SampledOperator:
         """Zero history (Riemann–Liouville sense)."""
         return np.zeros((self.memory_rows, channels))
 
+    def closed_loop_form(self) -> SampledOperator:
+        """The operator as a closed loop's step Function holds it (itself, unless the history
+        is kept outside the step: see :class:`StreamedHistory`)."""
+        return self
+
     def apply(self, u: np.ndarray) -> np.ndarray:
         """D^α of the samples ``u`` (axis 0 time, optional axis 1 channels), stepping."""
         u = np.asarray(u, dtype=float)
@@ -134,10 +148,23 @@ class GLOperator(SampledOperator):
         """D^α of the samples ``u`` by FFT convolution (same sum as the step, faster)."""
         return gl_apply(self.alpha, u, self.h, self.memory_rows + 1)
 
+    def history_stream(self, channels: int = 1) -> BlockConvolution:
+        """The full-memory history by block convolution (same sum as the step, O(log² N))."""
+        return BlockConvolution(self.coefficients, self.memory_rows + 1, channels)
+
+    def closed_loop_form(self) -> SampledOperator:
+        return StreamedHistory(self) if self.full else self
+
     def relaxation(self, K: float, steps: int) -> np.ndarray:
-        """y + K D^α y = 1 on the numpy ring buffer (same sum as the step, faster)."""
-        stream = GLStream(self.alpha, self.h, self.memory_rows + 1)
+        """y + K D^α y = 1 streamed (same sum as the step, faster)."""
         out = np.empty(steps)
+        if self.full:
+            conv = BlockConvolution(self.coefficients, steps)
+            for k in range(steps):
+                out[k] = (1.0 - K * conv.history()[0]) / (1.0 + K * self.coefficients[0])
+                conv.push(out[k])
+            return out
+        stream = GLStream(self.alpha, self.h, self.memory_rows + 1)
         for k in range(steps):
             out[k] = (1.0 - K * stream.memory_term()[0]) / (1.0 + K * self.coefficients[0])
             stream.step(out[k])
@@ -153,6 +180,112 @@ class GLOperator(SampledOperator):
         if self.full:
             return self.h ** (-self.alpha) * (1 - np.exp(-1j * wh)) ** self.alpha
         return np.exp(-1j * np.outer(wh, np.arange(self.coefficients.size))) @ self.coefficients
+
+
+class StreamedHistory(SampledOperator):
+    """Full-memory GL as a closed loop's step Function sees it: the memory is the history term.
+
+    The step adds ``mem`` (one row, one column per channel) as the history and leaves it
+    alone; the backend writes the history of each sample into it beforehand, from
+    :meth:`GLOperator.history_stream` (CasADi backend) or the C harness's block convolution
+    (``FJ_GL_FULL``). Coefficients: c_0 only. ``source`` is the operator it stands for.
+    """
+
+    def __init__(self, source: GLOperator):
+        self.source, self.alpha, self.h = source, source.alpha, source.h
+        self.name, self.full, self.memory_rows = source.name, True, 1
+        self.coefficients = source.coefficients[:1].copy()
+
+    def gain_expression(self, c):
+        return c[0]
+
+    def history_expression(self, mem, c):
+        return mem.T
+
+    def update_expression(self, mem, u, c):
+        return mem
+
+    def apply(self, u: np.ndarray) -> np.ndarray:
+        return self.source.apply(u)
+
+    def relaxation(self, K: float, steps: int) -> np.ndarray:
+        return self.source.relaxation(K, steps)
+
+
+class SOEOperator(SampledOperator):
+    """``gl-soe``: the first W weights exactly, the tail a sum of M exponentials (:mod:`.soe`).
+
+        y_k = Σ_{j<W} c_j u_{k-j} + Σ_m b_m z_m,   z_m <- r_m z_m + u_{k+1-W} (at the update)
+
+    so z_m = Σ_{j>=W} r_m^(j-W) u_{k-j}, with r_m = e^(-s_m) and b_m = h^(-α) a_m r_m^W.
+    Coefficients: c_0 .. c_{W-1}, r_1 .. r_M, b_1 .. b_M; memory: the last W-1 inputs (newest
+    first), then the M exponential states. Fixed size, whatever the length of the run; within
+    ``fit.horizon`` samples the output is within ``fit.tolerance`` Σ|c_j| max|u| of full GL.
+    """
+
+    def __init__(self, alpha: float, h: float, fit: ExpSum):
+        self.alpha, self.h, self.fit, self.full = float(alpha), float(h), fit, True
+        self.name = "gl_soe"
+        W, scale = fit.window, h ** (-alpha)
+        r = np.exp(-fit.rates)
+        self.rates, self.gains = r, scale * fit.amplitudes * r**W
+        self.coefficients = np.concatenate([gl_weights(alpha, W) * scale, r, self.gains])
+        self.window, self.terms = W, fit.terms
+        self.memory_rows = W - 1 + fit.terms
+
+    def _parts(self, c):
+        W, M = self.window, self.terms
+        return c[:W], c[W:W + M], c[W + M:]
+
+    def gain_expression(self, c):
+        return c[0]
+
+    def history_expression(self, mem, c):
+        taps, _, b = self._parts(c)
+        W = self.window
+        out = ca.mtimes(mem[:W - 1, :].T, taps[1:])
+        return out + ca.mtimes(mem[W - 1:, :].T, b) if self.terms else out
+
+    def update_expression(self, mem, u, c):
+        _, r, _ = self._parts(c)
+        W, M = self.window, self.terms
+        shifted = ca.vertcat(u.T, mem[:W - 2, :])
+        if not M:
+            return shifted
+        channels = mem.shape[1]
+        states = ca.repmat(r, 1, channels) * mem[W - 1:, :] + ca.repmat(mem[W - 2, :], M, 1)
+        return ca.vertcat(shifted, states)
+
+    def apply(self, u: np.ndarray) -> np.ndarray:
+        """The same output, vectorised: an FIR window plus M first-order recursions."""
+        u = np.asarray(u, dtype=float)
+        flat = u.reshape(u.shape[0], -1)
+        W = self.window
+        y = signal.lfilter(self.coefficients[:W], [1.0], flat, axis=0)
+        delayed = np.zeros_like(flat)
+        delayed[W:] = flat[:max(flat.shape[0] - W, 0)]
+        for r, b in zip(self.rates, self.gains, strict=True):
+            y += b * signal.lfilter([1.0], [1.0, -r], delayed, axis=0)
+        return y.reshape(u.shape)
+
+    def relaxation(self, K: float, steps: int) -> np.ndarray:
+        """y + K D^α y = 1 on the fixed memory (numpy; same algebra as the step)."""
+        W, c = self.window, self.coefficients
+        ring, z, out = np.zeros(W - 1), np.zeros(self.terms), np.empty(steps)
+        for k in range(steps):
+            rest = c[1:W] @ ring + self.gains @ z
+            out[k] = (1.0 - K * rest) / (1.0 + K * c[0])
+            z = self.rates * z + ring[-1]
+            ring = np.concatenate([[out[k]], ring[:-1]])
+        return out
+
+    def freqresp(self, w: np.ndarray) -> np.ndarray:
+        """Response at z = e^{jωh}: Σ_{j<W} c_j z^-j + Σ_m b_m z^-W / (1 - r_m z^-1)."""
+        zi = np.exp(-1j * np.asarray(w, float) * self.h)
+        fir = np.polyval(self.coefficients[:self.window][::-1], zi)
+        tail = sum(b * zi**self.window / (1 - r * zi) for r, b in zip(self.rates, self.gains,
+                                                                       strict=True))
+        return fir + tail
 
 
 class FilterOperator(SampledOperator):
@@ -209,11 +342,18 @@ class FilterOperator(SampledOperator):
 
 
 def make_operator(alpha: float, h: float, spec: OperatorSpec, horizon: int) -> SampledOperator:
-    """The sampled D^α of ``spec`` for step ``h`` over a run of ``horizon`` samples."""
+    """The sampled D^α of ``spec`` for step ``h`` over a run of ``horizon`` samples.
+
+    ``gl-soe`` is fitted over ``spec.horizon`` seconds when given, else over the run.
+    """
     if spec.method == "gl":
         return GLOperator(alpha, h, max(horizon, 2), full=True)
     if spec.method == "gl-short":
         return GLOperator(alpha, h, max(2, min(horizon, round(spec.memory / h) + 1)), full=False)
+    if spec.method == "gl-soe":
+        samples = horizon if spec.horizon is None else round(spec.horizon / h) + 1
+        return SOEOperator(alpha, h, fit_tail(float(alpha), SOE_WINDOW, max(samples, 2),
+                                              float(spec.tolerance)))
     if spec.method in METHODS:
         if spec.discretization not in DISCRETIZATIONS:
             raise ValueError(f"discretization must be one of {DISCRETIZATIONS}")

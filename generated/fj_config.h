@@ -16,14 +16,15 @@
 
 typedef casadi_real fj_real;
 
-enum { FJ_GL = 0, FJ_FILTER = 1 };
+enum { FJ_GL = 0, FJ_FILTER = 1, FJ_GL_FULL = 2, FJ_GL_SOE = 3 };
 
 typedef struct {
-    int kind;                   /* FJ_GL or FJ_FILTER */
-    int rows;                   /* GL: L-1 remembered inputs; filter: number of states */
+    int kind;                   /* FJ_GL, FJ_FILTER, FJ_GL_FULL or FJ_GL_SOE */
+    int rows;                   /* GL kinds: weights - 1; filter: number of states */
+    int terms;                  /* GL_FULL: direct block; GL_SOE: exponentials */
     const fj_real *c;           /* coefficients (see fj_operator.h) */
 } fj_operator;
-#define FJ_OPERATOR_FIELDS(X) X(kind) X(rows) X(c)
+#define FJ_OPERATOR_FIELDS(X) X(kind) X(rows) X(terms) X(c)
 
 typedef struct {
     long steps;                 /* RK4 steps; samples are steps + 1 */
@@ -31,14 +32,16 @@ typedef struct {
     const fj_real *p;           /* plant parameters (FJ_NP) */
     const fj_real *k;           /* controller parameters (FJ_NK) */
     const fj_real *x0;          /* initial state (FJ_NX) */
-    const fj_real *q_ref;       /* reference, (steps+1) x FJ_N row-major, or NULL: the circle */
+    const fj_real *q_ref;       /* reference rows x FJ_N row-major from ref_first, or NULL */
+    long ref_first;             /* sample of q_ref's first row (chunked runs) */
     fj_real traj[5];            /* circle: cx, cy, radius, period, elbow (+1 / -1) */
     fj_real z0[6];              /* reference solver seed (n != 2: [q, 0, 0, q_rest]) */
     fj_operator outer;          /* D^-lambda1 on e */
     fj_operator inner;          /* D^-lambda2 on i_e */
     int accel_filtered;         /* 0: measured theta'', 1: filtered derivative of theta' */
+    long record_every;          /* output rows: every record_every-th sample and the last */
 } fj_problem;
-#define FJ_PROBLEM_FIELDS(X) X(steps) X(dt) X(p) X(k) X(x0) X(q_ref) X(traj) X(z0) X(outer) X(inner) X(accel_filtered)
+#define FJ_PROBLEM_FIELDS(X) X(steps) X(dt) X(p) X(k) X(x0) X(q_ref) X(ref_first) X(traj) X(z0) X(outer) X(inner) X(accel_filtered) X(record_every)
 
 /* One output row per sample: q, qdot, theta, thetadot, i, u, e, i_d, i_e, v (FJ_N reals each). */
 #define FJ_NCOLS 20

@@ -8,10 +8,10 @@
 
 /* Largest work arrays of the generated functions used here. */
 #define FJ_MAX(a, b) ((a) > (b) ? (a) : (b))
-#define FJ_SZ_W FJ_MAX(FJ_MAX(fj_plant_rk4_SZ_W, fj_motor_accel_SZ_W), \
+#define FJ_SZ_W FJ_MAX(FJ_MAX(FJ_MAX(fj_plant_rk4_SZ_W, fj_motor_accel_SZ_W), fj_fk_SZ_W), \
                        FJ_MAX(FJ_MAX(fj_controller_exact_SZ_W, fj_controller_filtered_SZ_W), \
                               fj_reference_SZ_W))
-#define FJ_SZ_IW FJ_MAX(FJ_MAX(fj_plant_rk4_SZ_IW, fj_motor_accel_SZ_IW), \
+#define FJ_SZ_IW FJ_MAX(FJ_MAX(FJ_MAX(fj_plant_rk4_SZ_IW, fj_motor_accel_SZ_IW), fj_fk_SZ_IW), \
                         FJ_MAX(FJ_MAX(fj_controller_exact_SZ_IW, fj_controller_filtered_SZ_IW), \
                                fj_reference_SZ_IW))
 
@@ -33,10 +33,20 @@ long fj_abi_operator(long *offsets)
     return (long)sizeof(fj_operator);
 }
 
+long fj_state_size(void)
+{
+    return (long)sizeof(fj_state);
+}
+
 long fj_workspace_size(const fj_problem *pb)
 {
     return fj_operator_memory_size(&pb->outer, FJ_N) + fj_operator_memory_size(&pb->inner, FJ_N)
            + FJ_SZ_W + 1;
+}
+
+long fj_max_rows(const fj_problem *pb)
+{
+    return pb->steps / (pb->record_every > 0 ? pb->record_every : 1) + 2;
 }
 
 /* Call a generated function with its fixed-size argument arrays. */
@@ -58,16 +68,21 @@ static int finite_and_bounded(const fj_real *x)
     return 1;
 }
 
-/* q_d(t_k): from the caller's table, or the circle with angles unwrapped against q_prev. */
+/* q_d(t_k) and the task-space target x_d(t_k): from the caller's table and the circle, or
+ * from the generated reference with angles unwrapped against q_prev. */
 static int reference(const fj_problem *pb, long k, fj_real *z, fj_real *q_prev, fj_real *q_d,
-                     fj_real *w)
+                     fj_real *x_d, fj_real *w)
 {
     int j;
+    fj_real t = k * pb->dt;
     if (pb->q_ref != NULL) {
-        for (j = 0; j < FJ_N; ++j) q_d[j] = pb->q_ref[k * FJ_N + j];
+        fj_real a = 2 * FJ_PI * t / pb->traj[3];  /* the circle, as fracjoint.derive does it */
+        x_d[0] = pb->traj[0] + pb->traj[2] * cos(a);
+        x_d[1] = pb->traj[1] + pb->traj[2] * sin(a);
+        for (j = 0; j < FJ_N; ++j) q_d[j] = pb->q_ref[(k - pb->ref_first) * FJ_N + j];
         return 0;
     } else {
-        fj_real t = k * pb->dt, x_d[2], z_next[FJ_NZ];
+        fj_real z_next[FJ_NZ];
         const casadi_real *arg[fj_reference_SZ_ARG];
         casadi_real *res[fj_reference_SZ_RES];
         arg[0] = &t; arg[1] = pb->traj; arg[2] = z; arg[3] = pb->p;
@@ -82,62 +97,124 @@ static int reference(const fj_problem *pb, long k, fj_real *z, fj_real *q_prev, 
     }
 }
 
-long fj_run(const fj_problem *pb, fj_real *work, fj_real *out, int *diverged)
+/* Fold sample k (its output row and the tracking error of the tip) into the metrics. */
+static void fold(fj_state *st, const fj_real *row, const fj_real *tip, const fj_real *x_d)
 {
-    fj_real x[FJ_NX], x_next[FJ_NX], thdd[FJ_N], q_d[FJ_N], q_prev[FJ_N], z[FJ_NZ];
-    fj_real hist1[FJ_N], hist2[FJ_N], filt[FJ_N], filt_next[FJ_N], zero[FJ_N];
+    double e2 = 0, e, dx = (double)tip[0] - x_d[0], dy = (double)tip[1] - x_d[1], task;
+    int j;
+    for (j = 0; j < FJ_N; ++j) {
+        double ej = row[FJ_COL_E + j], uj = fabs(row[FJ_COL_U + j]);
+        double ij = fabs(row[FJ_COL_I_E + j]);
+        e2 += ej * ej;
+        if (uj > st->u_max) st->u_max = uj;
+        if (ij > st->ie_max) st->ie_max = ij;
+    }
+    e = sqrt(e2);
+    task = sqrt(dx * dx + dy * dy);
+    st->e2_sum += e2;
+    st->e_final = e;
+    if (e > st->e_max) st->e_max = e;
+    if (task > st->task_max) st->task_max = task;
+}
+
+void fj_begin(const fj_problem *pb, fj_state *st, fj_real *work)
+{
+    fj_real *mem1 = work, *mem2 = mem1 + fj_operator_memory_size(&pb->outer, FJ_N);
+    int j;
+    fj_operator_reset(&pb->outer, mem1, &st->head1, FJ_N);
+    fj_operator_reset(&pb->inner, mem2, &st->head2, FJ_N);
+    for (j = 0; j < FJ_NX; ++j) st->x[j] = pb->x0[j];
+    for (j = 0; j < FJ_NZ; ++j) st->z[j] = pb->z0[j];
+    for (j = 0; j < FJ_N; ++j) {
+        st->filt[j] = st->x[3 * FJ_N + j];  /* the derivative filter starts at the motor rate */
+        st->q_prev[j] = 0;
+    }
+    st->k = 0;
+    st->finished = st->diverged = 0;
+    st->e2_sum = st->e_max = st->e_final = st->task_max = st->u_max = st->ie_max = 0;
+}
+
+long fj_advance(const fj_problem *pb, fj_state *st, fj_real *work, long samples, fj_real *out)
+{
+    fj_real x_next[FJ_NX], thdd[FJ_N], q_d[FJ_N], x_d[2], tip[2], row[FJ_NCOLS];
+    fj_real hist1[FJ_N], hist2[FJ_N], filt_next[FJ_N], zero[FJ_N];
     fj_real gain1 = fj_operator_gain(&pb->outer), gain2 = fj_operator_gain(&pb->inner);
     fj_real *mem1 = work, *mem2 = mem1 + fj_operator_memory_size(&pb->outer, FJ_N);
     fj_real *w = mem2 + fj_operator_memory_size(&pb->inner, FJ_N);
+    fj_real *u = row + FJ_COL_U, *e = row + FJ_COL_E, *i_d = row + FJ_COL_I_D;
+    fj_real *i_e = row + FJ_COL_I_E, *v = row + FJ_COL_V;
     fj_generated controller = pb->accel_filtered ? fj_controller_filtered : fj_controller_exact;
-    long head1, head2, k;
+    long every = pb->record_every > 0 ? pb->record_every : 1, rows = 0, k, stop = st->k + samples;
     int j;
 
-    fj_operator_reset(&pb->outer, mem1, &head1, FJ_N);
-    fj_operator_reset(&pb->inner, mem2, &head2, FJ_N);
-    for (j = 0; j < FJ_NX; ++j) x[j] = pb->x0[j];
-    for (j = 0; j < FJ_NZ; ++j) z[j] = pb->z0[j];
-    for (j = 0; j < FJ_N; ++j) {
-        filt[j] = x[3 * FJ_N + j];  /* the derivative filter starts at the motor rate */
-        zero[j] = 0;
-        q_prev[j] = 0;
-    }
-    *diverged = 0;
-
-    for (k = 0; k <= pb->steps; ++k) {
-        fj_real *row = out + k * FJ_NCOLS;
-        fj_real *u = row + FJ_COL_U, *e = row + FJ_COL_E, *i_d = row + FJ_COL_I_D;
-        fj_real *i_e = row + FJ_COL_I_E, *v = row + FJ_COL_V;
+    for (j = 0; j < FJ_N; ++j) zero[j] = 0;
+    if (stop > pb->steps + 1) stop = pb->steps + 1;
+    for (k = st->k; k < stop && !st->finished; ++k) {
         const casadi_real *arg[FJ_MAX(fj_plant_rk4_SZ_ARG, fj_controller_exact_SZ_ARG)];
         casadi_real *res[FJ_MAX(fj_plant_rk4_SZ_RES, fj_controller_exact_SZ_RES)];
+        fj_real *x = st->x;
+        int last = k == pb->steps;
 
-        if (reference(pb, k, z, q_prev, q_d, w)) return -1;
+        if (reference(pb, k, st->z, st->q_prev, q_d, x_d, w)) return -1;
         /* measured motor acceleration: the plant's own theta'' at x_k */
         arg[0] = x; arg[1] = pb->p;
         res[0] = thdd;
         if (call(fj_motor_accel, arg, res, w)) return -1;
 
-        fj_operator_history(&pb->outer, mem1, head1, FJ_N, hist1);
-        fj_operator_history(&pb->inner, mem2, head2, FJ_N, hist2);
+        fj_operator_history(&pb->outer, mem1, st->head1, FJ_N, hist1);
+        fj_operator_history(&pb->inner, mem2, st->head2, FJ_N, hist2);
         arg[0] = x; arg[1] = thdd; arg[2] = q_d; arg[3] = hist1; arg[4] = hist2;
-        arg[5] = &gain1; arg[6] = &gain2; arg[7] = filt; arg[8] = pb->k; arg[9] = &pb->dt;
+        arg[5] = &gain1; arg[6] = &gain2; arg[7] = st->filt; arg[8] = pb->k; arg[9] = &pb->dt;
         res[0] = u; res[1] = e; res[2] = i_d; res[3] = i_e; res[4] = v; res[5] = filt_next;
         if (call(controller, arg, res, w)) return -1;
         for (j = 0; j < FJ_NX; ++j) row[FJ_COL_Q + j] = x[j];
-        if (k == pb->steps) break;
+        arg[0] = x; arg[1] = pb->p;
+        res[0] = tip;
+        if (call(fj_fk, arg, res, w)) return -1;
+        fold(st, row, tip, x_d);
 
-        fj_operator_update(&pb->outer, mem1, &head1, FJ_N, e);
-        fj_operator_update(&pb->inner, mem2, &head2, FJ_N, i_e);
-        for (j = 0; j < FJ_N; ++j) filt[j] = filt_next[j];
-
-        arg[0] = x; arg[1] = u; arg[2] = pb->p; arg[3] = zero; arg[4] = &pb->dt;
-        res[0] = x_next;
-        if (call(fj_plant_rk4, arg, res, w)) return -1;
-        if (!finite_and_bounded(x_next)) {
-            *diverged = 1;
-            return k + 1;
+        if (!last) {
+            fj_operator_update(&pb->outer, mem1, &st->head1, FJ_N, e);
+            fj_operator_update(&pb->inner, mem2, &st->head2, FJ_N, i_e);
+            for (j = 0; j < FJ_N; ++j) st->filt[j] = filt_next[j];
+            arg[0] = x; arg[1] = u; arg[2] = pb->p; arg[3] = zero; arg[4] = &pb->dt;
+            res[0] = x_next;
+            if (call(fj_plant_rk4, arg, res, w)) return -1;
+            if (finite_and_bounded(x_next)) {
+                for (j = 0; j < FJ_NX; ++j) x[j] = x_next[j];
+            } else {
+                st->diverged = last = 1;
+            }
         }
-        for (j = 0; j < FJ_NX; ++j) x[j] = x_next[j];
+        if (k % every == 0 || last) {
+            for (j = 0; j < FJ_NCOLS; ++j) out[rows * FJ_NCOLS + j] = row[j];
+            ++rows;
+        }
+        if (last) st->finished = 1;
     }
-    return pb->steps + 1;
+    st->k = k;
+    return rows;
+}
+
+void fj_metrics(const fj_state *st, double *m)
+{
+    m[0] = (double)st->k;
+    m[1] = st->e2_sum;
+    m[2] = st->e_max;
+    m[3] = st->e_final;
+    m[4] = st->task_max;
+    m[5] = st->u_max;
+    m[6] = st->ie_max;
+    m[7] = st->diverged;
+    m[8] = st->finished;
+}
+
+long fj_run(const fj_problem *pb, fj_real *work, fj_real *out, int *diverged)
+{
+    fj_state st;
+    long rows;
+    fj_begin(pb, &st, work);
+    rows = fj_advance(pb, &st, work, pb->steps + 1, out);
+    *diverged = st.diverged;
+    return rows;
 }

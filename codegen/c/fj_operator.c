@@ -1,53 +1,399 @@
 /* Sampled fractional operators: see fj_operator.h. */
+#include <math.h>
+
 #include "fj_operator.h"
+
+#define FJ_PI 3.14159265358979323846
+
+/* ---- FJ_GL_FULL: block convolution ------------------------------------------------------
+ * Sample k's history is acc[k] + sum_{base <= i < k} c_{k-i} u_i with base = k rounded down
+ * to a multiple of B. When sample m-1 arrives and S = (lowest set bit of m) >= B, the square
+ * of columns [m-S, m) and rows [m, m+S) is added to acc: a cyclic convolution of length 2S
+ * of the last S inputs (zero-padded) with c_0..c_{2S-1}, of which outputs S..2S-1 are exact.
+ * Squares of every level tile the strictly lower triangle exactly once.
+ * FFTs: radix 2, split real/imaginary arrays; forward by decimation in frequency (natural
+ * order in, bit-reversed out), inverse by decimation in time (bit-reversed in, natural out),
+ * so no permutation is ever done; spectra are stored bit-reversed, scaled by 1/(2S). Two
+ * channels share one complex FFT (real part, imaginary part): the kernel is real. */
+
+typedef struct {
+    long n, block, smax, fft;              /* samples, B, largest square, largest FFT length */
+    fj_real *twr, *twi, *spec, *u, *acc, *scr, *sci;
+} gl_full;
+
+static long gl_full_levels(long n, long block, long *smax)
+{
+    long s = 0, size = block;
+    while (size <= n - 1) {
+        s = size;
+        size *= 2;
+    }
+    *smax = s;
+    return s ? 4 * (2 * s - block) : 0;  /* reals of spectra: 4 S per level */
+}
+
+/* Reals of memory: twiddles (2 M), spectra, inputs and future terms (2 n per channel),
+ * scratch (2 M). */
+static long gl_full_size(const fj_operator *op, int channels)
+{
+    long smax, n = (long)op->rows + 1, spectra = gl_full_levels(n, op->terms, &smax);
+    return 8 * smax + spectra + 2L * channels * n;
+}
+
+static void gl_full_layout(const fj_operator *op, const fj_real *mem, int channels,
+                           gl_full *g)
+{
+    long spectra;
+    g->n = (long)op->rows + 1;
+    g->block = op->terms;
+    spectra = gl_full_levels(g->n, g->block, &g->smax);
+    g->fft = 2 * g->smax;
+    g->twr = (fj_real *)mem;  /* const only for the history, which writes nothing */
+    g->twi = g->twr + g->fft;
+    g->spec = g->twi + g->fft;
+    g->u = g->spec + spectra;
+    g->acc = g->u + (long)channels * g->n;
+    g->scr = g->acc + (long)channels * g->n;
+    g->sci = g->scr + g->fft;
+}
+
+/* Twiddles of every length m = 2, 4, .., M: exp(-2 pi i j / m), j < m/2, at offset m/2 - 1. */
+static void fft_twiddles(long M, fj_real *re, fj_real *im)
+{
+    long m, j;
+    for (j = 0; j < M / 2; ++j) {
+        double a = -2.0 * FJ_PI * (double)j / (double)M;
+        re[M / 2 - 1 + j] = (fj_real)cos(a);
+        im[M / 2 - 1 + j] = (fj_real)sin(a);
+    }
+    for (m = M / 2; m >= 2; m /= 2) {  /* each shorter table is every other entry of the next */
+        for (j = 0; j < m / 2; ++j) {
+            re[m / 2 - 1 + j] = re[m - 1 + 2 * j];
+            im[m / 2 - 1 + j] = im[m - 1 + 2 * j];
+        }
+    }
+}
+
+/* Stages m and m/2 of decimation in frequency together (the arithmetic of two radix-2
+ * stages, half the memory traffic); m = 2 alone. */
+static void dif_stages(long M, long m, fj_real *xr, fj_real *xi, const fj_real *twr,
+                       const fj_real *twi)
+{
+    long q = m / 4, b, j;
+    const fj_real *w1r = twr + m / 2 - 1, *w1i = twi + m / 2 - 1;  /* w_m^j */
+    const fj_real *w2r = twr + q - 1, *w2i = twi + q - 1;          /* w_{m/2}^j */
+    if (m == 2) {
+        for (b = 0; b < M; b += 2) {
+            fj_real ar = xr[b], ai = xi[b];
+            xr[b] = ar + xr[b + 1];
+            xi[b] = ai + xi[b + 1];
+            xr[b + 1] = ar - xr[b + 1];
+            xi[b + 1] = ai - xi[b + 1];
+        }
+        return;
+    }
+    for (b = 0; b < M; b += m) {
+        fj_real *r = xr + b, *i = xi + b;
+        for (j = 0; j < q; ++j) {
+            fj_real a0r = r[j], a0i = i[j], a1r = r[j + q], a1i = i[j + q];
+            fj_real a2r = r[j + 2 * q], a2i = i[j + 2 * q], a3r = r[j + 3 * q], a3i = i[j + 3 * q];
+            fj_real s0r = a0r + a2r, s0i = a0i + a2i, s1r = a1r + a3r, s1i = a1i + a3i;
+            fj_real tr = a0r - a2r, ti = a0i - a2i, ur = a1r - a3r, ui = a1i - a3i;
+            fj_real d0r = tr * w1r[j] - ti * w1i[j], d0i = tr * w1i[j] + ti * w1r[j];
+            fj_real d1r = ur * w1r[j + q] - ui * w1i[j + q];
+            fj_real d1i = ur * w1i[j + q] + ui * w1r[j + q];
+            r[j] = s0r + s1r;
+            i[j] = s0i + s1i;
+            tr = s0r - s1r;
+            ti = s0i - s1i;
+            r[j + q] = tr * w2r[j] - ti * w2i[j];
+            i[j + q] = tr * w2i[j] + ti * w2r[j];
+            r[j + 2 * q] = d0r + d1r;
+            i[j + 2 * q] = d0i + d1i;
+            tr = d0r - d1r;
+            ti = d0i - d1i;
+            r[j + 3 * q] = tr * w2r[j] - ti * w2i[j];
+            i[j + 3 * q] = tr * w2i[j] + ti * w2r[j];
+        }
+    }
+}
+
+/* Stages M, M/2, .., 2 of a block of length M: breadth first up to FJ_FFT_LEAF points, and
+ * depth first above (two stages over the block, then each quarter), which keeps the work
+ * of long transforms in cache. */
+#define FJ_FFT_LEAF 4096L
+
+static void dif_block(long M, fj_real *xr, fj_real *xi, const fj_real *twr, const fj_real *twi)
+{
+    long m, k;
+    if (M > FJ_FFT_LEAF) {
+        dif_stages(M, M, xr, xi, twr, twi);
+        for (k = 0; k < 4; ++k) dif_block(M / 4, xr + k * (M / 4), xi + k * (M / 4), twr, twi);
+        return;
+    }
+    for (m = M; m >= 4; m /= 4) dif_stages(M, m, xr, xi, twr, twi);
+    if (m == 2) dif_stages(M, 2, xr, xi, twr, twi);
+}
+
+/* Forward DFT of length M in place, bit-reversed out; `upper_zero`: x[M/2..M-1] are zero
+ * (and are not read). */
+static void fft_forward(long M, fj_real *xr, fj_real *xi, const fj_real *twr,
+                        const fj_real *twi, int upper_zero)
+{
+    long j, half = M / 2;
+    if (!upper_zero || M < 2) {
+        dif_block(M, xr, xi, twr, twi);
+        return;
+    }
+    {   /* first stage: the lower half passes, the upper is it times w_M^j */
+        const fj_real *wr = twr + half - 1, *wi = twi + half - 1;
+        for (j = 0; j < half; ++j) {
+            xr[j + half] = xr[j] * wr[j] - xi[j] * wi[j];
+            xi[j + half] = xr[j] * wi[j] + xi[j] * wr[j];
+        }
+    }
+    dif_block(half, xr, xi, twr, twi);
+    dif_block(half, xr + half, xi + half, twr, twi);
+}
+
+/* Stages m/2 and m of decimation in time together, conjugate twiddles (the inverse);
+ * `upper`: form outputs of the upper half of each block only (the last stages). */
+static void dit_stages(long M, long m, fj_real *xr, fj_real *xi, const fj_real *twr,
+                       const fj_real *twi, int upper)
+{
+    long q = m / 4, b, j;
+    const fj_real *w1r = twr + m / 2 - 1, *w1i = twi + m / 2 - 1;  /* w_m^j */
+    const fj_real *w2r = twr + q - 1, *w2i = twi + q - 1;          /* w_{m/2}^j */
+    for (b = 0; b < M; b += m) {
+        fj_real *r = xr + b, *i = xi + b;
+        for (j = 0; j < q; ++j) {
+            fj_real tr = r[j + q] * w2r[j] + i[j + q] * w2i[j];
+            fj_real ti = i[j + q] * w2r[j] - r[j + q] * w2i[j];
+            fj_real s0r = r[j] + tr, s0i = i[j] + ti, s1r = r[j] - tr, s1i = i[j] - ti;
+            fj_real ur = r[j + 3 * q] * w2r[j] + i[j + 3 * q] * w2i[j];
+            fj_real ui = i[j + 3 * q] * w2r[j] - r[j + 3 * q] * w2i[j];
+            fj_real d0r = r[j + 2 * q] + ur, d0i = i[j + 2 * q] + ui;
+            fj_real d1r = r[j + 2 * q] - ur, d1i = i[j + 2 * q] - ui;
+            tr = d0r * w1r[j] + d0i * w1i[j];
+            ti = d0i * w1r[j] - d0r * w1i[j];
+            ur = d1r * w1r[j + q] + d1i * w1i[j + q];
+            ui = d1i * w1r[j + q] - d1r * w1i[j + q];
+            if (!upper) {
+                r[j] = s0r + tr;
+                i[j] = s0i + ti;
+                r[j + q] = s1r + ur;
+                i[j + q] = s1i + ui;
+            }
+            r[j + 2 * q] = s0r - tr;
+            i[j + 2 * q] = s0i - ti;
+            r[j + 3 * q] = s1r - ur;
+            i[j + 3 * q] = s1i - ui;
+        }
+    }
+}
+
+/* Stages 2, 4, .., M of a block of length M (`upper`: of its upper half only), the mirror
+ * image of dif_block. */
+static void dit_block(long M, fj_real *xr, fj_real *xi, const fj_real *twr, const fj_real *twi,
+                      int upper)
+{
+    long m = 4, b, k, stages = 0, size;
+    if (M > FJ_FFT_LEAF) {
+        for (k = 0; k < 4; ++k) dit_block(M / 4, xr + k * (M / 4), xi + k * (M / 4), twr, twi, 0);
+        dit_stages(M, M, xr, xi, twr, twi, upper);
+        return;
+    }
+    for (size = M; size > 1; size /= 2) ++stages;
+    if (stages % 2) {  /* an odd number of stages: stage 2 alone first */
+        if (M == 2 && upper) {
+            xr[1] = xr[0] - xr[1];
+            xi[1] = xi[0] - xi[1];
+            return;
+        }
+        for (b = 0; b < M; b += 2) {
+            fj_real ar = xr[b], ai = xi[b];
+            xr[b] = ar + xr[b + 1];
+            xi[b] = ai + xi[b + 1];
+            xr[b + 1] = ar - xr[b + 1];
+            xi[b + 1] = ai - xi[b + 1];
+        }
+        m = 8;
+    }
+    for (; m <= M; m *= 4) dit_stages(M, m, xr, xi, twr, twi, upper && m == M);
+}
+
+/* Inverse DFT (unscaled) of bit-reversed x in place; only outputs M/2..M-1 are formed. */
+static void fft_inverse_upper(long M, fj_real *xr, fj_real *xi, const fj_real *twr,
+                              const fj_real *twi)
+{
+    dit_block(M, xr, xi, twr, twi, 1);
+}
+
+static void gl_full_reset(const fj_operator *op, fj_real *mem, int channels)
+{
+    gl_full g;
+    long i, t, s, size = gl_full_size(op, channels);
+    gl_full_layout(op, mem, channels, &g);
+    for (i = 0; i < size; ++i) mem[i] = 0;
+    if (g.smax == 0) return;
+    fft_twiddles(g.fft, g.twr, g.twi);
+    for (s = g.block; s <= g.smax; s *= 2) {
+        fj_real *re = g.spec + 4 * (s - g.block), *im = re + 2 * s;
+        for (t = 0; t < 2 * s; ++t) {
+            re[t] = t < g.n ? op->c[t] / (fj_real)(2 * s) : 0;
+            im[t] = 0;
+        }
+        fft_forward(2 * s, re, im, g.twr, g.twi, 0);
+    }
+}
+
+static void gl_full_history(const fj_operator *op, const fj_real *mem, long k, int channels,
+                            fj_real *hist)
+{
+    gl_full g;
+    long base, i;
+    int ch;
+    gl_full_layout(op, mem, channels, &g);
+    base = k - k % g.block;
+    for (ch = 0; ch < channels; ++ch) {
+        const fj_real *u = g.u + ch * g.n;
+        fj_real sum = g.acc[ch * g.n + k];
+        for (i = base; i < k; ++i) sum += op->c[k - i] * u[i];
+        hist[ch] = sum;
+    }
+}
+
+/* The square of columns [m-S, m), rows [m, m+S), for channels ch and ch+1 (if `pair`). */
+static void gl_full_square(const gl_full *g, long m, long s, int ch, int pair)
+{
+    const fj_real *kr = g->spec + 4 * (s - g->block), *ki = kr + 2 * s;
+    const fj_real *u0 = g->u + ch * g->n + (m - s), *u1 = u0 + g->n;
+    fj_real *acc0 = g->acc + ch * g->n + m, *acc1 = acc0 + g->n;
+    long t, rows = m + s <= g->n ? s : g->n - m, M = 2 * s;
+    for (t = 0; t < s; ++t) {
+        g->scr[t] = u0[t];
+        g->sci[t] = pair ? u1[t] : 0;
+    }
+    fft_forward(M, g->scr, g->sci, g->twr, g->twi, 1);
+    for (t = 0; t < M; ++t) {
+        fj_real re = g->scr[t] * kr[t] - g->sci[t] * ki[t];
+        g->sci[t] = g->scr[t] * ki[t] + g->sci[t] * kr[t];
+        g->scr[t] = re;
+    }
+    fft_inverse_upper(M, g->scr, g->sci, g->twr, g->twi);
+    for (t = 0; t < rows; ++t) acc0[t] += g->scr[s + t];
+    if (pair) {
+        for (t = 0; t < rows; ++t) acc1[t] += g->sci[s + t];
+    }
+}
+
+static void gl_full_update(const fj_operator *op, fj_real *mem, long *head, int channels,
+                           const fj_real *u)
+{
+    gl_full g;
+    long k = *head, m = k + 1, s = m & -m;
+    int ch;
+    gl_full_layout(op, mem, channels, &g);
+    for (ch = 0; ch < channels; ++ch) g.u[ch * g.n + k] = u[ch];
+    *head = m;
+    if (s < g.block || m >= g.n) return;
+    for (ch = 0; ch < channels; ch += 2) gl_full_square(&g, m, s, ch, ch + 1 < channels);
+}
+
+/* ---- the other kinds ----------------------------------------------------------------- */
 
 long fj_operator_memory_size(const fj_operator *op, int channels)
 {
-    /* a filter update needs a scratch copy of the states */
-    return (long)op->rows * channels * (op->kind == FJ_FILTER ? 2 : 1);
+    switch (op->kind) {
+    case FJ_GL_FULL:
+        return gl_full_size(op, channels);
+    case FJ_GL_SOE:
+        return ((long)op->rows + op->terms) * channels;
+    case FJ_FILTER:
+        return (long)op->rows * channels * 2;  /* a filter update needs a scratch copy */
+    default:
+        return (long)op->rows * channels;
+    }
 }
 
 void fj_operator_reset(const fj_operator *op, fj_real *mem, long *head, int channels)
 {
     long i, size = fj_operator_memory_size(op, channels);
-    for (i = 0; i < size; ++i) mem[i] = 0;
     *head = 0;
+    if (op->kind == FJ_GL_FULL) {
+        gl_full_reset(op, mem, channels);
+        return;
+    }
+    for (i = 0; i < size; ++i) mem[i] = 0;
 }
 
 fj_real fj_operator_gain(const fj_operator *op)
 {
-    if (op->kind == FJ_GL) return op->c[0];
+    if (op->kind != FJ_FILTER) return op->c[0];
     return op->c[(long)op->rows * op->rows + 2L * op->rows];  /* D */
+}
+
+/* c_j weighs the input j steps back: the newest sits at `head`, older ones at head-1 .. 0
+ * and then wrap round from r-1 down to head+1 (ring buffer of r inputs). */
+static fj_real ring_sum(const fj_real *c, const fj_real *m, long r, long head)
+{
+    fj_real sum = 0;
+    long j;
+    for (j = head; j >= 0; --j) sum += c[1 + head - j] * m[j];
+    for (j = r - 1; j > head; --j) sum += c[1 + head + r - j] * m[j];
+    return sum;
 }
 
 void fj_operator_history(const fj_operator *op, const fj_real *mem, long head, int channels,
                          fj_real *hist)
 {
-    long r = op->rows, j, ch;
+    long r = op->rows, j;
+    int ch;
+    if (op->kind == FJ_GL_FULL) {
+        gl_full_history(op, mem, head, channels, hist);
+        return;
+    }
     for (ch = 0; ch < channels; ++ch) {
-        const fj_real *m = mem + ch * r;
-        fj_real sum = 0;
         if (op->kind == FJ_GL) {
-            /* c_j weighs the input j steps back: the newest sits at `head`, older ones at
-             * head-1 .. 0 and then wrap round from r-1 down to head+1 (ring buffer) */
-            const fj_real *c = op->c;
-            for (j = head; j >= 0; --j) sum += c[1 + head - j] * m[j];
-            for (j = r - 1; j > head; --j) sum += c[1 + head + r - j] * m[j];
+            hist[ch] = ring_sum(op->c, mem + ch * r, r, head);
+        } else if (op->kind == FJ_GL_SOE) {
+            long M = op->terms;
+            const fj_real *m = mem + ch * (r + M), *b = op->c + r + 1 + M;
+            fj_real sum = ring_sum(op->c, m, r, head);
+            for (j = 0; j < M; ++j) sum += b[j] * m[r + j];
+            hist[ch] = sum;
         } else {
-            const fj_real *C = op->c + r * r + r;
+            const fj_real *C = op->c + r * r + r, *m = mem + ch * r;
+            fj_real sum = 0;
             for (j = 0; j < r; ++j) sum += C[j] * m[j];
+            hist[ch] = sum;
         }
-        hist[ch] = sum;
     }
 }
 
 void fj_operator_update(const fj_operator *op, fj_real *mem, long *head, int channels,
                         const fj_real *u)
 {
-    long r = op->rows, i, j, ch;
+    long r = op->rows, i, j;
+    int ch;
+    if (op->kind == FJ_GL_FULL) {
+        gl_full_update(op, mem, head, channels, u);
+        return;
+    }
     if (op->kind == FJ_GL) {
         *head = (*head + 1) % r;
         for (ch = 0; ch < channels; ++ch) mem[ch * r + *head] = u[ch];
+        return;
+    }
+    if (op->kind == FJ_GL_SOE) {
+        long M = op->terms, next = (*head + 1) % r;
+        const fj_real *rate = op->c + r + 1;
+        for (ch = 0; ch < channels; ++ch) {
+            fj_real *m = mem + ch * (r + M), oldest = m[next];  /* u_{k+1-W} joins the tail */
+            for (j = 0; j < M; ++j) m[r + j] = rate[j] * m[r + j] + oldest;
+            m[next] = u[ch];
+        }
+        *head = next;
         return;
     }
     {

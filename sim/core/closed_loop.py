@@ -3,10 +3,13 @@
 Data flows one way: the scenario picks the model, the reference, the operators and the
 controller tuning; :func:`build_closed_loop` turns them into the arrays and the Function
 every backend runs (the CasADi virtual machine here, generated C in the compiled backend).
+Runs go in chunks of samples, so a long run needs memory for its operators only: the
+reference of the whole run is kept when it is small, else computed chunk by chunk.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import casadi as ca
@@ -15,10 +18,48 @@ import numpy as np
 from fracjoint.derive import layout
 from fracjoint.derive.controller import Controller, build_controller
 from fracjoint.derive.dynamics import derive_plant, rk4_step
-from fracjoint.derive.kinematics import JointReference, circle_reference
-from fracjoint.derive.operators import FilterOperator, SampledOperator, make_operator
+from fracjoint.derive.errors import InputError
+from fracjoint.derive.gl import BlockConvolution
+from fracjoint.derive.kinematics import circle_reference
+from fracjoint.derive.operators import (
+    FilterOperator,
+    SampledOperator,
+    StreamedHistory,
+    make_operator,
+)
 
 from .scenario import Scenario
+
+CHUNK = 4096  # samples per chunk of a run
+REFERENCE_CHUNK = 65536  # samples per evaluation of the reference
+REFERENCE_BYTES = 256 * 2**20  # the whole run's reference is kept up to this size
+
+
+@dataclass(frozen=True)
+class Reference:
+    """Joint targets ``q`` (N, n) and task-space targets ``x`` (N, 2) from sample ``first``."""
+
+    first: int
+    q: np.ndarray
+    x: np.ndarray
+
+
+def reference_bytes(scenario: Scenario) -> int:
+    """Bytes of the whole run's reference table (q and x)."""
+    return (scenario.steps + 1) * (scenario.model.n + 2) * 8
+
+
+def reference_chunks(scenario: Scenario, size: int = REFERENCE_CHUNK) -> Iterator[Reference]:
+    """The circle's joint targets in pieces of ``size`` samples, angles unwrapped across them."""
+    model, total, last = scenario.model, scenario.steps + 1, None
+    for first in range(0, total, size):
+        t = np.arange(first, min(first + size, total)) * scenario.dt
+        ref = circle_reference(model, scenario.circle, t, elbow=scenario.elbow)
+        q = ref.q
+        if last is not None:  # continue the unwrapping of the previous piece
+            q = q + 2 * np.pi * np.round((last - q[0]) / (2 * np.pi))
+        last = q[-1]
+        yield Reference(first, q, ref.x)
 
 
 @dataclass(frozen=True)
@@ -27,20 +68,47 @@ class ClosedLoop:
 
     ``step(x, mem, q_d, p, k, c1, c2, phi, h) -> (x_next, mem_next, u, e, i_d, i_e, v)``:
     the controller sampled at x (zero-order hold), then one RK4 plant step of length h.
+    ``operators`` are the outer and inner operators the loop runs; the controller holds
+    their closed-loop forms (full-memory GL keeps its history outside the step).
+    ``reference`` is the whole run's (None when too large: see :meth:`reference_chunks`).
     """
 
     scenario: Scenario
     controller: Controller
     step: ca.Function
-    reference: JointReference
+    reference: Reference | None
     x0: np.ndarray
     mem0: np.ndarray
     p: np.ndarray
     k: np.ndarray
+    operators: tuple[SampledOperator, SampledOperator]
 
     @property
     def n(self) -> int:
         return self.scenario.model.n
+
+    def reference_chunks(self, size: int = CHUNK) -> Iterator[Reference]:
+        """The reference in pieces of ``size`` samples, in order."""
+        if self.reference is not None:
+            ref = self.reference
+            for first in range(0, ref.q.shape[0], size):
+                yield Reference(first, ref.q[first:first + size], ref.x[first:first + size])
+            return
+        for big in reference_chunks(self.scenario):
+            for start in range(0, big.q.shape[0], size):
+                yield Reference(big.first + start, big.q[start:start + size],
+                                big.x[start:start + size])
+
+    def history_streams(self) -> list[tuple[slice, BlockConvolution, str]]:
+        """(slice of the step's memory, stream, input signal) of each operator whose history
+        the backend keeps outside the step (:class:`StreamedHistory`)."""
+        n, out, start = self.n, [], 0
+        forms = (self.controller.outer, self.controller.inner)
+        for op, form, signal in zip(self.operators, forms, ("e", "i_e"), strict=True):
+            if isinstance(form, StreamedHistory):
+                out.append((slice(start, start + n), op.history_stream(n), signal))
+            start += form.memory_rows * n
+        return out
 
     @property
     def c1(self) -> np.ndarray:
@@ -53,14 +121,24 @@ class ClosedLoop:
 
 @dataclass
 class Trace:
-    """Signals at samples k = 0..K (K = steps, or the last sample before divergence)."""
+    """What a backend returns: the recorded samples and the run's full-rate metrics.
 
-    x: np.ndarray  # (K+1, 5n) plant state
-    u: np.ndarray  # (K+1, n) applied voltage
+    The recorded samples are every ``record_every``-th and the last (K = steps, or the last
+    sample before divergence); the arrays have one row per recorded sample (views into a
+    :class:`~fracjoint.sim.core.record.Recording`).
+    """
+
+    t: np.ndarray  # (R,) times of the recorded samples
+    x: np.ndarray  # (R, 5n) plant state
+    u: np.ndarray  # (R, n) applied voltage
     e: np.ndarray
     i_d: np.ndarray
     i_e: np.ndarray
     v: np.ndarray  # unsaturated voltage
+    q_d: np.ndarray  # (R, n) joint reference
+    target: np.ndarray  # (R, 2) task-space target x_d
+    task: np.ndarray  # (R, 2) tip FK(q)
+    stats: dict  # full-rate metrics: samples, e2_sum, e_max, e_final, task_max, u_max, ie_max
     diverged: bool
     t_end: float  # end of the run, or the time the state diverged
     steps: int  # RK4 steps taken
@@ -116,17 +194,33 @@ def controller_parameters(scenario: Scenario) -> np.ndarray:
     return layout.controller_params(model.n).pack(gains)
 
 
+def whole_reference(scenario: Scenario) -> Reference:
+    """The whole run's reference, evaluated in pieces (bounded transient memory)."""
+    pieces = list(reference_chunks(scenario))
+    return Reference(0, np.concatenate([p.q for p in pieces]),
+                     np.concatenate([p.x for p in pieces]))
+
+
 def build_closed_loop(scenario: Scenario) -> ClosedLoop:
     """Assemble reference, initial state, parameters and the step Function of a scenario."""
     model, ctrl = scenario.model, scenario.controller
     n = model.n
-    outer, inner = operators(scenario)
-    controller = build_controller(n, outer, inner, ctrl.accel)
-    t = np.arange(scenario.steps + 1) * scenario.dt
-    ref = circle_reference(model, scenario.circle, t, elbow=scenario.elbow)
-    x0 = initial_state(scenario, ref.q[0] + scenario.q0_offset)
+    try:
+        outer, inner = operators(scenario)
+    except ValueError as exc:  # a gl-soe tolerance no sum of exponentials reaches
+        raise InputError(scenario.source, "operator.tolerance", f"a reachable tolerance ({exc})",
+                         scenario.operator.tolerance) from None
+    controller = build_controller(n, outer.closed_loop_form(), inner.closed_loop_form(),
+                                  ctrl.accel)
+    if reference_bytes(scenario) <= REFERENCE_BYTES:
+        ref = whole_reference(scenario)
+        q0 = ref.q[0]
+    else:
+        ref = None
+        q0 = next(reference_chunks(scenario, 1)).q[0]
+    x0 = initial_state(scenario, q0 + scenario.q0_offset)
     return ClosedLoop(scenario=scenario, controller=controller,
                       step=closed_loop_step(n, controller.step), reference=ref, x0=x0,
                       mem0=controller.initial_memory(layout.state(n).split(x0)["thetadot"]),
                       p=model.params(),
-                      k=controller_parameters(scenario))
+                      k=controller_parameters(scenario), operators=(outer, inner))

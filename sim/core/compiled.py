@@ -20,21 +20,27 @@ from fracjoint.codegen.abi import OPERATOR_KINDS, ctypes_operator, ctypes_proble
 from fracjoint.codegen.build import Build, build, find_build
 from fracjoint.codegen.generate import default_generated_dir
 from fracjoint.derive import layout
+from fracjoint.derive.dynamics import derive_plant
 from fracjoint.derive.errors import InputError
+from fracjoint.derive.gl import GL_BLOCK
 from fracjoint.derive.kinematics import rest_posture
-from fracjoint.derive.operators import GLOperator, SampledOperator
+from fracjoint.derive.operators import GLOperator, SampledOperator, SOEOperator
 
-from .closed_loop import ClosedLoop, Trace
+from .closed_loop import CHUNK, ClosedLoop, Trace
+from .record import STATS, Recording, progress_bar, recorded_rows, recorded_samples
 
 _real_p = ctypes.POINTER(ctypes.c_double)
+METRICS = (*STATS, "diverged", "finished")  # fj_metrics, in order (FJ_METRIC_NAMES)
 
 
 @lru_cache(maxsize=8)
 def load_library(path: str) -> ctypes.CDLL:
     """The compiled library at ``path`` (loaded once per process), with its signatures."""
     lib = ctypes.CDLL(path)
-    for name in ("fj_workspace_size", "fj_run", "fj_abi_problem", "fj_abi_operator"):
+    for name in ("fj_workspace_size", "fj_run", "fj_abi_problem", "fj_abi_operator",
+                 "fj_state_size", "fj_advance", "fj_max_rows"):
         getattr(lib, name).restype = ctypes.c_long
+    lib.fj_advance.argtypes = [ctypes.c_void_p, ctypes.c_void_p, _real_p, ctypes.c_long, _real_p]
     return lib
 
 
@@ -52,17 +58,22 @@ def library_for(n: int) -> Build:
     return build(generated)
 
 
-def operator_fields(op: SampledOperator) -> tuple[str, int, np.ndarray]:
-    """(kind, rows, coefficients) of an operator as the C harness reads them."""
-    kind = "gl" if isinstance(op, GLOperator) else "filter"
-    return kind, op.memory_rows, np.ascontiguousarray(op.coefficients, dtype=float)
+def operator_fields(op: SampledOperator) -> tuple[str, int, int, np.ndarray]:
+    """(kind, rows, terms, coefficients) of an operator as the C harness reads them."""
+    c = np.ascontiguousarray(op.coefficients, dtype=float)
+    if isinstance(op, GLOperator):
+        return ("gl_full", op.memory_rows, GL_BLOCK, c) if op.full else \
+            ("gl", op.memory_rows, 0, c)
+    if isinstance(op, SOEOperator):
+        return "gl_soe", op.window - 1, op.terms, c
+    return "filter", op.memory_rows, 0, c
 
 
 def run_compiled(loop: ClosedLoop, progress: bool = True) -> Trace:
-    """Run the loop in C; returns the same Trace as the CasADi backend."""
+    """Run the loop in C, chunk by chunk; returns the same Trace as the CasADi backend."""
     sc, n = loop.scenario, loop.n
-    b = library_for(n)
-    lib = load_library(b.library)
+    every = int(sc.value("simulation.record_every") or 1)
+    lib = load_library(library_for(n).library)
     keep = []  # arrays the C side points into
 
     def ptr(a):
@@ -71,32 +82,55 @@ def run_compiled(loop: ClosedLoop, progress: bool = True) -> Trace:
         return a.ctypes.data_as(_real_p)
 
     pb = ctypes_problem(n)()
-    pb.steps, pb.dt = sc.steps, sc.dt
+    pb.steps, pb.dt, pb.record_every = sc.steps, sc.dt, every
     pb.p, pb.k, pb.x0 = ptr(loop.p), ptr(loop.k), ptr(loop.x0)
-    pb.q_ref = ptr(loop.reference.q)
-    for field, op in (("outer", loop.controller.outer), ("inner", loop.controller.inner)):
-        kind, rows, c = operator_fields(op)
-        setattr(pb, field, ctypes_operator()(OPERATOR_KINDS[kind], rows, ptr(c)))
+    for i, v in enumerate(trajectory_vector(sc)):
+        pb.traj[i] = v
+    for field, op in zip(("outer", "inner"), loop.operators, strict=True):
+        kind, rows, terms, c = operator_fields(op)
+        setattr(pb, field, ctypes_operator()(OPERATOR_KINDS[kind], rows, terms, ptr(c)))
     pb.accel_filtered = int(loop.controller.accel == "filtered")
     work = np.zeros(lib.fj_workspace_size(ctypes.byref(pb)))
+    state = ctypes.create_string_buffer(lib.fj_state_size())
     row = layout.output_row(n)
-    out = np.zeros((sc.steps + 1, row.size))
-    diverged = ctypes.c_int(0)
-    start = time.perf_counter()
-    rows = lib.fj_run(ctypes.byref(pb), work.ctypes.data_as(_real_p),
-                      out.ctypes.data_as(_real_p), ctypes.byref(diverged))
-    wall = time.perf_counter() - start
-    if rows < 0:
-        raise RuntimeError("a generated function reported an error")
-    cols = row.split(out[:rows].T)
-    blocks = {name: cols[name].T for name in layout.OUTPUT_BLOCKS}
-    x = np.hstack([cols[name].T for name in layout.STATE_BLOCKS])
-    steps = rows if diverged.value else sc.steps
-    return Trace(x=x, diverged=bool(diverged.value),
-                 t_end=(rows * sc.dt) if diverged.value else sc.steps * sc.dt, steps=steps,
-                 wall_s=wall, **blocks)
-
-
+    out = np.zeros((CHUNK // every + 2, row.size))
+    metrics = np.zeros(len(METRICS))
+    recording = Recording(n, recorded_rows(sc.steps, every))
+    fk = derive_plant(n).fk
+    bar = progress_bar(sc.steps, progress)
+    wall = 0.0
+    lib.fj_begin(ctypes.byref(pb), state, work.ctypes.data_as(_real_p))
+    for ref in loop.reference_chunks(CHUNK):
+        q_ref = np.ascontiguousarray(ref.q)
+        pb.q_ref, pb.ref_first = q_ref.ctypes.data_as(_real_p), ref.first
+        start = time.perf_counter()
+        rows = lib.fj_advance(ctypes.byref(pb), state, work.ctypes.data_as(_real_p),
+                              q_ref.shape[0], out.ctypes.data_as(_real_p))
+        wall += time.perf_counter() - start
+        if rows < 0:
+            raise RuntimeError("a generated function reported an error")
+        lib.fj_metrics(state, metrics.ctypes.data_as(_real_p))
+        done, finished = int(metrics[0]), bool(metrics[-1])
+        k = recorded_samples(ref.first, done, every, done - 1 if finished else None)
+        if k.size != rows:
+            raise RuntimeError(f"the harness recorded {rows} rows where {k.size} were due")
+        q = out[:rows, row.slice("q")]
+        recording.append(k * sc.dt, out[:rows], ref.q[k - ref.first], ref.x[k - ref.first],
+                         np.asarray(fk(q.T, loop.p)).T)
+        if bar is not None:
+            bar.update(min(done, sc.steps) - bar.n)
+        if finished:
+            break
+    if bar is not None:
+        bar.close()
+    stats = dict(zip(METRICS, metrics.tolist(), strict=True))
+    diverged = bool(stats.pop("diverged"))
+    stats.pop("finished")
+    stats["samples"] = int(stats["samples"])
+    steps = stats["samples"] if diverged else sc.steps
+    cols = recording.columns()
+    return Trace(**cols, stats=stats, diverged=diverged, t_end=steps * sc.dt, steps=steps,
+                 wall_s=wall)
 def trajectory_vector(scenario) -> np.ndarray:
     """The circle of a scenario as the generated reference reads it."""
     c = scenario.circle
@@ -107,16 +141,17 @@ def trajectory_vector(scenario) -> np.ndarray:
 def write_run_file(loop: ClosedLoop, path: Path) -> None:
     """A run file for the standalone ``fracjoint_sim`` (format: ``fj_sim_main.c``)."""
     sc = loop.scenario
-    q0 = loop.reference.q[0]
+    q0 = next(loop.reference_chunks(1)).q[0]
     z0 = layout.reference_state(loop.n).pack({"q": q0, "lambda": 0.0,
                                               "q_rest": rest_posture(sc.model)})
     fields = [("steps", [sc.steps]), ("dt", [sc.dt]), ("p", loop.p), ("k", loop.k),
               ("x0", loop.x0), ("traj", trajectory_vector(sc)), ("z0", z0),
-              ("accel_filtered", [int(loop.controller.accel == "filtered")])]
+              ("accel_filtered", [int(loop.controller.accel == "filtered")]),
+              ("record_every", [int(sc.value("simulation.record_every") or 1)])]
     lines = [f"{name} {len(values)} " + " ".join(repr(float(v)) for v in values)
              for name, values in fields]
-    for name, op in (("outer", loop.controller.outer), ("inner", loop.controller.inner)):
-        kind, rows, coef = operator_fields(op)
-        lines.append(f"{name} {kind} {rows} {coef.size} "
+    for name, op in zip(("outer", "inner"), loop.operators, strict=True):
+        kind, rows, terms, coef = operator_fields(op)
+        lines.append(f"{name} {kind} {rows} {terms} {coef.size} "
                      + " ".join(repr(float(v)) for v in coef))
     Path(path).write_text("\n".join(lines) + "\n")

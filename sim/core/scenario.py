@@ -84,14 +84,19 @@ RULES: dict[str, dict[str, tuple]] = {
         "order": (lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 1,
                   "an integer N >= 1"),
         "discretization": _choice(*DISCRETIZATIONS),
+        "tolerance": (lambda v: _finite(v) and 1e-10 <= v <= 1e-2,
+                      "a gl-soe tolerance in [1e-10, 1e-2] (relative to sum |w_j| max |u|)"),
+        "horizon": (_pos, "a finite positive gl-soe horizon (s); default: simulation.T"),
     },
     "simulation": {"T": (_pos, "a finite positive horizon (s)"),
+                   "record_every": (lambda v: isinstance(v, int) and not isinstance(v, bool)
+                                    and v >= 1, "an integer >= 1 (record every N-th sample)"),
                    "dt": (_pos, "a finite positive step (s)"),
                    "q0_offset": (lambda v: _finite(v) or (isinstance(v, list) and len(v) > 0
                                                          and all(map(_finite, v))),
                                  "a finite angle (rad) or a list of them, one per joint")},
 }
-OPTIONAL = {"controller.v_max"}  # default: the model's actuators.v_max
+OPTIONAL = {"controller.v_max", "operator.horizon"}  # v_max: the model's; horizon: T
 KEYS = [f"{section}.{key}" for section, keys in RULES.items() for key in keys]
 
 
@@ -215,7 +220,8 @@ def scenario_from_table(table: dict, source: str, base: Path | None = None) -> S
     op = table["operator"]
     spec = OperatorSpec(method=op["method"], memory=float(op["memory"]),
                         band=(float(op["band"][0]), float(op["band"][1])), order=op["order"],
-                        discretization=op["discretization"])
+                        discretization=op["discretization"], tolerance=float(op["tolerance"]),
+                        horizon=float(op["horizon"]) if "horizon" in op else None)
     sim = table["simulation"]
     offset = sim["q0_offset"]
     if isinstance(offset, list) and len(offset) != n:
@@ -224,7 +230,7 @@ def scenario_from_table(table: dict, source: str, base: Path | None = None) -> S
     if sim["T"] < sim["dt"]:
         raise InputError(source, "simulation.T", f"a horizon of at least one step dt = "
                          f"{sim['dt']}", sim["T"])
-    if ctrl["kind"] == "fractional" and spec.method not in ("gl", "gl-short"):
+    if ctrl["kind"] == "fractional" and spec.method not in ("gl", "gl-short", "gl-soe"):
         for key in ("lambda1", "lambda2"):
             if ctrl[key] >= 1:
                 raise InputError(source, f"controller.{key}", f"an order below 1 for the "

@@ -1,13 +1,16 @@
 """Closed-loop simulation: run a scenario on a backend, compute metrics, save results.
 
-A backend takes a :class:`~fracjoint.sim.closed_loop.ClosedLoop` and returns the sampled
-signals up to the end or to divergence (non-finite state or |x| > 1e6). ``casadi`` steps
-the CasADi Function in Python; the compiled backend runs the generated C.
+A backend takes a :class:`~fracjoint.sim.closed_loop.ClosedLoop` and returns a
+:class:`~fracjoint.sim.closed_loop.Trace`: the samples it recorded (every
+``simulation.record_every``-th and the last) up to the end or to divergence (non-finite
+state or |x| > 1e6), and the metrics folded in at every sample. ``casadi`` steps the CasADi
+Function in Python; the compiled backend runs the generated C. Both go in chunks, so a
+long run holds its operators' memory and its recording only, and a run whose needs exceed
+what the machine has is refused before it starts (:mod:`.resources`).
 """
 
 from __future__ import annotations
 
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -20,17 +23,24 @@ from fracjoint.derive import layout
 from fracjoint.derive.dynamics import derive_plant
 from fracjoint.derive.errors import InputError
 
-from .closed_loop import ClosedLoop, Trace, build_closed_loop
-from .io import write_atomic, write_csv, write_json
+from .closed_loop import CHUNK, ClosedLoop, Trace, build_closed_loop
+from .io import write_atomic, write_json
+from .record import Recording, Stats, progress_bar, recorded_rows, recorded_samples
+from .resources import check_resources, free_disk, record_every
 from .scenario import Scenario
 
 DIVERGENCE_LIMIT = 1e6
 SIGNALS = ("q", "q_d", "qdot", "theta", "thetadot", "i", "i_d", "i_e", "u", "v", "e")
+CSV_ROWS = 65536  # rows written per piece of result.csv
 
 
 @dataclass
 class SimResult:
-    """A finished run: the signals, the reference and the metrics (docs/design.md)."""
+    """A finished run: the recorded signals, the reference and the metrics (docs/design.md).
+
+    ``t`` and the signals hold the recorded samples; the metrics (from ``stats``, folded in
+    at every sample) do not depend on ``simulation.record_every``.
+    """
 
     scenario: Scenario
     backend: str
@@ -42,27 +52,26 @@ class SimResult:
     t_end: float
     steps: int
     wall_s: float
+    stats: dict
     metrics: dict = field(init=False)
 
     def __post_init__(self) -> None:
-        e = self.signals["e"]
-        norms = np.linalg.norm(e, axis=1)
+        s = self.stats
         self.metrics = {
             "diverged": bool(self.diverged),
             "t_end": float(self.t_end),
             "steps": int(self.steps),
-            "e_rms": float(np.sqrt(np.mean(norms**2))),
-            "e_max": float(norms.max()),
-            "e_final": float(norms[-1]),
-            "task_max": float(np.linalg.norm(self.task - self.target, axis=1).max()),
-            "u_max": float(np.abs(self.signals["u"]).max()),
-            "ie_max": float(np.abs(self.signals["i_e"]).max()),
+            "e_rms": float(np.sqrt(s["e2_sum"] / s["samples"])),
+            "e_max": float(s["e_max"]),
+            "e_final": float(s["e_final"]),
+            "task_max": float(s["task_max"]),
+            "u_max": float(s["u_max"]),
+            "ie_max": float(s["ie_max"]),
             "backend": self.backend,
             "wall_s": float(self.wall_s),
         }
 
-    def save(self, out: Path) -> None:
-        """``result.npz``, ``result.csv`` (one column per signal and joint), ``metrics.json``."""
+    def _columns(self) -> dict[str, np.ndarray]:
         n = self.scenario.model.n
         columns = {"t": self.t}
         for name in SIGNALS:
@@ -70,46 +79,104 @@ class SimResult:
                 columns[f"{name}_{j + 1}"] = self.signals[name][:, j]
         for name, xy in (("task", self.task), ("target", self.target)):
             columns[f"{name}_x"], columns[f"{name}_y"] = xy[:, 0], xy[:, 1]
-        write_csv(out / "result.csv", columns)
+        return columns
+
+    def save(self, out: Path) -> None:
+        """``result.npz``, ``result.csv`` (one column per signal and joint), ``metrics.json``.
+
+        Large results are written piece by piece; a folder without room for them is
+        refused before anything is written.
+        """
+        out = Path(out)
+        columns = self._columns()
+        need = self.t.size * len(columns) * (8 + 25) + 4096
+        free = free_disk(out)
+        if need > free:
+            raise InputError(out, "simulation.record_every", f"results that fit on disk: "
+                             f"{self.t.size} recorded samples need about {need:.3g} bytes and "
+                             f"{free:.3g} are free; record fewer samples",
+                             self.scenario.value("simulation.record_every"))
+
+        def csv(tmp: Path) -> None:
+            with open(tmp, "w") as f:
+                f.write(",".join(columns) + "\n")
+                for start in range(0, self.t.size, CSV_ROWS):
+                    piece = np.column_stack([v[start:start + CSV_ROWS] for v in columns.values()])
+                    np.savetxt(f, piece, delimiter=",", fmt="%.17g")
+
+        write_atomic(out / "result.csv", csv)
         arrays = {"t": self.t, "task": self.task, "target": self.target, **self.signals}
         write_atomic(out / "result.npz", lambda tmp: np.savez(tmp, **arrays))  # tmp ends .npz
         write_json(out / "metrics.json", self.metrics)
 
 
 def run_casadi(loop: ClosedLoop, progress: bool = True) -> Trace:
-    """Step the CasADi closed-loop Function sample by sample (the reference backend)."""
+    """Step the CasADi closed-loop Function sample by sample (the reference backend).
+
+    Full-memory GL keeps its history outside the Function: a block convolution per operator
+    (:meth:`ClosedLoop.history_streams`) writes each sample's history into the step's memory.
+    """
     sc = loop.scenario
-    n, steps, h = loop.n, sc.steps, sc.dt
-    fun = loop.step
-    q_d = loop.reference.q
-    x = np.empty((steps + 1, layout.state(n).size))
-    out = {k: np.empty((steps + 1, n)) for k in ("u", "e", "i_d", "i_e", "v")}
-    x[0], mem = loop.x0, ca.DM(loop.mem0)
+    n, steps, h, every = loop.n, sc.steps, sc.dt, record_every(sc)
+    row = layout.output_row(n)
+    nx, nm = layout.state(n).size, loop.mem0.size
+    step = _packed(loop.step)  # one output: x_next, mem_next, u, e, i_d, i_e, v
+    streams = [(where, stream, row.slice(signal))
+               for where, stream, signal in loop.history_streams()]
+    x, mem = loop.x0.copy(), np.array(loop.mem0, dtype=float)
     # Convert the constant inputs once: numpy -> DM conversion would dominate each call.
     p, gains, c1, c2, phi = (ca.DM(a) for a in (loop.p, loop.k, loop.c1, loop.c2, np.zeros(n)))
-    bar = _progress(steps, progress)
-    diverged, last = False, steps
-    start = time.perf_counter()
-    for k in range(steps + 1):
-        res = fun(x[k], mem, q_d[k], p, gains, c1, c2, phi, h)
-        for name, value in zip(("u", "e", "i_d", "i_e", "v"), res[2:], strict=True):
-            out[name][k] = np.asarray(value).ravel()
-        if k == steps:
+    recording, stats = Recording(n, recorded_rows(steps, every)), Stats()
+    fk = derive_plant(n).fk
+    buf = np.empty((CHUNK, row.size))
+    bar = progress_bar(steps, progress)
+    diverged, last, wall = False, None, 0.0
+    for ref in loop.reference_chunks(CHUNK):
+        start, filled = time.perf_counter(), 0
+        for i in range(ref.q.shape[0]):
+            k = ref.first + i
+            for where, stream, _ in streams:
+                mem[where] = stream.history()
+            res = step(x, mem, ref.q[i], p, gains, c1, c2, phi, h).full().ravel()
+            r = buf[i]
+            r[:nx] = x
+            r[nx:] = res[nx + nm:]
+            filled = i + 1
+            if k == steps:
+                last = k
+                break
+            for _, stream, sl in streams:
+                stream.push(r[sl])
+            nxt = res[:nx]
+            if not np.all(np.isfinite(nxt)) or np.abs(nxt).max() > DIVERGENCE_LIMIT:
+                diverged, last = True, k
+                break
+            x, mem = nxt, res[nx:nx + nm]
+        wall += time.perf_counter() - start
+        chunk = buf[:filled]
+        tip = np.asarray(fk(chunk[:, row.slice("q")].T, loop.p)).T
+        stats.fold(chunk[:, row.slice("e")], chunk[:, row.slice("u")], chunk[:, row.slice("i_e")],
+                   np.linalg.norm(tip - ref.x[:filled], axis=1))
+        k = recorded_samples(ref.first, ref.first + filled, every, last)
+        i = k - ref.first
+        recording.append(k * h, chunk[i], ref.q[i], ref.x[i], tip[i])
+        if bar is not None:
+            bar.update(min(ref.first + filled, steps) - bar.n)
+        if last is not None:
             break
-        nxt = np.asarray(res[0]).ravel()
-        if not np.all(np.isfinite(nxt)) or np.abs(nxt).max() > DIVERGENCE_LIMIT:
-            diverged, last = True, k
-            break
-        x[k + 1], mem = nxt, res[1]
-        if bar is not None and k % 200 == 0:
-            bar.update(min(200, steps - bar.n))
-    wall = time.perf_counter() - start
     if bar is not None:
         bar.close()
-    t_end = (last + 1) * h if diverged else steps * h
-    keep = slice(0, last + 1)
-    return Trace(x=x[keep], diverged=diverged, t_end=t_end, steps=last + 1 if diverged else steps,
-                 wall_s=wall, **{k: v[keep] for k, v in out.items()})
+    stats_dict = stats.as_dict()
+    steps_taken = stats.samples if diverged else steps
+    return Trace(**recording.columns(), stats=stats_dict, diverged=diverged,
+                 t_end=steps_taken * h, steps=steps_taken, wall_s=wall)
+
+
+def _packed(step: ca.Function) -> ca.Function:
+    """``step`` with its outputs stacked into one column (one conversion per call)."""
+    args = step.mx_in()
+    return ca.Function(f"{step.name()}_packed", args,
+                       [ca.vertcat(*[ca.vec(v) for v in step.call(args)])])
 
 
 def _run_compiled(loop: ClosedLoop, progress: bool = True) -> Trace:
@@ -125,28 +192,22 @@ DEFAULT_BACKEND = "casadi"
 
 def simulate(scenario: Scenario, backend: str = DEFAULT_BACKEND, progress: bool = True
              ) -> SimResult:
-    """Run ``scenario`` on ``backend`` and return the result with its metrics."""
+    """Run ``scenario`` on ``backend`` and return the result with its metrics.
+
+    Raises :class:`InputError` before anything is built when the run needs more memory or
+    disk than there is (:func:`~fracjoint.sim.core.resources.check_resources`).
+    """
     if backend not in BACKENDS:
         raise InputError(None, "backend", "one of " + ", ".join(BACKENDS), backend)
+    check_resources(scenario)
     loop = build_closed_loop(scenario)
     trace = BACKENDS[backend](loop, progress)
     n = scenario.model.n
-    samples = trace.x.shape[0]
-    t = np.arange(samples) * scenario.dt
     x = layout.state(n).split(trace.x.T)
     signals = {**{name: x[name].T for name in layout.STATE_BLOCKS},
-               "q_d": loop.reference.q[:samples], "u": trace.u, "v": trace.v, "e": trace.e,
+               "q_d": trace.q_d, "u": trace.u, "v": trace.v, "e": trace.e,
                "i_d": trace.i_d, "i_e": trace.i_e}
-    task = np.asarray(derive_plant(n).fk(x["q"], loop.p)).T
-    return SimResult(scenario=scenario, backend=backend, t=t, signals=signals, task=task,
-                     target=loop.reference.x[:samples], diverged=trace.diverged,
-                     t_end=trace.t_end, steps=trace.steps, wall_s=trace.wall_s)
-
-
-def _progress(total: int, enabled: bool):
-    """A tqdm bar on a terminal, shown only once a run has lasted a second."""
-    if not enabled or not sys.stderr.isatty():
-        return None
-    from tqdm import tqdm
-
-    return tqdm(total=total, delay=1.0, unit="step", leave=False, file=sys.stderr)
+    return SimResult(scenario=scenario, backend=backend, t=trace.t, signals=signals,
+                     task=trace.task, target=trace.target, diverged=trace.diverged,
+                     t_end=trace.t_end, steps=trace.steps, wall_s=trace.wall_s,
+                     stats=trace.stats)
