@@ -13,8 +13,11 @@ import os
 import shutil
 import subprocess
 import tempfile
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
+
+import casadi as ca
 
 from fracjoint.derive.errors import EnvironmentFailure, InputError
 
@@ -121,6 +124,35 @@ def build(generated: Path, out: Path | None = None, sanitize: bool = False) -> B
                    model_sha256=manifest["model"]["sha256"])
     (out / "build.json").write_text(json.dumps(asdict(result), indent=2) + "\n")
     return result
+
+
+def compile_functions(functions: Sequence[ca.Function], name: str) -> Path:
+    """One shared library with the C of CasADi ``functions`` (load with ``casadi.external``).
+
+    Generated with CasADi's code generator, compiled with the strict flags, and cached under
+    a content hash of the source, the compiler and the flags, so a second call is free.
+    """
+    cc = compiler()
+    version = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout
+    flags = [*STRICT, "-Wno-unused-parameter", *OPTIMIZE, "-fPIC", "-shared"]
+    with tempfile.TemporaryDirectory() as tmp:
+        cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+        for f in functions:
+            cg.add(f)
+        cg.generate(tmp + os.sep)
+        source = (Path(tmp) / f"{name}.c").read_bytes()
+    digest = hashlib.sha256(source + version.encode() + " ".join(flags).encode()).hexdigest()
+    folder = cache_dir() / "functions"
+    library = folder / f"lib{name}-{digest[:16]}.so"
+    if library.is_file():
+        return library
+    folder.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=folder) as tmp:
+        src = Path(tmp) / f"{name}.c"
+        src.write_bytes(source)
+        _run([cc, *flags, str(src), "-o", str(Path(tmp) / library.name), "-lm"])
+        os.replace(Path(tmp) / library.name, library)
+    return library
 
 
 def _run(cmd: list[str]) -> None:

@@ -21,6 +21,7 @@ by Tustin with prewarping at the band centre.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import mpmath
@@ -190,3 +191,42 @@ def _trim(a):
     while k < len(a) - 1 and abs(a[k]) < mpmath.mpf(10) ** -40 * max(abs(x) for x in a):
         k += 1
     return a[k:]
+
+
+def oustaloup_coefficients(alpha, band: tuple[float, float], order: int, h: float):
+    """The sampled Oustaloup filter's coefficients [A (row-major), B, C, D] as CasADi
+    expressions of the order ``alpha`` (SX or MX), so that the order can be a decision
+    variable with exact derivatives.
+
+    Same filter as ``FilterOperator.rational(rational_approx("oustaloup", ...), h)``: the
+    cascade of :meth:`RationalApprox.state_space` (for |α| <= 1 the pole and zero
+    frequencies increase with k, so section k pairs pole k with zero k), discretised by
+    Tustin prewarped at the band centre. At α = ±1 it is still a filter (the band-limited
+    integrator or differentiator), which lets a tuner reach the integer law continuously.
+    """
+    import casadi as ca
+
+    wb, wh = float(band[0]), float(band[1])
+    M = 2 * order + 1
+    ratio = wh / wb
+    ks = range(-order, order + 1)
+    wz = [wb * ratio ** ((k + order + (1 - alpha) / 2) / M) for k in ks]
+    wp = [wb * ratio ** ((k + order + (1 + alpha) / 2) / M) for k in ks]
+    gain = wh**alpha
+    c = [z - p for z, p in zip(wz, wp, strict=True)]  # pole -wp, zero -wz: c = p - z
+    A = ca.SX.zeros(M, M) if isinstance(alpha, ca.SX) else ca.MX.zeros(M, M)
+    for k in range(M):
+        A[k, k] = -wp[k]
+        for j in range(k):
+            A[k, j] = c[j]
+    B = ca.vertcat(*([gain] * M))
+    C = ca.horzcat(*c)
+    wc = math.sqrt(wb * wh)
+    hw = 2 * math.tan(wc * h / 2) / wc if wc * h < math.pi * 0.9 else h
+    I = ca.DM.eye(M)
+    left = I - 0.5 * hw * A
+    Ad = ca.solve(left, I + 0.5 * hw * A)
+    Bd = ca.solve(left, hw * B)
+    Cd = ca.solve(left.T, C.T).T
+    Dd = gain + 0.5 * ca.mtimes(C, Bd)
+    return ca.vertcat(ca.vec(Ad.T), Bd, ca.vec(Cd), Dd)

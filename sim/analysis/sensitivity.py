@@ -13,6 +13,7 @@ gives its derivatives with respect to every parameter (implicit-function theorem
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 import casadi as ca
 import numpy as np
@@ -32,8 +33,10 @@ from .stability import (
 )
 
 
-def margin_functions(n: int, joint: int) -> ca.Function:
-    """``(u0, theta) -> (crossover_rad_s, phase_margin_deg)`` with a rootfinder inside."""
+@lru_cache(maxsize=16)
+def crossover_margin(n: int, joint: int) -> ca.Function:
+    """``(u0, theta) -> [crossover_rad_s, phase_margin_deg]``: Newton on ln|L_j(j e^u)| = 0
+    from u0, then PM = arg(-L_j) in (-180°, 180°]; differentiable through the rootfinder."""
     L = loop_functions(n)["loop"]
     u, theta = ca.SX.sym("u"), ca.SX.sym("theta", L.size1_in(1))
     re, im = L(ca.exp(u), theta)
@@ -42,8 +45,16 @@ def margin_functions(n: int, joint: int) -> ca.Function:
     u0, th = ca.MX.sym("u0"), ca.MX.sym("theta", L.size1_in(1))
     ustar = rf(u0, th)
     re_c, im_c = L(ca.exp(ustar), th)
-    pm = 180 + ca.atan2(im_c[joint], re_c[joint]) * 180 / ca.pi
-    out = ca.vertcat(ca.exp(ustar), pm)
+    pm = ca.atan2(-im_c[joint], -re_c[joint]) * 180 / ca.pi
+    return ca.Function("crossover_margin", [u0, th], [ca.vertcat(ca.exp(ustar), pm)],
+                       ["u0", "theta"], ["margins"])
+
+
+def margin_functions(n: int, joint: int) -> ca.Function:
+    """``(u0, theta) -> (margins, jacobian)``: :func:`crossover_margin` and its derivative
+    with respect to every entry of θ."""
+    u0, th = ca.MX.sym("u0"), ca.MX.sym("theta", crossover_margin(n, joint).size1_in(1))
+    out = crossover_margin(n, joint)(u0, th)
     return ca.Function("margins", [u0, th], [out, ca.jacobian(out, th)], ["u0", "theta"],
                        ["margins", "jacobian"])
 

@@ -19,6 +19,7 @@ from fracjoint.derive.rational import DISCRETIZATIONS
 
 from ..core.simulate import BACKENDS, DEFAULT_BACKEND
 from .stability import add_stability
+from .tune import add_tune
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -321,7 +322,8 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
     handlers = {"derive": _add_derive(sub), "operator": _add_operator(sub),
                 "simulate": _add_simulate(sub), "reproduce": _add_reproduce(sub),
                 "generate": _add_generate(sub), "build": _add_build(sub),
-                "bench": _add_bench(sub), "stability": add_stability(sub, _scenario_options)}
+                "bench": _add_bench(sub), "stability": add_stability(sub, _scenario_options),
+                "tune": add_tune(sub, _scenario_options)}
     return parser, handlers
 
 

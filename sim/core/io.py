@@ -45,3 +45,34 @@ def save_figure(path: Path, fig) -> None:
 
     write_atomic(path, lambda tmp: fig.savefig(tmp, format="png", dpi=110))
     plt.close(fig)
+
+
+def toml_text(table: dict, header: str = "") -> str:
+    """A nested table of strings, numbers, booleans and lists as TOML (what scenarios hold).
+
+    Floats keep full precision (``repr``), so a written scenario reads back identically.
+    """
+    lines = [f"# {line}" for line in header.splitlines()]
+
+    def value(v) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, int | float | np.integer | np.floating):
+            return repr(float(v)) if isinstance(v, float | np.floating) else str(int(v))
+        if isinstance(v, list | tuple | np.ndarray):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        raise TypeError(f"cannot write {type(v).__name__} as TOML")
+
+    def emit(prefix: str, node: dict) -> None:
+        leaves = {k: v for k, v in node.items() if not isinstance(v, dict)}
+        if prefix:
+            lines.extend(["", f"[{prefix}]"])
+        lines.extend(f"{k} = {value(v)}" for k, v in leaves.items())
+        for k, v in node.items():
+            if isinstance(v, dict):
+                emit(f"{prefix}.{k}" if prefix else k, v)
+
+    emit("", table)
+    return "\n".join(lines).lstrip("\n") + "\n"

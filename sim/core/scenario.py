@@ -95,6 +95,13 @@ RULES: dict[str, dict[str, tuple]] = {
                    "q0_offset": (lambda v: _finite(v) or (isinstance(v, list) and len(v) > 0
                                                          and all(map(_finite, v))),
                                  "a finite angle (rad) or a list of them, one per joint")},
+    "robust": {"box": (lambda v: isinstance(v, list) and len(v) > 0
+                       and all(isinstance(x, str) for x in v),
+                       'a list of "KEY[+KEY...]=LO:HI" ranges'),
+               "poses": (lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 1,
+                         "an integer number of poses >= 1"),
+               "phase_margin": (lambda v: _finite(v) and 0 <= v < 90,
+                                "a phase-margin floor in [0, 90) degrees")},
 }
 OPTIONAL = {"controller.v_max", "operator.horizon"}  # v_max: the model's; horizon: T
 KEYS = [f"{section}.{key}" for section, keys in RULES.items() for key in keys]

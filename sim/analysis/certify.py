@@ -1,0 +1,266 @@
+"""A stability certificate over an uncertainty set that does not trust the optimiser.
+
+The set (a :class:`~.uncertainty.Box` of scenario keys times frozen poses along the
+trajectory) is covered by a dense grid. Every grid point is classified by the MIMO argument
+principle (:func:`~.stability.argument_principle`) and gets each joint's phase margin.
+Between neighbouring grid points the stability parameters θ are joined by a path θ(s): a
+straight segment along each range (θ is affine in the keys that scale plant or controller
+parameters), and the trajectory itself from pose to pose round the closed circle. A
+*zero-exclusion* test shows that Δ(jω; θ(t)) ≠ 0 on it: a zero of Δ can only cross the
+imaginary axis where Δ(jω) vanishes, so if at every frequency |Δ| at the ends exceeds what
+its rate of change along the segment (forward-mode AD, with a safety factor) can consume in
+half a segment, no stability boundary lies in between. Segments that fail the test are
+halved (the midpoint classified like a grid point) down to a fixed depth; what is still
+unresolved counts against the certificate.
+
+What this proves, and what not: it certifies the *frozen-pose linearisation* over the set
+(on the principal sheet, exact operators s^-λ). It is no proof for the time-varying
+nonlinear loop; the nonlinear simulations are the evidence there.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import casadi as ca
+import numpy as np
+
+from fracjoint.derive import layout
+from fracjoint.derive.kinematics import circle_reference
+from fracjoint.derive.stability import loop_functions
+
+from ..core.scenario import Scenario
+from .stability import (
+    LinearLoop,
+    argument_principle,
+    boundary_distance,
+    frequency_grid,
+    linear_loop,
+    margins,
+    voltage_gain_indices,
+)
+from .uncertainty import Box, trajectory_poses
+
+MIN_POINTS = 2000
+SAFETY = 2.0  # the end-point rates of change are trusted up to this factor
+DEPTH = 6  # a segment is halved at most this often (1/64 of a grid step)
+
+
+@lru_cache(maxsize=4)
+def _delta_rate(n: int, points: int) -> ca.Function:
+    """``(w, theta, dtheta) -> (Δ re, im, dΔ/dt re, im)`` along θ + t dθ, mapped over ω."""
+    delta = loop_functions(n)["delta"]
+    w, th, d = ca.SX.sym("w"), ca.SX.sym("theta", delta.size1_in(1)), \
+        ca.SX.sym("dtheta", delta.size1_in(1))
+    re, im = delta(w, th)
+    out = ca.vertcat(re, im)
+    rate = ca.jtimes(out, th, d)
+    f = ca.Function("delta_rate", [w, th, d], [re, im, rate[0], rate[1]])
+    return f.map(points)
+
+
+def _response(n: int, w: np.ndarray, theta: np.ndarray, dtheta: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Δ(jω) and its rate along dθ at the frequencies ``w``."""
+    re, im, dre, dim = _delta_rate(n, w.size)(w[None, :], theta, dtheta)
+    return (np.asarray(re).ravel() + 1j * np.asarray(im).ravel(),
+            np.asarray(dre).ravel() + 1j * np.asarray(dim).ravel())
+
+
+def _stable(n: int, theta: np.ndarray) -> bool:
+    return argument_principle(LinearLoop(n, theta))[0].stable
+
+
+@dataclass(frozen=True)
+class Chord:
+    """θ(s) = a + s (b - a): the exact path along a range (θ is affine in the scenario keys
+    that scale plant or controller parameters)."""
+
+    a: np.ndarray
+    b: np.ndarray
+
+    def theta(self, s: float) -> np.ndarray:
+        return self.a + s * (self.b - self.a)
+
+    def rate(self, s: float) -> np.ndarray:
+        return self.b - self.a
+
+
+@dataclass(frozen=True)
+class Arc:
+    """θ along the trajectory from time t0 to t1 at one point of the set (the frozen pose
+    moves with the reference, not along a chord)."""
+
+    scenario: Scenario
+    t0: float
+    t1: float
+
+    def _at(self, s: float):
+        sc = self.scenario
+        return circle_reference(sc.model, sc.circle, [self.t0 + s * (self.t1 - self.t0)],
+                                elbow=sc.elbow)
+
+    def theta(self, s: float) -> np.ndarray:
+        return linear_loop(self.scenario, self._at(s).q[0]).theta
+
+    def rate(self, s: float) -> np.ndarray:
+        n = self.scenario.model.n
+        d = np.zeros(layout.loop_params(n).size)
+        d[layout.loop_params(n).slice("q")] = self._at(s).qd[0] * (self.t1 - self.t0)
+        return d
+
+
+def _clear(n: int, a, b, da, db, w: np.ndarray) -> bool:
+    """Zero exclusion between two ends with values a, b and path rates da, db."""
+    va, ra = _response(n, w, a, da)
+    vb, rb = _response(n, w, b, db)
+    rate = SAFETY * np.maximum.reduce([np.abs(ra), np.abs(rb), np.abs(vb - va)])
+    return bool(np.all(np.abs(va) > 0.5 * rate) and np.all(np.abs(vb) > 0.5 * rate))
+
+
+def check_path(n: int, path, depth: int = DEPTH) -> tuple[bool, np.ndarray | None]:
+    """(clear, θ of an unstable or unresolved point) along a path between two stable ends."""
+    w = frequency_grid()
+    stack = [(0.0, 1.0, 0)]
+    while stack:
+        lo, hi, level = stack.pop()
+        span = hi - lo
+        if _clear(n, path.theta(lo), path.theta(hi), path.rate(lo) * span,
+                  path.rate(hi) * span, w):
+            continue
+        mid = 0.5 * (lo + hi)
+        if level >= depth or not _stable(n, path.theta(mid)):
+            return False, path.theta(mid)
+        stack += [(lo, mid, level + 1), (mid, hi, level + 1)]
+    return True, None
+
+
+@dataclass
+class Certificate:
+    """The verdict over the grid and the figures of ``tune.json``'s ``certificate``."""
+
+    stable: bool
+    points: int
+    segments: int
+    min_phase_margin_deg: float | None
+    min_mimo_margin: float | None
+    worst_point: dict
+    failures: list[dict] = field(default_factory=list)
+    margins_grid: np.ndarray | None = None  # (box points, poses) min phase margin
+
+    def to_json(self) -> dict:
+        return {"stable": self.stable, "points": self.points, "segments": self.segments,
+                "min_phase_margin_deg": self.min_phase_margin_deg,
+                "min_mimo_margin": self.min_mimo_margin, "worst_point": self.worst_point,
+                "failures": self.failures[:20]}
+
+
+def grid_size(box: Box, poses: int, points: int = MIN_POINTS) -> int:
+    """Values per range so that the grid has at least ``points`` points with the poses."""
+    return max(2, math.ceil((points / poses) ** (1 / box.dim)))
+
+
+def _node(args) -> tuple[bool, float | None]:
+    n, theta = args
+    loop = LinearLoop(n, theta)
+    pm = [m["phase_margin_deg"] for m in margins(loop) if m["phase_margin_deg"] is not None]
+    return _stable(n, theta), (min(pm) if pm else None)
+
+
+def _edge(args) -> tuple[bool, list | None]:
+    n, path = args
+    ok, where = check_path(n, path)
+    return ok, None if where is None else where.tolist()
+
+
+def certify(scenario: Scenario, box: Box, poses: int, points: int = MIN_POINTS,
+            workers: int | None = None, progress=None) -> Certificate:
+    """Classify a grid of ≥ ``points`` points of box × poses and the segments between them."""
+    per = grid_size(box, poses, points)
+    values = box.grid(per)
+    q = trajectory_poses(scenario, poses)
+    n = scenario.model.n
+    at = [scenario.updated(box.assignments(v)) for v in values]
+    thetas = np.array([[linear_loop(sc, pose).theta for pose in q] for sc in at])  # (G, P, θ)
+    shape = thetas.shape[:2]
+    flat = thetas.reshape(-1, thetas.shape[-1])
+    workers = max(1, workers or os.cpu_count() or 1)
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        nodes = list(_mapped(pool, _node, [(n, th) for th in flat], progress, "grid points"))
+        stable = np.array([s for s, _ in nodes]).reshape(shape)
+        pm = np.array([np.nan if m is None else m for _, m in nodes]).reshape(shape)
+        edges = _neighbours(shape, per, box.dim)
+        checks = []
+        if stable.all():
+            period = scenario.circle.period
+            paths = [Arc(at[i // shape[1]], (i % shape[1]) * period / shape[1],
+                         ((i % shape[1]) + 1) * period / shape[1])
+                     if i // shape[1] == j // shape[1] else Chord(flat[i], flat[j])
+                     for i, j in edges]
+            checks = list(_mapped(pool, _edge, [(n, path) for path in paths], progress,
+                                  "segments"))
+    failures = [{"kind": "point", "box": _point(box, values[g]), "pose": q[p].tolist()}
+                for g, p in zip(*np.nonzero(~stable), strict=True)]
+    failures += [{"kind": "segment", "between": [int(i), int(j)], "theta_at": where}
+                 for (i, j), (ok, where) in zip(edges, checks, strict=False) if not ok]
+    finite = np.where(np.isfinite(pm), pm, np.inf)
+    g, p = np.unravel_index(int(np.argmin(finite)), shape)
+    worst = {"box": _point(box, values[g]), "pose": q[p].tolist(),
+             "phase_margin_deg": None if not np.isfinite(pm[g, p]) else float(pm[g, p])}
+    mimo = _mimo_margin(n, thetas, finite)
+    return Certificate(stable=bool(stable.all() and not failures), points=int(stable.size),
+                       segments=len(checks),
+                       min_phase_margin_deg=None if not np.isfinite(finite).any()
+                       else float(finite.min()),
+                       min_mimo_margin=mimo, worst_point=worst, failures=failures,
+                       margins_grid=pm)
+
+
+def _mimo_margin(n: int, thetas: np.ndarray, pm: np.ndarray, count: int = 4) -> float | None:
+    """The smallest common relative change of every Kp and Ki that reaches the boundary,
+    over the ``count`` grid points with the lowest phase margins (it is costly everywhere)."""
+    flat, pm = thetas.reshape(-1, thetas.shape[-1]), pm.ravel()
+    out = []
+    for i in np.argsort(pm)[:count]:
+        d = boundary_distance(LinearLoop(n, flat[i]), voltage_gain_indices(n))
+        if d is not None:
+            out.append(abs(d))
+    return min(out) if out else None
+
+
+def _point(box: Box, value) -> dict:
+    return {r.label: float(v) for r, v in zip(box.ranges, value, strict=True)}
+
+
+def _neighbours(shape: tuple[int, int], per: int, dim: int) -> list[tuple[int, int]]:
+    """Flat index pairs of neighbouring grid points: along each range, and pose to pose
+    (cyclically: the trajectory is closed)."""
+    G, P = shape
+    index = np.arange(G * P).reshape([per] * dim + [P])
+    pairs = []
+    for axis in range(dim + 1):
+        a = index
+        b = np.roll(index, -1, axis=axis)
+        keep = [slice(None)] * (dim + 1)
+        if axis < dim:  # ranges are not cyclic
+            keep[axis] = slice(0, per - 1)
+        elif P < 2:
+            continue
+        pairs += list(zip(a[tuple(keep)].ravel().tolist(), b[tuple(keep)].ravel().tolist(),
+                          strict=True))
+    return pairs
+
+
+def _mapped(pool, fn, items, progress, unit):
+    """``pool.map`` in chunks, advancing ``progress(done, total, unit)`` when given."""
+    chunk = max(1, len(items) // 64)
+    done = 0
+    for result in pool.map(fn, items, chunksize=chunk):
+        done += 1
+        if progress is not None and (done % chunk == 0 or done == len(items)):
+            progress(done, len(items), unit)
+        yield result

@@ -1,0 +1,452 @@
+"""Robust design: gains and orders that track well and stay stable over an uncertainty set.
+
+The problem, for one controller (fractional or integer) over a :class:`~.uncertainty.Box`
+of scenario keys and frozen poses along the trajectory:
+
+    minimise    τ
+    subject to  J_i(z) <= τ                                for every sample point i
+                PM_j(z; i, pose) >= floor                  every joint, pose and point
+                bounds on z
+
+z holds the free gains (as logarithms, so they stay positive and are scaled alike) and, for
+the fractional controller, the free orders λ1, λ2 in [0.05, 1] (λ1 = λ2 = 1 is the integer
+law, so the fractional family contains the integer controller). J_i is the p-mean
+(p = 16) of the joint-error norm over the whole run, a smooth stand-in for e_max, from the
+nonlinear closed loop simulated as one CasADi Function (``mapaccum``) with a finite-state
+operator: Oustaloup's filter with coefficients that are expressions of λ, or the exact
+integrator. CasADi generates C for J and its Jacobian (algorithmic differentiation), so the
+gradients are exact and fast. PM is each joint's phase margin of the decoupled loop gain,
+differentiated through a rootfinder. IPOPT (bundled with CasADi) solves it from several
+starts; the MIMO argument principle is checked at every sample point and pose of each
+solution, and the certificate (:mod:`.certify`) checks a dense grid afterwards.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from fracjoint.codegen.build import compile_functions
+from fracjoint.derive import layout
+from fracjoint.derive.controller import build_controller
+from fracjoint.derive.errors import InputError
+from fracjoint.derive.operators import FilterOperator, OperatorSpec
+from fracjoint.derive.rational import METHODS, oustaloup_coefficients, rational_approx
+
+from ..core.closed_loop import build_closed_loop, closed_loop_step
+from ..core.scenario import Scenario
+from .sensitivity import crossover_margin
+from .stability import argument_principle, linear_loop, margins
+from .uncertainty import Box
+
+FREE_KEYS = ("Kp", "Ki", "K1", "lambda1", "lambda2")
+GAINS = ("Kp", "Ki", "K1")
+GAIN_BOUNDS = (1e-3, 1e2)
+ORDER_BOUNDS = (0.05, 1.0)
+POWER = 16  # J is the p-mean of |e| with this p
+
+
+@dataclass(frozen=True)
+class Design:
+    """The decision vector z of one controller: which gains (per joint) and orders are free."""
+
+    kind: str
+    n: int
+    free: tuple[str, ...]
+    order_max: float = ORDER_BOUNDS[1]  # below 1 where the operator cannot express order 1
+
+    def entries(self) -> list[tuple[str, int | None]]:
+        out: list[tuple[str, int | None]] = []
+        for key in self.free:
+            if key in GAINS:
+                out += [(key, j) for j in range(self.n)]
+            elif self.kind == "fractional":
+                out.append((key, None))
+        return out
+
+    def names(self) -> list[str]:
+        return [k if j is None else f"{k}[{j}]" for k, j in self.entries()]
+
+    @property
+    def size(self) -> int:
+        return len(self.entries())
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        lo = [math.log(GAIN_BOUNDS[0]) if j is not None else ORDER_BOUNDS[0]
+              for _, j in self.entries()]
+        hi = [math.log(GAIN_BOUNDS[1]) if j is not None else self.order_max
+              for _, j in self.entries()]
+        return np.array(lo), np.array(hi)
+
+    def encode(self, scenario: Scenario) -> np.ndarray:
+        """z of a scenario's controller settings (clipped into the bounds)."""
+        c = scenario.controller
+        z = [math.log(float(getattr(c, k)[j])) if j is not None else float(getattr(c, k))
+             for k, j in self.entries()]
+        lo, hi = self.bounds()
+        return np.clip(np.array(z), lo, hi)
+
+    def values(self, z: np.ndarray, scenario: Scenario) -> dict:
+        """The scenario keys that z sets (gains as per-joint lists)."""
+        out: dict = {}
+        c = scenario.controller
+        for (key, j), v in zip(self.entries(), z, strict=True):
+            if j is None:
+                out[f"controller.{key}"] = float(v)
+            else:
+                current = out.setdefault(f"controller.{key}", [float(x) for x in getattr(c, key)])
+                current[j] = float(math.exp(v))
+        return out
+
+    def expressions(self, z: ca.MX, k_fixed: ca.MX, orders: tuple[float, float]):
+        """(k, λ1, λ2) as expressions of z; what is not free comes from ``k_fixed``/``orders``."""
+        k = layout.controller_params(self.n)
+        blocks = k.split(k_fixed)
+        lam = {"lambda1": orders[0], "lambda2": orders[1]}
+        parts = {name: [blocks[name][j] for j in range(self.n)] for name in GAINS}
+        for i, (key, j) in enumerate(self.entries()):
+            if j is None:
+                lam[key] = z[i]
+            else:
+                parts[key][j] = ca.exp(z[i])
+        pieces = [ca.vertcat(*parts[b.name]) if b.name in GAINS else blocks[b.name]
+                  for b in k.blocks]
+        return ca.vertcat(*pieces), lam["lambda1"], lam["lambda2"]
+
+
+def parse_free(text: str | None, source: str = "--free") -> tuple[str, ...]:
+    """``Kp,Ki,K1,lambda1,lambda2`` (default all), with or without ``controller.``."""
+    if text is None:
+        return FREE_KEYS
+    keys = tuple(k.strip().removeprefix("controller.") for k in text.split(",") if k.strip())
+    for key in keys:
+        if key not in FREE_KEYS:
+            raise InputError(source, key, "a gain or an order: one of " + ", ".join(FREE_KEYS))
+    if not keys:
+        raise InputError(source, "free", "at least one of " + ", ".join(FREE_KEYS))
+    return keys
+
+
+def _operator_template(scenario: Scenario, kind: str) -> tuple[FilterOperator, OperatorSpec]:
+    """The finite-state operator the rollout uses: Oustaloup (fractional) or the integrator."""
+    spec = scenario.operator if scenario.operator.method in METHODS else OperatorSpec()
+    if kind == "integer":
+        return FilterOperator.integrator(scenario.dt), spec
+    return FilterOperator.rational(rational_approx("oustaloup", -0.5, spec.band, spec.order),
+                                   scenario.dt), spec
+
+
+@dataclass
+class Sample:
+    """The numbers of one sample point: its scenario and the rollout's data vector."""
+
+    point: tuple[float, ...]
+    scenario: Scenario
+    data: np.ndarray
+
+
+class Objective:
+    """J_i(z) and its Jacobian, compiled C of the closed-loop rollout (one library)."""
+
+    def __init__(self, design: Design, base: Scenario):
+        self.design, n = design, design.n
+        op, self.spec = _operator_template(base, design.kind)
+        self.controller = controller = build_controller(n, op, op)
+        step = closed_loop_step(n, controller.step)
+        self.steps, self.h = base.steps, base.dt
+        nx, nm = layout.state(n).size, controller.memory_size
+        nc = op.coefficients.size
+        xm, q_d = ca.MX.sym("xm", nx + nm), ca.MX.sym("q_d", n)
+        p = ca.MX.sym("p", layout.plant_params(n).size)
+        k = ca.MX.sym("k", layout.controller_params(n).size)
+        c1, c2 = ca.MX.sym("c1", nc), ca.MX.sym("c2", nc)
+        res = step(xm[:nx], xm[nx:], q_d, p, k, c1, c2, ca.DM.zeros(n), self.h)
+        one = ca.Function("one", [xm, q_d, p, k, c1, c2],
+                          [ca.vertcat(res[0], res[1]), ca.sumsqr(res[3]) ** (POWER / 2)])
+        roll = one.mapaccum("rollout", self.steps)
+        self.sizes = {"xm0": nx + nm, "q": n * self.steps, "p": p.numel(), "k": k.numel()}
+        data = ca.MX.sym("data", sum(self.sizes.values()))
+        parts = dict(zip(self.sizes, ca.vertsplit(data, np.cumsum([0, *self.sizes.values()])
+                                                        .tolist()), strict=True))
+        z = ca.MX.sym("z", design.size)
+        orders = base.controller.orders
+        kz, lam1, lam2 = design.expressions(z, parts["k"], orders)
+        if design.kind == "integer":
+            cz1 = cz2 = ca.DM(op.coefficients)
+        else:
+            cz1 = oustaloup_coefficients(-lam1, self.spec.band, self.spec.order, self.h)
+            cz2 = oustaloup_coefficients(-lam2, self.spec.band, self.spec.order, self.h)
+        _, cost = roll(parts["xm0"], ca.reshape(parts["q"], n, self.steps), parts["p"], kz,
+                       cz1, cz2)
+        J = (ca.sum2(cost) / self.steps) ** (1.0 / POWER)
+        name = f"fj_tune_{design.kind}"
+        f = ca.Function(name, [z, data], [J], ["z", "data"], ["J"])
+        jac = f.jacobian()
+        jac = ca.Function(f"jac_{name}", jac.mx_in(), jac.call(jac.mx_in()), jac.name_in(),
+                          jac.name_out())
+        self.function = ca.external(name, str(compile_functions([f, jac], name)))
+        self._batch: dict[int, ca.Function] = {}
+
+    def batch(self, z, data):
+        """J at every column of ``data`` (threads share the samples across cores)."""
+        count = data.shape[1]
+        if count not in self._batch:
+            self._batch[count] = self.function.map(count, "thread", min(count, os.cpu_count()
+                                                                        or 1))
+        return self._batch[count](z, data)
+
+    def data(self, scenario: Scenario) -> np.ndarray:
+        """The data vector of a sample's scenario: initial state and memory, reference, p, k."""
+        loop = build_closed_loop(scenario)
+        mem0 = self.controller.initial_memory(layout.state(self.design.n).split(loop.x0)
+                                              ["thetadot"])
+        return np.concatenate([loop.x0, mem0, loop.reference.q[:self.steps].ravel(), loop.p,
+                               loop.k])
+
+
+@dataclass
+class Problem:
+    """A robust-design problem for one controller, ready for IPOPT."""
+
+    design: Design
+    base: Scenario
+    box: Box
+    poses: np.ndarray
+    phase_margin: float
+    samples: list[Sample]
+    stability_points: list[tuple[float, ...]]
+    objective: Objective
+    evaluations: dict = field(default_factory=lambda: {"objective": 0, "jacobian": 0})
+
+    @property
+    def data(self) -> np.ndarray:
+        """The samples' data vectors as columns."""
+        return np.column_stack([s.data for s in self.samples])
+
+    def values(self, z: np.ndarray) -> np.ndarray:
+        """J_i(z) at every sample point."""
+        return np.asarray(self.objective.batch(z, self.data)).ravel()
+
+    def worst(self, z: np.ndarray) -> float:
+        v = self.values(z)
+        return float(v.max()) if np.all(np.isfinite(v)) else math.inf
+
+    def count(self, stats: dict) -> None:
+        """Add an IPOPT run's evaluations (one rollout per sample each)."""
+        self.evaluations["objective"] += len(self.samples) * stats.get("n_call_nlp_g", 0)
+        self.evaluations["jacobian"] += len(self.samples) * stats.get("n_call_nlp_jac_g", 0)
+
+    def scenario(self, z: np.ndarray, point: tuple[float, ...] | None = None) -> Scenario:
+        """The base scenario with the gains and orders of z (at a box point, if given)."""
+        values = self.design.values(z, self.base)
+        if point is not None:
+            values |= self.box.assignments(point)
+        return self.base.updated(values)
+
+    def thetas(self, z: np.ndarray) -> list[np.ndarray]:
+        """θ at every stability point and pose (for margins and the MIMO check)."""
+        out = []
+        for point in self.stability_points:
+            sc = self.scenario(z, point)
+            out += [linear_loop(sc, pose).theta for pose in self.poses]
+        return out
+
+
+def build_problem(base: Scenario, kind: str, free: tuple[str, ...], box: Box,
+                  poses: np.ndarray, phase_margin: float, objective_points: int = 3,
+                  stability_points: int = 5) -> Problem:
+    """Sample the box (corners, and evenly along each range) and compile the objective."""
+    base = base.updated({"controller.kind": kind})
+    order_max = ORDER_BOUNDS[1] if base.operator.method.startswith("gl") else 0.99
+    design = Design(kind, base.model.n, free, order_max)
+    objective = Objective(design, base)
+    samples_at = _points(box, objective_points)
+    samples = [Sample(pt, sc := base.updated(box.assignments(pt)), objective.data(sc))
+               for pt in samples_at]
+    return Problem(design, base, box, poses, phase_margin, samples,
+                   _points(box, stability_points), objective)
+
+
+def _points(box: Box, per_range: int) -> list[tuple[float, ...]]:
+    """The corners of the box and ``per_range`` values along each range (no repeats)."""
+    seen: dict[tuple, None] = {}
+    for pt in [*box.corners(), *box.lines(per_range)]:
+        seen.setdefault(tuple(round(v, 12) for v in pt), None)
+    return list(seen)
+
+
+@dataclass
+class Solution:
+    z: np.ndarray
+    worst_J: float
+    min_phase_margin: float | None
+    mimo_stable: bool
+    status: str
+    start: str
+    seconds: float
+
+
+def crossovers(theta: np.ndarray, n: int) -> list[float | None]:
+    """Each joint's crossover (rad/s) of smallest phase margin, or None."""
+    from .stability import LinearLoop
+
+    return [m["crossover_rad_s"] for m in margins(LinearLoop(n, theta))]
+
+
+def min_margin_and_mimo(problem: Problem, z: np.ndarray) -> tuple[float | None, bool]:
+    """Smallest phase margin (global scan) and the MIMO verdict over stability points×poses."""
+    from .stability import LinearLoop
+
+    n, pms, stable = problem.design.n, [], True
+    for th in problem.thetas(z):
+        loop = LinearLoop(n, th)
+        stable &= argument_principle(loop)[0].stable
+        pms += [m["phase_margin_deg"] for m in margins(loop) if m["phase_margin_deg"] is not None]
+    return (min(pms) if pms else None), bool(stable)
+
+
+TRUST = {"gain": 0.7, "order": 0.15}  # a round moves log-gains and orders at most this far
+
+
+def solve(problem: Problem, z0: np.ndarray, start: str = "", max_iter: int = 20,
+          rounds: int = 6) -> Solution:
+    """IPOPT from z0 in trust-region rounds.
+
+    Each round may move the log-gains by at most ±0.7 (a factor 2) and the orders by ±0.15;
+    its phase-margin constraints follow the crossovers a global frequency scan finds at the
+    round's start (so a crossover that moves or appears is picked up). A round's result is
+    kept only if the MIMO argument principle finds the loop stable at every stability point
+    and pose and the margins hold on the scan; otherwise the round is redone with half the
+    radius. Since a zero of Δ cannot cross the axis unseen within a small step, this keeps
+    the iterates in the stable set the certificate checks afterwards.
+    """
+    t0 = time.perf_counter()
+    design, n = problem.design, problem.design.n
+    lo, hi = design.bounds()
+    radius = np.array([TRUST["gain"] if j is not None else TRUST["order"]
+                       for _, j in design.entries()])
+    z = np.clip(np.asarray(z0, float), lo, hi)
+    pm, mimo = min_margin_and_mimo(problem, z)
+    if not mimo:
+        return Solution(z=z, worst_J=problem.worst(z), min_phase_margin=pm, mimo_stable=False,
+                        status="start is not MIMO-stable", start=start,
+                        seconds=time.perf_counter() - t0)
+    status, value = "not run", problem.worst(z)
+    for _ in range(rounds):
+        x = ca.MX.sym("x", design.size + 1)
+        zz, tau = x[:-1], x[-1]
+        g = [ca.vec(problem.objective.batch(zz, problem.data) - tau)]
+        lbg, ubg = [-np.inf] * len(problem.samples), [0.0] * len(problem.samples)
+        for theta_sym, u0s in _margin_terms(problem, zz, z):
+            for j, u0 in enumerate(u0s):
+                if u0 is not None:
+                    g.append((crossover_margin(n, j)(math.log(u0), theta_sym)[1]
+                              - problem.phase_margin) / 100.0)
+                    lbg.append(0.0)
+                    ubg.append(np.inf)
+        solver = ca.nlpsol("tune", "ipopt", {"x": x, "f": tau, "g": ca.vertcat(*g)}, {
+            "ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": max_iter,
+            "ipopt.hessian_approximation": "limited-memory", "ipopt.tol": 1e-6,
+            "ipopt.acceptable_tol": 1e-4, "ipopt.sb": "yes"})
+        step, accepted = radius, None
+        for _ in range(4):  # IPOPT in the trust region, then backtrack towards z if needed
+            rlo, rhi = np.maximum(lo, z - step), np.minimum(hi, z + step)
+            try:
+                sol = solver(x0=np.r_[z, value], lbx=np.r_[rlo, -np.inf],
+                             ubx=np.r_[rhi, np.inf], lbg=lbg, ubg=ubg)
+            except RuntimeError as exc:  # every evaluation IPOPT tried failed
+                status = f"failed: {exc}"
+                break
+            stats = solver.stats()
+            problem.count(stats)
+            status = stats["return_status"]
+            candidate = np.clip(np.asarray(sol["x"]).ravel()[:-1], lo, hi)
+            for alpha in (1.0, 0.5, 0.25, 0.125):
+                trial = z + alpha * (candidate - z)
+                t_value = problem.worst(trial)
+                if t_value >= value:
+                    continue
+                t_pm, t_mimo = min_margin_and_mimo(problem, trial)
+                if t_mimo and (t_pm is None or t_pm >= problem.phase_margin - 0.5):
+                    accepted = (trial, t_value, t_pm)
+                    break
+            if accepted is not None:
+                break
+            step = step / 4
+        if accepted is None:
+            break
+        improved = value - accepted[1]
+        z, value, pm = accepted
+        if improved < 1e-4 * value:
+            break
+    return Solution(z=z, worst_J=value, min_phase_margin=pm, mimo_stable=True, status=status,
+                    start=start, seconds=time.perf_counter() - t0)
+
+
+def _margin_terms(problem: Problem, zz: ca.MX, z: np.ndarray):
+    """(θ as an expression of z, crossover guesses at z) for every stability point and pose."""
+    n = problem.design.n
+    lay = layout.loop_params(n)
+    for point, thetas in zip(problem.stability_points, _chunks(problem.thetas(z),
+                                                              len(problem.poses)), strict=True):
+        sc = problem.scenario(z, point)
+        k_fixed = linear_loop(sc, problem.poses[0]).parts["k"]
+        kz, lam1, lam2 = problem.design.expressions(zz, ca.DM(k_fixed), sc.controller.orders)
+        for theta in thetas:
+            parts = lay.split(theta)
+            theta_sym = ca.vertcat(ca.DM(parts["p"]), kz, lam1, lam2, ca.DM(parts["q"]))
+            yield theta_sym, crossovers(theta, n)
+
+
+def _chunks(items: list, size: int) -> list[list]:
+    return [items[i:i + size] for i in range(0, len(items), size)]
+
+
+def starts(problem: Problem, seed: int, count: int, extra: dict[str, np.ndarray],
+           pool: int = 48, checks: int = 12) -> list[tuple[str, np.ndarray]]:
+    """The starts: every named one in ``extra`` (the scenario's gains, an integer optimum),
+    and the ``count`` best of ``pool`` random points (log-normal gains about the scenario's,
+    uniform orders; deterministic for a seed) by worst J that are MIMO-stable at every
+    stability point and pose (IPOPT keeps to the stable set from there)."""
+    rng = np.random.default_rng(seed)
+    lo, hi = problem.design.bounds()
+    center = problem.design.encode(problem.base)
+    is_gain = np.array([j is not None for _, j in problem.design.entries()])
+    random = [np.clip(np.where(is_gain, center + rng.normal(0.0, 1.5, center.size),
+                               rng.uniform(lo, hi)), lo, hi) for _ in range(pool)]
+    out = list(extra.items())
+    if count <= 0:
+        return out
+    ranked = sorted(range(pool), key=lambda i: problem.worst(random[i]))
+    found = 0
+    for i in ranked[:checks]:
+        if min_margin_and_mimo(problem, random[i])[1]:
+            found += 1
+            out.append((f"random {found} (of {pool}, seed {seed})", random[i]))
+            if found == count:
+                break
+    return out
+
+
+def tune(problem: Problem, seed: int = 0, random_starts: int = 1,
+         extra: dict[str, np.ndarray] | None = None,
+         progress: Callable[[str], None] | None = None) -> list[Solution]:
+    """Multi-start IPOPT; solutions sorted best first (MIMO-stable and within the margin
+    floor before the others, then by worst J)."""
+    solutions = []
+    for name, z0 in starts(problem, seed, random_starts, extra or {}):
+        if progress is not None:
+            progress(f"{problem.design.kind}: start '{name}'")
+        solutions.append(solve(problem, z0, name))
+    return sorted(solutions, key=lambda s: (not feasible(problem, s), s.worst_J))
+
+
+def feasible(problem: Problem, s: Solution) -> bool:
+    return s.mimo_stable and (s.min_phase_margin is None
+                              or s.min_phase_margin >= problem.phase_margin - 0.5)
