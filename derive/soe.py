@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from scipy.special import gamma, gammaln
+from scipy.special import gamma
 
 from .gl import gl_weights
 
@@ -75,8 +75,12 @@ def tail_weights(alpha: float, j: np.ndarray) -> np.ndarray:
 
 
 def weight_l1(alpha: float, samples: int) -> float:
-    """Σ_{j=0..samples-1} |w_j| in closed form (partial sums of binomial coefficients)."""
-    partial = float(np.exp(gammaln(samples - alpha) - gammaln(samples) - gammaln(1 - alpha)))
+    """Σ_{j=0..samples-1} |w_j| in closed form.
+
+    The partial sums of the weights of order α are the weights of order α - 1.
+    """
+    m = samples - 1
+    partial = float(tail_weights(alpha - 1, m) if m >= 1000 else gl_weights(alpha - 1, m + 1)[m])
     return partial if alpha < 0 else 2.0 - partial  # α > 0: w_0 = 1, the rest negative
 
 

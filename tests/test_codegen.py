@@ -1,5 +1,6 @@
 """Code generation, building and the compiled backend."""
 
+import ctypes
 import json
 import re
 import subprocess
@@ -10,13 +11,17 @@ import numpy as np
 import pytest
 
 from fracjoint.codegen import generate as gen
+from fracjoint.codegen.abi import OPERATOR_KINDS, ctypes_operator
 from fracjoint.codegen.build import build, find_build
 from fracjoint.derive import load_model, packaged_model_path
+from fracjoint.derive.gl import GL_BLOCK, block_memory_reals, gl_direct, gl_weights
+from fracjoint.derive.operators import OperatorSpec, make_operator
 from fracjoint.sim.cli import main
+from fracjoint.sim.core.compiled import load_library, operator_fields
 from fracjoint.sim.core.scenario import load_scenario
 from fracjoint.sim.core.simulate import simulate
 
-METHODS = ["gl", "gl-short", "oustaloup", "oustaloup-refined", "matsuda"]
+METHODS = ["gl", "gl-short", "gl-soe", "oustaloup", "oustaloup-refined", "matsuda"]
 
 
 @pytest.fixture(scope="module")
@@ -116,6 +121,54 @@ def test_compiled_agrees_with_casadi(built, method):
         assert np.abs(b.signals[name] - ref).max() <= 1e-9 * scale, name
 
 
+def _run_c_operator(lib, op, u: np.ndarray) -> np.ndarray:
+    """Stream ``u`` (samples x channels) through the harness's operator, history first."""
+    real_p = ctypes.POINTER(ctypes.c_double)
+    kind, rows, terms, c = operator_fields(op)
+    st = ctypes_operator()(OPERATOR_KINDS[kind], rows, terms, c.ctypes.data_as(real_p))
+    channels = u.shape[1]
+    lib.fj_operator_memory_size.restype = ctypes.c_long
+    lib.fj_operator_gain.restype = ctypes.c_double
+    mem = np.full(lib.fj_operator_memory_size(ctypes.byref(st), channels), np.nan)
+    head, hist, out = ctypes.c_long(-1), np.zeros(channels), np.empty_like(u)
+    m = mem.ctypes.data_as(real_p)
+    lib.fj_operator_reset(ctypes.byref(st), m, ctypes.byref(head), channels)
+    gain = lib.fj_operator_gain(ctypes.byref(st))
+    for k, uk in enumerate(np.ascontiguousarray(u)):
+        lib.fj_operator_history(ctypes.byref(st), m, head, channels, hist.ctypes.data_as(real_p))
+        out[k] = gain * uk + hist
+        lib.fj_operator_update(ctypes.byref(st), m, ctypes.byref(head), channels,
+                               uk.ctypes.data_as(real_p))
+    return out, mem.size
+
+
+@pytest.mark.parametrize("alpha", [-0.8, -0.5, 0.5])
+def test_compiled_block_convolution_equals_direct_summation(built, alpha, rng):
+    """The C FFT block convolution (every level, long FFTs depth first, an unpaired third
+    channel) against direct summation, 1e-12 relative, at a length not a power of two."""
+    n, h = 9001, 1e-3
+    lib = load_library(built.library)
+    op = make_operator(alpha, h, OperatorSpec("gl"), n)
+    t = np.arange(n)
+    u = np.column_stack([np.ones(n), rng.normal(size=n), np.sin(0.003 * t) + (t % 50) / 50])
+    y, size = _run_c_operator(lib, op, u)
+    assert size == block_memory_reals(n, 3, GL_BLOCK)  # the Python resource figure
+    direct = gl_direct(alpha, u, h)
+    for j in range(3):
+        assert np.abs(y[:, j] - direct[:, j]).max() <= 1e-12 * np.abs(direct[:, j]).max(), j
+    assert np.allclose(direct[:, 0], np.cumsum(gl_weights(alpha, n)) * h ** (-alpha),
+                       rtol=1e-12)
+
+
+def test_compiled_soe_operator_equals_python(built, rng):
+    lib = load_library(built.library)
+    op = make_operator(-0.5, 1e-3, OperatorSpec("gl-soe"), 4000)
+    u = rng.normal(size=(4000, 2))
+    y, size = _run_c_operator(lib, op, u)
+    assert size == 2 * op.memory_rows
+    assert np.allclose(y, op.apply(u), rtol=1e-12, atol=1e-12 * np.abs(y).max())
+
+
 def test_compiled_reports_divergence_like_casadi(built):
     sc = load_scenario(overrides=["simulation.T=1.0", "controller.Kp=5.0",
                                   "controller.v_max=1e12", 'controller.kind="integer"'])
@@ -124,22 +177,28 @@ def test_compiled_reports_divergence_like_casadi(built):
     assert (a.steps, a.t_end) == (b.steps, b.t_end)
 
 
-def test_standalone_executable_under_sanitizers(cache, tmp_path, capsys):
-    out = cache / "sanitized"
-    assert main(["build", "--sanitize", "--out", str(out), "--set", "simulation.T=0.5",
-                 "--set", 'operator.method="oustaloup"']) == 0
+@pytest.mark.parametrize("method, T, every", [("oustaloup", 0.5, 1), ("gl", 10.0, 50),
+                                               ("gl-soe", 2.0, 7)])
+def test_standalone_executable_under_sanitizers(cache, tmp_path, capsys, method, T, every):
+    out = cache / f"sanitized-{method}"
+    keys = [f"simulation.T={T}", f'operator.method="{method}"', f"simulation.record_every={every}"]
+    assert main(["build", "--sanitize", "--out", str(out), *(a for k in keys for a in ("--set", k))
+                 ]) == 0
     capsys.readouterr()
     run = subprocess.run([str(out / "fracjoint_sim"), str(out / "run.txt"),
                           str(tmp_path / "r.csv")], capture_output=True, text=True)
     assert run.returncode == 0, run.stderr
     assert "runtime error" not in run.stderr and "AddressSanitizer" not in run.stderr
     rows = np.genfromtxt(tmp_path / "r.csv", delimiter=",", names=True)
-    assert rows.size == 501
-    ref = simulate(load_scenario(overrides=["simulation.T=0.5", 'operator.method="oustaloup"']),
-                   progress=False)
+    ref = simulate(load_scenario(overrides=keys), progress=False)
+    steps = round(T / 1e-3)
+    assert rows.size == steps // every + 1 + (steps % every != 0) == ref.t.size
+    assert np.allclose(rows["t"], ref.t, rtol=1e-15)
     # the executable computes the circle reference in C: same run to round-off
     assert np.allclose(rows["q_1"], ref.signals["q"][:, 0], rtol=1e-9, atol=1e-12)
     assert np.allclose(rows["u_2"], ref.signals["u"][:, 1], rtol=1e-9, atol=1e-12)
+    e_max = float(re.search(r"e_max (\S+)", run.stderr).group(1))
+    assert e_max == pytest.approx(ref.metrics["e_max"], rel=1e-9)
 
 
 def test_float_precision_sources_compile(cache, tmp_path):

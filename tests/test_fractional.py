@@ -10,9 +10,10 @@ from pymittagleffler import mittag_leffler
 from scipy import signal
 from scipy.special import binom
 
-from fracjoint.derive.gl import GLStream, gl_apply, gl_weights
+from fracjoint.derive.gl import BlockConvolution, GLStream, gl_apply, gl_direct, gl_weights
 from fracjoint.derive.operators import OPERATOR_METHODS, OperatorSpec, make_operator
 from fracjoint.derive.rational import METHODS, rational_approx
+from fracjoint.derive.soe import fit_tail, tail_weights, weight_l1
 from fracjoint.sim.studies.operator_report import exact_relaxation
 
 LAMBDAS = (0.5, 0.8)
@@ -92,6 +93,38 @@ def test_gl_weights_are_binomial():
     alpha = -0.7
     j = np.arange(30)
     assert np.allclose(gl_weights(alpha, 30), (-1.0) ** j * binom(alpha, j), rtol=1e-13)
+
+
+def _signals(rng, n: int) -> dict[str, np.ndarray]:
+    t = np.arange(n)
+    return {"step": np.ones((n, 2)), "random": rng.normal(size=(n, 2)),
+            "sine": np.column_stack([np.sin(0.01 * t), np.cos(0.37 * t) + 0.5]),
+            "ramp": np.column_stack([t / n, -((t % 97) / 97.0)])}
+
+
+@pytest.mark.parametrize("alpha", [-0.8, -0.5, 0.5])
+@pytest.mark.parametrize("n", [1, 2, 63, 65, 1000, 3001])
+def test_block_convolution_equals_direct_summation(alpha, n, rng):
+    """The streaming full-memory sum, history first (as a closed loop needs it), against
+    direct summation: lengths that are not powers of two, every signal, 1e-12 relative."""
+    h = 1e-3
+    c = gl_weights(alpha, n) * h ** (-alpha)
+    for name, u in _signals(rng, n).items():
+        direct = gl_direct(alpha, u, h)
+        conv, out = BlockConvolution(c, n, 2), np.empty_like(u)
+        for k in range(n):
+            past = conv.history()  # before u_k is known
+            out[k] = c[0] * u[k] + past
+            conv.push(u[k])
+        assert np.abs(out - direct).max() <= 1e-12 * np.abs(direct).max(), name
+
+
+def test_direct_summation_matches_the_closed_form_step():
+    """The slow reference itself: partial sums of the weights are binomials (step input)."""
+    lam, n, h = 0.5, 777, 1e-2
+    y = gl_direct(-lam, np.ones(n), h)
+    k = np.arange(n)
+    assert np.allclose(y, h**lam * (-1.0) ** k * binom(-lam - 1, k), rtol=1e-12)
 
 
 @pytest.mark.parametrize("method", ["gl", "gl-short"])
@@ -182,3 +215,75 @@ def test_rational_rejects_bad_arguments():
                  ("matsuda", 1.2, (1e-3, 1e3), 5), ("oustaloup", 0.5, (1e-3, 1e3), 0)]:
         with pytest.raises(ValueError):
             rational_approx(*args)
+
+
+@pytest.mark.parametrize("alpha", [-0.8, -0.5, 0.5])
+def test_soe_weights_use_exact_log_gamma_tail(alpha):
+    """The large-lag weights against the cumulative product (and an mpmath value)."""
+    j = np.array([1000, 2500, 4999])
+    assert np.allclose(tail_weights(alpha, j), gl_weights(alpha, 5000)[j], rtol=1e-12)
+    big = 10**9 + 7
+    with mpmath.workdps(40):  # Γ at 1e9 needs the argument to more than 15 digits
+        a = mpmath.mpf(alpha)
+        exact = mpmath.gamma(big - a) / (mpmath.gamma(-a) * mpmath.gamma(big + 1))
+    assert tail_weights(alpha, big) == pytest.approx(float(exact), rel=1e-13)
+    assert weight_l1(alpha, 5000) == pytest.approx(np.abs(gl_weights(alpha, 5000)).sum(),
+                                                   rel=1e-12)
+
+
+@pytest.mark.parametrize("alpha", [-0.8, -0.5, 0.5])
+@pytest.mark.parametrize("tol", [1e-6, 1e-3])
+def test_gl_soe_error_bound_holds_and_is_tight(alpha, tol, rng):
+    """Against direct GL over the horizon: every signal within tol * sum|c_j| * max|u|; the
+    worst-case signal (signs of the weight error) comes within 100x of the tolerance."""
+    h, n = 1e-3, 20001
+    op = make_operator(alpha, h, OperatorSpec("gl-soe", tolerance=tol), n)
+    c = gl_weights(alpha, n) * h ** (-alpha)
+    scale = np.abs(c).sum()
+    approx = np.concatenate([c[:op.window], op.fit.weights(np.arange(op.window, n))
+                             * h ** (-alpha)])
+    worst = np.sign(c - approx)[::-1][:, None]  # u_{N-1-j} = sign(c_j - ĉ_j)
+    checked = np.r_[np.arange(0, 200), np.arange(200, n, 397), n - 1]
+    for name, u in {**_signals(rng, n), "worst": np.repeat(worst, 2, axis=1)}.items():
+        y = op.apply(u)
+        direct = np.array([c[:k + 1] @ u[k::-1] for k in checked])  # direct summation
+        err = np.abs(y[checked] - direct).max()
+        assert err <= tol * scale * np.abs(u).max(), name
+    assert err >= tol / 100 * scale, "the bound is tight to within 100x"
+    assert np.abs(c - approx).sum() == pytest.approx(err, rel=1e-6)
+
+
+def test_gl_soe_memory_is_fixed_and_logarithmic():
+    """States do not depend on the run (a fixed horizon) and grow like log N with it."""
+    h = 1e-3
+    short = make_operator(-0.5, h, OperatorSpec("gl-soe", horizon=10.0), 101)
+    long = make_operator(-0.5, h, OperatorSpec("gl-soe", horizon=10.0), 10**6)
+    assert short.memory_rows == long.memory_rows
+    terms = [fit_tail(-0.5, 8, n, 1e-6).terms for n in (10**3, 10**5, 10**7)]
+    assert terms[0] < terms[1] < terms[2] <= terms[0] + 20
+
+
+@pytest.mark.parametrize("lam", LAMBDAS)
+def test_gl_soe_casadi_step_and_relaxation(lam, rng):
+    """The CasADi step (what C mirrors) equals the vectorised apply; the relaxation follows
+    Mittag-Leffler like full GL does."""
+    h, n = 1e-3, 3001
+    op = make_operator(-lam, h, OperatorSpec("gl-soe"), n)
+    u = rng.normal(size=(200, 2))
+    step, mem, out = op.step_function(2), op.initial_memory(2), []
+    for uk in u:
+        mem, y = step(mem, uk, op.coefficients)
+        out.append(np.asarray(y).ravel())
+    assert np.allclose(out, op.apply(u), rtol=1e-12, atol=1e-12)
+    t = np.arange(n) * h
+    exact = np.real(mittag_leffler((-t**lam).astype(complex), lam, 1.0))
+    full = make_operator(-lam, h, OperatorSpec("gl"), n).relaxation(1.0, n)
+    soe = op.relaxation(1.0, n)
+    assert np.abs(soe - full).max() < 1e-5
+    assert np.abs(soe - exact)[t >= 0.1].max() < 3 * h**lam
+
+
+def test_gl_soe_order_one_is_the_exact_running_sum():
+    op = make_operator(-1.0, 0.01, OperatorSpec("gl-soe"), 500)
+    u = np.linspace(-1, 2, 500)
+    assert np.allclose(op.apply(u), 0.01 * np.cumsum(u), rtol=1e-13, atol=1e-15)

@@ -111,10 +111,6 @@ def check_resources(scenario: Scenario, spill_dir: str | None = None) -> Need:
     """Raise :class:`InputError` unless the run's memory and disk needs can be met."""
     need = run_need(scenario)
     source, method = scenario.source, scenario.operator.method
-    if method == "gl" and scenario.controller.kind != "integer" and scenario.steps >= C_INT_MAX:
-        raise InputError(source, "simulation.T", f"a full-memory gl run of fewer than {C_INT_MAX} "
-                         f"samples (this is {scenario.steps + 1}); use operator.method = "
-                         "\"gl-soe\" for a fixed-memory full history", scenario.T)
     avail = available_memory()
     if avail is not None and need.memory > MEMORY_FRACTION * avail:
         what = (f"the {method} operators' history {_bytes(need.operators)}"
@@ -126,6 +122,10 @@ def check_resources(scenario: Scenario, spill_dir: str | None = None) -> Need:
                          f"steps need {_bytes(need.memory)} ({what}) and "
                          f"{_bytes(MEMORY_FRACTION * avail)} can be had; shorten the run "
                          f"or lengthen simulation.dt{hint}", scenario.T)
+    if method == "gl" and scenario.controller.kind != "integer" and scenario.steps >= C_INT_MAX:
+        raise InputError(source, "simulation.T", f"a full-memory gl run of fewer than {C_INT_MAX} "
+                         f"samples (this is {scenario.steps + 1}); use operator.method = "
+                         "\"gl-soe\" for a fixed-memory full history", scenario.T)
     if need.spill:
         folder = spill_dir or tempfile.gettempdir()
         free = free_disk(folder)

@@ -119,39 +119,44 @@ def run_casadi(loop: ClosedLoop, progress: bool = True) -> Trace:
     sc = loop.scenario
     n, steps, h, every = loop.n, sc.steps, sc.dt, record_every(sc)
     row = layout.output_row(n)
-    nx, nm = layout.state(n).size, loop.mem0.size
-    step = _packed(loop.step)  # one output: x_next, mem_next, u, e, i_d, i_e, v
+    nx = layout.state(n).size
+    step = _packed(loop.step)  # (x_next and the outputs in one column, x_next, mem_next)
     streams = [(where, stream, row.slice(signal))
                for where, stream, signal in loop.history_streams()]
-    x, mem = loop.x0.copy(), np.array(loop.mem0, dtype=float)
-    # Convert the constant inputs once: numpy -> DM conversion would dominate each call.
+    # CasADi's Python calls cost most in conversions: values stay DM from step to step, and
+    # the constant inputs are converted once.
+    x, mem = ca.DM(loop.x0), ca.DM(loop.mem0)
     p, gains, c1, c2, phi = (ca.DM(a) for a in (loop.p, loop.k, loop.c1, loop.c2, np.zeros(n)))
     recording, stats = Recording(n, recorded_rows(steps, every)), Stats()
     fk = derive_plant(n).fk
     buf = np.empty((CHUNK, row.size))
     bar = progress_bar(steps, progress)
-    diverged, last, wall = False, None, 0.0
+    diverged, last, wall, state = False, None, 0.0, loop.x0.copy()
     for ref in loop.reference_chunks(CHUNK):
         start, filled = time.perf_counter(), 0
+        q_d = ca.DM(ref.q.T)
         for i in range(ref.q.shape[0]):
             k = ref.first + i
-            for where, stream, _ in streams:
-                mem[where] = stream.history()
-            res = step(x, mem, ref.q[i], p, gains, c1, c2, phi, h).full().ravel()
+            if streams:
+                mem = np.array(mem.nonzeros())
+                for where, stream, _ in streams:
+                    mem[where] = stream.history()
+            packed, x_next, mem = step(x, mem, q_d[:, i], p, gains, c1, c2, phi, h)
+            res = np.array(packed.nonzeros())
             r = buf[i]
-            r[:nx] = x
-            r[nx:] = res[nx + nm:]
+            r[:nx] = state
+            r[nx:] = res[nx:]
             filled = i + 1
             if k == steps:
                 last = k
                 break
             for _, stream, sl in streams:
                 stream.push(r[sl])
-            nxt = res[:nx]
-            if not np.all(np.isfinite(nxt)) or np.abs(nxt).max() > DIVERGENCE_LIMIT:
+            state = res[:nx]
+            if not np.all(np.isfinite(state)) or np.abs(state).max() > DIVERGENCE_LIMIT:
                 diverged, last = True, k
                 break
-            x, mem = nxt, res[nx:nx + nm]
+            x = x_next
         wall += time.perf_counter() - start
         chunk = buf[:filled]
         tip = np.asarray(fk(chunk[:, row.slice("q")].T, loop.p)).T
@@ -173,10 +178,11 @@ def run_casadi(loop: ClosedLoop, progress: bool = True) -> Trace:
 
 
 def _packed(step: ca.Function) -> ca.Function:
-    """``step`` with its outputs stacked into one column (one conversion per call)."""
+    """``step`` as (x_next and the outputs in one column, x_next, mem_next)."""
     args = step.mx_in()
+    out = step.call(args)
     return ca.Function(f"{step.name()}_packed", args,
-                       [ca.vertcat(*[ca.vec(v) for v in step.call(args)])])
+                       [ca.vertcat(out[0], *[ca.vec(v) for v in out[2:]]), out[0], out[1]])
 
 
 def _run_compiled(loop: ClosedLoop, progress: bool = True) -> Trace:
