@@ -134,7 +134,8 @@ void fj_begin(const fj_problem *pb, fj_state *st, fj_real *work)
     st->e2_sum = st->e_max = st->e_final = st->task_max = st->u_max = st->ie_max = 0;
 }
 
-long fj_advance(const fj_problem *pb, fj_state *st, fj_real *work, long samples, fj_real *out)
+long fj_advance(const fj_problem *pb, fj_state *st, fj_real *work, long samples, fj_real *out,
+                fj_real *tips)
 {
     fj_real x_next[FJ_NX], thdd[FJ_N], q_d[FJ_N], x_d[2], tip[2], row[FJ_NCOLS];
     fj_real hist1[FJ_N], hist2[FJ_N], filt_next[FJ_N], zero[FJ_N];
@@ -188,6 +189,10 @@ long fj_advance(const fj_problem *pb, fj_state *st, fj_real *work, long samples,
         }
         if (k % every == 0 || last) {
             for (j = 0; j < FJ_NCOLS; ++j) out[rows * FJ_NCOLS + j] = row[j];
+            if (tips != NULL) {
+                tips[2 * rows] = tip[0];
+                tips[2 * rows + 1] = tip[1];
+            }
             ++rows;
         }
         if (last) st->finished = 1;
@@ -214,7 +219,7 @@ long fj_run(const fj_problem *pb, fj_real *work, fj_real *out, int *diverged)
     fj_state st;
     long rows;
     fj_begin(pb, &st, work);
-    rows = fj_advance(pb, &st, work, pb->steps + 1, out);
+    rows = fj_advance(pb, &st, work, pb->steps + 1, out, NULL);
     *diverged = st.diverged;
     return rows;
 }

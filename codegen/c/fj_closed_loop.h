@@ -49,9 +49,10 @@ long fj_max_rows(const fj_problem *pb);
 void fj_begin(const fj_problem *pb, fj_state *st, fj_real *work);
 
 /* Run up to `samples` more samples (fewer at the end or at divergence). Writes the recorded
- * rows to `out` and returns how many, or -1 if a generated function reports an error. */
+ * rows to `out` (and their tip positions FK(q), two reals each, to `tips` unless NULL) and
+ * returns how many, or -1 if a generated function reports an error. */
 long fj_advance(const fj_problem *pb, fj_state *st, fj_real *work, long samples,
-                fj_real *out);
+                fj_real *out, fj_real *tips);
 
 /* The metrics so far, FJ_NMETRICS values (FJ_METRIC_NAMES). */
 void fj_metrics(const fj_state *st, double *m);

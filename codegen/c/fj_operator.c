@@ -21,23 +21,37 @@ typedef struct {
     fj_real *twr, *twi, *spec, *u, *acc, *scr, *sci;
 } gl_full;
 
+/* Reals between arrays, so that the real and imaginary parts of the same index do not share
+ * a cache set (their arrays have power-of-two lengths). */
+#define FJ_PAD 40L
+
 static long gl_full_levels(long n, long block, long *smax)
 {
-    long s = 0, size = block;
+    long s = 0, size = block, spectra = 0;
     while (size <= n - 1) {
         s = size;
+        spectra += 4 * size + 2 * FJ_PAD;  /* 2S complex per level, split */
         size *= 2;
     }
     *smax = s;
-    return s ? 4 * (2 * s - block) : 0;  /* reals of spectra: 4 S per level */
+    return spectra;
 }
 
 /* Reals of memory: twiddles (2 M), spectra, inputs and future terms (2 n per channel),
- * scratch (2 M). */
+ * scratch (2 M), padding. */
 static long gl_full_size(const fj_operator *op, int channels)
 {
     long smax, n = (long)op->rows + 1, spectra = gl_full_levels(n, op->terms, &smax);
-    return 8 * smax + spectra + 2L * channels * n;
+    return 8 * smax + 3 * FJ_PAD + spectra + 2L * channels * n;
+}
+
+/* The spectrum of level s: real part, imaginary part FJ_PAD + 2s further. */
+static fj_real *gl_full_spectrum(const gl_full *g, long s)
+{
+    fj_real *re = g->spec;
+    long size;
+    for (size = g->block; size < s; size *= 2) re += 4 * size + 2 * FJ_PAD;
+    return re;
 }
 
 static void gl_full_layout(const fj_operator *op, const fj_real *mem, int channels,
@@ -49,12 +63,12 @@ static void gl_full_layout(const fj_operator *op, const fj_real *mem, int channe
     spectra = gl_full_levels(g->n, g->block, &g->smax);
     g->fft = 2 * g->smax;
     g->twr = (fj_real *)mem;  /* const only for the history, which writes nothing */
-    g->twi = g->twr + g->fft;
-    g->spec = g->twi + g->fft;
+    g->twi = g->twr + g->fft + FJ_PAD;
+    g->spec = g->twi + g->fft + FJ_PAD;
     g->u = g->spec + spectra;
     g->acc = g->u + (long)channels * g->n;
     g->scr = g->acc + (long)channels * g->n;
-    g->sci = g->scr + g->fft;
+    g->sci = g->scr + g->fft + FJ_PAD;
 }
 
 /* Twiddles of every length m = 2, 4, .., M: exp(-2 pi i j / m), j < m/2, at offset m/2 - 1. */
@@ -238,7 +252,7 @@ static void gl_full_reset(const fj_operator *op, fj_real *mem, int channels)
     if (g.smax == 0) return;
     fft_twiddles(g.fft, g.twr, g.twi);
     for (s = g.block; s <= g.smax; s *= 2) {
-        fj_real *re = g.spec + 4 * (s - g.block), *im = re + 2 * s;
+        fj_real *re = gl_full_spectrum(&g, s), *im = re + 2 * s + FJ_PAD;
         for (t = 0; t < 2 * s; ++t) {
             re[t] = t < g.n ? op->c[t] / (fj_real)(2 * s) : 0;
             im[t] = 0;
@@ -266,7 +280,7 @@ static void gl_full_history(const fj_operator *op, const fj_real *mem, long k, i
 /* The square of columns [m-S, m), rows [m, m+S), for channels ch and ch+1 (if `pair`). */
 static void gl_full_square(const gl_full *g, long m, long s, int ch, int pair)
 {
-    const fj_real *kr = g->spec + 4 * (s - g->block), *ki = kr + 2 * s;
+    const fj_real *kr = gl_full_spectrum(g, s), *ki = kr + 2 * s + FJ_PAD;
     const fj_real *u0 = g->u + ch * g->n + (m - s), *u1 = u0 + g->n;
     fj_real *acc0 = g->acc + ch * g->n + m, *acc1 = acc0 + g->n;
     long t, rows = m + s <= g->n ? s : g->n - m, M = 2 * s;

@@ -134,7 +134,7 @@ int main(int argc, char **argv)
     fj_begin(&pb, &st, work);
     while (!st.finished) {
         long every = pb.record_every, next = (st.k + every - 1) / every * every;
-        n = fj_advance(&pb, &st, work, CHUNK, rows);
+        n = fj_advance(&pb, &st, work, CHUNK, rows, NULL);
         if (n < 0) return fail("a generated function failed", argv[1]);
         for (i = 0; i < n; ++i) {  /* recorded: multiples of record_every, then the last */
             long sample = next + i * every < st.k ? next + i * every : st.k - 1;

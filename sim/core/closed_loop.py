@@ -142,7 +142,8 @@ class Trace:
     diverged: bool
     t_end: float  # end of the run, or the time the state diverged
     steps: int  # RK4 steps taken
-    wall_s: float
+    wall_s: float  # wall time of the loop itself
+    cpu_s: float  # its processor time (this thread): the figure a shared machine disturbs less
 
 
 def operators(scenario: Scenario) -> tuple[SampledOperator, SampledOperator]:

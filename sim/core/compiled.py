@@ -20,7 +20,6 @@ from fracjoint.codegen.abi import OPERATOR_KINDS, ctypes_operator, ctypes_proble
 from fracjoint.codegen.build import Build, build, find_build
 from fracjoint.codegen.generate import default_generated_dir
 from fracjoint.derive import layout
-from fracjoint.derive.dynamics import derive_plant
 from fracjoint.derive.errors import InputError
 from fracjoint.derive.gl import GL_BLOCK
 from fracjoint.derive.kinematics import rest_posture
@@ -40,7 +39,8 @@ def load_library(path: str) -> ctypes.CDLL:
     for name in ("fj_workspace_size", "fj_run", "fj_abi_problem", "fj_abi_operator",
                  "fj_state_size", "fj_advance", "fj_max_rows"):
         getattr(lib, name).restype = ctypes.c_long
-    lib.fj_advance.argtypes = [ctypes.c_void_p, ctypes.c_void_p, _real_p, ctypes.c_long, _real_p]
+    lib.fj_advance.argtypes = [ctypes.c_void_p, ctypes.c_void_p, _real_p, ctypes.c_long, _real_p,
+                               _real_p]
     return lib
 
 
@@ -94,19 +94,22 @@ def run_compiled(loop: ClosedLoop, progress: bool = True) -> Trace:
     state = ctypes.create_string_buffer(lib.fj_state_size())
     row = layout.output_row(n)
     out = np.zeros((CHUNK // every + 2, row.size))
+    tips = np.zeros((out.shape[0], 2))
     metrics = np.zeros(len(METRICS))
     recording = Recording(n, recorded_rows(sc.steps, every))
-    fk = derive_plant(n).fk
     bar = progress_bar(sc.steps, progress)
-    wall = 0.0
+    wall = cpu_s = 0.0
     lib.fj_begin(ctypes.byref(pb), state, work.ctypes.data_as(_real_p))
     for ref in loop.reference_chunks(CHUNK):
         q_ref = np.ascontiguousarray(ref.q)
         pb.q_ref, pb.ref_first = q_ref.ctypes.data_as(_real_p), ref.first
         start = time.perf_counter()
+        cpu = time.thread_time()
         rows = lib.fj_advance(ctypes.byref(pb), state, work.ctypes.data_as(_real_p),
-                              q_ref.shape[0], out.ctypes.data_as(_real_p))
+                              q_ref.shape[0], out.ctypes.data_as(_real_p),
+                              tips.ctypes.data_as(_real_p))
         wall += time.perf_counter() - start
+        cpu_s += time.thread_time() - cpu
         if rows < 0:
             raise RuntimeError("a generated function reported an error")
         lib.fj_metrics(state, metrics.ctypes.data_as(_real_p))
@@ -114,9 +117,8 @@ def run_compiled(loop: ClosedLoop, progress: bool = True) -> Trace:
         k = recorded_samples(ref.first, done, every, done - 1 if finished else None)
         if k.size != rows:
             raise RuntimeError(f"the harness recorded {rows} rows where {k.size} were due")
-        q = out[:rows, row.slice("q")]
         recording.append(k * sc.dt, out[:rows], ref.q[k - ref.first], ref.x[k - ref.first],
-                         np.asarray(fk(q.T, loop.p)).T)
+                         tips[:rows])
         if bar is not None:
             bar.update(min(done, sc.steps) - bar.n)
         if finished:
@@ -130,7 +132,7 @@ def run_compiled(loop: ClosedLoop, progress: bool = True) -> Trace:
     steps = stats["samples"] if diverged else sc.steps
     cols = recording.columns()
     return Trace(**cols, stats=stats, diverged=diverged, t_end=steps * sc.dt, steps=steps,
-                 wall_s=wall)
+                 wall_s=wall, cpu_s=cpu_s)
 def trajectory_vector(scenario) -> np.ndarray:
     """The circle of a scenario as the generated reference reads it."""
     c = scenario.circle

@@ -131,9 +131,9 @@ def run_casadi(loop: ClosedLoop, progress: bool = True) -> Trace:
     fk = derive_plant(n).fk
     buf = np.empty((CHUNK, row.size))
     bar = progress_bar(steps, progress)
-    diverged, last, wall, state = False, None, 0.0, loop.x0.copy()
+    diverged, last, wall, cpu_s, state = False, None, 0.0, 0.0, loop.x0.copy()
     for ref in loop.reference_chunks(CHUNK):
-        start, filled = time.perf_counter(), 0
+        start, cpu, filled = time.perf_counter(), time.thread_time(), 0
         q_d = ca.DM(ref.q.T)
         for i in range(ref.q.shape[0]):
             k = ref.first + i
@@ -158,6 +158,7 @@ def run_casadi(loop: ClosedLoop, progress: bool = True) -> Trace:
                 break
             x = x_next
         wall += time.perf_counter() - start
+        cpu_s += time.thread_time() - cpu
         chunk = buf[:filled]
         tip = np.asarray(fk(chunk[:, row.slice("q")].T, loop.p)).T
         stats.fold(chunk[:, row.slice("e")], chunk[:, row.slice("u")], chunk[:, row.slice("i_e")],
@@ -174,7 +175,7 @@ def run_casadi(loop: ClosedLoop, progress: bool = True) -> Trace:
     stats_dict = stats.as_dict()
     steps_taken = stats.samples if diverged else steps
     return Trace(**recording.columns(), stats=stats_dict, diverged=diverged,
-                 t_end=steps_taken * h, steps=steps_taken, wall_s=wall)
+                 t_end=steps_taken * h, steps=steps_taken, wall_s=wall, cpu_s=cpu_s)
 
 
 def _packed(step: ca.Function) -> ca.Function:
