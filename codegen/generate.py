@@ -105,19 +105,34 @@ def _footprint(n: int, precision: str) -> dict:
 
     Sizes are those of the operators the default ``[operator]`` settings build (order N of
     the rational methods); a filter keeps its states and an update scratch per joint, a
-    Grünwald–Letnikov window of L samples a ring buffer of L - 1 inputs per joint.
+    Grünwald–Letnikov window of L samples a ring buffer of L - 1 inputs per joint, gl-soe
+    (λ = 0.5, default tolerance, dt = 1 ms, for the horizons named) its W - 1 exact inputs
+    and M exponential states per joint whatever the length of the run, and full-memory GL
+    the whole run's inputs, future history terms and FFT work (block convolution).
     """
+    from fracjoint.derive.gl import GL_BLOCK, block_memory_reals
+
     size = 8 if precision == "double" else 4
     spec = OperatorSpec()
     operators = {m: make_operator(-0.5, 1e-3, OperatorSpec(method=m), 2) for m in METHODS}
     operators["integrator"] = FilterOperator.integrator(1e-3)
+    per_operator = {m: {"states": op.memory_rows, "memory": 2 * n * op.memory_rows * size,
+                        "coefficients": op.coefficients.size * size}
+                    for m, op in operators.items()}
+    for horizon in (10.0, 1e4):
+        soe = make_operator(-0.5, 1e-3, OperatorSpec(method="gl-soe", horizon=horizon), 2)
+        per_operator[f"gl-soe, horizon {horizon:g} s"] = {
+            "states": soe.memory_rows, "memory": n * soe.memory_rows * size,
+            "coefficients": soe.coefficients.size * size}
+    full = {f"{T:g} s": {"samples": round(T / 1e-3) + 1, "memory": block_memory_reals(
+        round(T / 1e-3) + 1, n, GL_BLOCK) * size, "coefficients": (round(T / 1e-3) + 1) * size}
+        for T in (10.0, 1e3)}
     return {
         "step": "fj_controller_exact / fj_controller_filtered: no heap, no static state",
         "order": spec.order,
-        "per_operator_bytes": {
-            m: {"states": op.memory_rows, "memory": 2 * n * op.memory_rows * size,
-                "coefficients": op.coefficients.size * size} for m, op in operators.items()},
+        "per_operator_bytes": per_operator,
         "gl_window_bytes": {"memory": f"{n * size} * (L - 1)", "coefficients": f"{size} * L"},
+        "gl_full_bytes_at_dt_1ms": full,
         "derivative_filter_state_bytes": n * size,
         "controller_parameters_bytes": layout.controller_params(n).size * size,
     }

@@ -17,7 +17,7 @@ from fracjoint.derive import load_model, packaged_model_path
 from fracjoint.derive.gl import GL_BLOCK, block_memory_reals, gl_direct, gl_weights
 from fracjoint.derive.operators import OperatorSpec, make_operator
 from fracjoint.sim.cli import main
-from fracjoint.sim.core.compiled import load_library, operator_fields
+from fracjoint.sim.core.compiled import build_digest, library_for, load_library, operator_fields
 from fracjoint.sim.core.scenario import load_scenario
 from fracjoint.sim.core.simulate import simulate
 
@@ -167,6 +167,22 @@ def test_compiled_soe_operator_equals_python(built, rng):
     y, size = _run_c_operator(lib, op, u)
     assert size == 2 * op.memory_rows
     assert np.allclose(y, op.apply(u), rtol=1e-12, atol=1e-12 * np.abs(y).max())
+
+
+def test_the_backend_never_runs_a_build_of_other_sources(built, tmp_path, monkeypatch):
+    """A newer build in the cache made from other sources (say, an older harness) is not
+    the one the compiled backend loads: it wants the build of exactly these sources."""
+    monkeypatch.setenv("FRACJOINT_CACHE", str(tmp_path))
+    stale = tmp_path / "0123456789abcdef"
+    stale.mkdir()
+    record = json.loads((Path(built.library).parent / "build.json").read_text())
+    record.update(library=str(stale / "libfracjoint-0123456789abcdef.so"),
+                  digest="0123456789abcdef")
+    Path(record["library"]).write_bytes(Path(built.library).read_bytes())
+    (stale / "build.json").write_text(json.dumps(record))
+    assert find_build(2, tmp_path).digest == "0123456789abcdef"  # the newest
+    chosen = library_for(2)
+    assert chosen.digest == build_digest(gen.default_generated_dir()) != "0123456789abcdef"
 
 
 def test_compiled_reports_divergence_like_casadi(built):

@@ -195,11 +195,29 @@ def controller_parameters(scenario: Scenario) -> np.ndarray:
     return layout.controller_params(model.n).pack(gains)
 
 
+_CACHE: dict[tuple, Reference] = {}  # the last reference table or two (runs that share one)
+CACHE_BYTES = 64 * 2**20
+
+
 def whole_reference(scenario: Scenario) -> Reference:
-    """The whole run's reference, evaluated in pieces (bounded transient memory)."""
+    """The whole run's reference, evaluated in pieces (bounded transient memory).
+
+    Tables up to :data:`CACHE_BYTES` are kept for the next run with the same model, circle,
+    branch and sampling (sweeps and benchmarks build many loops on one reference).
+    """
+    key = (scenario.model.digest(), scenario.circle, scenario.elbow, scenario.dt,
+           scenario.steps)
+    if key in _CACHE:
+        return _CACHE[key]
     pieces = list(reference_chunks(scenario))
-    return Reference(0, np.concatenate([p.q for p in pieces]),
-                     np.concatenate([p.x for p in pieces]))
+    ref = Reference(0, np.concatenate([p.q for p in pieces]),
+                    np.concatenate([p.x for p in pieces]))
+    ref.q.flags.writeable = ref.x.flags.writeable = False
+    if reference_bytes(scenario) <= CACHE_BYTES:
+        while len(_CACHE) >= 2:
+            _CACHE.pop(next(iter(_CACHE)))
+        _CACHE[key] = ref
+    return ref
 
 
 def build_closed_loop(scenario: Scenario) -> ClosedLoop:

@@ -3,21 +3,42 @@
 It runs the same :class:`~fracjoint.sim.closed_loop.ClosedLoop` as the CasADi backend (the
 reference table, parameters and operator coefficients come from it), so the two agree to
 round-off. The library is found in the build cache (``fracjoint build``); for the default
-two-link structure it is built from the packaged ``generated/`` sources on first use.
+two-link structure it is the build of exactly the packaged ``generated/`` sources and this
+harness, made on first use.
 """
 
 from __future__ import annotations
 
 import ctypes
+import hashlib
 import json
+import subprocess
 import time
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
-from fracjoint.codegen.abi import OPERATOR_KINDS, ctypes_operator, ctypes_problem
-from fracjoint.codegen.build import Build, build, find_build
+from fracjoint.codegen.abi import (
+    OPERATOR_FIELDS,
+    OPERATOR_KINDS,
+    ctypes_operator,
+    ctypes_problem,
+    problem_fields,
+)
+from fracjoint.codegen.build import (
+    GENERATED,
+    HARNESS,
+    HARNESS_DIR,
+    MAIN,
+    OPTIMIZE,
+    STRICT,
+    Build,
+    build,
+    cache_dir,
+    compiler,
+    find_build,
+)
 from fracjoint.codegen.generate import default_generated_dir
 from fracjoint.derive import layout
 from fracjoint.derive.errors import InputError
@@ -45,17 +66,59 @@ def load_library(path: str) -> ctypes.CDLL:
 
 
 def library_for(n: int) -> Build:
-    """A build for ``n`` links: the newest in the cache, or one made now for two links."""
-    found = find_build(n)
-    if found is not None:
-        return found
+    """A build of the current harness for ``n`` links.
+
+    Two links (the packaged sources): the cache's build of exactly these sources, made now
+    if there is none, so a build of an older harness is never run. Other chains: the newest
+    build in the cache, which must have the ABI of this fracjoint (else: rebuild it).
+    """
     generated = default_generated_dir()
     links = json.loads((generated / "manifest.json").read_text())["model"]["links"]
-    if links != n:
+    if links == n:
+        record = cache_dir() / build_digest(generated) / "build.json"
+        found = Build(**json.loads(record.read_text())) if record.is_file() else None
+        if found is None or not Path(found.library).is_file() or not abi_matches(found):
+            found = build(generated)
+        return found
+    found = find_build(n)
+    if found is None:
         raise InputError("--backend compiled", "model", f"a build for {n} links: run "
                          "`fracjoint generate --model FILE --out DIR` and `fracjoint build "
                          "--generated DIR` first", f"no build in the cache for {n} links")
-    return build(generated)
+    if not abi_matches(found):
+        raise InputError("--backend compiled", "model", f"a build for {n} links made by this "
+                         "fracjoint: run `fracjoint generate --model FILE --out DIR` and "
+                         "`fracjoint build --generated DIR` again", f"{found.library} has "
+                         "another ABI")
+    return found
+
+
+def build_digest(generated: Path) -> str:
+    """The content hash :func:`~fracjoint.codegen.build.build` names a build of ``generated``."""
+    cc = compiler()
+    version = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout
+    sources = [generated / name for name in GENERATED] + [HARNESS_DIR / name for name in
+                                                          (*HARNESS, MAIN, "fj_operator.h",
+                                                           "fj_closed_loop.h")]
+    h = hashlib.sha256()
+    for part in [version, " ".join(STRICT + OPTIMIZE)] + [p.read_bytes() for p in sources]:
+        h.update(part if isinstance(part, bytes) else part.encode())
+    return h.hexdigest()[:16]
+
+
+def abi_matches(b: Build) -> bool:
+    """Whether the library's structs are laid out as this fracjoint's ctypes binding."""
+    lib = load_library(b.library)
+    if not hasattr(lib, "fj_state_size"):
+        return False
+    for fields, struct, export in ((problem_fields(b.links), ctypes_problem(b.links),
+                                    lib.fj_abi_problem),
+                                   (OPERATOR_FIELDS, ctypes_operator(), lib.fj_abi_operator)):
+        offsets = (ctypes.c_long * len(fields))()
+        if export(offsets) != ctypes.sizeof(struct) or list(offsets) != [
+                getattr(struct, f.name).offset for f in fields]:
+            return False
+    return True
 
 
 def operator_fields(op: SampledOperator) -> tuple[str, int, int, np.ndarray]:
@@ -69,27 +132,88 @@ def operator_fields(op: SampledOperator) -> tuple[str, int, int, np.ndarray]:
     return "filter", op.memory_rows, 0, c
 
 
+class _Problem:
+    """The ``fj_problem`` of a loop and the arrays it points into (alive as long as it is)."""
+
+    def __init__(self, loop: ClosedLoop, every: int):
+        sc, n = loop.scenario, loop.n
+        self.keep: list[np.ndarray] = []
+        pb = ctypes_problem(n)()
+        pb.steps, pb.dt, pb.record_every = sc.steps, sc.dt, every
+        pb.p, pb.k, pb.x0 = self._ptr(loop.p), self._ptr(loop.k), self._ptr(loop.x0)
+        for i, v in enumerate(trajectory_vector(sc)):
+            pb.traj[i] = v
+        for field, op in zip(("outer", "inner"), loop.operators, strict=True):
+            kind, rows, terms, c = operator_fields(op)
+            setattr(pb, field,
+                    ctypes_operator()(OPERATOR_KINDS[kind], rows, terms, self._ptr(c)))
+        pb.accel_filtered = int(loop.controller.accel == "filtered")
+        self.pb = pb
+
+    def _ptr(self, a: np.ndarray):
+        a = np.ascontiguousarray(a, dtype=float)
+        self.keep.append(a)
+        return a.ctypes.data_as(_real_p)
+
+
+def _stats(metrics: np.ndarray) -> tuple[dict, bool]:
+    """(full-rate stats, diverged) from ``fj_metrics``."""
+    stats = dict(zip(METRICS, metrics.tolist(), strict=True))
+    diverged = bool(stats.pop("diverged"))
+    stats.pop("finished")
+    stats["samples"] = int(stats["samples"])
+    return stats, diverged
+
+
+@lru_cache(maxsize=4)
+def process_library(n: int) -> ctypes.CDLL:
+    """The library for ``n`` links, found once per process (every run of a batch uses it)."""
+    return load_library(library_for(n).library)
+
+
+def run_compiled_metrics(loop: ClosedLoop, lib: ctypes.CDLL | None = None) -> Trace:
+    """The run's metrics only: one C call for the whole run (per reference piece when the
+    reference is too large to hold), nothing recorded; the Trace's arrays are empty.
+
+    The metrics are those of :func:`run_compiled` (the harness folds them in at every
+    sample either way).
+    """
+    sc, n = loop.scenario, loop.n
+    lib = lib or process_library(n)
+    pb = (prob := _Problem(loop, sc.steps + 1)).pb  # records samples 0 and the last only
+    work = np.zeros(lib.fj_workspace_size(ctypes.byref(pb)))
+    w = work.ctypes.data_as(_real_p)
+    state = ctypes.create_string_buffer(lib.fj_state_size())
+    out = np.zeros((3, layout.output_row(n).size))
+    metrics = np.zeros(len(METRICS))
+    wall = cpu_s = 0.0
+    lib.fj_begin(ctypes.byref(pb), state, w)
+    for ref in loop.reference_chunks(sc.steps + 1):
+        q_ref = np.ascontiguousarray(ref.q)
+        pb.q_ref, pb.ref_first = q_ref.ctypes.data_as(_real_p), ref.first
+        start, cpu = time.perf_counter(), time.thread_time()
+        rows = lib.fj_advance(ctypes.byref(pb), state, w, q_ref.shape[0],
+                              out.ctypes.data_as(_real_p), None)
+        wall += time.perf_counter() - start
+        cpu_s += time.thread_time() - cpu
+        if rows < 0:
+            raise RuntimeError("a generated function reported an error")
+        lib.fj_metrics(state, metrics.ctypes.data_as(_real_p))
+        if metrics[-1]:  # finished
+            break
+    del prob
+    stats, diverged = _stats(metrics)
+    steps = stats["samples"] if diverged else sc.steps
+    return Trace(**Recording(n, 0).columns(), stats=stats, diverged=diverged,
+                 t_end=steps * sc.dt, steps=steps, wall_s=wall, cpu_s=cpu_s)
+
+
 def run_compiled(loop: ClosedLoop, progress: bool = True) -> Trace:
     """Run the loop in C, chunk by chunk; returns the same Trace as the CasADi backend."""
     sc, n = loop.scenario, loop.n
     every = int(sc.value("simulation.record_every") or 1)
     lib = load_library(library_for(n).library)
-    keep = []  # arrays the C side points into
-
-    def ptr(a):
-        a = np.ascontiguousarray(a, dtype=float)
-        keep.append(a)
-        return a.ctypes.data_as(_real_p)
-
-    pb = ctypes_problem(n)()
-    pb.steps, pb.dt, pb.record_every = sc.steps, sc.dt, every
-    pb.p, pb.k, pb.x0 = ptr(loop.p), ptr(loop.k), ptr(loop.x0)
-    for i, v in enumerate(trajectory_vector(sc)):
-        pb.traj[i] = v
-    for field, op in zip(("outer", "inner"), loop.operators, strict=True):
-        kind, rows, terms, c = operator_fields(op)
-        setattr(pb, field, ctypes_operator()(OPERATOR_KINDS[kind], rows, terms, ptr(c)))
-    pb.accel_filtered = int(loop.controller.accel == "filtered")
+    pb = (prob := _Problem(loop, every)).pb
     work = np.zeros(lib.fj_workspace_size(ctypes.byref(pb)))
     state = ctypes.create_string_buffer(lib.fj_state_size())
     row = layout.output_row(n)
@@ -125,14 +249,14 @@ def run_compiled(loop: ClosedLoop, progress: bool = True) -> Trace:
             break
     if bar is not None:
         bar.close()
-    stats = dict(zip(METRICS, metrics.tolist(), strict=True))
-    diverged = bool(stats.pop("diverged"))
-    stats.pop("finished")
-    stats["samples"] = int(stats["samples"])
+    del prob
+    stats, diverged = _stats(metrics)
     steps = stats["samples"] if diverged else sc.steps
     cols = recording.columns()
     return Trace(**cols, stats=stats, diverged=diverged, t_end=steps * sc.dt, steps=steps,
                  wall_s=wall, cpu_s=cpu_s)
+
+
 def trajectory_vector(scenario) -> np.ndarray:
     """The circle of a scenario as the generated reference reads it."""
     c = scenario.circle

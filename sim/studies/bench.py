@@ -5,8 +5,13 @@ Also the time of a 100 x 100 stability region.
 The same paper scenario on the compiled backend, the CasADi backend and a plain NumPy
 loop (the plant from the SymPy rendering of the same equations, numpy.linalg.solve for
 the link accelerations), for the gl-short and oustaloup operators; plus the time to
-generate and to build the C sources. Figures, not pass/fail: speed is never asserted in
-tests.
+generate and to build the C sources. Then long runs: full-memory ``gl``, fixed-memory
+``gl-soe`` and ``oustaloup`` at dt = 1e-4 for T = 10 s and 100 s (compiled; the CasADi
+backend at T = 10 s only, about 1e4 steps/s, and its growth from T = 10 s to 100 s at
+dt = 1e-3), with the growth ratio of the run time, T = 100 over T = 10. Steps per second
+come from the wall time of the loop (best of the repeats) and, beside it, from its
+processor time, which a machine shared with other jobs disturbs less. Figures, not
+pass/fail: speed is never asserted in tests.
 """
 
 from __future__ import annotations
@@ -27,11 +32,41 @@ from ..core.scenario import load_scenario
 from ..core.simulate import BACKENDS
 
 METHODS = ("gl-short", "oustaloup")
+LONG_METHODS = ("gl", "gl-soe", "oustaloup")
+LONG_DT, LONG_T = 1e-4, (10.0, 100.0)
 
 
 def _steps_per_s(loop: ClosedLoop, backend: str, repeats: int) -> float:
     best = min(BACKENDS[backend](loop, False).wall_s for _ in range(repeats))
     return loop.scenario.steps / best
+
+
+def _timed(method: str, T: float, dt: float, backend: str, repeats: int) -> dict:
+    """Wall and processor steps per second of one long run (best of ``repeats``)."""
+    loop = build_closed_loop(load_scenario(overrides=[
+        f'operator.method="{method}"', f"simulation.T={T}", f"simulation.dt={dt}"]))
+    traces = [BACKENDS[backend](loop, False) for _ in range(repeats)]
+    steps = loop.scenario.steps
+    return {"steps": steps, "wall_s": min(t.wall_s for t in traces),
+            "steps_per_s": steps / min(t.wall_s for t in traces),
+            "cpu_steps_per_s": steps / min(t.cpu_s for t in traces)}
+
+
+def long_runs() -> dict:
+    """gl, gl-soe and oustaloup at dt = 1e-4, T = 10 and 100 s; growth ratios."""
+    out: dict = {"dt": LONG_DT, "compiled": {}, "casadi": {}, "casadi_dt_1e-3": {}}
+    for method in LONG_METHODS:
+        runs = {f"{T:g}": _timed(method, T, LONG_DT, "compiled", 3) for T in LONG_T}
+        out["compiled"][method] = {**runs, "growth_100_over_10": runs["100"]["wall_s"]
+                                   / runs["10"]["wall_s"]}
+        out["casadi"][method] = {"10": _timed(method, 10.0, LONG_DT, "casadi", 1)}
+        slow = {f"{T:g}": _timed(method, T, 1e-3, "casadi", 1) for T in LONG_T}
+        out["casadi_dt_1e-3"][method] = {**slow, "growth_100_over_10": slow["100"]["wall_s"]
+                                         / slow["10"]["wall_s"]}
+    fast = out["casadi_dt_1e-3"]
+    out["casadi_gl_over_oustaloup_dt_1e-3_T_10"] = (fast["gl"]["10"]["wall_s"]
+                                                    / fast["oustaloup"]["10"]["wall_s"])
+    return out
 
 
 class NumpyLoop:
@@ -68,7 +103,7 @@ class NumpyLoop:
         g = layout.controller_params(n).split(loop.k)
         Kp, Ki, K1, vmax = g["Kp"], g["Ki"], g["K1"], g["v_max"]
         Jh, Bh, Kh, kmh = g["Jm_hat"], g["Bm_hat"], g["K_hat"], g["km_hat"]
-        ops = [_NumpyOperator(op, n) for op in (loop.controller.outer, loop.controller.inner)]
+        ops = [_NumpyOperator(op, n) for op in loop.operators]
         x, h = loop.x0.copy(), loop.scenario.dt
         start = time.perf_counter()
         for step in range(steps):
@@ -137,6 +172,7 @@ def bench(numpy_steps: int = 1000) -> dict:
                                       / report["casadi_steps_per_s"][m] for m in METHODS}
     report["compiled_over_numpy"] = {m: report["compiled_steps_per_s"][m]
                                      / report["numpy_steps_per_s"][m] for m in METHODS}
+    report["long_runs"] = long_runs()
     return report
 
 
@@ -153,4 +189,27 @@ def table(report: dict) -> str:
     rows.append(f"Generating the C sources took {report['generate_s']:.2f} s, building them "
                 f"{report['build_s']:.2f} s; a 100 x 100 stability region (Kp x Ki) "
                 f"{report['region_100x100_s']:.1f} s on all cores.")
+    rows += ["", *long_table(report["long_runs"])]
     return "\n".join(rows) + "\n"
+
+
+def long_table(long: dict) -> list[str]:
+    """The long runs as Markdown rows (steps/s from wall time, processor time in brackets)."""
+    def fig(run: dict) -> str:
+        return f"{run['steps_per_s']:.3g} ({run['cpu_steps_per_s']:.3g})"
+
+    rows = [f"Long runs at dt = {long['dt']:g} s: steps/s from the wall time of the loop (from "
+            "its processor time in brackets), growth = run time at T = 100 s over T = 10 s:",
+            "", "| operator | compiled, T = 10 s | compiled, T = 100 s | growth | "
+            "CasADi, T = 10 s | CasADi at dt = 1e-3: T = 10 s | T = 100 s | growth |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for m in LONG_METHODS:
+        c, a, b = long["compiled"][m], long["casadi"][m], long["casadi_dt_1e-3"][m]
+        rows.append(f"| {m} | {fig(c['10'])} | {fig(c['100'])} | {c['growth_100_over_10']:.1f} | "
+                    f"{fig(a['10'])} | {fig(b['10'])} | {fig(b['100'])} | "
+                    f"{b['growth_100_over_10']:.1f} |")
+    rows += ["", "The CasADi backend at dt = 1e-4 and T = 100 s (1e6 steps, about two minutes "
+             "per operator) is left out; its growth is shown at dt = 1e-3. CasADi gl over "
+             "oustaloup, run time at dt = 1e-3, T = 10 s: "
+             f"{long['casadi_gl_over_oustaloup_dt_1e-3_T_10']:.2f}."]
+    return rows

@@ -21,6 +21,7 @@ from fracjoint.derive.operators import (
     OPERATOR_METHODS,
     FilterOperator,
     OperatorSpec,
+    SOEOperator,
     make_operator,
 )
 from fracjoint.derive.rational import DISCRETIZATIONS
@@ -55,10 +56,13 @@ def check_case(case: OperatorCase, source: str = "command line", keys: dict | No
     finite = lambda *v: all(math.isfinite(x) for x in v)  # noqa: E731
     need(case.method in OPERATOR_METHODS, "method", f"one of {', '.join(OPERATOR_METHODS)}",
          case.method)
-    rational = case.method not in ("gl", "gl-short")
+    rational = case.method not in ("gl", "gl-short", "gl-soe")
     small = abs(case.alpha) < 1 if rational else abs(case.alpha) <= 2
+    bound = "< 1" if rational else "<= 2"
+    if case.method == "gl-soe":  # the weights are completely monotone for -1 <= alpha < 1
+        small, bound = -1 <= case.alpha < 1, "< 1 (or alpha = -1)"
     need(finite(case.alpha) and case.alpha != 0 and small, "alpha",
-         f"a finite order with 0 < |alpha| {'< 1' if rational else '<= 2'} for {case.method} "
+         f"a finite order with 0 < |alpha| {bound} for {case.method} "
          "(alpha = 0 is the identity)", case.alpha)
     need(finite(case.dt) and case.dt > 0, "dt", "a finite positive step", case.dt)
     need(finite(case.T) and case.T >= 10 * case.dt, "T", "a finite horizon of at least 10 steps",
@@ -117,8 +121,12 @@ def evaluate(case: OperatorCase) -> OperatorResult:
         w_lo, w_hi, H_of, kind = lo, hi, op.approx.freqresp, "continuous filter"
     else:
         # A short memory of M seconds cannot follow frequencies much below 1/M, nor any
-        # sampled operator those near Nyquist: check from 10/M up to a tenth of Nyquist.
-        w_lo = lo if op.full else max(lo, 10.0 / ((op.memory_rows + 1) * case.dt))
+        # sampled operator those near Nyquist: check from 10/M up to a tenth of Nyquist
+        # (gl-soe holds its full history over its horizon only: from 10/horizon).
+        if isinstance(op, SOEOperator):
+            w_lo = max(lo, 10.0 / ((op.fit.horizon - 1) * case.dt))
+        else:
+            w_lo = lo if op.full else max(lo, 10.0 / ((op.memory_rows + 1) * case.dt))
         w_hi = min(hi, 0.1 * np.pi / case.dt)
         H_of, kind = op.freqresp, "sampled"
     w = np.logspace(np.log10(w_lo) - 1, np.log10(w_hi) + 1, 400)
@@ -182,7 +190,8 @@ def write_outputs(case: OperatorCase, res: OperatorResult, out: Path) -> dict:
     spec = asdict(case.spec)
     return {"method": case.method, "alpha": a, "dt": case.dt, "T": case.T, "K": case.K,
             "band": list(spec["band"]), "order": spec["order"], "memory": spec["memory"],
-            "discretization": spec["discretization"], **res.figures}
+            "discretization": spec["discretization"], "tolerance": spec["tolerance"],
+            **res.figures}
 
 
 def summary_table(reports: list[dict]) -> str:
