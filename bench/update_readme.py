@@ -114,6 +114,24 @@ def stability_section(out: Path) -> str:
             "simulation):\n\n" + agree)
 
 
+def robust_section(out: Path) -> str:
+    target = out / "tune"
+    _run(["fracjoint", "tune", "--out", str(target)], stdout=subprocess.DEVNULL)
+    figures = ROOT / "docs" / "figures" / "tune"
+    figures.mkdir(parents=True, exist_ok=True)
+    report = json.loads((target / "tune.json").read_text())
+    for name in report["figures"]:
+        shutil.copyfile(target / name, figures / name)
+    from fracjoint.sim.studies.robust import report_text
+
+    body = report_text(report).split("## Figures")[0].replace("# Robust design\n\n", "")
+    body = body.replace("## What is checked", "#### What is checked")
+    images = "\n".join(f"![{Path(f).stem}](docs/figures/tune/{f})" for f in report["figures"])
+    return (f"`fracjoint tune --out out/tune` on the paper scenario (default set and settings, "
+            f"{report['wall_s'] / 60:.1f} min on this project's 2-core machine):\n\n"
+            + body.strip() + "\n\n" + images + "\n")
+
+
 def stability_check_text(out: Path | None = None) -> str:
     check = _run(["fracjoint", "stability", "check"], check=True, capture_output=True,
                            text=True).stdout
@@ -122,7 +140,7 @@ def stability_check_text(out: Path | None = None) -> str:
 
 SECTIONS = {"operator-table": operator_table, "reproduce": reproduce_section,
             "manifest": manifest_table, "bench": bench_table, "stability": stability_section,
-            "stability-check": stability_check_text}
+            "stability-check": stability_check_text, "robust": robust_section}
 DETERMINISTIC = ("manifest", "stability-check")  # no timings: --check compares them
 
 

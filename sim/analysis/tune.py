@@ -11,7 +11,7 @@ of scenario keys and frozen poses along the trajectory:
 z holds the free gains (as logarithms, so they stay positive and are scaled alike) and, for
 the fractional controller, the free orders λ1, λ2 in [0.05, 1] (λ1 = λ2 = 1 is the integer
 law, so the fractional family contains the integer controller). J_i is the p-mean
-(p = 16) of the joint-error norm over the whole run, a smooth stand-in for e_max, from the
+(p = 48) of the joint-error norm over the whole run, a smooth stand-in for e_max, from the
 nonlinear closed loop simulated as one CasADi Function (``mapaccum``) with a finite-state
 operator: Oustaloup's filter with coefficients that are expressions of λ, or the exact
 integrator. CasADi generates C for J and its Jacobian (algorithmic differentiation), so the
@@ -49,7 +49,7 @@ FREE_KEYS = ("Kp", "Ki", "K1", "lambda1", "lambda2")
 GAINS = ("Kp", "Ki", "K1")
 GAIN_BOUNDS = (1e-3, 1e2)
 ORDER_BOUNDS = (0.05, 1.0)
-POWER = 16  # J is the p-mean of |e| with this p
+POWER = 48  # J is the p-mean of |e| with this p (a smooth e_max: within a few % of it)
 
 
 @dataclass(frozen=True)
@@ -154,7 +154,7 @@ class Sample:
 class Objective:
     """J_i(z) and its Jacobian, compiled C of the closed-loop rollout (one library)."""
 
-    def __init__(self, design: Design, base: Scenario):
+    def __init__(self, design: Design, base: Scenario, power: int = POWER):
         self.design, n = design, design.n
         op, self.spec = _operator_template(base, design.kind)
         self.controller = controller = build_controller(n, op, op)
@@ -168,7 +168,7 @@ class Objective:
         c1, c2 = ca.MX.sym("c1", nc), ca.MX.sym("c2", nc)
         res = step(xm[:nx], xm[nx:], q_d, p, k, c1, c2, ca.DM.zeros(n), self.h)
         one = ca.Function("one", [xm, q_d, p, k, c1, c2],
-                          [ca.vertcat(res[0], res[1]), ca.sumsqr(res[3]) ** (POWER / 2)])
+                          [ca.vertcat(res[0], res[1]), ca.sumsqr(res[3]) ** (power / 2)])
         roll = one.mapaccum("rollout", self.steps)
         self.sizes = {"xm0": nx + nm, "q": n * self.steps, "p": p.numel(), "k": k.numel()}
         data = ca.MX.sym("data", sum(self.sizes.values()))
@@ -184,8 +184,8 @@ class Objective:
             cz2 = oustaloup_coefficients(-lam2, self.spec.band, self.spec.order, self.h)
         _, cost = roll(parts["xm0"], ca.reshape(parts["q"], n, self.steps), parts["p"], kz,
                        cz1, cz2)
-        J = (ca.sum2(cost) / self.steps) ** (1.0 / POWER)
-        name = f"fj_tune_{design.kind}"
+        J = (ca.sum2(cost) / self.steps) ** (1.0 / power)
+        name = f"fj_tune_{design.kind}_p{power}"
         f = ca.Function(name, [z, data], [J], ["z", "data"], ["J"])
         jac = f.jacobian()
         jac = ca.Function(f"jac_{name}", jac.mx_in(), jac.call(jac.mx_in()), jac.name_in(),
@@ -260,12 +260,12 @@ class Problem:
 
 def build_problem(base: Scenario, kind: str, free: tuple[str, ...], box: Box,
                   poses: np.ndarray, phase_margin: float, objective_points: int = 3,
-                  stability_points: int = 5) -> Problem:
+                  stability_points: int = 5, power: int = POWER) -> Problem:
     """Sample the box (corners, and evenly along each range) and compile the objective."""
     base = base.updated({"controller.kind": kind})
     order_max = ORDER_BOUNDS[1] if base.operator.method.startswith("gl") else 0.99
     design = Design(kind, base.model.n, free, order_max)
-    objective = Objective(design, base)
+    objective = Objective(design, base, power)
     samples_at = _points(box, objective_points)
     samples = [Sample(pt, sc := base.updated(box.assignments(pt)), objective.data(sc))
                for pt in samples_at]

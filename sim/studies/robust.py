@@ -83,7 +83,7 @@ def grid_search(problem: Problem, budget: int) -> dict:
     grid = np.array(np.meshgrid(*axes, indexing="ij")).reshape(design.size, -1).T
     values = np.array([problem.worst(z) for z in grid])
     order = np.argsort(values)
-    for i in order[:25]:
+    for i in order[:8]:
         if not np.isfinite(values[i]):
             break
         pm, mimo = min_margin_and_mimo(problem, grid[i])
@@ -311,7 +311,7 @@ def report_text(report: dict) -> str:
               "nonlinear loop.",
               "- Evidence for the nonlinear loop: compiled simulations with the scenario's "
               "operator at the corners of the set and at 9 values along each range.",
-              f"- Optimiser: IPOPT on a p-mean (p = 16) of the error norm from the rollout with a "
+              f"- Optimiser: IPOPT on a p-mean (p = 48) of the error norm from the rollout with a "
               f"finite-state operator (Oustaloup for the fractional controller), phase margin "
               f"≥ {report['phase_margin_floor_deg']:g}° at every sample point and pose."]
     for kind, v in report["controllers"].items():
