@@ -11,10 +11,7 @@ D-decomposition: Δ_j(jω) = A + x B + y C = 0 solved for (x, y) at each ω.
 from __future__ import annotations
 
 import math
-import os
-import sys
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,6 +19,7 @@ import numpy as np
 
 from fracjoint.derive.errors import InputError
 
+from ..core.batch import map_chunks
 from ..core.io import save_figure, write_csv, write_json
 from ..core.scenario import KEYS, Scenario
 from .stability import LinearLoop, frequency_response, linear_loop, refined_response, winding
@@ -115,28 +113,24 @@ def d_decomposition(delta: Callable[[np.ndarray, float, float], np.ndarray], w: 
     return xs, ys
 
 
+def _classify_points(n: int, thetas: list[np.ndarray]) -> list[int]:
+    """Batch task: MIMO zero counts of grid points."""
+    return _classify((n, thetas))
+
+
 def region(scenario: Scenario, x: Axis, y: Axis, out: Path, workers: int | None = None,
-           progress: bool = True) -> dict:
-    """Classify the grid, find boundary curves, write region.csv, region.png, region.json."""
+           progress: bool = True, scheduler: str | None = None) -> dict:
+    """Classify the grid, find boundary curves, write region.csv, region.png, region.json.
+
+    The grid goes through the batch layer: local processes, or the Dask cluster of
+    ``scheduler`` (default ``$FRACJOINT_SCHEDULER``).
+    """
     n = scenario.model.n
     corners = _corners(scenario, x, y)  # validates both axes before anything is written
     thetas = _thetas(scenario, x, y, corners)
     flat = thetas.reshape(-1, thetas.shape[-1])
-    workers = max(1, workers or os.cpu_count() or 1)
-    chunks = [(n, c) for c in np.array_split(flat, max(1, min(len(flat), workers * 8)))]
-    bar = None
-    if progress and sys.stderr.isatty():
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(flat), unit="point", leave=False, file=sys.stderr)
-    counts: list[int] = []
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        for part, (_, chunk) in zip(pool.map(_classify, chunks), chunks, strict=True):
-            counts += part
-            if bar is not None:
-                bar.update(len(chunk))
-    if bar is not None:
-        bar.close()
+    counts = map_chunks(_classify_points, n, list(flat), scheduler=scheduler, workers=workers,
+                        progress=progress, unit="point")
     Z = np.array(counts).reshape(len(y.grid), len(x.grid))
     curves = _boundaries(n, x, y, corners)
     operating = [_number(scenario.value(x.keys[0])), _number(scenario.value(y.keys[0]))]

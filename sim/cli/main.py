@@ -18,6 +18,7 @@ from fracjoint.derive.operators import OPERATOR_METHODS, OperatorSpec
 from fracjoint.derive.rational import DISCRETIZATIONS
 
 from ..core.simulate import BACKENDS, DEFAULT_BACKEND
+from .montecarlo import add_montecarlo
 from .stability import add_stability
 from .tune import add_tune
 
@@ -125,12 +126,13 @@ def _sweep(args: argparse.Namespace, scenario, grid: list) -> int:
     import json
     from pathlib import Path
 
-    from ..core.batch import run_batch
+    from ..core.batch import run_metrics
     from ..core.io import write_csv, write_json
 
     scenarios = [scenario.updated(dict(point)) for point in grid]  # all validated first
-    results = run_batch(scenarios, args.backend, workers=args.workers)
-    rows = [{**{k: v for k, v in point}, **res.metrics} for point, res in zip(grid, results,
+    results = run_metrics(scenarios, args.backend, workers=args.workers,
+                          scheduler=args.scheduler)
+    rows = [{**{k: v for k, v in point}, **metrics} for point, metrics in zip(grid, results,
                                                                             strict=True)]
     if args.out:
         out = Path(args.out)
@@ -165,7 +167,11 @@ def _add_simulate(sub: argparse._SubParsersAction) -> Handler:
     p.add_argument("--sweep", action="append", default=[], metavar="KEY=LO:HI:N",
                    help="run a batch over a grid (repeat for a product; KEY=a,b,c lists "
                    "values); writes sweep.csv and sweep.json with one metrics row per run")
-    p.add_argument("--workers", type=int, default=None, help="sweep processes (default: cores)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="local sweep processes (default: cores)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="run the sweep on the Dask cluster "
+                   "of this scheduler, tcp://HOST:PORT (default: $FRACJOINT_SCHEDULER, else "
+                   "local processes)")
     p.add_argument("--assert-stable", action="store_true",
                    help="exit 1 when a run diverges")
     return _cmd_simulate
@@ -323,7 +329,8 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
                 "simulate": _add_simulate(sub), "reproduce": _add_reproduce(sub),
                 "generate": _add_generate(sub), "build": _add_build(sub),
                 "bench": _add_bench(sub), "stability": add_stability(sub, _scenario_options),
-                "tune": add_tune(sub, _scenario_options)}
+                "tune": add_tune(sub, _scenario_options),
+                "montecarlo": add_montecarlo(sub, _scenario_options)}
     return parser, handlers
 
 

@@ -69,7 +69,8 @@ def _cmd_region(args: argparse.Namespace) -> int:
     from ..analysis.region import parse_axis, region
 
     x, y = parse_axis(args.x, "--x"), parse_axis(args.y, "--y")
-    summary = region(load_scenario(args.scenario, args.set), x, y, Path(args.out), args.workers)
+    summary = region(load_scenario(args.scenario, args.set), x, y, Path(args.out), args.workers,
+                     scheduler=args.scheduler)
     if args.json:
         print(json.dumps(summary))
     else:
@@ -126,7 +127,10 @@ def add_stability(sub: argparse._SubParsersAction, scenario_options) -> Callable
                    help="horizontal axis; join keys with + to move them together")
     r.add_argument("--y", required=True, metavar="KEY=LO:HI:N", help="vertical axis")
     r.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    r.add_argument("--workers", type=int, default=None, help="processes (default: cores)")
+    r.add_argument("--workers", type=int, default=None,
+                   help="local processes (default: cores)")
+    r.add_argument("--scheduler", metavar="ADDRESS", help="classify on the Dask cluster of "
+                   "this scheduler, tcp://HOST:PORT (default: $FRACJOINT_SCHEDULER)")
     r.add_argument("--json", action="store_true", help="print the summary as JSON")
     handlers["region"] = _cmd_region
 

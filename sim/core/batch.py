@@ -1,35 +1,239 @@
-"""Many simulations at once, one process per core, with a progress bar on a terminal."""
+"""Batches: many independent jobs in chunks, on local processes or on a Dask cluster.
+
+One layer for every command that runs many jobs (``simulate --sweep``, ``stability
+region``, ``montecarlo``, the robust tuner's verification). A task is a module-level
+function ``task(shared, items) -> results`` (one result per item) run on a chunk of many
+items, so a batch costs one round trip per chunk, not per job. Local processes are the
+default; ``scheduler`` (or ``FRACJOINT_SCHEDULER``) names a Dask scheduler instead
+(:mod:`.cluster`). Workers hold their own caches (:mod:`.runs`): the compiled library is
+found or built in each worker's content-hashed cache, and nothing but plain data (scenario
+tables, numbers) travels.
+
+A worker that dies mid-batch loses nothing: its chunks run again elsewhere (Dask's
+scheduler does this; the local pool is restarted with the chunks still missing), and as
+every job is deterministic the results equal an undisturbed run's.
+"""
 
 from __future__ import annotations
 
+import math
 import os
 import sys
-from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from typing import Any
+
+from fracjoint.derive.errors import EnvironmentFailure, InputError
 
 from .scenario import Scenario
-from .simulate import DEFAULT_BACKEND, SimResult, simulate
+from .simulate import DEFAULT_BACKEND, SimResult
+
+MAX_CHUNK = 64  # items per task at most (a lost chunk costs at most this much work again)
+RESTARTS = 3  # times a broken local pool is restarted before the batch gives up
+
+Task = Callable[[Any, list], list]
 
 
-def _run(scenario: Scenario, backend: str) -> SimResult:
-    return simulate(scenario, backend, progress=False)
+def default_workers() -> int:
+    return os.cpu_count() or 1
+
+
+def chunk_size(items: int, workers: int, limit: int = MAX_CHUNK) -> int:
+    """About four chunks per worker, at most ``limit`` items each."""
+    return max(1, min(limit, math.ceil(items / (4 * max(1, workers)))))
+
+
+def _guarded(task: Task, shared: Any, items: list) -> tuple:
+    """Run a task; errors come back as plain data (they are re-raised by the caller)."""
+    try:
+        return ("ok", task(shared, items))
+    except InputError as exc:
+        return ("input", exc.source, exc.key, exc.expected, str(exc))
+    except EnvironmentFailure as exc:
+        return ("environment", exc.missing, exc.remedy, exc.detail)
+
+
+def _unwrap(reply: tuple) -> list:
+    kind = reply[0]
+    if kind == "ok":
+        return reply[1]
+    if kind == "input":
+        err = InputError(reply[1], reply[2], reply[3])
+        err.args = (reply[4],)  # the message as the worker wrote it (with the value)
+        raise err
+    raise EnvironmentFailure(reply[1], reply[2], reply[3])
+
+
+class _Progress:
+    def __init__(self, total: int, unit: str, enabled: bool):
+        self.bar = None
+        if enabled and sys.stderr.isatty():
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, unit=unit, leave=False, file=sys.stderr, smoothing=0.1)
+
+    def update(self, count: int) -> None:
+        if self.bar is not None:
+            self.bar.update(count)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def map_chunks(task: Task, shared: Any, items: Sequence, *, scheduler: str | None = None,
+               workers: int | None = None, chunk: int | None = None, progress: bool = True,
+               unit: str = "run", on_chunk: Callable[[list[int], list], None] | None = None,
+               prepare: Callable[[], None] | None = None, source: str = "--scheduler"
+               ) -> list:
+    """``task(shared, chunk)`` over ``items`` in chunks; results in the order of ``items``.
+
+    ``on_chunk(positions, results)`` (positions in ``items``) is called in this process as
+    each chunk arrives (in completion order). ``prepare()`` runs here before local worker
+    processes start (what it caches, forked workers inherit). ``scheduler`` is a Dask
+    address; None reads ``FRACJOINT_SCHEDULER``, and without either the batch runs on
+    ``workers`` local
+    processes (default: all cores; one runs in this process).
+    """
+    from .cluster import scheduler_address
+
+    address, source = scheduler_address(scheduler, source)
+    items = list(items)
+    results: list = [None] * len(items)
+    if not items:
+        return results
+    if address is not None:
+        from .cluster import cluster_workers, connect
+
+        client = connect(address, source)
+        try:
+            size = chunk or chunk_size(len(items), cluster_workers(client))
+            chunks = _split(len(items), size)
+            bar = _Progress(len(items), unit, progress)
+            try:
+                from .cluster import run_on_cluster
+
+                for i, reply in run_on_cluster(client, _guarded, task, shared, items, chunks):
+                    _deliver(chunks[i], _unwrap(reply), results, on_chunk, bar)
+            finally:
+                bar.close()
+        finally:
+            client.close()
+        return results
+    workers = max(1, workers or default_workers())
+    chunks = _split(len(items), chunk or chunk_size(len(items), workers))
+    workers = min(workers, len(chunks))
+    bar = _Progress(len(items), unit, progress)
+    try:
+        if workers == 1:
+            for idx in chunks:
+                _deliver(idx, _unwrap(_guarded(task, shared, [items[i] for i in idx])), results,
+                         on_chunk, bar)
+        else:
+            if prepare is not None:
+                prepare()
+            _local(task, shared, items, chunks, workers, results, on_chunk, bar)
+    finally:
+        bar.close()
+    return results
+
+
+def _split(total: int, size: int) -> list[list[int]]:
+    return [list(range(start, min(start + size, total))) for start in range(0, total, size)]
+
+
+def _deliver(idx: list[int], out: list, results: list, on_chunk, bar: _Progress) -> None:
+    if len(out) != len(idx):
+        raise RuntimeError(f"a task returned {len(out)} results for {len(idx)} items")
+    for i, r in zip(idx, out, strict=True):
+        results[i] = r
+    if on_chunk is not None:
+        on_chunk(idx, out)
+    bar.update(len(idx))
+
+
+def _local(task: Task, shared: Any, items: list, chunks: list[list[int]], workers: int,
+           results: list, on_chunk, bar: _Progress) -> None:
+    """Chunks on a process pool; a pool broken by a dead worker is restarted with the
+    chunks still missing."""
+    missing = dict(enumerate(chunks))
+    for attempt in range(RESTARTS + 1):
+        pool = ProcessPoolExecutor(max_workers=min(workers, len(missing)))
+        try:
+            futures = {pool.submit(_guarded, task, shared, [items[i] for i in idx]): c
+                       for c, idx in missing.items()}
+            pending = set(futures)
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for f in done:
+                    c = futures[f]
+                    reply = f.result()  # BrokenProcessPool when a worker died
+                    _deliver(missing.pop(c), _unwrap(reply), results, on_chunk, bar)
+            return
+        except BrokenProcessPool:
+            if attempt == RESTARTS:
+                raise EnvironmentFailure("local worker processes that stay alive",
+                                         f"a worker process died {RESTARTS + 1} times in this "
+                                         "batch; check the memory and the system log") from None
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _simulate_chunk(backend: str, scenarios: list[Scenario]) -> list[SimResult]:
+    from .runs import run_result
+
+    return [run_result(sc, backend) for sc in scenarios]
+
+
+def _metrics_chunk(backend: str, scenarios: list[Scenario]) -> list[dict]:
+    from .runs import run_metrics
+
+    return [run_metrics(sc, backend) for sc in scenarios]
+
+
+def _prepare(scenarios: Sequence[Scenario], backend: str) -> Callable[[], None]:
+    """Warm this process's caches with the first scenario (forked workers inherit them)."""
+    def warm() -> None:
+        from .runs import loop_for
+
+        loop_for(scenarios[0])
+        if backend == "compiled":
+            from .compiled import process_library
+
+            process_library(scenarios[0].model.n)
+
+    return warm
+
+
+def _check(scenarios: Sequence[Scenario], backend: str) -> None:
+    from .resources import check_resources
+    from .runs import structure_key
+    from .simulate import BACKENDS
+
+    if backend not in BACKENDS:
+        raise InputError(None, "backend", "one of " + ", ".join(BACKENDS), backend)
+    seen = set()
+    for sc in scenarios:  # memory and disk needs, once per structure
+        key = structure_key(sc)
+        if key not in seen:
+            seen.add(key)
+            check_resources(sc)
 
 
 def run_batch(scenarios: Sequence[Scenario], backend: str = DEFAULT_BACKEND,
-              workers: int | None = None, progress: bool = True) -> list[SimResult]:
-    """Simulate every (validated) scenario; results in order."""
-    workers = max(1, min(len(scenarios), workers or os.cpu_count() or 1))
-    bar = None
-    if progress and sys.stderr.isatty():
-        from tqdm import tqdm
+              workers: int | None = None, progress: bool = True,
+              scheduler: str | None = None) -> list[SimResult]:
+    """Simulate every (validated) scenario with its recording; results in order."""
+    _check(scenarios, backend)
+    return map_chunks(_simulate_chunk, backend, scenarios, scheduler=scheduler, workers=workers,
+                      progress=progress, prepare=_prepare(scenarios, backend))
 
-        bar = tqdm(total=len(scenarios), unit="run", leave=False, file=sys.stderr)
-    results: list[SimResult] = []
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        for res in pool.map(_run, scenarios, [backend] * len(scenarios)):
-            results.append(res)
-            if bar is not None:
-                bar.update()
-    if bar is not None:
-        bar.close()
-    return results
+
+def run_metrics(scenarios: Sequence[Scenario], backend: str = DEFAULT_BACKEND,
+                workers: int | None = None, progress: bool = True,
+                scheduler: str | None = None) -> list[dict]:
+    """The metrics of every (validated) scenario (nothing recorded); results in order."""
+    _check(scenarios, backend)
+    return map_chunks(_metrics_chunk, backend, scenarios, scheduler=scheduler, workers=workers,
+                      progress=progress, prepare=_prepare(scenarios, backend))

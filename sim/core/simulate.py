@@ -208,7 +208,11 @@ def simulate(scenario: Scenario, backend: str = DEFAULT_BACKEND, progress: bool 
         raise InputError(None, "backend", "one of " + ", ".join(BACKENDS), backend)
     check_resources(scenario)
     loop = build_closed_loop(scenario)
-    trace = BACKENDS[backend](loop, progress)
+    return result_from_trace(scenario, backend, BACKENDS[backend](loop, progress))
+
+
+def result_from_trace(scenario: Scenario, backend: str, trace: Trace) -> SimResult:
+    """The :class:`SimResult` of a backend's trace."""
     n = scenario.model.n
     x = layout.state(n).split(trace.x.T)
     signals = {**{name: x[name].T for name in layout.STATE_BLOCKS},

@@ -1,0 +1,313 @@
+"""Monte Carlo robustness: scenario keys drawn from distributions, and what each sample does.
+
+A :class:`Distribution` moves one or more scenario keys together (``+`` joins them):
+``uniform`` on [LO, HI], ``normal`` (MEAN, SD) and ``lognormal`` (MEDIAN, SIGMA: the value is
+MEDIAN·exp(SIGMA·z)). Sample i draws from its own generator, seeded by
+:func:`sample_seed` (the study's seed and i), so a sample is the same whichever worker,
+chunk or order computes it, and a study can be resumed or extended sample by sample.
+
+For each sample (:func:`evaluate`): the linear verdict about the start pose (the MIMO
+argument principle on the refined grid, as ``stability check``, and the smallest phase
+margin of the decoupled joint loops), and the compiled nonlinear run's metrics. Both use the
+same caches across the samples of a process (:mod:`fracjoint.sim.core.runs`); Δ(jω) and the
+loop gains are evaluated by compiled C (the same expressions through CasADi's code
+generator) where a compiler exists.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import brentq
+from scipy.stats import beta
+
+from fracjoint.derive.errors import EnvironmentFailure, InputError
+
+from ..core.runs import run_metrics, start_pose
+from ..core.scenario import KEYS, Scenario
+from .stability import LinearLoop, frequency_grid, linear_loop, winding
+
+KINDS = ("uniform", "normal", "lognormal")
+SPEC = {"uniform": "LO:HI", "normal": "MEAN:SD", "lognormal": "MEDIAN:SIGMA"}
+SIM_COLUMNS = ("e_max", "e_rms", "u_max", "t_end", "diverged")
+LINEAR_COLUMNS = ("mimo_stable", "unstable_roots", "min_phase_margin_deg")
+QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95, 0.99)
+
+
+@dataclass(frozen=True)
+class Distribution:
+    """A distribution of one value that sets every key in ``keys``."""
+
+    kind: str
+    keys: tuple[str, ...]
+    a: float  # LO, MEAN or MEDIAN
+    b: float  # HI, SD or SIGMA
+
+    @property
+    def label(self) -> str:
+        return "+".join(self.keys)
+
+    def draw(self, rng: np.random.Generator) -> float:
+        if self.kind == "uniform":
+            return float(rng.uniform(self.a, self.b))
+        z = float(rng.standard_normal())
+        return self.a + self.b * z if self.kind == "normal" else self.a * math.exp(self.b * z)
+
+    def to_json(self) -> dict:
+        names = SPEC[self.kind].lower().split(":")
+        return {"kind": self.kind, "keys": list(self.keys), names[0]: self.a, names[1]: self.b}
+
+
+def parse_distribution(kind: str, text: str) -> Distribution:
+    """``KEY[+KEY...]=A:B`` for ``--uniform``, ``--normal`` or ``--lognormal``."""
+    flag, spec_name = f"--{kind}", SPEC[kind]
+    key, sep, spec = text.partition("=")
+    keys = tuple(k.strip() for k in key.split("+") if k.strip())
+    bad = [k for k in keys if k not in KEYS or k.startswith("robust.")]
+    if not sep or not keys or bad:
+        raise InputError(flag, (bad or [key.strip() or text])[0],
+                         f"KEY={spec_name} with scenario keys (join several with +)")
+    try:
+        a, b = (float(v) for v in spec.split(":"))
+    except ValueError:
+        raise InputError(flag, key, f"{spec_name} with two finite numbers", spec) from None
+    if not (math.isfinite(a) and math.isfinite(b)):
+        raise InputError(flag, key, f"{spec_name} with two finite numbers", spec)
+    if kind == "uniform" and not a < b:
+        raise InputError(flag, key, "LO:HI with LO < HI", spec)
+    if kind == "normal" and not b > 0:
+        raise InputError(flag, key, "MEAN:SD with SD > 0", spec)
+    if kind == "lognormal" and not (a > 0 and b > 0):
+        raise InputError(flag, key, "MEDIAN:SIGMA with MEDIAN > 0 and SIGMA > 0", spec)
+    return Distribution(kind, keys, a, b)
+
+
+def parse_distributions(texts: dict[str, Sequence[str]]) -> tuple[Distribution, ...]:
+    """All distributions, in the order uniform, normal, lognormal (each as given); a key may
+    belong to one distribution only."""
+    dists = tuple(parse_distribution(kind, t) for kind in KINDS for t in texts.get(kind, ()))
+    if not dists:
+        raise InputError("command line", "--uniform/--normal/--lognormal",
+                         "at least one distribution KEY=A:B")
+    seen: dict[str, str] = {}
+    for d in dists:
+        for k in d.keys:
+            if k in seen:
+                raise InputError(f"--{d.kind}", k, f"a key in one distribution only (it is in "
+                                 f"--{seen[k]} too)")
+            seen[k] = d.kind
+    return dists
+
+
+def sample_seed(seed: int, index: int) -> int:
+    """The seed of sample ``index`` of a study seeded ``seed`` (64 bits, from SeedSequence)."""
+    words = np.random.SeedSequence(seed, spawn_key=(index,)).generate_state(2, np.uint32)
+    return int(words[0]) | (int(words[1]) << 32)
+
+
+def draw(dists: Sequence[Distribution], seed: int) -> tuple[float, ...]:
+    """One value per distribution, from the sample's own seed."""
+    rng = np.random.default_rng(seed)
+    return tuple(d.draw(rng) for d in dists)
+
+
+def assignments(dists: Sequence[Distribution], values: Sequence[float]) -> dict[str, float]:
+    return {k: v for d, v in zip(dists, values, strict=True) for k in d.keys}
+
+
+@dataclass(frozen=True)
+class Study:
+    """What a worker needs to evaluate samples by index."""
+
+    scenario: Scenario
+    distributions: tuple[Distribution, ...]
+    seed: int
+    linear_only: bool = False
+
+    def sample(self, index: int) -> tuple[int, tuple[float, ...], Scenario]:
+        """(seed, values, validated scenario) of sample ``index``; a value the scenario
+        rejects is bad input naming the sample, the key and the value."""
+        s = sample_seed(self.seed, index)
+        values = draw(self.distributions, s)
+        try:
+            return s, values, self.scenario.updated(assignments(self.distributions, values))
+        except InputError as exc:
+            kinds = "/".join(sorted({f"--{d.kind}" for d in self.distributions}))
+            raise InputError(f"{kinds} (sample {index}, seed {s})", exc.key, exc.expected,
+                             exc.got) from None
+
+
+def validate_chunk(study: Study, indices: list[int]) -> list[None]:
+    """Batch task: build every sample's scenario (raises on the first bad one)."""
+    for i in indices:
+        study.sample(i)
+    return [None] * len(indices)
+
+
+def evaluate_chunk(study: Study, indices: list[int]) -> list[dict]:
+    """Batch task: one result row per sample index."""
+    return [evaluate(study, i) for i in indices]
+
+
+def warm(study: Study) -> None:
+    """Build this process's kept pieces (loop, library, Δ functions) for the study's
+    structure, so forked workers start with them."""
+    _, _, sc = study.sample(0)
+    _loop_functions(sc.model.n)
+    if not study.linear_only:
+        from ..core.compiled import process_library
+        from ..core.runs import loop_for
+
+        loop_for(sc)
+        process_library(sc.model.n)
+
+
+def evaluate(study: Study, index: int) -> dict:
+    """Sample ``index``: its seed and values, the linear verdict and the run's metrics."""
+    seed, values, sc = study.sample(index)
+    row: dict = {"index": index, "seed": seed}
+    row |= {d.label: v for d, v in zip(study.distributions, values, strict=True)}
+    row |= linear_verdict(linear_loop(sc, start_pose(sc)))
+    if not study.linear_only:
+        m = run_metrics(sc, "compiled")
+        row |= {k: m[k] for k in SIM_COLUMNS}
+    return row
+
+
+# --- the linear verdict -------------------------------------------------------------------
+
+_functions: dict[int, dict] = {}
+_lock = threading.Lock()
+
+
+def _loop_functions(n: int) -> dict:
+    """Δ and the loop gains for n joints: compiled C where a compiler exists (bitwise the
+    CasADi expressions), else the CasADi virtual machine; kept per process."""
+    with _lock:
+        if n not in _functions:
+            import casadi as ca
+
+            from fracjoint.codegen.build import compile_functions
+            from fracjoint.derive.stability import loop_functions
+
+            fs = loop_functions(n)
+            try:
+                lib = str(compile_functions([fs["delta"], fs["loop"]], f"fj_linear_loop_{n}"))
+                fs = {name: ca.external(name, lib) for name in ("delta", "loop")}
+            except EnvironmentFailure:
+                fs = {name: fs[name] for name in ("delta", "loop")}
+            _functions[n] = {"scalar": fs, "mapped": {}}
+        return _functions[n]
+
+
+def _response(n: int, name: str, theta: np.ndarray, w: np.ndarray) -> np.ndarray:
+    f = _loop_functions(n)
+    mapped = f["mapped"]
+    key = (name, w.size)
+    if key not in mapped:
+        if len(mapped) > 16:
+            mapped.clear()
+        mapped[key] = f["scalar"][name].map(w.size)
+    re, im = mapped[key](w[None, :], theta)
+    out = np.asarray(re) + 1j * np.asarray(im)
+    return out.ravel() if name == "delta" else out
+
+
+def _refined_delta(loop: LinearLoop, passes: int = 6) -> np.ndarray:
+    """Δ(jω) on the grid refined where the phase moves more than π/4 between points (the
+    refinement of :func:`fracjoint.sim.analysis.stability.refined_response`)."""
+    w = frequency_grid()
+    values = _response(loop.n, "delta", loop.theta, w)
+    for _ in range(passes):
+        rough = np.flatnonzero(np.abs(np.diff(np.unwrap(np.angle(values)))) > np.pi / 4)
+        if rough.size == 0:
+            break
+        extra = np.concatenate([np.geomspace(w[k], w[k + 1], 18)[1:-1] for k in rough])
+        w_new = np.concatenate([w, extra])
+        order = np.argsort(w_new)
+        values = np.concatenate([values, _response(loop.n, "delta", loop.theta, extra)])[order]
+        w = w_new[order]
+    return values
+
+
+def _min_phase_margin(loop: LinearLoop) -> float | None:
+    """The smallest phase margin over the joints' crossovers (``stability check``'s
+    per-joint margins, minimised), None when no loop gain crosses 1."""
+    w = frequency_grid()
+    L = _response(loop.n, "loop", loop.theta, w)
+    scalar = _loop_functions(loop.n)["scalar"]["loop"]
+
+    def at(x: float, j: int) -> complex:
+        re, im = scalar(x, loop.theta)
+        return complex(float(re[j]), float(im[j]))
+
+    best = None
+    for j in range(loop.n):
+        with np.errstate(divide="ignore"):
+            logmag = np.log(np.abs(L[j]))
+        for c in np.flatnonzero(np.sign(logmag[:-1]) != np.sign(logmag[1:])):
+            wc = brentq(lambda x, j=j: math.log(abs(at(x, j))), w[c], w[c + 1], xtol=1e-14,
+                        rtol=1e-14)
+            pm = (180.0 + math.degrees(np.angle(at(wc, j))) + 180.0) % 360.0 - 180.0
+            best = pm if best is None else min(best, pm)
+    return best
+
+
+def linear_verdict(loop: LinearLoop) -> dict:
+    """MIMO verdict (zeros of Δ in Re s >= 0) and the smallest phase margin (NaN: none)."""
+    lam1, lam2 = loop.lambdas
+    roots = round(float(winding(_refined_delta(loop), loop.n * (5 + lam1 + lam2))))
+    pm = _min_phase_margin(loop)
+    return {"mimo_stable": roots == 0, "unstable_roots": int(roots),
+            "min_phase_margin_deg": math.nan if pm is None else float(pm)}
+
+
+# --- statistics ---------------------------------------------------------------------------
+
+def clopper_pearson(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """The exact (Clopper–Pearson) interval of a binomial proportion, k successes in n."""
+    if n <= 0 or not 0 <= k <= n:
+        raise ValueError("need 0 <= k <= n and n > 0")
+    a = (1 - confidence) / 2
+    lo = 0.0 if k == 0 else float(beta.ppf(a, k, n - k + 1))
+    hi = 1.0 if k == n else float(beta.ppf(1 - a, k + 1, n - k))
+    return lo, hi
+
+
+def proportion(k: int, n: int) -> dict:
+    lo, hi = clopper_pearson(k, n)
+    return {"estimate": k / n, "ci95": [lo, hi], "count": int(k)}
+
+
+def summarize(columns: dict[str, np.ndarray], linear_only: bool) -> dict:
+    """``summary.json``'s statistics from the sample table's columns."""
+    n = int(columns["index"].size)
+    unstable = ~np.asarray(columns["mimo_stable"], bool)
+    pm = np.asarray(columns["min_phase_margin_deg"], float)
+    out: dict = {"samples": n, "p_unstable": proportion(int(unstable.sum()), n),
+                 "min_phase_margin_deg": _quantiles(pm[np.isfinite(pm)])}
+    if linear_only:
+        return out | {"p_diverged": None, "quantiles": None, "agreement": None}
+    diverged = np.asarray(columns["diverged"], bool)
+    agree = unstable == diverged
+    out |= {"p_diverged": proportion(int(diverged.sum()), n),
+            "quantiles": {k: _quantiles(np.asarray(columns[k], float)) for k in ("e_max", "e_rms")},
+            "agreement": {"rate": float(agree.mean()), **proportion(int(agree.sum()), n),
+                          "stable_and_finished": int((~unstable & ~diverged).sum()),
+                          "unstable_and_diverged": int((unstable & diverged).sum()),
+                          "stable_but_diverged": int((~unstable & diverged).sum()),
+                          "unstable_but_finished": int((unstable & ~diverged).sum())}}
+    return out
+
+
+def _quantiles(x: np.ndarray) -> dict | None:
+    if x.size == 0:
+        return None
+    q = np.quantile(x, QUANTILES)
+    return {"min": float(x.min()), **{f"q{round(100 * p):02d}": float(v)
+                                      for p, v in zip(QUANTILES, q, strict=True)},
+            "max": float(x.max()), "mean": float(x.mean())}
