@@ -18,7 +18,7 @@
 
 typedef struct {
     long n, block, smax, fft;              /* samples, B, largest square, largest FFT length */
-    fj_real *twr, *twi, *spec, *u, *acc, *scr, *sci;
+    fj_real *twr, *twi, *spec, *u, *acc, *scr, *sci, *rev;  /* rev: c_B .. c_0 */
 } gl_full;
 
 /* Reals between arrays, so that the real and imaginary parts of the same index do not share
@@ -38,11 +38,11 @@ static long gl_full_levels(long n, long block, long *smax)
 }
 
 /* Reals of memory: twiddles (2 M), spectra, inputs and future terms (2 n per channel),
- * scratch (2 M), padding. */
+ * scratch (2 M), the first B + 1 weights reversed, padding. */
 static long gl_full_size(const fj_operator *op, int channels)
 {
     long smax, n = (long)op->rows + 1, spectra = gl_full_levels(n, op->terms, &smax);
-    return 8 * smax + 3 * FJ_PAD + spectra + 2L * channels * n;
+    return 8 * smax + 3 * FJ_PAD + spectra + 2L * channels * n + op->terms + 1;
 }
 
 /* The spectrum of level s: real part, imaginary part FJ_PAD + 2s further. */
@@ -69,6 +69,22 @@ static void gl_full_layout(const fj_operator *op, const fj_real *mem, int channe
     g->acc = g->u + (long)channels * g->n;
     g->scr = g->acc + (long)channels * g->n;
     g->sci = g->scr + g->fft + FJ_PAD;
+    g->rev = g->sci + g->fft;
+}
+
+/* sum_t a[t] b[t] with four partial sums (no dependency chain through one accumulator). */
+static fj_real dot(const fj_real *a, const fj_real *b, long n)
+{
+    fj_real s0 = 0, s1 = 0, s2 = 0, s3 = 0;
+    long t;
+    for (t = 0; t + 3 < n; t += 4) {
+        s0 += a[t] * b[t];
+        s1 += a[t + 1] * b[t + 1];
+        s2 += a[t + 2] * b[t + 2];
+        s3 += a[t + 3] * b[t + 3];
+    }
+    for (; t < n; ++t) s0 += a[t] * b[t];
+    return (s0 + s1) + (s2 + s3);
 }
 
 /* Twiddles of every length m = 2, 4, .., M: exp(-2 pi i j / m), j < m/2, at offset m/2 - 1. */
@@ -249,6 +265,7 @@ static void gl_full_reset(const fj_operator *op, fj_real *mem, int channels)
     long i, t, s, size = gl_full_size(op, channels);
     gl_full_layout(op, mem, channels, &g);
     for (i = 0; i < size; ++i) mem[i] = 0;
+    for (t = 0; t <= g.block; ++t) g.rev[t] = g.block - t < g.n ? op->c[g.block - t] : 0;
     if (g.smax == 0) return;
     fft_twiddles(g.fft, g.twr, g.twi);
     for (s = g.block; s <= g.smax; s *= 2) {
@@ -265,15 +282,13 @@ static void gl_full_history(const fj_operator *op, const fj_real *mem, long k, i
                             fj_real *hist)
 {
     gl_full g;
-    long base, i;
+    long base, d;
     int ch;
     gl_full_layout(op, mem, channels, &g);
     base = k - k % g.block;
+    d = k - base;  /* sum_{base <= i < k} c_{k-i} u_i = sum_t c_{d-t} u_{base+t} */
     for (ch = 0; ch < channels; ++ch) {
-        const fj_real *u = g.u + ch * g.n;
-        fj_real sum = g.acc[ch * g.n + k];
-        for (i = base; i < k; ++i) sum += op->c[k - i] * u[i];
-        hist[ch] = sum;
+        hist[ch] = g.acc[ch * g.n + k] + dot(g.rev + g.block - d, g.u + ch * g.n + base, d);
     }
 }
 
@@ -373,9 +388,7 @@ void fj_operator_history(const fj_operator *op, const fj_real *mem, long head, i
         } else if (op->kind == FJ_GL_SOE) {
             long M = op->terms;
             const fj_real *m = mem + ch * (r + M), *b = op->c + r + 1 + M;
-            fj_real sum = ring_sum(op->c, m, r, head);
-            for (j = 0; j < M; ++j) sum += b[j] * m[r + j];
-            hist[ch] = sum;
+            hist[ch] = ring_sum(op->c, m, r, head) + dot(b, m + r, M);
         } else {
             const fj_real *C = op->c + r * r + r, *m = mem + ch * r;
             fj_real sum = 0;
