@@ -48,8 +48,14 @@ def _timed(method: str, T: float, dt: float, backend: str, repeats: int) -> dict
     traces = [BACKENDS[backend](loop, False) for _ in range(repeats)]
     steps = loop.scenario.steps
     return {"steps": steps, "wall_s": min(t.wall_s for t in traces),
+            "cpu_s": min(t.cpu_s for t in traces),
             "steps_per_s": steps / min(t.wall_s for t in traces),
             "cpu_steps_per_s": steps / min(t.cpu_s for t in traces)}
+
+
+def _growth(runs: dict) -> dict:
+    return {"growth_100_over_10": runs["100"]["wall_s"] / runs["10"]["wall_s"],
+            "cpu_growth_100_over_10": runs["100"]["cpu_s"] / runs["10"]["cpu_s"]}
 
 
 def long_runs() -> dict:
@@ -57,12 +63,10 @@ def long_runs() -> dict:
     out: dict = {"dt": LONG_DT, "compiled": {}, "casadi": {}, "casadi_dt_1e-3": {}}
     for method in LONG_METHODS:
         runs = {f"{T:g}": _timed(method, T, LONG_DT, "compiled", 3) for T in LONG_T}
-        out["compiled"][method] = {**runs, "growth_100_over_10": runs["100"]["wall_s"]
-                                   / runs["10"]["wall_s"]}
+        out["compiled"][method] = {**runs, **_growth(runs)}
         out["casadi"][method] = {"10": _timed(method, 10.0, LONG_DT, "casadi", 1)}
         slow = {f"{T:g}": _timed(method, T, 1e-3, "casadi", 1) for T in LONG_T}
-        out["casadi_dt_1e-3"][method] = {**slow, "growth_100_over_10": slow["100"]["wall_s"]
-                                         / slow["10"]["wall_s"]}
+        out["casadi_dt_1e-3"][method] = {**slow, **_growth(slow)}
     fast = out["casadi_dt_1e-3"]
     out["casadi_gl_over_oustaloup_dt_1e-3_T_10"] = (fast["gl"]["10"]["wall_s"]
                                                     / fast["oustaloup"]["10"]["wall_s"])
@@ -141,6 +145,52 @@ class _NumpyOperator:
         return y
 
 
+BATCH_RUNS, STUDY_SAMPLES = 400, 1000
+
+
+def batch_figures(runs: int = BATCH_RUNS, samples: int = STUDY_SAMPLES) -> dict:
+    """Batches of compiled runs (paper scenario, oustaloup, dt = 1e-3, T = 10 s, Ki swept)
+    through the batch layer: runs/s on 1 worker (this process) and on 2 local worker
+    processes, runs per processor-second of the 1-worker batch, the scaling 1 -> 2 against
+    linear; and a Monte Carlo study (estimate factor and payload) in samples/s on all cores.
+    """
+    from ..analysis.montecarlo import Study, evaluate_chunk, parse_distributions
+    from ..core.batch import map_chunks, run_metrics
+
+    sc = load_scenario(overrides=['operator.method="oustaloup"'])
+    scenarios = [sc.updated({"controller.Ki": float(v)}) for v in np.linspace(0.3, 0.7, runs)]
+    run_metrics(scenarios[:2], "compiled", workers=1, progress=False)  # library, kept pieces
+    rates, cpu_per_run = {}, None
+    for workers in (1, 2):
+        start, cpu = time.perf_counter(), time.process_time()
+        run_metrics(scenarios, "compiled", workers=workers, progress=False, scheduler="")
+        rates[workers] = runs / (time.perf_counter() - start)
+        if workers == 1:
+            cpu_per_run = (time.process_time() - cpu) / runs
+    study = Study(sc, parse_distributions({
+        "uniform": ["controller.estimates.Jm+controller.estimates.Bm+controller.estimates.K"
+                    "=0.2:1.8"], "lognormal": ["model.scale.m=1:0.2"]}), seed=0)
+    evaluate_chunk(study, [0])
+    start = time.perf_counter()
+    map_chunks(evaluate_chunk, study, list(range(samples)), progress=False, scheduler="")
+    study_s = time.perf_counter() - start
+    return {"runs": runs, "runs_per_s": {str(w): r for w, r in rates.items()},
+            "runs_per_cpu_s": 1.0 / cpu_per_run, "scaling_1_to_2": rates[2] / (2 * rates[1]),
+            "study_samples": samples, "study_s": study_s,
+            "study_samples_per_s": samples / study_s}
+
+
+def batch_table(b: dict) -> list[str]:
+    r = b["runs_per_s"]
+    return [f"Batches ({b['runs']} compiled runs of the paper scenario with oustaloup, dt = 1e-3, "
+            f"through the batch layer): {r['1']:.0f} runs/s on one worker "
+            f"({b['runs_per_cpu_s']:.0f} per processor-second), {r['2']:.0f} runs/s on two "
+            f"local workers, {100 * b['scaling_1_to_2']:.0f}% of linear scaling. Monte Carlo "
+            f"(linear verdict and compiled run per sample, {b['study_samples']} samples on "
+            f"all cores): {b['study_samples_per_s']:.0f} samples/s, so a 10,000-sample study "
+            f"takes about {10000 / b['study_samples_per_s'] / 60:.1f} min."]
+
+
 def bench(numpy_steps: int = 1000) -> dict:
     """Run every figure; returns the JSON report of ``fracjoint bench --json``."""
     from fracjoint.codegen.build import build
@@ -173,6 +223,7 @@ def bench(numpy_steps: int = 1000) -> dict:
     report["compiled_over_numpy"] = {m: report["compiled_steps_per_s"][m]
                                      / report["numpy_steps_per_s"][m] for m in METHODS}
     report["long_runs"] = long_runs()
+    report["batch"] = batch_figures()
     return report
 
 
@@ -190,6 +241,7 @@ def table(report: dict) -> str:
                 f"{report['build_s']:.2f} s; a 100 x 100 stability region (Kp x Ki) "
                 f"{report['region_100x100_s']:.1f} s on all cores.")
     rows += ["", *long_table(report["long_runs"])]
+    rows += ["", *batch_table(report["batch"])]
     return "\n".join(rows) + "\n"
 
 
@@ -198,16 +250,19 @@ def long_table(long: dict) -> list[str]:
     def fig(run: dict) -> str:
         return f"{run['steps_per_s']:.3g} ({run['cpu_steps_per_s']:.3g})"
 
+    def growth(runs: dict) -> str:
+        return f"{runs['growth_100_over_10']:.1f} ({runs['cpu_growth_100_over_10']:.1f})"
+
     rows = [f"Long runs at dt = {long['dt']:g} s: steps/s from the wall time of the loop (from "
-            "its processor time in brackets), growth = run time at T = 100 s over T = 10 s:",
+            "its processor time in brackets), growth = run time at T = 100 s over T = 10 s "
+            "(processor time in brackets):",
             "", "| operator | compiled, T = 10 s | compiled, T = 100 s | growth | "
             "CasADi, T = 10 s | CasADi at dt = 1e-3: T = 10 s | T = 100 s | growth |",
             "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for m in LONG_METHODS:
         c, a, b = long["compiled"][m], long["casadi"][m], long["casadi_dt_1e-3"][m]
-        rows.append(f"| {m} | {fig(c['10'])} | {fig(c['100'])} | {c['growth_100_over_10']:.1f} | "
-                    f"{fig(a['10'])} | {fig(b['10'])} | {fig(b['100'])} | "
-                    f"{b['growth_100_over_10']:.1f} |")
+        rows.append(f"| {m} | {fig(c['10'])} | {fig(c['100'])} | {growth(c)} | {fig(a['10'])} | "
+                    f"{fig(b['10'])} | {fig(b['100'])} | {growth(b)} |")
     rows += ["", "The CasADi backend at dt = 1e-4 and T = 100 s (1e6 steps, about two minutes "
              "per operator) is left out; its growth is shown at dt = 1e-3. CasADi gl over "
              "oustaloup, run time at dt = 1e-3, T = 10 s: "
