@@ -2,6 +2,7 @@
 
 import json
 import math
+import os
 import signal
 import subprocess
 import sys
@@ -184,14 +185,14 @@ def test_a_killed_study_resumes_to_the_same_table(tmp_path):
     whole, part = tmp_path / "whole", tmp_path / "part"
     subprocess.run([*cli, *args, "--out", str(whole)], check=True, capture_output=True)
     proc = subprocess.Popen([*cli, *args, "--out", str(part)], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
+                            stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         end = time.monotonic() + 300
         while not (part / "samples.parquet").exists() and proc.poll() is None:
             assert time.monotonic() < end, "no samples.parquet"
             time.sleep(0.05)
-        proc.send_signal(signal.SIGKILL)
     finally:
+        os.killpg(proc.pid, signal.SIGKILL)  # the study and its worker processes
         proc.wait(timeout=60)
     done = _read(part / "samples.parquet").num_rows
     assert 0 < done < 160

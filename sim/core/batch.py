@@ -16,8 +16,10 @@ every job is deterministic the results equal an undisturbed run's.
 
 from __future__ import annotations
 
+import ctypes
 import math
 import os
+import signal
 import sys
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -92,9 +94,8 @@ def map_chunks(task: Task, shared: Any, items: Sequence, *, scheduler: str | Non
     ``on_chunk(positions, results)`` (positions in ``items``) is called in this process as
     each chunk arrives (in completion order). ``prepare()`` runs here before local worker
     processes start (what it caches, forked workers inherit). ``scheduler`` is a Dask
-    address; None reads ``FRACJOINT_SCHEDULER``, and without either the batch runs on
-    ``workers`` local
-    processes (default: all cores; one runs in this process).
+    address; None reads ``FRACJOINT_SCHEDULER``; without either (or with "") the batch runs
+    on ``workers`` local processes (default: all cores; one runs in this process).
     """
     from .cluster import scheduler_address
 
@@ -153,13 +154,25 @@ def _deliver(idx: list[int], out: list, results: list, on_chunk, bar: _Progress)
     bar.update(len(idx))
 
 
+def _die_with_parent(parent: int) -> None:
+    """Worker initialiser: on Linux, end with the process that started it (a killed batch
+    leaves no workers behind)."""
+    try:
+        ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent:  # it died before the request took effect
+        os._exit(1)
+
+
 def _local(task: Task, shared: Any, items: list, chunks: list[list[int]], workers: int,
            results: list, on_chunk, bar: _Progress) -> None:
     """Chunks on a process pool; a pool broken by a dead worker is restarted with the
     chunks still missing."""
     missing = dict(enumerate(chunks))
     for attempt in range(RESTARTS + 1):
-        pool = ProcessPoolExecutor(max_workers=min(workers, len(missing)))
+        pool = ProcessPoolExecutor(max_workers=min(workers, len(missing)),
+                                   initializer=_die_with_parent, initargs=(os.getpid(),))
         try:
             futures = {pool.submit(_guarded, task, shared, [items[i] for i in idx]): c
                        for c, idx in missing.items()}

@@ -25,9 +25,12 @@ _ADDRESS = re.compile(r"^(?:(?:tcp|tls|inproc|ws|wss)://\S+|[\w.\-\[\]:]+:\d+)$"
 
 def scheduler_address(flag: str | None, source: str = "--scheduler"
                       ) -> tuple[str | None, str]:
-    """(address, where it came from): the flag, else ``$FRACJOINT_SCHEDULER``, else None."""
-    if flag:
-        return flag, source
+    """(address, where it came from): the flag, else ``$FRACJOINT_SCHEDULER``, else None.
+
+    An empty ``flag`` means local processes whatever the environment says.
+    """
+    if flag is not None:
+        return (flag or None), source
     env = os.environ.get(ENV, "").strip()
     return (env, ENV) if env else (None, source)
 
