@@ -132,6 +132,46 @@ def robust_section(out: Path) -> str:
             + body.strip() + "\n\n" + images + "\n")
 
 
+MC_STUDY = ["--samples", "2000", "--uniform",
+            "controller.estimates.Jm+controller.estimates.Bm+controller.estimates.K=0.2:1.8",
+            "--lognormal", "model.scale.m=1:0.25", "--set", 'operator.method="oustaloup"',
+            "--seed", "1"]
+
+
+def montecarlo_section(out: Path) -> str:
+    """2000 samples of the estimate factor and the payload, for the paper's gains and for
+    the tuned fractional controller (from the robust section's run, or a run made here)."""
+    tuned = out / "tune" / "tuned_fractional.toml"
+    if not tuned.is_file():
+        _run(["fracjoint", "tune", "--controller", "fractional", "--out", str(out / "tune")],
+             stdout=subprocess.DEVNULL)
+    figures = ROOT / "docs" / "figures" / "montecarlo"
+    figures.mkdir(parents=True, exist_ok=True)
+    from fracjoint.sim.studies.montecarlo import summary_table
+
+    parts = []
+    cases = [("paper", "the paper's gains", [])]
+    if tuned.is_file():
+        cases.append(("tuned", "the tuned fractional controller (`tuned_fractional.toml` of "
+                      "`fracjoint tune`)", ["--scenario", str(tuned)]))
+    for name, label, scenario in cases:
+        target = out / "montecarlo" / name
+        shutil.rmtree(target, ignore_errors=True)
+        _run(["fracjoint", "montecarlo", *scenario, *MC_STUDY, "--out", str(target)],
+             check=True, stdout=subprocess.DEVNULL)
+        summary = json.loads((target / "summary.json").read_text())
+        for f in summary["figures"]:
+            shutil.copyfile(target / f, figures / f"{name}_{f}")
+        images = "\n".join(f"![{name} {Path(f).stem}](docs/figures/montecarlo/{name}_{f})"
+                           for f in summary["figures"])
+        parts.append(f"**{label.capitalize()}** ({summary['wall_s']:.0f} s on this project's "
+                     f"2-core machine):\n\n{summary_table(summary)}\n{images}\n")
+    shown = " ".join(a if " " not in a and '"' not in a else f"'{a}'" for a in MC_STUDY)
+    return (f"`fracjoint montecarlo {shown} --out DIR` ([--scenario tuned_fractional.toml]), "
+            "the estimate factor of Jm, Bm and K uniform on [0.2, 1.8] and the link masses "
+            "lognormal (median 1, σ = 0.25):\n\n" + "\n".join(parts))
+
+
 def stability_check_text(out: Path | None = None) -> str:
     check = _run(["fracjoint", "stability", "check"], check=True, capture_output=True,
                            text=True).stdout
@@ -140,8 +180,11 @@ def stability_check_text(out: Path | None = None) -> str:
 
 SECTIONS = {"operator-table": operator_table, "reproduce": reproduce_section,
             "manifest": manifest_table, "bench": bench_table, "stability": stability_section,
-            "stability-check": stability_check_text, "robust": robust_section}
+            "stability-check": stability_check_text, "robust": robust_section,
+            "montecarlo": montecarlo_section}
 DETERMINISTIC = ("manifest", "stability-check")  # no timings: --check compares them
+# montecarlo is not: its tables are reproducible for a seed, but it shows timings and takes
+# minutes, so --check leaves it out like the other studies.
 
 
 def _pattern(name: str) -> re.Pattern:

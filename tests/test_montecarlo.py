@@ -59,6 +59,7 @@ def test_bad_distributions_exit_2_naming_the_key(tmp_path, capsys, flag, text, k
 
 
 def test_a_draw_the_scenario_rejects_is_bad_input_before_anything_is_written(tmp_path, capsys):
+    pytest.importorskip("pyarrow")
     out = tmp_path / "mc"
     assert main(["montecarlo", "--samples", "200", "--normal", "controller.Kp=0.1:0.2",
                  "--linear-only", "--out", str(out)]) == 2

@@ -17,7 +17,6 @@ from ..core.scenario import load_scenario
 def _cmd_montecarlo(args: argparse.Namespace) -> int:
     from ..studies.montecarlo import run_study, summary_table
 
-    require("pyarrow", "dask")  # samples.parquet
     if args.samples < 1:
         raise InputError("--samples", "samples", "a number of samples >= 1", args.samples)
     if args.seed < 0:
@@ -27,6 +26,7 @@ def _cmd_montecarlo(args: argparse.Namespace) -> int:
                                  "lognormal": args.lognormal})
     study = Study(scenario, dists, args.seed, args.linear_only)
     study.sample(0)  # the first sample's scenario: keys and values checked before anything
+    require("pyarrow", "dask")  # samples.parquet
     say = (lambda text: print(f"fracjoint montecarlo: {text}", file=sys.stderr)) \
         if sys.stderr.isatty() else None
     summary = run_study(study, args.samples, Path(args.out), args.resume, args.scheduler,
