@@ -206,13 +206,13 @@ def _loop_functions(n: int) -> dict:
 
 def _response(n: int, name: str, theta: np.ndarray, w: np.ndarray) -> np.ndarray:
     f = _loop_functions(n)
-    mapped = f["mapped"]
     key = (name, w.size)
-    if key not in mapped:
-        if len(mapped) > 16:
-            mapped.clear()
-        mapped[key] = f["scalar"][name].map(w.size)
-    re, im = mapped[key](w[None, :], theta)
+    mapped = f["mapped"].get(key)
+    if mapped is None:
+        mapped = f["scalar"][name].map(w.size)
+        if len(f["mapped"]) < 64:  # refinement passes bring a few sizes each
+            f["mapped"][key] = mapped
+    re, im = mapped(w[None, :], theta)
     out = np.asarray(re) + 1j * np.asarray(im)
     return out.ravel() if name == "delta" else out
 

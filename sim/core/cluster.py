@@ -35,7 +35,7 @@ def scheduler_address(flag: str | None, source: str = "--scheduler"
     return (env, ENV) if env else (None, source)
 
 
-def connect(address: str, source: str = "--scheduler", timeout: float = CONNECT_TIMEOUT):
+def connect(address: str, source: str = "--scheduler", timeout: float | None = None):
     """A ``distributed.Client`` of the scheduler at ``address``.
 
     Raises :class:`EnvironmentFailure` without the ``[dask]`` extra and
@@ -44,6 +44,7 @@ def connect(address: str, source: str = "--scheduler", timeout: float = CONNECT_
     if not _ADDRESS.match(address):
         raise InputError(source, address, "a Dask scheduler address tcp://HOST:PORT")
     distributed = require("distributed", "dask")
+    timeout = CONNECT_TIMEOUT if timeout is None else timeout
     import logging
 
     quiet = [logging.getLogger(name) for name in ("distributed", "distributed.client",
