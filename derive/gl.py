@@ -66,13 +66,13 @@ def block_memory_reals(samples: int, channels: int, block: int = GL_BLOCK) -> in
     """Reals of work memory of the C harness's block convolution (``FJ_GL_FULL``).
 
     The inputs and an accumulator of future history terms (``samples`` per channel), the
-    spectra of every level (2S complex each), FFT twiddles and scratch (2 M complex, M the
-    largest FFT), the first ``block`` + 1 weights reversed, and 40 reals of padding after
-    every split array (``FJ_PAD``).
+    spectra of every level (2S complex each), FFT twiddles (M/2 + M/4 complex, M the largest
+    FFT) and scratch (M complex), the first ``block`` + 1 weights reversed, and 40 reals of
+    padding after every split array (``FJ_PAD``).
     """
     levels = block_levels(samples, block)
     fft = 2 * levels[-1] if levels else 0
-    return 2 * channels * samples + sum(4 * S + 80 for S in levels) + 4 * fft + 121 + block
+    return 2 * channels * samples + sum(4 * S + 80 for S in levels) + 5 * fft + 201 + block
 
 
 class BlockConvolution:

@@ -16,9 +16,16 @@
  * so no permutation is ever done; spectra are stored bit-reversed, scaled by 1/(2S). Two
  * channels share one complex FFT (real part, imaginary part): the kernel is real. */
 
+/* Twiddles of every length m = 2, 4, .., M: w_m^j = exp(-2 pi i j / m) for j < m/2 at
+ * offset m/2 - 1 of (r, i), and w_m^(3j) for j < m/4 at offset m/4 - 1 of (r3, i3). */
+typedef struct {
+    fj_real *r, *i, *r3, *i3;
+} twiddles;
+
 typedef struct {
     long n, block, smax, fft;              /* samples, B, largest square, largest FFT length */
-    fj_real *twr, *twi, *spec, *u, *acc, *scr, *sci, *rev;  /* rev: c_B .. c_0 */
+    twiddles tw;
+    fj_real *spec, *u, *acc, *scr, *sci, *rev;  /* rev: c_B .. c_0 */
 } gl_full;
 
 /* Reals between arrays, so that the real and imaginary parts of the same index do not share
@@ -37,12 +44,12 @@ static long gl_full_levels(long n, long block, long *smax)
     return spectra;
 }
 
-/* Reals of memory: twiddles (2 M), spectra, inputs and future terms (2 n per channel),
+/* Reals of memory: twiddles (3 M), spectra, inputs and future terms (2 n per channel),
  * scratch (2 M), the first B + 1 weights reversed, padding. */
 static long gl_full_size(const fj_operator *op, int channels)
 {
     long smax, n = (long)op->rows + 1, spectra = gl_full_levels(n, op->terms, &smax);
-    return 8 * smax + 3 * FJ_PAD + spectra + 2L * channels * n + op->terms + 1;
+    return 10 * smax + 5 * FJ_PAD + spectra + 2L * channels * n + op->terms + 1;
 }
 
 /* The spectrum of level s: real part, imaginary part FJ_PAD + 2s further. */
@@ -62,9 +69,11 @@ static void gl_full_layout(const fj_operator *op, const fj_real *mem, int channe
     g->block = op->terms;
     spectra = gl_full_levels(g->n, g->block, &g->smax);
     g->fft = 2 * g->smax;
-    g->twr = (fj_real *)mem;  /* const only for the history, which writes nothing */
-    g->twi = g->twr + g->fft + FJ_PAD;
-    g->spec = g->twi + g->fft + FJ_PAD;
+    g->tw.r = (fj_real *)mem;  /* const only for the history, which writes nothing */
+    g->tw.i = g->tw.r + g->fft + FJ_PAD;
+    g->tw.r3 = g->tw.i + g->fft + FJ_PAD;
+    g->tw.i3 = g->tw.r3 + g->fft / 2 + FJ_PAD;
+    g->spec = g->tw.i3 + g->fft / 2 + FJ_PAD;
     g->u = g->spec + spectra;
     g->acc = g->u + (long)channels * g->n;
     g->scr = g->acc + (long)channels * g->n;
@@ -87,31 +96,39 @@ static fj_real dot(const fj_real *a, const fj_real *b, long n)
     return (s0 + s1) + (s2 + s3);
 }
 
-/* Twiddles of every length m = 2, 4, .., M: exp(-2 pi i j / m), j < m/2, at offset m/2 - 1. */
-static void fft_twiddles(long M, fj_real *re, fj_real *im)
+static void fft_twiddles(long M, const twiddles *tw)
 {
     long m, j;
     for (j = 0; j < M / 2; ++j) {
         double a = -2.0 * FJ_PI * (double)j / (double)M;
-        re[M / 2 - 1 + j] = (fj_real)cos(a);
-        im[M / 2 - 1 + j] = (fj_real)sin(a);
+        tw->r[M / 2 - 1 + j] = (fj_real)cos(a);
+        tw->i[M / 2 - 1 + j] = (fj_real)sin(a);
+    }
+    for (j = 0; j < M / 4; ++j) {
+        double a = -6.0 * FJ_PI * (double)j / (double)M;
+        tw->r3[M / 4 - 1 + j] = (fj_real)cos(a);
+        tw->i3[M / 4 - 1 + j] = (fj_real)sin(a);
     }
     for (m = M / 2; m >= 2; m /= 2) {  /* each shorter table is every other entry of the next */
         for (j = 0; j < m / 2; ++j) {
-            re[m / 2 - 1 + j] = re[m - 1 + 2 * j];
-            im[m / 2 - 1 + j] = im[m - 1 + 2 * j];
+            tw->r[m / 2 - 1 + j] = tw->r[m - 1 + 2 * j];
+            tw->i[m / 2 - 1 + j] = tw->i[m - 1 + 2 * j];
+        }
+        for (j = 0; j < m / 4; ++j) {
+            tw->r3[m / 4 - 1 + j] = tw->r3[m / 2 - 1 + 2 * j];
+            tw->i3[m / 4 - 1 + j] = tw->i3[m / 2 - 1 + 2 * j];
         }
     }
 }
 
-/* Stages m and m/2 of decimation in frequency together (the arithmetic of two radix-2
- * stages, half the memory traffic); m = 2 alone. */
-static void dif_stages(long M, long m, fj_real *xr, fj_real *xi, const fj_real *twr,
-                       const fj_real *twi)
+/* Stages m and m/2 of decimation in frequency together: a radix-4 butterfly (three complex
+ * products) with its outputs in the bit-reversed places of two radix-2 stages; m = 2 alone. */
+static void dif_stages(long M, long m, fj_real *xr, fj_real *xi, const twiddles *tw)
 {
     long q = m / 4, b, j;
-    const fj_real *w1r = twr + m / 2 - 1, *w1i = twi + m / 2 - 1;  /* w_m^j */
-    const fj_real *w2r = twr + q - 1, *w2i = twi + q - 1;          /* w_{m/2}^j */
+    const fj_real *w1r = tw->r + m / 2 - 1, *w1i = tw->i + m / 2 - 1;  /* w_m^j */
+    const fj_real *w2r = tw->r + q - 1, *w2i = tw->i + q - 1;          /* w_m^2j */
+    const fj_real *w3r = tw->r3 + q - 1, *w3i = tw->i3 + q - 1;        /* w_m^3j */
     if (m == 2) {
         for (b = 0; b < M; b += 2) {
             fj_real ar = xr[b], ai = xi[b];
@@ -129,21 +146,16 @@ static void dif_stages(long M, long m, fj_real *xr, fj_real *xi, const fj_real *
             fj_real a2r = r[j + 2 * q], a2i = i[j + 2 * q], a3r = r[j + 3 * q], a3i = i[j + 3 * q];
             fj_real s0r = a0r + a2r, s0i = a0i + a2i, s1r = a1r + a3r, s1i = a1i + a3i;
             fj_real tr = a0r - a2r, ti = a0i - a2i, ur = a1r - a3r, ui = a1i - a3i;
-            fj_real d0r = tr * w1r[j] - ti * w1i[j], d0i = tr * w1i[j] + ti * w1r[j];
-            fj_real d1r = ur * w1r[j + q] - ui * w1i[j + q];
-            fj_real d1i = ur * w1i[j + q] + ui * w1r[j + q];
+            fj_real pr = s0r - s1r, pi = s0i - s1i;
+            fj_real er = tr + ui, ei = ti - ur, fr = tr - ui, fi = ti + ur;  /* t -/+ i u */
             r[j] = s0r + s1r;
             i[j] = s0i + s1i;
-            tr = s0r - s1r;
-            ti = s0i - s1i;
-            r[j + q] = tr * w2r[j] - ti * w2i[j];
-            i[j + q] = tr * w2i[j] + ti * w2r[j];
-            r[j + 2 * q] = d0r + d1r;
-            i[j + 2 * q] = d0i + d1i;
-            tr = d0r - d1r;
-            ti = d0i - d1i;
-            r[j + 3 * q] = tr * w2r[j] - ti * w2i[j];
-            i[j + 3 * q] = tr * w2i[j] + ti * w2r[j];
+            r[j + q] = pr * w2r[j] - pi * w2i[j];
+            i[j + q] = pr * w2i[j] + pi * w2r[j];
+            r[j + 2 * q] = er * w1r[j] - ei * w1i[j];
+            i[j + 2 * q] = er * w1i[j] + ei * w1r[j];
+            r[j + 3 * q] = fr * w3r[j] - fi * w3i[j];
+            i[j + 3 * q] = fr * w3i[j] + fi * w3r[j];
         }
     }
 }
@@ -153,84 +165,80 @@ static void dif_stages(long M, long m, fj_real *xr, fj_real *xi, const fj_real *
  * of long transforms in cache. */
 #define FJ_FFT_LEAF 4096L
 
-static void dif_block(long M, fj_real *xr, fj_real *xi, const fj_real *twr, const fj_real *twi)
+static void dif_block(long M, fj_real *xr, fj_real *xi, const twiddles *tw)
 {
     long m, k;
     if (M > FJ_FFT_LEAF) {
-        dif_stages(M, M, xr, xi, twr, twi);
-        for (k = 0; k < 4; ++k) dif_block(M / 4, xr + k * (M / 4), xi + k * (M / 4), twr, twi);
+        dif_stages(M, M, xr, xi, tw);
+        for (k = 0; k < 4; ++k) dif_block(M / 4, xr + k * (M / 4), xi + k * (M / 4), tw);
         return;
     }
-    for (m = M; m >= 4; m /= 4) dif_stages(M, m, xr, xi, twr, twi);
-    if (m == 2) dif_stages(M, 2, xr, xi, twr, twi);
+    for (m = M; m >= 4; m /= 4) dif_stages(M, m, xr, xi, tw);
+    if (m == 2) dif_stages(M, 2, xr, xi, tw);
 }
 
 /* Forward DFT of length M in place, bit-reversed out; `upper_zero`: x[M/2..M-1] are zero
  * (and are not read). */
-static void fft_forward(long M, fj_real *xr, fj_real *xi, const fj_real *twr,
-                        const fj_real *twi, int upper_zero)
+static void fft_forward(long M, fj_real *xr, fj_real *xi, const twiddles *tw, int upper_zero)
 {
     long j, half = M / 2;
     if (!upper_zero || M < 2) {
-        dif_block(M, xr, xi, twr, twi);
+        dif_block(M, xr, xi, tw);
         return;
     }
     {   /* first stage: the lower half passes, the upper is it times w_M^j */
-        const fj_real *wr = twr + half - 1, *wi = twi + half - 1;
+        const fj_real *wr = tw->r + half - 1, *wi = tw->i + half - 1;
         for (j = 0; j < half; ++j) {
             xr[j + half] = xr[j] * wr[j] - xi[j] * wi[j];
             xi[j + half] = xr[j] * wi[j] + xi[j] * wr[j];
         }
     }
-    dif_block(half, xr, xi, twr, twi);
-    dif_block(half, xr + half, xi + half, twr, twi);
+    dif_block(half, xr, xi, tw);
+    dif_block(half, xr + half, xi + half, tw);
 }
 
-/* Stages m/2 and m of decimation in time together, conjugate twiddles (the inverse);
- * `upper`: form outputs of the upper half of each block only (the last stages). */
-static void dit_stages(long M, long m, fj_real *xr, fj_real *xi, const fj_real *twr,
-                       const fj_real *twi, int upper)
+/* Stages m/2 and m of decimation in time together, conjugate twiddles (the inverse): the
+ * radix-4 butterfly transposed; `upper`: form the upper half of each block only. */
+static void dit_stages(long M, long m, fj_real *xr, fj_real *xi, const twiddles *tw, int upper)
 {
     long q = m / 4, b, j;
-    const fj_real *w1r = twr + m / 2 - 1, *w1i = twi + m / 2 - 1;  /* w_m^j */
-    const fj_real *w2r = twr + q - 1, *w2i = twi + q - 1;          /* w_{m/2}^j */
+    const fj_real *w1r = tw->r + m / 2 - 1, *w1i = tw->i + m / 2 - 1;  /* w_m^j */
+    const fj_real *w2r = tw->r + q - 1, *w2i = tw->i + q - 1;          /* w_m^2j */
+    const fj_real *w3r = tw->r3 + q - 1, *w3i = tw->i3 + q - 1;        /* w_m^3j */
     for (b = 0; b < M; b += m) {
         fj_real *r = xr + b, *i = xi + b;
         for (j = 0; j < q; ++j) {
-            fj_real tr = r[j + q] * w2r[j] + i[j + q] * w2i[j];
-            fj_real ti = i[j + q] * w2r[j] - r[j + q] * w2i[j];
-            fj_real s0r = r[j] + tr, s0i = i[j] + ti, s1r = r[j] - tr, s1i = i[j] - ti;
-            fj_real ur = r[j + 3 * q] * w2r[j] + i[j + 3 * q] * w2i[j];
-            fj_real ui = i[j + 3 * q] * w2r[j] - r[j + 3 * q] * w2i[j];
-            fj_real d0r = r[j + 2 * q] + ur, d0i = i[j + 2 * q] + ui;
-            fj_real d1r = r[j + 2 * q] - ur, d1i = i[j + 2 * q] - ui;
-            tr = d0r * w1r[j] + d0i * w1i[j];
-            ti = d0i * w1r[j] - d0r * w1i[j];
-            ur = d1r * w1r[j + q] + d1i * w1i[j + q];
-            ui = d1i * w1r[j + q] - d1r * w1i[j + q];
+            fj_real ar = r[j], ai = i[j];
+            fj_real br = r[j + q] * w2r[j] + i[j + q] * w2i[j];      /* times conj(w) */
+            fj_real bi = i[j + q] * w2r[j] - r[j + q] * w2i[j];
+            fj_real cr = r[j + 2 * q] * w1r[j] + i[j + 2 * q] * w1i[j];
+            fj_real ci = i[j + 2 * q] * w1r[j] - r[j + 2 * q] * w1i[j];
+            fj_real dr = r[j + 3 * q] * w3r[j] + i[j + 3 * q] * w3i[j];
+            fj_real di = i[j + 3 * q] * w3r[j] - r[j + 3 * q] * w3i[j];
+            fj_real pr = ar + br, pi = ai + bi, mr = ar - br, mi = ai - bi;
+            fj_real sr = cr + dr, si = ci + di, tr = cr - dr, ti = ci - di;
             if (!upper) {
-                r[j] = s0r + tr;
-                i[j] = s0i + ti;
-                r[j + q] = s1r + ur;
-                i[j + q] = s1i + ui;
+                r[j] = pr + sr;
+                i[j] = pi + si;
+                r[j + q] = mr - ti;  /* (a - b) + i (c - d) */
+                i[j + q] = mi + tr;
             }
-            r[j + 2 * q] = s0r - tr;
-            i[j + 2 * q] = s0i - ti;
-            r[j + 3 * q] = s1r - ur;
-            i[j + 3 * q] = s1i - ui;
+            r[j + 2 * q] = pr - sr;
+            i[j + 2 * q] = pi - si;
+            r[j + 3 * q] = mr + ti;  /* (a - b) - i (c - d) */
+            i[j + 3 * q] = mi - tr;
         }
     }
 }
 
 /* Stages 2, 4, .., M of a block of length M (`upper`: of its upper half only), the mirror
  * image of dif_block. */
-static void dit_block(long M, fj_real *xr, fj_real *xi, const fj_real *twr, const fj_real *twi,
-                      int upper)
+static void dit_block(long M, fj_real *xr, fj_real *xi, const twiddles *tw, int upper)
 {
     long m = 4, b, k, stages = 0, size;
     if (M > FJ_FFT_LEAF) {
-        for (k = 0; k < 4; ++k) dit_block(M / 4, xr + k * (M / 4), xi + k * (M / 4), twr, twi, 0);
-        dit_stages(M, M, xr, xi, twr, twi, upper);
+        for (k = 0; k < 4; ++k) dit_block(M / 4, xr + k * (M / 4), xi + k * (M / 4), tw, 0);
+        dit_stages(M, M, xr, xi, tw, upper);
         return;
     }
     for (size = M; size > 1; size /= 2) ++stages;
@@ -249,14 +257,13 @@ static void dit_block(long M, fj_real *xr, fj_real *xi, const fj_real *twr, cons
         }
         m = 8;
     }
-    for (; m <= M; m *= 4) dit_stages(M, m, xr, xi, twr, twi, upper && m == M);
+    for (; m <= M; m *= 4) dit_stages(M, m, xr, xi, tw, upper && m == M);
 }
 
 /* Inverse DFT (unscaled) of bit-reversed x in place; only outputs M/2..M-1 are formed. */
-static void fft_inverse_upper(long M, fj_real *xr, fj_real *xi, const fj_real *twr,
-                              const fj_real *twi)
+static void fft_inverse_upper(long M, fj_real *xr, fj_real *xi, const twiddles *tw)
 {
-    dit_block(M, xr, xi, twr, twi, 1);
+    dit_block(M, xr, xi, tw, 1);
 }
 
 static void gl_full_reset(const fj_operator *op, fj_real *mem, int channels)
@@ -267,14 +274,14 @@ static void gl_full_reset(const fj_operator *op, fj_real *mem, int channels)
     for (i = 0; i < size; ++i) mem[i] = 0;
     for (t = 0; t <= g.block; ++t) g.rev[t] = g.block - t < g.n ? op->c[g.block - t] : 0;
     if (g.smax == 0) return;
-    fft_twiddles(g.fft, g.twr, g.twi);
+    fft_twiddles(g.fft, &g.tw);
     for (s = g.block; s <= g.smax; s *= 2) {
         fj_real *re = gl_full_spectrum(&g, s), *im = re + 2 * s + FJ_PAD;
         for (t = 0; t < 2 * s; ++t) {
             re[t] = t < g.n ? op->c[t] / (fj_real)(2 * s) : 0;
             im[t] = 0;
         }
-        fft_forward(2 * s, re, im, g.twr, g.twi, 0);
+        fft_forward(2 * s, re, im, &g.tw, 0);
     }
 }
 
@@ -303,13 +310,13 @@ static void gl_full_square(const gl_full *g, long m, long s, int ch, int pair)
         g->scr[t] = u0[t];
         g->sci[t] = pair ? u1[t] : 0;
     }
-    fft_forward(M, g->scr, g->sci, g->twr, g->twi, 1);
+    fft_forward(M, g->scr, g->sci, &g->tw, 1);
     for (t = 0; t < M; ++t) {
         fj_real re = g->scr[t] * kr[t] - g->sci[t] * ki[t];
         g->sci[t] = g->scr[t] * ki[t] + g->sci[t] * kr[t];
         g->scr[t] = re;
     }
-    fft_inverse_upper(M, g->scr, g->sci, g->twr, g->twi);
+    fft_inverse_upper(M, g->scr, g->sci, &g->tw);
     for (t = 0; t < rows; ++t) acc0[t] += g->scr[s + t];
     if (pair) {
         for (t = 0; t < rows; ++t) acc1[t] += g->sci[s + t];
