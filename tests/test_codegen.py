@@ -104,6 +104,20 @@ def test_manifest_describes_the_functions():
     assert [i["name"] for i in ctrl["inputs"]][:3] == ["y", "thdd", "q_d"]
 
 
+def test_manifest_states_the_memory_of_the_full_history_operators(built):
+    """gl-soe's fixed memory per operator, and what full-memory GL takes, as the C has it."""
+    emb = json.loads((gen.default_generated_dir() / "manifest.json").read_text())[
+        "embedded_controller"]
+    soe = emb["per_operator_bytes"]["gl-soe, horizon 10 s"]
+    op = make_operator(-0.5, 1e-3, OperatorSpec("gl-soe", horizon=10.0), 2)
+    assert soe["states"] == op.memory_rows < 40 and soe["memory"] == 2 * op.memory_rows * 8
+    lib = load_library(built.library)
+    _, size = _run_c_operator(lib, op, np.ones((3, 2)))
+    assert soe["memory"] == size * 8
+    full = emb["gl_full_bytes_at_dt_1ms"]["10 s"]
+    assert full["memory"] == block_memory_reals(10001, 2) * 8
+
+
 def test_build_names_library_by_content_hash(built):
     assert re.fullmatch(r"libfracjoint-[0-9a-f]{16}\.so", Path(built.library).name)
     assert built.digest in built.library and Path(built.executable).is_file()
