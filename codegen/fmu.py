@@ -1,0 +1,500 @@
+"""FMI 2.0 Co-Simulation export: the plant, the controller and the closed loop as FMUs.
+
+One description, :func:`variables`, lists every variable of an FMU kind from the layouts of
+:mod:`fracjoint.derive.layout` (names as the ``result.csv`` columns, ``q_1``, ``Jm_hat_2``):
+``modelDescription.xml`` and the C table ``fj_fmu_vars.h`` that the wrapper
+``codegen/c/fj_fmu2.c`` is compiled with are both written from it, and the value reference
+of a variable is its index in the wrapper's real array. The wrapper calls the generated
+model functions and the harness (``fj_closed_loop.h``, ``fj_operator.h``) unchanged.
+
+The archive is deterministic: entries in a fixed order with fixed timestamps and modes, the
+library compiled from relative paths with the strict flags, the GUID a hash of the contents.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import subprocess
+import tempfile
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from xml.sax.saxutils import quoteattr
+
+import casadi as ca
+import numpy as np
+
+from fracjoint.derive import layout
+from fracjoint.derive.dynamics import derive_plant
+from fracjoint.derive.errors import InputError
+from fracjoint.derive.gl import GL_BLOCK
+from fracjoint.derive.kinematics import rest_posture
+
+from .build import HARNESS, HARNESS_DIR, OPTIMIZE, STRICT, compiler
+
+KINDS = ("plant", "controller", "closed-loop")
+KIND_CODE = {"plant": 0, "controller": 1, "closed-loop": 2}
+FMI_VERSIONS = (2,)
+WRAPPER = "fj_fmu2.c"
+EXTRA = "fj_fmu_extra"  # CasADi C of the static-equilibrium gravity term
+ZIP_TIME = (1980, 1, 1, 0, 0, 0)
+GL_METHODS = ("gl", "gl-short")
+
+#: SI unit and description of every block, by layout block name.
+UNITS = {
+    "gravity": ("m/s2", "gravitational acceleration (>= 0)"),
+    "l": ("m", "link length (> 0)"), "lc": ("m", "distance to the link's centre of mass (>= 0)"),
+    "m": ("kg", "link mass (> 0)"), "I": ("kg.m2", "link inertia about its centre (> 0)"),
+    "Jm": ("kg.m2", "motor inertia (> 0)"), "Bm": ("N.m.s/rad", "motor damping (>= 0)"),
+    "K": ("N.m/rad", "joint stiffness (> 0)"), "km": ("N.m/A", "torque constant (> 0)"),
+    "R": ("Ohm", "armature resistance (> 0)"), "L": ("H", "armature inductance (> 0)"),
+    "kb": ("V.s/rad", "back-EMF constant (>= 0)"),
+    "Kp": ("V/A", "proportional gain of the current loop (finite)"),
+    "Ki": ("V/A", "fractional integral gain of the current loop (finite)"),
+    "K1": ("1", "fractional integral gain of the position loop (finite)"),
+    "v_max": ("V", "voltage limit (> 0)"),
+    "Jm_hat": ("kg.m2", "controller estimate of Jm (> 0)"),
+    "Bm_hat": ("N.m.s/rad", "controller estimate of Bm (>= 0)"),
+    "K_hat": ("N.m/rad", "controller estimate of K (> 0)"),
+    "km_hat": ("N.m/A", "controller estimate of km (> 0)"),
+    "accel_tau": ("s", "time constant of the filtered motor acceleration (> 0)"),
+    "q": ("rad", "link angle"), "qdot": ("rad/s", "link rate"), "theta": ("rad", "motor angle"),
+    "thetadot": ("rad/s", "motor rate"), "i": ("A", "armature current"),
+    "u": ("V", "applied (saturated) voltage"), "e": ("rad", "tracking error q_d - q"),
+    "i_d": ("A", "desired current (13)"), "i_e": ("A", "current error i - i_d (9)"),
+    "v": ("V", "unsaturated voltage (17)"), "q_d": ("rad", "joint reference"),
+    "thetaddot": ("rad/s2", "motor acceleration"), "phi": ("V", "voltage disturbance"),
+}
+#: Lower bounds: (value, 1 strict > / 2 inclusive >=); no entry: any finite value.
+BOUNDS = {"gravity": (0, 2), "l": (0, 1), "lc": (0, 2), "m": (0, 1), "I": (0, 1),
+          "Jm": (0, 1), "Bm": (0, 2), "K": (0, 1), "km": (0, 1), "R": (0, 1), "L": (0, 1),
+          "kb": (0, 2), "v_max": (0, 1), "Jm_hat": (0, 1), "Bm_hat": (0, 2), "K_hat": (0, 1),
+          "km_hat": (0, 1), "accel_tau": (0, 1), "lambda1": (0, 1), "lambda2": (0, 1),
+          "dt": (0, 1), "radius": (0, 1), "period": (0, 1), "substep": (0, 1)}
+#: Result columns of a closed-loop run (sim.core.simulate.SIGNALS), in result.csv order.
+RESULT_SIGNALS = ("q", "q_d", "qdot", "theta", "thetadot", "i", "i_d", "i_e", "u", "v", "e")
+
+
+@dataclass(frozen=True)
+class Variable:
+    """One FMI variable; its value reference is its position in :func:`variables`."""
+
+    name: str
+    causality: str  # parameter | input | output
+    variability: str  # fixed | tunable | continuous | discrete
+    unit: str
+    description: str
+    start: float
+    block: str  # the layout block (or scalar) it belongs to
+    source: int = -1  # closed loop outputs: index in the wrapper's extended row
+
+    @property
+    def c_causality(self) -> str:
+        if self.causality == "output":
+            return "FJ_OUTPUT"
+        if self.causality == "input":
+            return "FJ_INPUT"
+        return "FJ_FIXED" if self.variability == "fixed" else "FJ_TUNABLE"
+
+
+def _column(block: str, j: int) -> str:
+    return f"{block}_{j + 1}"
+
+
+def _block_vars(lay: layout.Layout, values: np.ndarray, causality: str, variability: str,
+                suffix: str = "") -> list[Variable]:
+    out = []
+    for b in lay.blocks:
+        unit, desc = UNITS[b.name]
+        start = values[lay.slice(b.name)]
+        names = [b.name] if b.scalar else [_column(b.name, j) for j in range(b.size)]
+        for j, name in enumerate(names):
+            joint = "" if b.scalar else f", joint {j + 1}"
+            out.append(Variable(name + suffix, causality, variability, unit, desc + joint,
+                                float(start[j]), b.name))
+    return out
+
+
+@dataclass(frozen=True)
+class Spec:
+    """What an FMU of ``kind`` is built from: the variables and the C constants."""
+
+    kind: str
+    variables: tuple[Variable, ...]
+    offsets: dict  # C macro name -> value reference of the first entry of a group
+    constants: dict  # other C macros
+    tables: dict  # name -> (C type, values)
+
+    def index(self, name: str) -> int:
+        for i, v in enumerate(self.variables):
+            if v.name == name:
+                return i
+        raise KeyError(name)
+
+
+def variables(kind: str, scenario) -> Spec:
+    """The variables of the ``kind`` FMU of ``scenario`` (start values from it), with the
+    C constants that place them in the wrapper's array."""
+    if kind not in KINDS:
+        raise InputError("--kind", "kind", f"one of {', '.join(KINDS)}", kind)
+    from fracjoint.sim.core.closed_loop import build_closed_loop
+
+    loop = build_closed_loop(scenario)
+    model, n, sc = scenario.model, scenario.model.n, scenario
+    vs: list[Variable] = []
+    offsets: dict[str, int] = {}
+
+    def group(macro: str, items: list[Variable]) -> None:
+        offsets[macro] = len(vs)
+        vs.extend(items)
+
+    def scalar(macro, name, value, variability, unit, desc, causality="parameter"):
+        group(macro, [Variable(name, causality, variability, unit, desc, float(value), name)])
+
+    ctrl = kind in ("controller", "closed-loop")
+    if kind in ("plant", "closed-loop"):
+        group("FJ_FMU_VR_P", _block_vars(layout.plant_params(n), loop.p, "parameter", "tunable"))
+    if ctrl:
+        group("FJ_FMU_VR_K", _block_vars(layout.controller_params(n), loop.k, "parameter",
+                                         "tunable"))
+        lam1, lam2 = sc.controller.orders
+        order_note = "" if _gl(sc) else f" (fixed at export for {sc.operator.method})"
+        scalar("FJ_FMU_VR_LAMBDA1", "lambda1", lam1, "fixed", "1",
+               "order of D^-lambda1 on e, in (0, 1]" + order_note)
+        scalar("FJ_FMU_VR_LAMBDA2", "lambda2", lam2, "fixed", "1",
+               "order of D^-lambda2 on i_e, in (0, 1]" + order_note)
+        scalar("FJ_FMU_VR_DT", "dt", sc.dt, "fixed", "s", "controller sample (and RK4 step)")
+    if kind == "closed-loop":
+        traj = trajectory_vector(sc)
+        group("FJ_FMU_VR_TRAJ", [
+            Variable("center_x", "parameter", "fixed", "m", "circle centre, x", traj[0],
+                     "center"),
+            Variable("center_y", "parameter", "fixed", "m", "circle centre, y", traj[1],
+                     "center"),
+            Variable("radius", "parameter", "fixed", "m", "circle radius (> 0)", traj[2],
+                     "radius"),
+            Variable("period", "parameter", "fixed", "s", "time of one turn (> 0)", traj[3],
+                     "period"),
+            Variable("elbow", "parameter", "fixed", "1", "two-link IK branch: +1 or -1",
+                     traj[4], "elbow")])
+        group("FJ_FMU_VR_Q0OFF", [
+            Variable(_column("q0_offset", j), "parameter", "fixed", "rad",
+                     f"initial link-angle error, joint {j + 1}", float(sc.q0_offset[j]),
+                     "q0_offset") for j in range(n)])
+    if kind == "plant":
+        q0 = layout.state(n).split(loop.x0)["q"]
+        group("FJ_FMU_VR_Q0", [
+            Variable(_column("q0", j), "parameter", "fixed", "rad", f"initial link angle, "
+                     f"joint {j + 1} (the plant starts at rest in static equilibrium)",
+                     float(q0[j]), "q0") for j in range(n)])
+        scalar("FJ_FMU_VR_SUBSTEP", "substep", sc.dt, "fixed", "s",
+               "longest RK4 sub-step within a communication step (> 0)")
+        group("FJ_FMU_VR_U", _named(["u"], n, "input", "continuous", 0.0))
+        group("FJ_FMU_VR_PHI", _named(["phi"], n, "input", "continuous", 0.0))
+        outs = _named([*layout.STATE_BLOCKS, "thetaddot"], n, "output", "continuous", 0.0)
+        outs += [Variable("task_x", "output", "continuous", "m", "tip position, x", 0.0,
+                          "task"),
+                 Variable("task_y", "output", "continuous", "m", "tip position, y", 0.0,
+                          "task")]
+        group("FJ_FMU_VR_OUT", outs)
+    if kind == "controller":
+        group("FJ_FMU_VR_X", _named(layout.STATE_BLOCKS, n, "input", "continuous", loop.x0,
+                                    measured=True))
+        group("FJ_FMU_VR_THDD", _named(["thetaddot"], n, "input", "continuous", 0.0,
+                                       measured=True))
+        q_d0 = layout.state(n).split(loop.x0)["q"] - sc.q0_offset
+        group("FJ_FMU_VR_QD", _named(["q_d"], n, "input", "continuous", q_d0))
+        group("FJ_FMU_VR_OUT", _named(layout.OUTPUT_BLOCKS, n, "output", "discrete", 0.0))
+    if kind == "closed-loop":
+        row = layout.output_row(n)
+        ext = {**{(b.name, j): row.offset(b.name) + j for b in row.blocks for j in range(n)},
+               **{("q_d", j): row.size + j for j in range(n)}}
+        extra = {"task_x": row.size + n, "task_y": row.size + n + 1,
+                 "target_x": row.size + n + 2, "target_y": row.size + n + 3}
+        outs = []
+        for name in RESULT_SIGNALS:
+            unit, desc = UNITS[name]
+            outs += [Variable(_column(name, j), "output", "discrete", unit,
+                              f"{desc}, joint {j + 1}", 0.0, name, ext[(name, j)])
+                     for j in range(n)]
+        for name, src in extra.items():
+            what = "tip position FK(q)" if name.startswith("task") else "task-space target"
+            outs.append(Variable(name, "output", "discrete", "m", f"{what}, {name[-1]}", 0.0,
+                                 name.split("_")[0], src))
+        group("FJ_FMU_VR_OUT", outs)
+        constants_next = row.size + n + 4
+    else:
+        constants_next = 0
+
+    p_lay = layout.plant_params(n)
+    constants = {
+        "FJ_FMU_KIND": KIND_CODE[kind], "FJ_FMU_NV": len(vs),
+        "FJ_FMU_NOUT": sum(v.causality == "output" for v in vs),
+        "FJ_FMU_NEXT": max(constants_next, 1),
+        "FJ_FMU_P_K": p_lay.offset("K"), "FJ_FMU_P_KM": p_lay.offset("km"),
+        "FJ_FMU_STOP": repr(float(sc.T)),
+        "FJ_FMU_ACCEL_FILTERED": int(sc.controller.accel == "filtered"),
+        "FJ_FMU_GL": int(_gl(sc)), "FJ_FMU_GL_FULL": int(_gl(sc) and sc.operator.method == "gl"),
+        "FJ_FMU_GL_BLOCK": GL_BLOCK,
+        "FJ_FMU_WINDOW": loop.operators[0].coefficients.size if _gl(sc) else 0,
+        "FJ_FMU_METHOD": '"{}"'.format(sc.operator.method if sc.controller.kind != "integer"
+                                       else "integer"),
+    }
+    tables = {"fj_fmu_z0": ("double", np.r_[rest_posture(model), 0.0, 0.0, rest_posture(model)]
+                            if n != 2 else np.zeros(layout.reference_state(n).size))}
+    if ctrl and not _gl(sc):
+        from fracjoint.sim.core.compiled import operator_fields
+
+        from .abi import OPERATOR_KINDS
+        for i, op in enumerate(loop.operators, start=1):
+            kind_name, rows, terms, c = operator_fields(op)
+            constants.update({f"FJ_FMU_KIND{i}": f"FJ_{kind_name.upper()}",
+                              f"FJ_FMU_ROWS{i}": rows, f"FJ_FMU_TERMS{i}": terms,
+                              f"FJ_FMU_NC{i}": c.size})
+            assert kind_name in OPERATOR_KINDS
+            tables[f"fj_fmu_c{i}"] = ("double", c)
+    if kind == "closed-loop":
+        tables["fj_fmu_out_source"] = ("int", [v.source for v in vs if v.causality == "output"])
+    return Spec(kind, tuple(vs), offsets, constants, tables)
+
+
+def _gl(scenario) -> bool:
+    return scenario.controller.kind != "integer" and scenario.operator.method in GL_METHODS
+
+
+def _named(blocks, n, causality, variability, start, measured=False) -> list[Variable]:
+    start = np.broadcast_to(np.asarray(start, float), (len(blocks) * n,))
+    out = []
+    for b, name in enumerate(blocks):
+        unit, desc = UNITS[name]
+        desc = ("measured " if measured else "") + desc
+        out += [Variable(_column(name, j), causality, variability, unit,
+                         f"{desc}, joint {j + 1}", float(start[b * n + j]), name)
+                for j in range(n)]
+    return out
+
+
+def trajectory_vector(scenario) -> list[float]:
+    c = scenario.circle
+    return [float(c.center[0]), float(c.center[1]), float(c.radius), float(c.period),
+            float(scenario.elbow)]
+
+
+# ------------------------------------------------------------------------------ C side
+
+def c_header(spec: Spec, guid: str) -> str:
+    """``fj_fmu_vars.h``: value references, names, start values and bounds for the wrapper."""
+    vs = spec.variables
+    lines = ["/* The variables of this FMU, written by `fracjoint export fmu` from the same",
+             " * description as modelDescription.xml (fracjoint.codegen.fmu); do not edit. */",
+             "#ifndef FJ_FMU_VARS_H", "#define FJ_FMU_VARS_H", "",
+             '#include "fj_config.h"', f'#include "{EXTRA}.h"', "",
+             f'#define FJ_FMU_GUID "{guid}"',
+             "enum { FJ_FIXED = 0, FJ_TUNABLE = 1, FJ_INPUT = 2, FJ_OUTPUT = 3 };"]
+    lines += [f"#define {k} {v}" for k, v in sorted(spec.constants.items())]
+    lines += [f"#define {k} {v}" for k, v in sorted(spec.offsets.items())]
+    fns = ["fj_plant_rk4", "fj_motor_accel", "fj_fk", "fj_controller_exact",
+           "fj_controller_filtered", "fj_reference", "fj_fmu_gravity"]
+    sz = "0"
+    for f in fns:
+        sz = f"FJ_FMU_MAX({sz}, {f}_SZ_W)"
+    lines += ["#define FJ_FMU_MAX(a, b) ((a) > (b) ? (a) : (b))", f"#define FJ_FMU_SZ_W {sz}"]
+    iw = "0"
+    for f in fns:
+        iw = f"FJ_FMU_MAX({iw}, {f}_SZ_IW)"
+    lines += [f"#if {iw} > 64", '#error "integer work of a generated function exceeds 64"',
+              "#endif", ""]
+
+    def array(name, ctype, values):
+        body = ", ".join(values) if values else "0"
+        lines.append(f"static const {ctype} {name}[] = {{{body}}};")
+
+    array("fj_fmu_names", "char *const", [f'"{v.name}"' for v in vs])
+    array("fj_fmu_start", "double", [repr(v.start) for v in vs])
+    array("fj_fmu_causality", "int", [v.c_causality for v in vs])
+    array("fj_fmu_bound", "int", [str(BOUNDS.get(v.block, (0, 0))[1]) for v in vs])
+    array("fj_fmu_min", "double", [repr(float(BOUNDS.get(v.block, (0, 0))[0])) for v in vs])
+    for name, (ctype, values) in sorted(spec.tables.items()):
+        fmt = repr if ctype == "double" else str
+        array(name, ctype, [fmt(float(x) if ctype == "double" else int(x)) for x in values])
+    lines += ["", "#endif", ""]
+    return "\n".join(lines)
+
+
+def extra_sources(n: int) -> dict[str, bytes]:
+    """``fj_fmu_extra.c/.h``: the gravity term g(q, p) as CasADi C."""
+    g = derive_plant(n).gravity
+    q, p = ca.SX.sym("q", n), ca.SX.sym("p", layout.plant_params(n).size)
+    f = ca.Function("fj_fmu_gravity", [q, p], [g(q, p)], ["q", "p"], ["g"])
+    with tempfile.TemporaryDirectory() as tmp:
+        cg = ca.CodeGenerator(f"{EXTRA}.c", {"with_header": True})
+        cg.add(f)
+        cg.generate(tmp + "/")
+        return {name: (Path(tmp) / name).read_bytes() for name in (f"{EXTRA}.c", f"{EXTRA}.h")}
+
+
+def fmi_headers() -> Path:
+    """The FMI headers that FMPy ships (its ``c-code`` folder)."""
+    from fracjoint.derive.errors import require
+
+    fmpy = require("fmpy", "fmu")
+    return Path(fmpy.__file__).parent / "c-code"
+
+
+def sources(spec: Spec, generated: Path, guid: str, n: int) -> dict[str, bytes]:
+    """Every C file of the FMU's ``sources/`` folder, by name."""
+    files = {name: (generated / name).read_bytes()
+             for name in ("fj_model.c", "fj_model.h", "fj_config.h")}
+    for name in (*HARNESS, "fj_operator.h", "fj_closed_loop.h", WRAPPER):
+        files[name] = (HARNESS_DIR / name).read_bytes()
+    files.update(extra_sources(n))
+    files["fj_fmu_vars.h"] = c_header(spec, guid).encode()
+    headers = fmi_headers()
+    for name in ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h"):
+        files[name] = (headers / name).read_bytes()
+    return files
+
+
+C_UNITS = ("fj_model.c", "fj_operator.c", "fj_closed_loop.c", f"{EXTRA}.c", WRAPPER)
+
+
+def compile_library(files: dict[str, bytes], identifier: str) -> bytes:
+    """The shared library, compiled from relative paths (so the bytes do not depend on
+    where), with the project's strict flags."""
+    cc = compiler()
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, data in files.items():
+            (Path(tmp) / name).write_bytes(data)
+        objects = []
+        for src in C_UNITS:
+            extra = ["-Wno-unused-parameter"] if src in ("fj_model.c", f"{EXTRA}.c") else []
+            obj = src[:-2] + ".o"
+            _run_in(tmp, [cc, *STRICT, *OPTIMIZE, *extra, "-fPIC", "-I.", "-c", src, "-o", obj])
+            objects.append(obj)
+        _run_in(tmp, [cc, "-shared", "-o", f"{identifier}.so", *objects, "-lm"])
+        return (Path(tmp) / f"{identifier}.so").read_bytes()
+
+
+def _run_in(folder: str, cmd: list[str]) -> None:
+    proc = subprocess.run(cmd, cwd=folder, capture_output=True, text=True)
+    if proc.returncode != 0:
+        from fracjoint.derive.errors import EnvironmentFailure
+        raise EnvironmentFailure(f"the C compiler {cmd[0]} failed on the FMU sources",
+                                 "check the compiler installation (and CC)",
+                                 proc.stderr.strip()[-2000:])
+
+
+# ------------------------------------------------------------------------------ XML
+
+def model_description(spec: Spec, identifier: str, guid: str, scenario, files) -> str:
+    """``modelDescription.xml`` (FMI 2.0, Co-Simulation) from :func:`variables`."""
+    kind = spec.kind
+    state = "true" if kind != "closed-loop" else "false"
+    desc = {"plant": "the flexible-joint, electrically driven robot (RK4 inside)",
+            "controller": "the fractional PI^lambda voltage controller (sampled at dt)",
+            "closed-loop": "the controller and the plant in closed loop on the circle task"}[kind]
+    units = sorted({v.unit for v in spec.variables})
+    lines = ['<?xml version="1.0" encoding="UTF-8"?>',
+             '<fmiModelDescription fmiVersion="2.0"',
+             f"  modelName={quoteattr(identifier)}", f'  guid="{guid}"',
+             f"  description={quoteattr('fracjoint ' + kind + ': ' + desc)}",
+             '  generationTool="fracjoint"', '  variableNamingConvention="flat"',
+             '  numberOfEventIndicators="0">',
+             f'  <CoSimulation modelIdentifier="{identifier}" '
+             'canHandleVariableCommunicationStepSize="true" '
+             f'canGetAndSetFMUstate="{state}" canNotUseMemoryManagementFunctions="true">',
+             "    <SourceFiles>"]
+    lines += [f'      <File name="{name}"/>' for name in C_UNITS]
+    lines += ["    </SourceFiles>", "  </CoSimulation>", "  <UnitDefinitions>"]
+    lines += [f'    <Unit name="{u}"/>' for u in units]
+    lines += ["  </UnitDefinitions>", "  <LogCategories>",
+              '    <Category name="logStatusError" description="errors"/>',
+              "  </LogCategories>",
+              f'  <DefaultExperiment startTime="0.0" stopTime="{float(scenario.T)!r}" '
+              f'stepSize="{float(scenario.dt)!r}"/>', "  <ModelVariables>"]
+    for i, v in enumerate(spec.variables):
+        initial = ""
+        start = f' start="{v.start!r}"'
+        if v.causality == "output":
+            initial = ' initial="calculated"'
+            start = ""
+        elif v.causality == "parameter":
+            initial = ' initial="exact"'
+        bound = BOUNDS.get(v.block)
+        mn = f' min="{float(bound[0])!r}"' if bound else ""
+        lines.append(f'    <ScalarVariable name={quoteattr(v.name)} valueReference="{i}" '
+                     f'causality="{v.causality}" variability="{v.variability}"{initial} '
+                     f"description={quoteattr(v.description)}>")
+        lines.append(f'      <Real unit="{v.unit}"{mn}{start}/>')
+        lines.append("    </ScalarVariable>")
+    lines += ["  </ModelVariables>", "  <ModelStructure>", "    <Outputs>"]
+    outs = [i + 1 for i, v in enumerate(spec.variables) if v.causality == "output"]
+    lines += [f'      <Unknown index="{i}"/>' for i in outs]
+    lines += ["    </Outputs>", "    <InitialUnknowns>"]
+    lines += [f'      <Unknown index="{i}"/>' for i in outs]
+    lines += ["    </InitialUnknowns>", "  </ModelStructure>", "</fmiModelDescription>", ""]
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------ export
+
+def export_fmu(kind: str, scenario, out: Path, fmi: int = 2) -> Path:
+    """Write the ``kind`` FMU of ``scenario`` to ``out`` (a deterministic zip)."""
+    from fracjoint.derive.errors import require
+
+    require("fmpy", "fmu")
+    if fmi not in FMI_VERSIONS:
+        raise InputError("--fmi", "fmi", "2 (FMI 3 is not supported yet)", fmi)
+    out = Path(out)
+    if out.suffix != ".fmu":
+        raise InputError("--out", "out", "a file name ending in .fmu", str(out))
+    spec = variables(kind, scenario)
+    identifier = "fracjoint_" + kind.replace("-", "_")
+    generated = generated_dir(scenario.model)
+    draft = sources(spec, generated, "{00000000-0000-0000-0000-000000000000}",
+                    scenario.model.n)
+    h = hashlib.sha256()
+    for name in sorted(draft):
+        h.update(name.encode() + b"\0" + draft[name] + b"\0")
+    d = h.hexdigest()
+    guid = "{" + f"{d[:8]}-{d[8:12]}-{d[12:16]}-{d[16:20]}-{d[20:32]}" + "}"
+    files = sources(spec, generated, guid, scenario.model.n)
+    library = compile_library(files, identifier)
+    entries = {"modelDescription.xml": model_description(spec, identifier, guid, scenario,
+                                                         files).encode(),
+               f"binaries/linux64/{identifier}.so": library}
+    entries.update({f"sources/{name}": data for name, data in files.items()})
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    with zipfile.ZipFile(tmp, "w") as z:
+        for name in sorted(entries):
+            info = zipfile.ZipInfo(name, ZIP_TIME)
+            info.compress_type = zipfile.ZIP_DEFLATED
+            info.external_attr = (0o755 if name.endswith(".so") else 0o644) << 16
+            info.create_system = 3
+            z.writestr(info, entries[name], compresslevel=9)
+    tmp.replace(out)
+    return out
+
+
+def generated_dir(model) -> Path:
+    """Generated sources of the model's structure: the packaged ones for two links."""
+    import json
+
+    from .generate import default_generated_dir, generate
+
+    packaged = default_generated_dir()
+    if json.loads((packaged / "manifest.json").read_text())["model"]["links"] == model.n:
+        return packaged
+    folder = Path(tempfile.gettempdir()) / f"fracjoint-fmu-gen-{model.n}-{model.digest()[:12]}"
+    if not (folder / "manifest.json").is_file():
+        generate(model, folder)
+    return folder
+
+
+def variables_table(spec: Spec) -> str:
+    """A Markdown table of an FMU's variables (for the README)."""
+    rows = ["| name | causality | variability | unit | description |", "|---|---|---|---|---|"]
+    rows += [f"| `{v.name}` | {v.causality} | {v.variability} | {v.unit} | {v.description} |"
+             for v in spec.variables]
+    return "\n".join(rows)
