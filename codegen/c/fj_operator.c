@@ -5,6 +5,13 @@
 
 #define FJ_PI 3.14159265358979323846
 
+/* The kinds compiled in: all, unless FJ_KINDS (a mask of 1 << kind) names fewer; an
+ * embedded build keeps its own kind only, and the compiler drops the others as dead code. */
+#ifndef FJ_KINDS
+#define FJ_KINDS 0xF
+#endif
+#define FJ_HAS(kind) ((FJ_KINDS >> (kind)) & 1)
+
 /* ---- FJ_GL_FULL: block convolution ------------------------------------------------------
  * Sample k's history is acc[k] + sum_{base <= i < k} c_{k-i} u_i with base = k rounded down
  * to a multiple of B. When sample m-1 arrives and S = (lowest set bit of m) >= B, the square
@@ -342,7 +349,7 @@ long fj_operator_memory_size(const fj_operator *op, int channels)
 {
     switch (op->kind) {
     case FJ_GL_FULL:
-        return gl_full_size(op, channels);
+        return FJ_HAS(FJ_GL_FULL) ? gl_full_size(op, channels) : 0;
     case FJ_GL_SOE:
         return ((long)op->rows + op->terms) * channels;
     case FJ_FILTER:
@@ -356,7 +363,7 @@ void fj_operator_reset(const fj_operator *op, fj_real *mem, long *head, int chan
 {
     long i, size = fj_operator_memory_size(op, channels);
     *head = 0;
-    if (op->kind == FJ_GL_FULL) {
+    if (FJ_HAS(FJ_GL_FULL) && op->kind == FJ_GL_FULL) {
         gl_full_reset(op, mem, channels);
         return;
     }
@@ -385,18 +392,18 @@ void fj_operator_history(const fj_operator *op, const fj_real *mem, long head, i
 {
     long r = op->rows, j;
     int ch;
-    if (op->kind == FJ_GL_FULL) {
+    if (FJ_HAS(FJ_GL_FULL) && op->kind == FJ_GL_FULL) {
         gl_full_history(op, mem, head, channels, hist);
         return;
     }
     for (ch = 0; ch < channels; ++ch) {
-        if (op->kind == FJ_GL) {
+        if (FJ_HAS(FJ_GL) && op->kind == FJ_GL) {
             hist[ch] = ring_sum(op->c, mem + ch * r, r, head);
-        } else if (op->kind == FJ_GL_SOE) {
+        } else if (FJ_HAS(FJ_GL_SOE) && op->kind == FJ_GL_SOE) {
             long M = op->terms;
             const fj_real *m = mem + ch * (r + M), *b = op->c + r + 1 + M;
             hist[ch] = ring_sum(op->c, m, r, head) + dot(b, m + r, M);
-        } else {
+        } else if (FJ_HAS(FJ_FILTER)) {
             const fj_real *C = op->c + r * r + r, *m = mem + ch * r;
             fj_real sum = 0;
             for (j = 0; j < r; ++j) sum += C[j] * m[j];
@@ -410,16 +417,16 @@ void fj_operator_update(const fj_operator *op, fj_real *mem, long *head, int cha
 {
     long r = op->rows, i, j;
     int ch;
-    if (op->kind == FJ_GL_FULL) {
+    if (FJ_HAS(FJ_GL_FULL) && op->kind == FJ_GL_FULL) {
         gl_full_update(op, mem, head, channels, u);
         return;
     }
-    if (op->kind == FJ_GL) {
+    if (FJ_HAS(FJ_GL) && op->kind == FJ_GL) {
         *head = (*head + 1) % r;
         for (ch = 0; ch < channels; ++ch) mem[ch * r + *head] = u[ch];
         return;
     }
-    if (op->kind == FJ_GL_SOE) {
+    if (FJ_HAS(FJ_GL_SOE) && op->kind == FJ_GL_SOE) {
         long M = op->terms, next = (*head + 1) % r;
         const fj_real *rate = op->c + r + 1;
         for (ch = 0; ch < channels; ++ch) {
@@ -430,7 +437,7 @@ void fj_operator_update(const fj_operator *op, fj_real *mem, long *head, int cha
         *head = next;
         return;
     }
-    {
+    if (FJ_HAS(FJ_FILTER)) {
         const fj_real *A = op->c, *B = op->c + r * r;
         fj_real *scratch = mem + (long)channels * r;
         for (ch = 0; ch < channels; ++ch) {

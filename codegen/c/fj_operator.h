@@ -20,6 +20,7 @@
  *               rates r_1..r_M, gains b_1..b_M; memory per channel the ring, then the states.
  * `head` is the ring position (FJ_GL, FJ_GL_SOE) or the number of samples taken (FJ_GL_FULL).
  * No allocation: the caller passes all memory (fj_operator_memory_size reals).
+ * Compiling with -DFJ_KINDS=mask (bit 1 << kind per kind kept) leaves the other kinds out.
  */
 #ifndef FJ_OPERATOR_H
 #define FJ_OPERATOR_H
