@@ -18,6 +18,7 @@
 #include "fj_operator.h"
 
 #define FJ_FMU_CHUNK 256 /* rows per call of fj_advance */
+#define FJ_FMU_PI 3.14159265358979323846
 
 typedef struct {
     fmi2CallbackFunctions cb;
@@ -33,6 +34,7 @@ typedef struct {
     fj_real *work;                  /* harness workspace / operator memory */
     long work_size;
     fj_real *c1, *c2;               /* operator coefficients */
+    fj_real *q_ref;                 /* closed loop: the reference of the whole run */
     long heads[2];
     fj_real filt[FJ_N];
     fj_real x0[FJ_NX];
@@ -122,7 +124,8 @@ static fj_real *coefficients(fj_fmu *m, int which, long count)
     if (c == NULL) return NULL;
     c[0] = 1;
     for (j = 1; j < count; ++j) c[j] = c[j - 1] * (1.0 - (1.0 + alpha) / (double)j);
-    for (j = 0; j < count; ++j) c[j] *= pow(h, -alpha);
+    h = pow(h, -alpha);
+    for (j = 0; j < count; ++j) c[j] *= h;
 #else
     const double *table = which ? fj_fmu_c2 : fj_fmu_c1;
     (void)alpha; (void)h;
@@ -307,7 +310,7 @@ static fmi2Status step(fj_fmu *m, double h)
 static void publish(fj_fmu *m, const fj_real *row, const fj_real *tip, long k)
 {
     fj_real ext[FJ_FMU_NEXT];
-    double t = k * m->pb.dt, a = 2 * 3.14159265358979323846 * t / m->pb.traj[3];
+    double t = k * m->pb.dt, a = 2 * FJ_FMU_PI * t / m->pb.traj[3];
     int j;
     for (j = 0; j < FJ_NCOLS; ++j) ext[j] = row[j];
     for (j = 0; j < FJ_N; ++j) ext[FJ_NCOLS + j] = row[FJ_COL_E + j] + row[FJ_COL_Q + j];
@@ -342,12 +345,12 @@ static fmi2Status initialize(fj_fmu *m)
     casadi_real *res[3];
     double t0 = 0;
     fmi2Status s;
+    long i;
     int j;
     m->pb.dt = m->r[FJ_FMU_VR_DT];
     m->pb.steps = (long)floor((m->stop_time - m->start_time) / m->pb.dt + 0.5);
     m->pb.p = m->r + FJ_FMU_VR_P;
     m->pb.k = m->r + FJ_FMU_VR_K;
-    m->pb.q_ref = NULL;
     m->pb.ref_first = 0;
     for (j = 0; j < FJ_NTRAJ; ++j) m->pb.traj[j] = m->r[FJ_FMU_VR_TRAJ + j];
     for (j = 0; j < FJ_NZ; ++j) m->pb.z0[j] = fj_fmu_z0[j];
@@ -355,10 +358,24 @@ static fmi2Status initialize(fj_fmu *m)
     m->pb.record_every = 1;
     s = setup_operators(m, m->pb.steps + 1);
     if (s != fmi2OK) return s;
-    arg[0] = &t0; arg[1] = m->pb.traj; arg[2] = m->pb.z0; arg[3] = m->pb.p;
-    res[0] = q0; res[1] = x_d; res[2] = z;
-    if (call(fj_reference, arg, res)) return fail(m, "%s failed (%g)", 0, "fj_reference");
-    for (j = 0; j < FJ_N; ++j) q0[j] += m->r[FJ_FMU_VR_Q0OFF + j];
+    /* the reference of the whole run, before the loop (as the compiled backend does):
+     * the generated reference, seeded by the previous sample, angles unwrapped */
+    m->q_ref = (fj_real *)malloc((size_t)(m->pb.steps + 1) * FJ_N * sizeof(fj_real));
+    if (m->q_ref == NULL) return fail(m, "%s: out of memory (%g samples)",
+                                      (double)m->pb.steps, "reference");
+    for (j = 0; j < FJ_NZ; ++j) z[j] = m->pb.z0[j];
+    for (i = 0; i <= m->pb.steps; ++i) {
+        fj_real *q = m->q_ref + i * FJ_N, z_next[FJ_NZ];
+        t0 = i * m->pb.dt;
+        arg[0] = &t0; arg[1] = m->pb.traj; arg[2] = z; arg[3] = m->pb.p;
+        res[0] = q; res[1] = x_d; res[2] = z_next;
+        if (call(fj_reference, arg, res)) return fail(m, "%s failed (%g)", 0, "fj_reference");
+        for (j = 0; j < FJ_NZ; ++j) z[j] = z_next[j];
+        for (j = 0; j < FJ_N && i > 0; ++j)
+            q[j] += 2 * FJ_FMU_PI * floor((q[j - FJ_N] - q[j]) / (2 * FJ_FMU_PI) + 0.5);
+    }
+    m->pb.q_ref = m->q_ref;
+    for (j = 0; j < FJ_N; ++j) q0[j] = m->q_ref[j] + m->r[FJ_FMU_VR_Q0OFF + j];
     if (equilibrium(m->pb.p, q0, m->x0)) return fail(m, "%s failed (%g)", 0, "equilibrium");
     m->pb.x0 = m->x0;
     fj_begin(&m->pb, &m->st, m->work);
@@ -416,8 +433,8 @@ fmi2Component fmi2Instantiate(fmi2String name, fmi2Type type, fmi2String guid,
 
 static void release(fj_fmu *m)
 {
-    free(m->work); free(m->c1); free(m->c2);
-    m->work = m->c1 = m->c2 = NULL;
+    free(m->work); free(m->c1); free(m->c2); free(m->q_ref);
+    m->work = m->c1 = m->c2 = m->q_ref = NULL;
 }
 
 void fmi2FreeInstance(fmi2Component c)
