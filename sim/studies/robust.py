@@ -25,7 +25,7 @@ from fracjoint.derive.errors import InputError
 
 from ..analysis.certify import certify
 from ..analysis.region import _classify
-from ..analysis.stability import linear_loop
+from ..analysis.stability import linear_loop, margins
 from ..analysis.tune import (
     FREE_KEYS,
     Problem,
@@ -257,7 +257,8 @@ def _gain_map(tuned: Scenario, paper: Scenario, report: dict, box: Box, poses: n
     point = tuple(cert["worst_point"]["box"][r.label] for r in box.ranges)
     pose = np.array(cert["worst_point"]["pose"])
     at = tuned.updated(box.assignments(point))
-    joint = int(np.argmin(at.controller.Kp)) if at.model.n else 0
+    pms = [m["phase_margin_deg"] for m in margins(linear_loop(at, pose))]
+    joint = int(np.argmin([np.inf if m is None else m for m in pms]))
     kp0, ki0 = at.controller.Kp[joint], at.controller.Ki[joint]
     kps, kis = np.geomspace(kp0 / 10, kp0 * 10, size), np.geomspace(ki0 / 10, ki0 * 10, size)
     thetas = []
