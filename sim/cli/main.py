@@ -18,6 +18,7 @@ from fracjoint.derive.operators import OPERATOR_METHODS, OperatorSpec
 from fracjoint.derive.rational import DISCRETIZATIONS
 
 from ..core.simulate import BACKENDS, DEFAULT_BACKEND
+from .embed import add_embed
 from .export import add_export
 from .montecarlo import add_montecarlo
 from .stability import add_stability
@@ -331,6 +332,7 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
                 "generate": _add_generate(sub), "build": _add_build(sub),
                 "bench": _add_bench(sub), "stability": add_stability(sub, _scenario_options),
                 "tune": add_tune(sub, _scenario_options),
+                "embed": add_embed(sub, _scenario_options),
                 "export": add_export(sub, _scenario_options),
                 "montecarlo": add_montecarlo(sub, _scenario_options)}
     return parser, handlers
