@@ -114,18 +114,19 @@ def run_casadi(loop: ClosedLoop, progress: bool = True) -> Trace:
     """Step the CasADi closed-loop Function sample by sample (the reference backend).
 
     Full-memory GL keeps its history outside the Function: a block convolution per operator
-    (:meth:`ClosedLoop.history_streams`) writes each sample's history into the step's memory.
+    (:meth:`ClosedLoop.history_streams`) gives each sample's history, which goes into the
+    step with q_d (the step's memory holds it).
     """
     sc = loop.scenario
     n, steps, h, every = loop.n, sc.steps, sc.dt, record_every(sc)
     row = layout.output_row(n)
     nx = layout.state(n).size
-    step = _packed(loop.step)  # (x_next and the outputs in one column, x_next, mem_next)
-    streams = [(where, stream, row.slice(signal))
-               for where, stream, signal in loop.history_streams()]
-    # CasADi's Python calls cost most in conversions: values stay DM from step to step, and
-    # the constant inputs are converted once.
-    x, mem = ca.DM(loop.x0), ca.DM(loop.mem0)
+    streams = [(stream, row.slice(signal)) for _, stream, signal in loop.history_streams()]
+    # (x_next and the outputs in one column, x_next, the rest of the memory)
+    step, rest = _packed(loop.step, [where for where, _, _ in loop.history_streams()])
+    # CasADi's Python calls cost most in conversions: values stay DM from step to step, the
+    # constant inputs are converted once, and q_d and the histories are one input.
+    x, mem = ca.DM(loop.x0), ca.DM(loop.mem0[rest])
     p, gains, c1, c2, phi = (ca.DM(a) for a in (loop.p, loop.k, loop.c1, loop.c2, np.zeros(n)))
     recording, stats = Recording(n, recorded_rows(steps, every)), Stats()
     fk = derive_plant(n).fk
@@ -134,14 +135,14 @@ def run_casadi(loop: ClosedLoop, progress: bool = True) -> Trace:
     diverged, last, wall, cpu_s, state = False, None, 0.0, 0.0, loop.x0.copy()
     for ref in loop.reference_chunks(CHUNK):
         start, cpu, filled = time.perf_counter(), time.thread_time(), 0
-        q_d = ca.DM(ref.q.T)
+        q_d = None if streams else ca.DM(ref.q.T)
         for i in range(ref.q.shape[0]):
             k = ref.first + i
             if streams:
-                mem = np.array(mem.nonzeros())
-                for where, stream, _ in streams:
-                    mem[where] = stream.history()
-            packed, x_next, mem = step(x, mem, q_d[:, i], p, gains, c1, c2, phi, h)
+                q_in = np.concatenate([ref.q[i], *(stream.history() for stream, _ in streams)])
+            else:
+                q_in = q_d[:, i]
+            packed, x_next, mem = step(x, mem, q_in, p, gains, c1, c2, phi, h)
             res = np.array(packed.nonzeros())
             r = buf[i]
             r[:nx] = state
@@ -150,7 +151,7 @@ def run_casadi(loop: ClosedLoop, progress: bool = True) -> Trace:
             if k == steps:
                 last = k
                 break
-            for _, stream, sl in streams:
+            for stream, sl in streams:
                 stream.push(r[sl])
             state = res[:nx]
             if not np.all(np.isfinite(state)) or np.abs(state).max() > DIVERGENCE_LIMIT:
@@ -178,12 +179,37 @@ def run_casadi(loop: ClosedLoop, progress: bool = True) -> Trace:
                  t_end=steps_taken * h, steps=steps_taken, wall_s=wall, cpu_s=cpu_s)
 
 
-def _packed(step: ca.Function) -> ca.Function:
-    """``step`` as (x_next and the outputs in one column, x_next, mem_next)."""
+def _packed(step: ca.Function, streamed: list[slice]) -> tuple[ca.Function, np.ndarray]:
+    """``step`` as (x_next and the outputs in one column, x_next, mem_next) with q_d and the
+    ``streamed`` slices of the memory (backend-computed histories) as one input ``q_in``.
+
+    Returns the Function and the indices of the memory that still go in and out.
+    """
     args = step.mx_in()
-    out = step.call(args)
-    return ca.Function(f"{step.name()}_packed", args,
-                       [ca.vertcat(out[0], *[ca.vec(v) for v in out[2:]]), out[0], out[1]])
+    nm, n = args[1].numel(), args[2].numel()
+    keep = np.ones(nm, dtype=bool)
+    for sl in streamed:
+        keep[sl] = False
+    rest = np.flatnonzero(keep)
+    mem, q_in = ca.MX.sym("mem", rest.size), ca.MX.sym("q_in", n + nm - rest.size)
+    parts, used, taken = [], 0, 0  # the memory in order, contiguous pieces of mem and q_in
+    for start in range(nm):
+        if start and keep[start] == keep[start - 1]:
+            continue
+        stop = start + 1
+        while stop < nm and keep[stop] == keep[start]:
+            stop += 1
+        if keep[start]:
+            parts.append(mem[used:used + stop - start])
+            used += stop - start
+        else:
+            parts.append(q_in[n + taken:n + taken + stop - start])
+            taken += stop - start
+    out = step.call([args[0], ca.vertcat(*parts), q_in[:n], *args[3:]])
+    rest_next = out[1][ca.DM(rest.tolist())] if rest.size < nm else out[1]
+    f = ca.Function(f"{step.name()}_packed", [args[0], mem, q_in, *args[3:]],
+                    [ca.vertcat(out[0], *[ca.vec(v) for v in out[2:]]), out[0], rest_next])
+    return f, rest
 
 
 def _run_compiled(loop: ClosedLoop, progress: bool = True) -> Trace:

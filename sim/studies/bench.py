@@ -70,6 +70,8 @@ def long_runs() -> dict:
     fast = out["casadi_dt_1e-3"]
     out["casadi_gl_over_oustaloup_dt_1e-3_T_10"] = (fast["gl"]["10"]["wall_s"]
                                                     / fast["oustaloup"]["10"]["wall_s"])
+    out["casadi_gl_over_oustaloup_dt_1e-3_T_10_cpu"] = (fast["gl"]["10"]["cpu_s"]
+                                                        / fast["oustaloup"]["10"]["cpu_s"])
     return out
 
 
@@ -266,5 +268,6 @@ def long_table(long: dict) -> list[str]:
     rows += ["", "The CasADi backend at dt = 1e-4 and T = 100 s (1e6 steps, about two minutes "
              "per operator) is left out; its growth is shown at dt = 1e-3. CasADi gl over "
              "oustaloup, run time at dt = 1e-3, T = 10 s: "
-             f"{long['casadi_gl_over_oustaloup_dt_1e-3_T_10']:.2f}."]
+             f"{long['casadi_gl_over_oustaloup_dt_1e-3_T_10']:.2f} (processor time "
+             f"{long['casadi_gl_over_oustaloup_dt_1e-3_T_10_cpu']:.2f})."]
     return rows
