@@ -197,7 +197,8 @@ def test_a_recording_too_large_for_disk_is_refused_before_it_starts(monkeypatch,
     monkeypatch.setattr(resources, "free_disk", lambda folder: 10**6)
     monkeypatch.setattr(record, "IN_MEMORY_BYTES", 10**5)
     monkeypatch.setattr(resources, "IN_MEMORY_BYTES", 10**5)
-    monkeypatch.setattr(SIMULATE, "build_closed_loop", lambda sc: pytest.fail("it started"))
+    monkeypatch.setattr(sys.modules["fracjoint.sim.core.closed_loop"], "operators",
+                        lambda sc: pytest.fail("the run was being built"))
     assert main(["simulate", "--set", 'operator.method="oustaloup"']) == 2
     err = capsys.readouterr().err
     assert "simulation.record_every" in err and "MiB" in err and "free" in err

@@ -221,7 +221,13 @@ def whole_reference(scenario: Scenario) -> Reference:
 
 
 def build_closed_loop(scenario: Scenario) -> ClosedLoop:
-    """Assemble reference, initial state, parameters and the step Function of a scenario."""
+    """Assemble reference, initial state, parameters and the step Function of a scenario.
+
+    A run too large for this machine is refused first (:func:`.resources.check_resources`).
+    """
+    from .resources import check_resources  # it sizes what is built here
+
+    check_resources(scenario)
     model, ctrl = scenario.model, scenario.controller
     n = model.n
     try:

@@ -26,7 +26,7 @@ from fracjoint.derive.errors import InputError
 from .closed_loop import CHUNK, ClosedLoop, Trace, build_closed_loop
 from .io import write_atomic, write_json
 from .record import Recording, Stats, progress_bar, recorded_rows, recorded_samples
-from .resources import check_resources, free_disk, record_every
+from .resources import free_disk, record_every
 from .scenario import Scenario
 
 DIVERGENCE_LIMIT = 1e6
@@ -232,8 +232,7 @@ def simulate(scenario: Scenario, backend: str = DEFAULT_BACKEND, progress: bool 
     """
     if backend not in BACKENDS:
         raise InputError(None, "backend", "one of " + ", ".join(BACKENDS), backend)
-    check_resources(scenario)
-    loop = build_closed_loop(scenario)
+    loop = build_closed_loop(scenario)  # refuses a run too large for this machine first
     return result_from_trace(scenario, backend, BACKENDS[backend](loop, progress))
 
 
