@@ -185,8 +185,9 @@ _lock = threading.Lock()
 
 
 def _loop_functions(n: int) -> dict:
-    """Δ and the loop gains for n joints: compiled C where a compiler exists (bitwise the
-    CasADi expressions), else the CasADi virtual machine; kept per process."""
+    """Δ, the loop gains, and both at once (one pass over their shared terms) for n joints:
+    compiled C where a compiler exists (the CasADi expressions through its code generator),
+    else the CasADi virtual machine; kept per process."""
     with _lock:
         if n not in _functions:
             import casadi as ca
@@ -195,33 +196,38 @@ def _loop_functions(n: int) -> dict:
             from fracjoint.derive.stability import loop_functions
 
             fs = loop_functions(n)
+            w, theta = ca.SX.sym("w"), ca.SX.sym("theta", fs["delta"].size1_in(1))
+            both = ca.Function("delta_and_loop", [w, theta],
+                               [*fs["delta"](w, theta), *fs["loop"](w, theta)], {"cse": True})
+            fs = {"delta": fs["delta"], "loop": fs["loop"], "both": both}
             try:
-                lib = str(compile_functions([fs["delta"], fs["loop"]], f"fj_linear_loop_{n}"))
-                fs = {name: ca.external(name, lib) for name in ("delta", "loop")}
+                lib = str(compile_functions(list(fs.values()), f"fj_linear_loop_{n}"))
+                fs = {name: ca.external(f.name(), lib) for name, f in fs.items()}
             except EnvironmentFailure:
-                fs = {name: fs[name] for name in ("delta", "loop")}
+                pass
             _functions[n] = {"scalar": fs, "mapped": {}}
         return _functions[n]
 
 
-def _response(n: int, name: str, theta: np.ndarray, w: np.ndarray) -> np.ndarray:
+def _mapped(n: int, name: str, size: int):
     f = _loop_functions(n)
-    key = (name, w.size)
+    key = (name, size)
     mapped = f["mapped"].get(key)
     if mapped is None:
-        mapped = f["scalar"][name].map(w.size)
+        mapped = f["scalar"][name].map(size)
         if len(f["mapped"]) < 64:  # refinement passes bring a few sizes each
             f["mapped"][key] = mapped
-    re, im = mapped(w[None, :], theta)
-    out = np.asarray(re) + 1j * np.asarray(im)
-    return out.ravel() if name == "delta" else out
+    return mapped
 
 
-def _refined_delta(loop: LinearLoop, passes: int = 6) -> np.ndarray:
-    """Δ(jω) on the grid refined where the phase moves more than π/4 between points (the
-    refinement of :func:`fracjoint.sim.analysis.stability.refined_response`)."""
-    w = frequency_grid()
-    values = _response(loop.n, "delta", loop.theta, w)
+def _complex(re, im) -> np.ndarray:
+    return np.asarray(re) + 1j * np.asarray(im)
+
+
+def _refined_delta(loop: LinearLoop, w: np.ndarray, values: np.ndarray, passes: int = 6
+                   ) -> np.ndarray:
+    """Δ(jω) refined where the phase moves more than π/4 between points (the refinement of
+    :func:`fracjoint.sim.analysis.stability.refined_response`), from its values on ``w``."""
     for _ in range(passes):
         rough = np.flatnonzero(np.abs(np.diff(np.unwrap(np.angle(values)))) > np.pi / 4)
         if rough.size == 0:
@@ -229,16 +235,15 @@ def _refined_delta(loop: LinearLoop, passes: int = 6) -> np.ndarray:
         extra = np.concatenate([np.geomspace(w[k], w[k + 1], 18)[1:-1] for k in rough])
         w_new = np.concatenate([w, extra])
         order = np.argsort(w_new)
-        values = np.concatenate([values, _response(loop.n, "delta", loop.theta, extra)])[order]
+        more = _complex(*_mapped(loop.n, "delta", extra.size)(extra[None, :], loop.theta))
+        values = np.concatenate([values, more.ravel()])[order]
         w = w_new[order]
     return values
 
 
-def _min_phase_margin(loop: LinearLoop) -> float | None:
+def _min_phase_margin(loop: LinearLoop, w: np.ndarray, L: np.ndarray) -> float | None:
     """The smallest phase margin over the joints' crossovers (``stability check``'s
-    per-joint margins, minimised), None when no loop gain crosses 1."""
-    w = frequency_grid()
-    L = _response(loop.n, "loop", loop.theta, w)
+    per-joint margins, minimised), from L_j on ``w``; None when no |L_j| crosses 1."""
     scalar = _loop_functions(loop.n)["scalar"]["loop"]
 
     def at(x: float, j: int) -> complex:
@@ -260,8 +265,11 @@ def _min_phase_margin(loop: LinearLoop) -> float | None:
 def linear_verdict(loop: LinearLoop) -> dict:
     """MIMO verdict (zeros of Δ in Re s >= 0) and the smallest phase margin (NaN: none)."""
     lam1, lam2 = loop.lambdas
-    roots = round(float(winding(_refined_delta(loop), loop.n * (5 + lam1 + lam2))))
-    pm = _min_phase_margin(loop)
+    w = frequency_grid()
+    d_re, d_im, l_re, l_im = _mapped(loop.n, "both", w.size)(w[None, :], loop.theta)
+    delta = _complex(d_re, d_im).ravel()
+    roots = round(float(winding(_refined_delta(loop, w, delta), loop.n * (5 + lam1 + lam2))))
+    pm = _min_phase_margin(loop, w, _complex(l_re, l_im))
     return {"mimo_stable": roots == 0, "unstable_roots": int(roots),
             "min_phase_margin_deg": math.nan if pm is None else float(pm)}
 
