@@ -137,10 +137,19 @@ def robust_design(scenario: Scenario, box: Box, poses: np.ndarray, phase_margin:
             sc = problem.scenario(best.z)
             scored = [(worst_e_max(rows := simulate_set(sc, box, at)), rows, best, sc)]
         scored.sort(key=lambda item: item[0])
-        worst, rows, sol, tuned = scored[0]
+        t0 = time.perf_counter()
+        rejected = []
+        for candidate in scored:  # the best candidate the certificate accepts
+            worst, rows, sol, tuned = candidate
+            say(f"{kind}: certifying {points} points of the set")
+            cert = certify(tuned, box, len(poses), points)
+            if cert.stable:
+                break
+            rejected.append({"start": "tuned integer (λ1 = λ2 = 1)" if sol is None
+                             else sol.start, "worst_e_max": worst,
+                             "failures": cert.failures[:3]})
+        certify_s = time.perf_counter() - t0
         chosen[kind] = tuned
-        say(f"{kind}: certifying {points} points of the set")
-        cert = certify(tuned, box, len(poses), points)
         budget = problem.evaluations["objective"] + problem.evaluations["jacobian"]
         say(f"{kind}: brute-force grid search with the same budget ({budget} rollouts)")
         grid = grid_search(problem, budget)
@@ -152,7 +161,9 @@ def robust_design(scenario: Scenario, box: Box, poses: np.ndarray, phase_margin:
             "worst_e_max": worst, "scenario_file": name,
             "optimiser": {"starts": [_solution_json(problem, s) for s in solutions],
                           "chosen": "tuned integer (λ1 = λ2 = 1)" if sol is None else sol.start,
+                          "rejected_by_certificate": rejected,
                           "evaluations": dict(problem.evaluations), "seconds": optimiser_s},
+            "certificate_seconds": certify_s,
             "grid_search": {"points": grid["points"], "per_axis": grid["per_axis"],
                             "feasible": grid["feasible"], "gains": gains(
                                 problem.scenario(grid["z"])),
@@ -320,7 +331,12 @@ def report_text(report: dict) -> str:
         lines.append(f"- {kind}: optimiser {v['optimiser']['seconds']:.0f} s, "
                      f"{v['optimiser']['evaluations']['objective']} rollouts and "
                      f"{v['optimiser']['evaluations']['jacobian']} Jacobians; chosen start: "
-                     f"{v['optimiser']['chosen']}. A brute-force grid of {g['points']} points "
+                     f"{v['optimiser']['chosen']}"
+                     + "".join(f" (the certificate rejected the start '{r['start']}', worst "
+                               f"e_max {r['worst_e_max']:.4g} rad)"
+                               for r in v["optimiser"]["rejected_by_certificate"])
+                     + f"; certificate {v['certificate_seconds']:.0f} s. A brute-force grid of "
+                     f"{g['points']} points "
                      f"({g['per_axis']} per parameter, same budget) reaches worst e_max "
                      f"{_fmt(g['worst_e_max'])} rad"
                      + ("" if g["feasible"] else " (no grid point met the margin floor)") + ".")
@@ -336,14 +352,19 @@ def answer(report: dict) -> str:
     f, i = c["fractional"]["worst_e_max"], c["integer"]["worst_e_max"]
     gf = c["fractional"]["gains"]
     orders = f"λ1 = {gf['lambda1']:.3g}, λ2 = {gf['lambda2']:.3g}"
-    if f < i * (1 - 0.01):
-        return (f"**Does fractional order help?** Yes, modestly: tuned for the same set, the "
-                f"fractional controller ({orders}) has a worst-case e_max of {f:.4g} rad against "
-                f"{i:.4g} rad for the integer one ({100 * (1 - f / i):.1f}% lower).")
-    return (f"**Does fractional order help?** No, not measurably: tuned for the same set, the "
-            f"fractional controller ({orders}) reaches a worst-case e_max of {f:.4g} rad "
-            f"against {i:.4g} rad for the integer one (within 1%). The paper's comparison "
-            "favoured one or the other only because each set of gains suited one corner.")
+    gain = 1 - f / i if i > 0 else 0.0
+    if gain >= 0.10:
+        verdict = f"Yes: {100 * gain:.0f}% lower"
+    elif gain >= 0.01:
+        verdict = f"Only slightly: {100 * gain:.1f}% lower"
+    else:
+        verdict = "No, not measurably (within 1%)"
+    return (f"**Does fractional order help once both controllers are tuned for the same set?** "
+            f"{verdict}. The tuned fractional controller ({orders}) has a worst-case e_max of "
+            f"{f:.4g} rad against {i:.4g} rad for the tuned integer one. With the paper's "
+            f"gains each controller suited one corner of the set: fractional "
+            f"{report['paper']['fractional']['worst_e_max']:.3g} rad, integer "
+            f"{report['paper']['integer']['worst_e_max']:.3g} rad.")
 
 
 def _ranges(box: list[dict]) -> str:
