@@ -104,7 +104,7 @@ def _footprint(n: int, precision: str) -> dict:
     """Bytes the embedded controller step needs besides its arguments, per operator method.
 
     Sizes are those of the operators the default ``[operator]`` settings build (order N of
-    the rational methods); a filter keeps its states and an update scratch per joint, a
+    the rational methods); a filter keeps its states (modal form) per joint, a
     Grünwald–Letnikov window of L samples a ring buffer of L - 1 inputs per joint, gl-soe
     (λ = 0.5, default tolerance, dt = 1 ms, for the horizons named) its W - 1 exact inputs
     and M exponential states per joint whatever the length of the run, and full-memory GL
@@ -116,7 +116,7 @@ def _footprint(n: int, precision: str) -> dict:
     spec = OperatorSpec()
     operators = {m: make_operator(-0.5, 1e-3, OperatorSpec(method=m), 2) for m in METHODS}
     operators["integrator"] = FilterOperator.integrator(1e-3)
-    per_operator = {m: {"states": op.memory_rows, "memory": 2 * n * op.memory_rows * size,
+    per_operator = {m: {"states": op.memory_rows, "memory": n * op.memory_rows * size,
                         "coefficients": op.coefficients.size * size}
                     for m, op in operators.items()}
     for horizon in (10.0, 1e4):

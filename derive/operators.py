@@ -24,7 +24,14 @@ import numpy as np
 from scipy import signal
 
 from .gl import BlockConvolution, GLStream, gl_apply, gl_weights
-from .rational import DISCRETIZATIONS, METHODS, RationalApprox, StateSpace, rational_approx
+from .rational import (
+    DISCRETIZATIONS,
+    METHODS,
+    Modal,
+    RationalApprox,
+    StateSpace,
+    rational_approx,
+)
 from .soe import ExpSum, fit_tail
 
 OPERATOR_METHODS = ("gl", "gl-short", "gl-soe", *METHODS)
@@ -289,23 +296,31 @@ class SOEOperator(SampledOperator):
 
 
 class FilterOperator(SampledOperator):
-    """A sampled linear filter x+ = A x + B u, y = C x + D u (one state vector per channel).
+    """A sampled linear filter in modal (diagonal) form, one state per pole and channel:
 
-    Coefficients: A (row-major), B, C, D.
+        y = c . x + d u,   x_i <- x_i + (delta_i x_i + b_i u)
+
+    with delta_i = lambda_i - 1 (lambda_i the discrete pole), O(r) per sample
+    (:class:`~fracjoint.derive.rational.Modal`). Coefficients: delta (r), b (r), c (r), d.
+    ``ss`` is the same filter as dense matrices.
     """
 
-    def __init__(self, ss: StateSpace, alpha: float, h: float, name: str,
+    def __init__(self, modal: Modal, alpha: float, h: float, name: str,
                  approx: RationalApprox | None = None):
-        self.ss, self.alpha, self.h, self.name, self.approx = ss, float(alpha), float(h), name, \
-            approx
-        self.memory_rows = ss.order
-        self.coefficients = np.concatenate([m.ravel() for m in (ss.A, ss.B, ss.C, ss.D)])
+        self.modal, self.alpha, self.h, self.name, self.approx = modal, float(alpha), \
+            float(h), name, approx
+        self.memory_rows = modal.order
+        self.coefficients = np.concatenate([modal.delta, modal.b, modal.c, [modal.d]])
+
+    @property
+    def ss(self) -> StateSpace:
+        return self.modal.state_space()
 
     @classmethod
     def rational(cls, approx: RationalApprox, h: float, discretization: str = "tustin"
                  ) -> FilterOperator:
         """A rational approximation of s^α discretised for step ``h``."""
-        return cls(approx.discretize(h, discretization), approx.alpha, h,
+        return cls(approx.modal(h, discretization), approx.alpha, h,
                    approx.method.replace("-", "_"), approx)
 
     @classmethod
@@ -314,31 +329,28 @@ class FilterOperator(SampledOperator):
 
         It equals Grünwald–Letnikov at α = -1 (all weights 1) in a single state.
         """
-        one = np.ones((1, 1))
-        return cls(StateSpace(one, h * one, one, h * one), -1.0, h, "integrator")
+        return cls(Modal(np.zeros(1), np.array([h]), np.ones(1), h), -1.0, h, "integrator")
 
-    def _matrices(self, c):
-        n = self.memory_rows
-        A = ca.reshape(c[: n * n], n, n).T  # coefficients are row-major (numpy ravel)
-        return A, c[n * n: n * n + n], c[n * n + n: n * n + 2 * n].T, c[-1]
+    def _parts(self, c):
+        r = self.memory_rows
+        return c[:r], c[r:2 * r], c[2 * r:3 * r].T, c[3 * r]
 
     def gain_expression(self, c):
-        return c[-1]
+        return c[3 * self.memory_rows]
 
     def history_expression(self, mem, c):
-        _, _, C, _ = self._matrices(c)
+        _, _, C, _ = self._parts(c)
         return ca.mtimes(C, mem).T
 
     def update_expression(self, mem, u, c):
-        A, B, _, _ = self._matrices(c)
-        return ca.mtimes(A, mem) + ca.mtimes(B, u.T)
+        delta, b, _, _ = self._parts(c)
+        return mem + (ca.repmat(delta, 1, mem.shape[1]) * mem + ca.mtimes(b, u.T))
 
     def freqresp(self, w: np.ndarray) -> np.ndarray:
-        """Response of the sampled filter at z = e^{jωh}."""
-        ss, out = self.ss, []
-        for z in np.exp(1j * np.asarray(w, float) * self.h):
-            out.append((ss.C @ np.linalg.solve(z * np.eye(ss.order) - ss.A, ss.B) + ss.D)[0, 0])
-        return np.array(out)
+        """Response of the sampled filter at z = e^{jωh}: d + Σ c_i b_i / (z - 1 - delta_i)."""
+        z = np.exp(1j * np.asarray(w, float) * self.h)[:, None]
+        m = self.modal
+        return m.d + np.sum(m.c * m.b / (z - 1 - m.delta), axis=1)
 
 
 def make_operator(alpha: float, h: float, spec: OperatorSpec, horizon: int) -> SampledOperator:

@@ -14,9 +14,14 @@
 - ``matsuda``: Matsuda's continued-fraction interpolation of s^α at 4N+3 logarithmically
   spaced real points of the band (computed in extended precision with mpmath), degree 2N+1.
 
-All are stable, biproper or proper, with real poles; they are realised as a cascade of
-first-order sections (well conditioned over wide bands) and can be discretised by ZOH or
-by Tustin with prewarping at the band centre.
+All are stable, biproper or proper, with real poles; in continuous time they are realised as
+a cascade of first-order sections (well conditioned over wide bands). The sampled filter
+is their modal (diagonal) form, discretised by ZOH or by Tustin with prewarping at the
+band centre: one first-order state per pole, x_i <- x_i + (δ_i x_i + b_i u), y = Σ c_i x_i +
+d u, O(N) per sample. The poles are distinct and real and the residues share their sign
+(poles and zeros interlace), so the partial fractions add without cancellation; δ_i =
+λ_i - 1 keeps a slow pole's distance from 1 to full relative precision (in single precision
+too, where λ_i itself would round to within 6e-8 of 1).
 """
 
 from __future__ import annotations
@@ -45,6 +50,65 @@ class StateSpace:
     @property
     def order(self) -> int:
         return self.A.shape[0]
+
+
+@dataclass(frozen=True)
+class Modal:
+    """A sampled filter in modal form: x_i <- x_i + (delta_i x_i + b_i u), y = c . x + d u."""
+
+    delta: np.ndarray  # lambda_i - 1, lambda_i the discrete pole
+    b: np.ndarray
+    c: np.ndarray
+    d: float
+
+    @property
+    def order(self) -> int:
+        return self.delta.size
+
+    def state_space(self) -> StateSpace:
+        """The same filter as dense matrices (A = I + diag(delta))."""
+        r = self.order
+        return StateSpace(np.eye(r) + np.diag(self.delta), self.b.reshape(r, 1),
+                          self.c.reshape(1, r), np.array([[self.d]]))
+
+
+def residues(zeros, poles, gain):
+    """Partial fractions of gain Π (s - z_j) / Π (s - p_k) with distinct poles and at most
+    as many zeros as poles: (r_k, D) with H = D + Σ r_k / (s - p_k), in product form (the
+    entries may be numbers or CasADi expressions)."""
+    out = []
+    for k, p in enumerate(poles):
+        num = gain
+        for z in zeros:
+            num = num * (p - z)
+        den = 1.0
+        for i, q in enumerate(poles):
+            if i != k:
+                den = den * (p - q)
+        out.append(num / den)
+    return out, (gain if len(zeros) == len(poles) else 0.0)
+
+
+def tustin_step(band: tuple[float, float], h: float) -> float:
+    """Tustin's step, prewarped at the band centre sqrt(ωb ωh) when that is below Nyquist."""
+    wc = math.sqrt(band[0] * band[1])
+    return 2 * math.tan(wc * h / 2) / wc if wc * h < math.pi * 0.9 else h
+
+
+def modal_tustin(zeros, poles, gain, hw):
+    """(delta, b, c, d) of the Tustin discretisation (step ``hw``) of the modal form: for a
+    mode a/(s - p), m = 1 - hw p/2, delta = hw p/m, b = hw/m, c = a/m, d = D + Σ a hw/(2m)
+    (the bilinear transform of each state; entries may be CasADi expressions)."""
+    r, D = residues(zeros, poles, gain)
+    delta, b, c = [], [], []
+    d = D
+    for a, p in zip(r, poles, strict=True):
+        m = 1 - 0.5 * hw * p
+        delta.append(hw * p / m)
+        b.append(hw / m)
+        c.append(a / m)
+        d = d + 0.5 * a * (hw / m)
+    return delta, b, c, d
 
 
 @dataclass(frozen=True)
@@ -87,20 +151,34 @@ class RationalApprox:
         return StateSpace(A, B, C, D)
 
     def discretize(self, h: float, method: str = "tustin") -> StateSpace:
-        """Sampled filter with step ``h``: ``zoh`` (exact for held inputs) or ``tustin``.
-
-        Tustin is prewarped at the band centre sqrt(ωb ωh) when that is below Nyquist.
-        """
+        """The cascade of :meth:`state_space` sampled with step ``h`` as dense matrices:
+        ``zoh`` (exact for held inputs) or ``tustin`` (prewarped at the band centre when
+        that is below Nyquist). The sampled operator uses :meth:`modal` instead, the same
+        filter at O(N) per sample; this is the reference it is checked against."""
         ss = self.state_space()
         if method == "zoh":
             Ad, Bd, Cd, Dd, _ = cont2discrete((ss.A, ss.B, ss.C, ss.D), h, method="zoh")
         elif method == "tustin":
-            wc = np.sqrt(self.band[0] * self.band[1])
-            hw = 2 * np.tan(wc * h / 2) / wc if wc * h < np.pi * 0.9 else h
+            hw = tustin_step(self.band, h)
             Ad, Bd, Cd, Dd, _ = cont2discrete((ss.A, ss.B, ss.C, ss.D), hw, method="bilinear")
         else:
             raise ValueError(f"discretisation must be one of {DISCRETIZATIONS}")
         return StateSpace(Ad, Bd, Cd, Dd)
+
+    def modal(self, h: float, method: str = "tustin") -> Modal:
+        """The sampled filter in modal form: ``tustin`` (prewarped as :meth:`discretize`) or
+        ``zoh`` (exact for held inputs: delta = expm1(p h), b = delta/p, c = a, d = D)."""
+        zeros, poles = [float(z) for z in self.zeros], [float(p) for p in self.poles]
+        if method == "tustin":
+            delta, b, c, d = modal_tustin(zeros, poles, self.gain, tustin_step(self.band, h))
+        elif method == "zoh":
+            r, d = residues(zeros, poles, self.gain)
+            delta = [math.expm1(p * h) for p in poles]
+            b = [e / p for e, p in zip(delta, poles, strict=True)]
+            c = r
+        else:
+            raise ValueError(f"discretisation must be one of {DISCRETIZATIONS}")
+        return Modal(np.array(delta, float), np.array(b, float), np.array(c, float), float(d))
 
 
 def rational_approx(method: str, alpha: float, band: tuple[float, float], order: int
@@ -194,15 +272,16 @@ def _trim(a):
 
 
 def oustaloup_coefficients(alpha, band: tuple[float, float], order: int, h: float):
-    """The sampled Oustaloup filter's coefficients [A (row-major), B, C, D] as CasADi
-    expressions of the order ``alpha`` (SX or MX), so that the order can be a decision
-    variable with exact derivatives.
+    """The sampled Oustaloup filter's coefficients [delta, b, c, d] (the modal form of
+    ``FilterOperator``) as CasADi expressions of the order ``alpha`` (SX or MX), so that the
+    order can be a decision variable with exact derivatives.
 
-    Same filter as ``FilterOperator.rational(rational_approx("oustaloup", ...), h)``: the
-    cascade of :meth:`RationalApprox.state_space` (for |α| <= 1 the pole and zero
-    frequencies increase with k, so section k pairs pole k with zero k), discretised by
-    Tustin prewarped at the band centre. At α = ±1 it is still a filter (the band-limited
-    integrator or differentiator), which lets a tuner reach the integer law continuously.
+    Same filter and the same arithmetic as
+    ``FilterOperator.rational(rational_approx("oustaloup", ...), h)``: poles -ω_k and zeros
+    -ω'_k of the filter, their partial fractions, each mode discretised by Tustin prewarped
+    at the band centre. At α = ±1 it is still a filter (the band-limited integrator or
+    differentiator: every zero but one cancels a pole, whose residue is then zero), which
+    lets a tuner reach the integer law continuously.
     """
     import casadi as ca
 
@@ -210,23 +289,7 @@ def oustaloup_coefficients(alpha, band: tuple[float, float], order: int, h: floa
     M = 2 * order + 1
     ratio = wh / wb
     ks = range(-order, order + 1)
-    wz = [wb * ratio ** ((k + order + (1 - alpha) / 2) / M) for k in ks]
-    wp = [wb * ratio ** ((k + order + (1 + alpha) / 2) / M) for k in ks]
-    gain = wh**alpha
-    c = [z - p for z, p in zip(wz, wp, strict=True)]  # pole -wp, zero -wz: c = p - z
-    A = ca.SX.zeros(M, M) if isinstance(alpha, ca.SX) else ca.MX.zeros(M, M)
-    for k in range(M):
-        A[k, k] = -wp[k]
-        for j in range(k):
-            A[k, j] = c[j]
-    B = ca.vertcat(*([gain] * M))
-    C = ca.horzcat(*c)
-    wc = math.sqrt(wb * wh)
-    hw = 2 * math.tan(wc * h / 2) / wc if wc * h < math.pi * 0.9 else h
-    I = ca.DM.eye(M)
-    left = I - 0.5 * hw * A
-    Ad = ca.solve(left, I + 0.5 * hw * A)
-    Bd = ca.solve(left, hw * B)
-    Cd = ca.solve(left.T, C.T).T
-    Dd = gain + 0.5 * ca.mtimes(C, Bd)
-    return ca.vertcat(ca.vec(Ad.T), Bd, ca.vec(Cd), Dd)
+    zeros = [-(wb * ratio ** ((k + order + (1 - alpha) / 2) / M)) for k in ks]
+    poles = [-(wb * ratio ** ((k + order + (1 + alpha) / 2) / M)) for k in ks]
+    delta, b, c, d = modal_tustin(zeros, poles, wh**alpha, tustin_step((wb, wh), h))
+    return ca.vertcat(*delta, *b, *c, d)

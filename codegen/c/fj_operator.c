@@ -352,9 +352,7 @@ long fj_operator_memory_size(const fj_operator *op, int channels)
         return FJ_HAS(FJ_GL_FULL) ? gl_full_size(op, channels) : 0;
     case FJ_GL_SOE:
         return ((long)op->rows + op->terms) * channels;
-    case FJ_FILTER:
-        return (long)op->rows * channels * 2;  /* a filter update needs a scratch copy */
-    default:
+    default:  /* FJ_GL: the ring; FJ_FILTER: the states */
         return (long)op->rows * channels;
     }
 }
@@ -373,7 +371,7 @@ void fj_operator_reset(const fj_operator *op, fj_real *mem, long *head, int chan
 fj_real fj_operator_gain(const fj_operator *op)
 {
     if (op->kind != FJ_FILTER) return op->c[0];
-    return op->c[(long)op->rows * op->rows + 2L * op->rows];  /* D */
+    return op->c[3L * op->rows];  /* d */
 }
 
 /* c_j weighs the input j steps back: the newest sits at `head`, older ones at head-1 .. 0
@@ -404,7 +402,7 @@ void fj_operator_history(const fj_operator *op, const fj_real *mem, long head, i
             const fj_real *m = mem + ch * (r + M), *b = op->c + r + 1 + M;
             hist[ch] = ring_sum(op->c, m, r, head) + dot(b, m + r, M);
         } else if (FJ_HAS(FJ_FILTER)) {
-            const fj_real *C = op->c + r * r + r, *m = mem + ch * r;
+            const fj_real *C = op->c + 2 * r, *m = mem + ch * r;
             fj_real sum = 0;
             for (j = 0; j < r; ++j) sum += C[j] * m[j];
             hist[ch] = sum;
@@ -437,17 +435,11 @@ void fj_operator_update(const fj_operator *op, fj_real *mem, long *head, int cha
         *head = next;
         return;
     }
-    if (FJ_HAS(FJ_FILTER)) {
-        const fj_real *A = op->c, *B = op->c + r * r;
-        fj_real *scratch = mem + (long)channels * r;
+    if (FJ_HAS(FJ_FILTER)) {  /* modal form: x_i += delta_i x_i + b_i u, as CasADi has it */
+        const fj_real *delta = op->c, *B = op->c + r;
         for (ch = 0; ch < channels; ++ch) {
             fj_real *x = mem + ch * r;
-            for (i = 0; i < r; ++i) {
-                fj_real sum = 0;  /* same summation order as CasADi: A x, then + B u */
-                for (j = 0; j < r; ++j) sum += A[i * r + j] * x[j];
-                scratch[i] = sum + B[i] * u[ch];
-            }
-            for (i = 0; i < r; ++i) x[i] = scratch[i];
+            for (i = 0; i < r; ++i) x[i] = x[i] + (delta[i] * x[i] + B[i] * u[ch]);
         }
     }
 }

@@ -4,9 +4,10 @@
  * Four kinds (fj_operator in fj_config.h) cover every method of fracjoint.derive.operators:
  *   FJ_GL       Grunwald-Letnikov on a window: coefficients c_0..c_{L-1}; memory is a ring
  *               buffer of the last L-1 inputs per channel (gl-short).
- *   FJ_FILTER   a sampled linear filter x+ = A x + B u, y = C x + D u (Oustaloup, refined
- *               Oustaloup, Matsuda, and the exact integrator of the integer controller);
- *               coefficients are A (row-major), B, C, D; memory is one state vector per
+ *   FJ_FILTER   a sampled linear filter in modal form, x_i <- x_i + (delta_i x_i + b_i u),
+ *               y = c . x + d u (Oustaloup, refined Oustaloup, Matsuda, and the exact
+ *               integrator of the integer controller), O(rows) per sample; coefficients
+ *               are delta (rows), b (rows), c (rows), d; memory is one state vector per
  *               channel.
  *   FJ_GL_FULL  Grunwald-Letnikov, full memory (gl): coefficients c_0..c_{N-1} for a run of
  *               N = rows + 1 samples; the history is the exact full sum by block convolution

@@ -60,7 +60,7 @@ static int read_operator(FILE *in, const char *name, fj_operator *op, fj_real **
              && (terms & (terms - 1)) == 0 && terms < 1073741824L)
         op->kind = FJ_GL_FULL;
     else if (strcmp(kind, "gl_soe") == 0 && count == rows + 1 + 2 * terms) op->kind = FJ_GL_SOE;
-    else if (strcmp(kind, "filter") == 0 && count == rows * rows + 2 * rows + 1)
+    else if (strcmp(kind, "filter") == 0 && count == 3 * rows + 1)  /* modal form */
         op->kind = FJ_FILTER;
     else return 1;
     *coef = malloc(sizeof(fj_real) * (size_t)count);
