@@ -257,7 +257,11 @@ class CallGraph:
 def call_graph(elf: Elf, stack_usage: dict[str, tuple[int, str]]) -> CallGraph:
     """The call graph of ``elf`` with each function's frame (``.su`` first, else decoded)."""
     functions = elf.functions()
-    starts = {addr: name for name, (addr, _) in functions.items()}
+    starts: dict[int, str] = {}
+    for name, (addr, _) in sorted(functions.items()):  # aliases: the plainest name wins
+        if addr not in starts or _plainer(name, starts[addr]):
+            starts[addr] = name
+    functions = {name: span for name, span in functions.items() if starts[span[0]] == name}
     spans = sorted((addr, addr + size, name) for name, (addr, size) in functions.items())
     code = elf.code_ranges()
 
@@ -296,6 +300,19 @@ def call_graph(elf: Elf, stack_usage: dict[str, tuple[int, str]]) -> CallGraph:
             if dec.dynamic:
                 unknown[name] = "frame lowered by a register amount"
     return CallGraph(calls, tails, frames, source, unknown)
+
+
+def _plainer(a: str, b: str) -> bool:
+    """Whether alias ``a`` names a function better than ``b``: no dots, no leading
+    underscores, an unsuffixed libm name (fmax over fmaxl), then the shorter."""
+    def rank(name: str) -> tuple:
+        return ("." in name, name.startswith("_"), name.endswith("l") and name[:-1] in _LIBM,
+                len(name), name)
+    return rank(a) < rank(b)
+
+
+_LIBM = {"fmax", "fmin", "fabs", "sqrt", "floor", "ceil", "trunc", "round", "fma", "fmod",
+         "sin", "cos", "tan", "exp", "exp2", "log", "log2", "log10"}
 
 
 @dataclass(frozen=True)
