@@ -153,22 +153,30 @@ BATCH_RUNS, STUDY_SAMPLES = 400, 1000
 def batch_figures(runs: int = BATCH_RUNS, samples: int = STUDY_SAMPLES) -> dict:
     """Batches of compiled runs (paper scenario, oustaloup, dt = 1e-3, T = 10 s, Ki swept)
     through the batch layer: runs/s on 1 worker (this process) and on 2 local worker
-    processes, runs per processor-second of the 1-worker batch, the scaling 1 -> 2 against
-    linear; and a Monte Carlo study (estimate factor and payload) in samples/s on all cores.
+    processes, from wall time and from processor time (this process and its workers), the
+    scaling 1 -> 2 against linear; and a Monte Carlo study (estimate factor and payload) in
+    samples/s on all cores. The load average is recorded: on a machine shared with other
+    jobs the wall-time figures say more about them than about the batch.
     """
+    import os
+    import resource
+
     from ..analysis.montecarlo import Study, evaluate_chunk, parse_distributions
     from ..core.batch import map_chunks, run_metrics
+
+    def cpu() -> float:
+        own = resource.getrusage(resource.RUSAGE_SELF)
+        kids = resource.getrusage(resource.RUSAGE_CHILDREN)  # workers, once reaped
+        return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
     sc = load_scenario(overrides=['operator.method="oustaloup"'])
     scenarios = [sc.updated({"controller.Ki": float(v)}) for v in np.linspace(0.3, 0.7, runs)]
     run_metrics(scenarios[:2], "compiled", workers=1, progress=False)  # library, kept pieces
-    rates, cpu_per_run = {}, None
+    wall, proc = {}, {}
     for workers in (1, 2):
-        start, cpu = time.perf_counter(), time.process_time()
+        start, used = time.perf_counter(), cpu()
         run_metrics(scenarios, "compiled", workers=workers, progress=False, scheduler="")
-        rates[workers] = runs / (time.perf_counter() - start)
-        if workers == 1:
-            cpu_per_run = (time.process_time() - cpu) / runs
+        wall[workers], proc[workers] = time.perf_counter() - start, cpu() - used
     study = Study(sc, parse_distributions({
         "uniform": ["controller.estimates.Jm+controller.estimates.Bm+controller.estimates.K"
                     "=0.2:1.8"], "lognormal": ["model.scale.m=1:0.2"]}), seed=0)
@@ -176,21 +184,25 @@ def batch_figures(runs: int = BATCH_RUNS, samples: int = STUDY_SAMPLES) -> dict:
     start = time.perf_counter()
     map_chunks(evaluate_chunk, study, list(range(samples)), progress=False, scheduler="")
     study_s = time.perf_counter() - start
-    return {"runs": runs, "runs_per_s": {str(w): r for w, r in rates.items()},
-            "runs_per_cpu_s": 1.0 / cpu_per_run, "scaling_1_to_2": rates[2] / (2 * rates[1]),
+    return {"runs": runs, "runs_per_s": {str(w): runs / t for w, t in wall.items()},
+            "runs_per_cpu_s": {str(w): runs / t for w, t in proc.items()},
+            "scaling_1_to_2": wall[1] / (2 * wall[2]),
+            "cpu_efficiency_1_to_2": proc[1] / proc[2],
             "study_samples": samples, "study_s": study_s,
-            "study_samples_per_s": samples / study_s}
+            "study_samples_per_s": samples / study_s, "load_average": os.getloadavg()[0]}
 
 
 def batch_table(b: dict) -> list[str]:
-    r = b["runs_per_s"]
+    r, c = b["runs_per_s"], b["runs_per_cpu_s"]
     return [f"Batches ({b['runs']} compiled runs of the paper scenario with oustaloup, dt = 1e-3, "
-            f"through the batch layer): {r['1']:.0f} runs/s on one worker "
-            f"({b['runs_per_cpu_s']:.0f} per processor-second), {r['2']:.0f} runs/s on two "
-            f"local workers, {100 * b['scaling_1_to_2']:.0f}% of linear scaling. Monte Carlo "
-            f"(linear verdict and compiled run per sample, {b['study_samples']} samples on "
-            f"all cores): {b['study_samples_per_s']:.0f} samples/s, so a 10,000-sample study "
-            f"takes about {10000 / b['study_samples_per_s'] / 60:.1f} min."]
+            f"through the batch layer): {r['1']:.0f} runs/s on one worker, {r['2']:.0f} on "
+            f"two local workers, {100 * b['scaling_1_to_2']:.0f}% of linear scaling; per "
+            f"processor-second {c['1']:.0f} runs on one worker and {c['2']:.0f} on two "
+            f"({100 * b['cpu_efficiency_1_to_2']:.0f}%: what two workers cost beyond one). "
+            f"Monte Carlo (linear verdict and compiled run per sample, {b['study_samples']} "
+            f"samples on all cores): {b['study_samples_per_s']:.0f} samples/s, so a "
+            f"10,000-sample study takes about {10000 / b['study_samples_per_s'] / 60:.1f} min. "
+            f"Load average {b['load_average']:.1f} during the figures."]
 
 
 def bench(numpy_steps: int = 1000) -> dict:
