@@ -223,6 +223,7 @@ def plot_study(cols: dict[str, np.ndarray], study: Study, out: Path) -> list[str
         if y_key == "e_max" and np.all(y[np.isfinite(y)] > 0):
             ax.set_yscale("log")
         ax.legend(fontsize=8)
+        fig.tight_layout()
         name = f"{y_key}_vs_{_slug(d.label)}.png"
         save_figure(out / name, fig)
         names.append(name)
