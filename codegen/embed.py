@@ -71,7 +71,7 @@ GENERATED_WARNINGS = ["-Wno-unused-parameter"]  # CasADi's Functions take unused
 TARGET_FLAGS = ["-ffreestanding", "-ffunction-sections", "-fdata-sections",
                 "-fomit-frame-pointer", "-fno-unwind-tables", "-fno-asynchronous-unwind-tables",
                 "-fno-common"]
-SOURCES = ("fj_controller.c", "fj_operator.c", "fje_params.c", "fje_step.c")
+SOURCES = ("fje_unit.c",)  # includes fj_controller.c, fj_operator.c, fje_params.c, fje_step.c
 FIRMWARE = "fje_firmware.c"
 HOST = "fje_host.c"
 # What zig's compiler runtime offers besides arithmetic helpers (include/math.h), in
@@ -152,7 +152,7 @@ class OperatorData:
         if self.kind == "gl_soe":
             return (self.rows + self.terms) * channels
         if self.kind == "filter":
-            return 2 * self.rows * channels
+            return self.rows * channels
         return self.rows * channels
 
 
@@ -244,7 +244,7 @@ def write_sources(ctl: ControllerData, precision: str, folder: Path) -> Path:
         b'#include "fj_model.h"', b'#include "fj_controller.h"')
     for name in ("fj_operator.c", "fj_operator.h"):
         files[name] = (HARNESS_DIR / name).read_bytes()
-    for name in ("fje.h", "fje_step.c", FIRMWARE, HOST, "fje.ld"):
+    for name in ("fje.h", "fje_step.c", "fje_unit.c", FIRMWARE, HOST, "fje.ld"):
         files[name] = (EMBED_DIR / name).read_bytes()
     files["include/math.h"] = (INCLUDE_DIR / "math.h").read_bytes()
     for name, data in files.items():
@@ -258,7 +258,7 @@ def _flags(ctl: ControllerData, precision: str, src: Path, name: str) -> list[st
              str(src / "include")]
     if precision == "float":
         flags.append("-Wdouble-promotion")
-    if name == "fj_controller.c":
+    if name == "fje_unit.c":  # it includes CasADi's fj_controller.c
         flags += GENERATED_WARNINGS
     return flags
 
