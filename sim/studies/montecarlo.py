@@ -219,7 +219,10 @@ def plot_study(cols: dict[str, np.ndarray], study: Study, out: Path) -> list[str
             if diverged.any():
                 ax.scatter(x[mask & diverged], y[mask & diverged], s=14, marker="x",
                            color=color, label=name + ", diverged")
-        ax.set(xlabel=d.label, ylabel=y_label, title=f"{y_key} against {d.label} ({d.kind})")
+        short = "+".join(k.split(".", 1)[-1] for k in d.keys)
+        ax.set(xlabel=d.label, ylabel=y_label)
+        ax.set_title(f"{y_key} against {short} ({d.kind})", fontsize=10)
+        ax.xaxis.label.set_fontsize(8 if len(d.label) > 50 else 10)
         if y_key == "e_max" and np.all(y[np.isfinite(y)] > 0):
             ax.set_yscale("log")
         ax.legend(fontsize=8)
