@@ -28,6 +28,7 @@ from typing import Any
 
 from fracjoint.derive.errors import EnvironmentFailure, InputError
 
+from .cluster import cluster_workers, connect, run_on_cluster, scheduler_address
 from .scenario import Scenario
 from .simulate import DEFAULT_BACKEND, SimResult
 
@@ -97,47 +98,40 @@ def map_chunks(task: Task, shared: Any, items: Sequence, *, scheduler: str | Non
     address; None reads ``FRACJOINT_SCHEDULER``; without either (or with "") the batch runs
     on ``workers`` local processes (default: all cores; one runs in this process).
     """
-    from .cluster import scheduler_address
-
     address, source = scheduler_address(scheduler, source)
     items = list(items)
     results: list = [None] * len(items)
     if not items:
         return results
-    if address is not None:
-        from .cluster import cluster_workers, connect
-
-        client = connect(address, source)
-        try:
-            size = chunk or chunk_size(len(items), cluster_workers(client))
-            chunks = _split(len(items), size)
-            bar = _Progress(len(items), unit, progress)
-            try:
-                from .cluster import run_on_cluster
-
-                for i, reply in run_on_cluster(client, _guarded, task, shared, items, chunks):
-                    _deliver(chunks[i], _unwrap(reply), results, on_chunk, bar)
-            finally:
-                bar.close()
-        finally:
-            client.close()
-        return results
-    workers = max(1, workers or default_workers())
-    chunks = _split(len(items), chunk or chunk_size(len(items), workers))
-    workers = min(workers, len(chunks))
     bar = _Progress(len(items), unit, progress)
     try:
-        if workers == 1:
+        if address is not None:
+            _on_cluster(address, source, task, shared, items, chunk, results, on_chunk, bar)
+            return results
+        workers = max(1, workers or default_workers())
+        chunks = _split(len(items), chunk or chunk_size(len(items), workers))
+        if min(workers, len(chunks)) == 1:
             for idx in chunks:
-                _deliver(idx, _unwrap(_guarded(task, shared, [items[i] for i in idx])), results,
-                         on_chunk, bar)
-        else:
-            if prepare is not None:
-                prepare()
-            _local(task, shared, items, chunks, workers, results, on_chunk, bar)
+                reply = _guarded(task, shared, [items[i] for i in idx])
+                _deliver(idx, _unwrap(reply), results, on_chunk, bar)
+            return results
+        if prepare is not None:
+            prepare()
+        _local(task, shared, items, chunks, min(workers, len(chunks)), results, on_chunk, bar)
+        return results
     finally:
         bar.close()
-    return results
+
+
+def _on_cluster(address: str, source: str, task: Task, shared: Any, items: list,
+                chunk: int | None, results: list, on_chunk, bar: _Progress) -> None:
+    client = connect(address, source)
+    try:
+        chunks = _split(len(items), chunk or chunk_size(len(items), cluster_workers(client)))
+        for i, reply in run_on_cluster(client, _guarded, task, shared, items, chunks):
+            _deliver(chunks[i], _unwrap(reply), results, on_chunk, bar)
+    finally:
+        client.close()
 
 
 def _split(total: int, size: int) -> list[list[int]]:
