@@ -139,6 +139,19 @@ def count_instructions(code: bytes) -> int:
     return n
 
 
+def it_covered(code: bytes) -> int:
+    """Instructions that IT instructions in a run of code make conditional (each IT covers
+    up to four; those whose condition fails still issue on the Cortex-M4)."""
+    n = i = 0
+    while i + 1 < len(code):
+        hw = code[i] | code[i + 1] << 8
+        if hw & 0xFF00 == 0xBF00 and hw & 0xF:  # IT (a zero mask is a hint: NOP and kin)
+            mask = hw & 0xF
+            n += 4 - (mask & -mask).bit_length() + 1
+        i += 4 if is_wide(hw) else 2
+    return n
+
+
 def _sext(value: int, bits: int) -> int:
     return value - (1 << bits) if value >> (bits - 1) & 1 else value
 
@@ -248,10 +261,12 @@ class CallGraph:
     frames: dict[str, int]
     frame_source: dict[str, str]  # "su" (compiler) or "code" (decoded instructions)
     unknown: dict[str, str]  # functions whose frame is unbounded, and why
+    decoded: dict[str, int]  # every function's frame as decoded from its code (a check)
 
     def to_json(self) -> dict:
         return {"calls": self.calls, "tails": self.tails, "frames": self.frames,
-                "frame_source": self.frame_source, "unknown": self.unknown}
+                "frame_source": self.frame_source, "unknown": self.unknown,
+                "decoded_frames": self.decoded}
 
 
 def call_graph(elf: Elf, stack_usage: dict[str, tuple[int, str]]) -> CallGraph:
@@ -273,7 +288,7 @@ def call_graph(elf: Elf, stack_usage: dict[str, tuple[int, str]]) -> CallGraph:
                 return name
         return None
 
-    calls, tails, frames, source, unknown = {}, {}, {}, {}, {}
+    calls, tails, frames, source, unknown, decoded = {}, {}, {}, {}, {}, {}
     for name, (addr, size) in sorted(functions.items()):
         dec = Decoded()
         for lo, hi in code:
@@ -288,6 +303,7 @@ def call_graph(elf: Elf, stack_usage: dict[str, tuple[int, str]]) -> CallGraph:
         calls[name] = sorted({owner(t) or f"{t:#x}" for t in dec.calls})
         tails[name] = sorted({owner(t) or f"{t:#x}" for t in dec.jumps
                               if not addr <= t < addr + size})
+        decoded[name] = dec.frame
         if dec.indirect:
             unknown[name] = "indirect branch: " + ", ".join(dec.indirect)
         if name in stack_usage:
@@ -299,7 +315,7 @@ def call_graph(elf: Elf, stack_usage: dict[str, tuple[int, str]]) -> CallGraph:
             frames[name], source[name] = dec.frame, "code"
             if dec.dynamic:
                 unknown[name] = "frame lowered by a register amount"
-    return CallGraph(calls, tails, frames, source, unknown)
+    return CallGraph(calls, tails, frames, source, unknown, decoded)
 
 
 def _plainer(a: str, b: str) -> bool:

@@ -28,7 +28,7 @@ import numpy as np
 from fracjoint.derive.errors import EnvironmentFailure, require
 
 from .build import STRICT, cache_dir, compiler
-from .elf import Elf, decode, is_wide
+from .elf import Elf, decode, is_wide, it_covered
 from .embed import EMBED_DIR
 
 TAPE, TAPE_OUT = 0x60000000, 0x68000000  # fje_firmware.c
@@ -52,6 +52,7 @@ class Emulation:
     total_instructions: int
     stack_high_water: int  # bytes below the initial stack pointer ever written
     per_instruction_check: int | None = None  # instructions counted one by one (if asked)
+    it_conditional: int | None = None  # of the counted ones, those an IT made conditional
 
 
 class _Counter(ctypes.Structure):
@@ -132,10 +133,11 @@ def call_sites(elf: Elf, target: str) -> list[int]:
 
 
 def run(elf_path: Path, inputs: np.ndarray, nout: int, cpu: str = "UC_CPU_ARM_CORTEX_M4",
-        count_each: bool = False) -> Emulation:
+        count_each: bool = False, hooks: tuple = ()) -> Emulation:
     """Boot the firmware, feed it ``inputs`` (samples x FJE_NIN, its precision's dtype) and
     collect its outputs; ``count_each`` also counts the instructions one by one with a
-    per-instruction hook (slow), as a check of the block counts."""
+    per-instruction hook (slow), as a check of the block counts; ``hooks`` are more
+    (unicorn hook type, callback) pairs to watch the run with."""
     uc_mod = require("unicorn", "embedded")
     arm = require("unicorn.arm_const", "embedded")
     elf = Elf(elf_path)
@@ -185,11 +187,18 @@ def run(elf_path: Path, inputs: np.ndarray, nout: int, cpu: str = "UC_CPU_ARM_CO
         uc.emu_stop()
 
     mu.hook_add(uc_mod.UC_HOOK_CODE, on_fault, begin=fault, end=fault)
-    each = [0]
+    each, conditional = [0], [0]
     if count_each:
         def on_code(uc, address, size, _):
             each[0] += 1
+
+        def on_block(uc, address, size, _):
+            conditional[0] += it_covered(bytes(uc.mem_read(address, size)))
+
         mu.hook_add(uc_mod.UC_HOOK_CODE, on_code)
+        mu.hook_add(uc_mod.UC_HOOK_BLOCK, on_block)
+    for kind, callback in hooks:
+        mu.hook_add(kind, callback)
     sp, pc = struct.unpack("<II", vectors[:8])
     mu.reg_write(arm.UC_ARM_REG_SP, sp)
     try:
@@ -209,4 +218,4 @@ def run(elf_path: Path, inputs: np.ndarray, nout: int, cpu: str = "UC_CPU_ARM_CO
     never_written = len(stack_area) - len(stack_area.lstrip(bytes([FILL])))
     return Emulation(outputs.reshape(samples, nout).copy(), steps, int(marks[0]),
                      int(counter.total), int(estack - bss_end - never_written),
-                     each[0] if count_each else None)
+                     each[0] if count_each else None, conditional[0] if count_each else None)
