@@ -347,10 +347,11 @@ class FilterOperator(SampledOperator):
         return mem + (ca.repmat(delta, 1, mem.shape[1]) * mem + ca.mtimes(b, u.T))
 
     def freqresp(self, w: np.ndarray) -> np.ndarray:
-        """Response of the sampled filter at z = e^{jωh}: d + Σ c_i b_i / (z - 1 - delta_i)."""
-        z = np.exp(1j * np.asarray(w, float) * self.h)[:, None]
+        """Response of the sampled filter at z = e^{jωh}: d + Σ c_i b_i / (z - 1 - delta_i)
+        (z - 1 as expm1, exact at low frequencies)."""
+        zm1 = np.expm1(1j * np.asarray(w, float) * self.h)[:, None]
         m = self.modal
-        return m.d + np.sum(m.c * m.b / (z - 1 - m.delta), axis=1)
+        return m.d + np.sum(m.c * m.b / (zm1 - m.delta), axis=1)
 
 
 def make_operator(alpha: float, h: float, spec: OperatorSpec, horizon: int) -> SampledOperator:
