@@ -244,7 +244,7 @@ def write_sources(ctl: ControllerData, precision: str, folder: Path) -> Path:
         b'#include "fj_model.h"', b'#include "fj_controller.h"')
     for name in ("fj_operator.c", "fj_operator.h"):
         files[name] = (HARNESS_DIR / name).read_bytes()
-    for name in ("fje.h", "fje_step.c", "fje_unit.c", FIRMWARE, HOST, "fje.ld"):
+    for name in ("fje.h", "fje_step.c", "fje_unit.c", "fje_trig.c", FIRMWARE, HOST, "fje.ld"):
         files[name] = (EMBED_DIR / name).read_bytes()
     files["include/math.h"] = (INCLUDE_DIR / "math.h").read_bytes()
     for name, data in files.items():

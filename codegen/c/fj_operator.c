@@ -12,6 +12,13 @@
 #endif
 #define FJ_HAS(kind) ((FJ_KINDS >> (kind)) & 1)
 
+/* The FFT twiddles' cosine and sine: the C library's, unless the build brings its own (the
+ * embedded build does, so that the target and the host compute the same bits). */
+#ifndef FJ_COS
+#define FJ_COS cos
+#define FJ_SIN sin
+#endif
+
 /* ---- FJ_GL_FULL: block convolution ------------------------------------------------------
  * Sample k's history is acc[k] + sum_{base <= i < k} c_{k-i} u_i with base = k rounded down
  * to a multiple of B. When sample m-1 arrives and S = (lowest set bit of m) >= B, the square
@@ -108,13 +115,13 @@ static void fft_twiddles(long M, const twiddles *tw)
     long m, j;
     for (j = 0; j < M / 2; ++j) {
         double a = -2.0 * FJ_PI * (double)j / (double)M;
-        tw->r[M / 2 - 1 + j] = (fj_real)cos(a);
-        tw->i[M / 2 - 1 + j] = (fj_real)sin(a);
+        tw->r[M / 2 - 1 + j] = (fj_real)FJ_COS(a);
+        tw->i[M / 2 - 1 + j] = (fj_real)FJ_SIN(a);
     }
     for (j = 0; j < M / 4; ++j) {
         double a = -6.0 * FJ_PI * (double)j / (double)M;
-        tw->r3[M / 4 - 1 + j] = (fj_real)cos(a);
-        tw->i3[M / 4 - 1 + j] = (fj_real)sin(a);
+        tw->r3[M / 4 - 1 + j] = (fj_real)FJ_COS(a);
+        tw->i3[M / 4 - 1 + j] = (fj_real)FJ_SIN(a);
     }
     for (m = M / 2; m >= 2; m /= 2) {  /* each shorter table is every other entry of the next */
         for (j = 0; j < m / 2; ++j) {
