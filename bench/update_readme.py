@@ -172,6 +172,62 @@ def montecarlo_section(out: Path) -> str:
             "lognormal (median 1, σ = 0.25):\n\n" + "\n".join(parts))
 
 
+EMBED_OPERATORS = ("oustaloup", "oustaloup-refined", "matsuda", "gl-soe", "gl-short", "gl",
+                   "integer")
+
+
+def _relative(value: float, precision: str) -> str:
+    if precision == "double" and value == 0:
+        return "0 (the same loop)"
+    return f"{value:.1e}"
+
+
+def embed_section(out: Path) -> str:
+    """`fracjoint embed` for every operator method (and the integer law) in float and double
+    on the paper scenario: the table of footprint, cost and tracking."""
+    rows = ["| operator | precision | flash [B] | RAM [B] | stack [B] | instructions per step, "
+            "mean / max | control rate at 168 MHz, worst step (estimate) | e_max [rad] | "
+            "e_max vs double (relative) |", "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    reports = []
+    for name in EMBED_OPERATORS:
+        key = "controller.kind=integer" if name == "integer" else f"operator.method={name}"
+        for precision in ("float", "double"):
+            target = out / "embed" / f"{name}-{precision}"
+            proc = _run(["fracjoint", "embed", "--target", "cortex-m4f", "--precision",
+                         precision, "--set", key, "--out", str(target), "--json"], check=True,
+                        capture_output=True, text=True)
+            r = json.loads(proc.stdout)
+            reports.append(r)
+            ipc, loop = r["instructions_per_step"], r["closed_loop"]
+            stack = (str(r["stack_bytes"]) if r["stack_bytes"] is not None else
+                     f"{r['stack']['measured_high_water_bytes']} measured (recursive)")
+            rate = r["control_rate_hz"]["at_max"]
+            label = "integer (exact integrals)" if name == "integer" else f"`{name}`"
+            rows.append(f"| {label} | {precision} | {r['flash_bytes']} | {r['ram_bytes']} | "
+                        f"{stack} | {ipc['mean']:.0f} / {ipc['max']} | "
+                        f"{rate / 1e3:.3g} kHz | {loop[precision]['e_max']:.6g} | "
+                        f"{_relative(loop['e_max_rel_diff'], precision)} |")
+    first = reports[0]
+    tools = first["toolchain"]
+    floats = [r for r in reports if r["precision"] == "float"]
+    worst = max(r["closed_loop"]["e_max_rel_diff"] for r in floats)
+    identical = all(r["max_abs_diff_vs_host"] == 0 for r in reports)
+    single = sorted({f for r in floats for f in r["math_functions"]})
+    double = sorted({f for r in reports if r["precision"] == "double"
+                     for f in r["math_functions"]})
+    return (f"`fracjoint embed --target cortex-m4f --precision P --set operator.method=M --out "
+            f"DIR` on the paper scenario ({first['joints']} joints, N = {first['order']} for "
+            f"the rational methods, dt = 1 ms, T = 10 s; {first['samples']} recorded samples "
+            f"fed to the firmware), zig {tools['zig']} ({tools['clang']}), unicorn "
+            f"{tools['unicorn']}:\n\n" + "\n".join(rows) + "\n\n"
+            f"Emulated outputs {'equal' if identical else 'do NOT all equal'} the host "
+            f"build's bit for bit in every row (`max_abs_diff_vs_host` = 0). The controller "
+            f"path calls {', '.join(f'`{f}`' for f in single)} in float and "
+            f"{', '.join(f'`{f}`' for f in double)} (with the soft-float helpers) in double. "
+            f"With the step in float and the plant in double, every method's e_max is within "
+            f"{worst:.1e} (relative) of the double loop's.\n")
+
+
 def stability_check_text(out: Path | None = None) -> str:
     check = _run(["fracjoint", "stability", "check"], check=True, capture_output=True,
                            text=True).stdout
@@ -181,10 +237,11 @@ def stability_check_text(out: Path | None = None) -> str:
 SECTIONS = {"operator-table": operator_table, "reproduce": reproduce_section,
             "manifest": manifest_table, "bench": bench_table, "stability": stability_section,
             "stability-check": stability_check_text, "robust": robust_section,
-            "montecarlo": montecarlo_section}
+            "montecarlo": montecarlo_section, "embed": embed_section}
 DETERMINISTIC = ("manifest", "stability-check")  # no timings: --check compares them
 # montecarlo is not: its tables are reproducible for a seed, but it shows timings and takes
-# minutes, so --check leaves it out like the other studies.
+# minutes, so --check leaves it out like the other studies. Nor is embed: its figures are
+# exact for one zig (clang) version, but it needs the [embedded] extra and takes minutes.
 
 
 def _pattern(name: str) -> re.Pattern:
