@@ -19,13 +19,14 @@ import casadi as ca
 import numpy as np
 
 from fracjoint.codegen import embed as emb
+from fracjoint.codegen.generate import default_generated_dir
 from fracjoint.derive import layout
 from fracjoint.derive.dynamics import derive_plant, rk4_step
 from fracjoint.derive.errors import InputError
 
 from ..core.closed_loop import ClosedLoop, build_closed_loop
 from ..core.compiled import operator_fields
-from ..core.io import write_json
+from ..core.io import write_atomic, write_json
 from ..core.scenario import Scenario
 from ..core.simulate import DIVERGENCE_LIMIT, simulate
 
@@ -48,10 +49,17 @@ def controller_data(scenario: Scenario, loop: ClosedLoop | None = None) -> emb.C
                               np.asarray(loop.k, float), scenario.dt, outer, inner)
 
 
+def _backend(scenario: Scenario) -> str:
+    """The compiled backend for the packaged sources' number of links (it builds them itself),
+    else the CasADi backend (another chain's build may not exist)."""
+    manifest = json.loads((default_generated_dir() / "manifest.json").read_text())
+    return "compiled" if manifest["model"]["links"] == scenario.model.n else "casadi"
+
+
 def recorded_inputs(scenario: Scenario, loop: ClosedLoop) -> tuple[np.ndarray, dict]:
     """Every sample's controller input (y, θ'', q_d) of the host closed loop (compiled
     backend, double), and that run's metrics."""
-    result = simulate(scenario.updated({"simulation.record_every": 1}), "compiled",
+    result = simulate(scenario.updated({"simulation.record_every": 1}), _backend(scenario),
                       progress=False)
     n = scenario.model.n
     x = np.column_stack([result.signals[b] for b in layout.STATE_BLOCKS])
@@ -168,8 +176,8 @@ def embed(scenario: Scenario, target: str, precision: str, out: Path,
                   "call_graph": "obj/callgraph.json", "tape": "tape.npz"},
         "wall_s": time.perf_counter() - started,
     }
-    np.savez(out / "tape.npz", inputs=inputs, emulated=run.outputs, host=reference,
-             instructions=ipc)
+    write_atomic(out / "tape.npz", lambda tmp: np.savez(tmp, inputs=inputs, emulated=run.outputs,
+                                                        host=reference, instructions=ipc))
     write_json(out / "embed.json", report)
     return report
 
@@ -179,10 +187,13 @@ def summary(report: dict) -> str:
     ipc, loop = report["instructions_per_step"], report["closed_loop"]
     rate = report["control_rate_hz"]
     p = report["precision"]
+    stack = report["stack"]
+    bound = f"{report['stack_bytes']} B" if report["stack_bytes"] is not None else \
+        f"unbounded ({stack['fje_reset']['reason']})"
     return "\n".join([
         f"{report['method']} on {report['target']} ({p}): flash {report['flash_bytes']} B, "
-        f"RAM {report['ram_bytes']} B, stack {report['stack_bytes']} B "
-        f"(measured {report['stack']['measured_high_water_bytes']} B)",
+        f"RAM {report['ram_bytes']} B, stack {bound} "
+        f"(measured {stack['measured_high_water_bytes']} B)",
         f"instructions per step: mean {ipc['mean']:.0f}, max {ipc['max']} over "
         f"{report['samples']} recorded samples; control rate at "
         f"{report['clock_hz'] / 1e6:g} MHz about {rate['at_max'] / 1e3:.1f} kHz "
