@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -115,8 +116,11 @@ def stability_section(out: Path) -> str:
 
 
 def robust_section(out: Path) -> str:
+    """``fracjoint tune`` on the paper scenario (about 10-25 min); with
+    FRACJOINT_README_REUSE=1 an existing ``OUT/tune/tune.json`` is used as it is."""
     target = out / "tune"
-    _run(["fracjoint", "tune", "--out", str(target)], stdout=subprocess.DEVNULL)
+    if not (os.environ.get("FRACJOINT_README_REUSE") and (target / "tune.json").is_file()):
+        _run(["fracjoint", "tune", "--out", str(target)], stdout=subprocess.DEVNULL)
     figures = ROOT / "docs" / "figures" / "tune"
     figures.mkdir(parents=True, exist_ok=True)
     report = json.loads((target / "tune.json").read_text())

@@ -160,7 +160,8 @@ def robust_design(scenario: Scenario, box: Box, poses: np.ndarray, phase_margin:
             "gains": gains(tuned), "certificate": cert.to_json(), "simulation": rows,
             "worst_e_max": worst, "scenario_file": name,
             "optimiser": {"starts": [_solution_json(problem, s) for s in solutions],
-                          "chosen": "tuned integer (λ1 = λ2 = 1)" if sol is None else sol.start,
+                          "chosen": "the tuned integer law itself (λ1 = λ2 = 1)" if sol is None
+                          else sol.start,
                           "rejected_by_certificate": rejected,
                           "evaluations": dict(problem.evaluations), "seconds": optimiser_s},
             "certificate_seconds": certify_s,
@@ -332,8 +333,8 @@ def report_text(report: dict) -> str:
                      f"{v['optimiser']['evaluations']['objective']} rollouts and "
                      f"{v['optimiser']['evaluations']['jacobian']} Jacobians; chosen start: "
                      f"{v['optimiser']['chosen']}"
-                     + "".join(f" (the certificate rejected the start '{r['start']}', worst "
-                               f"e_max {r['worst_e_max']:.4g} rad)"
+                     + "".join(f" (the certificate rejected the IPOPT result from the start "
+                               f"'{r['start']}', worst e_max {r['worst_e_max']:.4g} rad)"
                                for r in v["optimiser"]["rejected_by_certificate"])
                      + f"; certificate {v['certificate_seconds']:.0f} s. A brute-force grid of "
                      f"{g['points']} points "
