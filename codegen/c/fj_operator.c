@@ -135,6 +135,19 @@ static void fft_twiddles(long M, const twiddles *tw)
     }
 }
 
+/* The length-2 butterflies of adjacent pairs (twiddle 1): the same in both directions. */
+static void butterflies2(long M, fj_real *xr, fj_real *xi)
+{
+    long b;
+    for (b = 0; b < M; b += 2) {
+        fj_real ar = xr[b], ai = xi[b];
+        xr[b] = ar + xr[b + 1];
+        xi[b] = ai + xi[b + 1];
+        xr[b + 1] = ar - xr[b + 1];
+        xi[b + 1] = ai - xi[b + 1];
+    }
+}
+
 /* Stages m and m/2 of decimation in frequency together: a radix-4 butterfly (three complex
  * products) with its outputs in the bit-reversed places of two radix-2 stages; m = 2 alone. */
 static void dif_stages(long M, long m, fj_real *xr, fj_real *xi, const twiddles *tw)
@@ -144,13 +157,7 @@ static void dif_stages(long M, long m, fj_real *xr, fj_real *xi, const twiddles 
     const fj_real *w2r = tw->r + q - 1, *w2i = tw->i + q - 1;          /* w_m^2j */
     const fj_real *w3r = tw->r3 + q - 1, *w3i = tw->i3 + q - 1;        /* w_m^3j */
     if (m == 2) {
-        for (b = 0; b < M; b += 2) {
-            fj_real ar = xr[b], ai = xi[b];
-            xr[b] = ar + xr[b + 1];
-            xi[b] = ai + xi[b + 1];
-            xr[b + 1] = ar - xr[b + 1];
-            xi[b + 1] = ai - xi[b + 1];
-        }
+        butterflies2(M, xr, xi);
         return;
     }
     for (b = 0; b < M; b += m) {
@@ -249,7 +256,7 @@ static void dit_stages(long M, long m, fj_real *xr, fj_real *xi, const twiddles 
  * image of dif_block. */
 static void dit_block(long M, fj_real *xr, fj_real *xi, const twiddles *tw, int upper)
 {
-    long m = 4, b, k, stages = 0, size;
+    long m = 4, k, stages = 0, size;
     if (M > FJ_FFT_LEAF) {
         for (k = 0; k < 4; ++k) dit_block(M / 4, xr + k * (M / 4), xi + k * (M / 4), tw, 0);
         dit_stages(M, M, xr, xi, tw, upper);
@@ -262,13 +269,7 @@ static void dit_block(long M, fj_real *xr, fj_real *xi, const twiddles *tw, int 
             xi[1] = xi[0] - xi[1];
             return;
         }
-        for (b = 0; b < M; b += 2) {
-            fj_real ar = xr[b], ai = xi[b];
-            xr[b] = ar + xr[b + 1];
-            xi[b] = ai + xi[b + 1];
-            xr[b + 1] = ar - xr[b + 1];
-            xi[b + 1] = ai - xi[b + 1];
-        }
+        butterflies2(M, xr, xi);
         m = 8;
     }
     for (; m <= M; m *= 4) dit_stages(M, m, xr, xi, tw, upper && m == M);

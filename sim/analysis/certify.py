@@ -83,11 +83,9 @@ class Chord:
     a: np.ndarray
     b: np.ndarray
 
-    def theta(self, s: float) -> np.ndarray:
-        return self.a + s * (self.b - self.a)
-
-    def rate(self, s: float) -> np.ndarray:
-        return self.b - self.a
+    def at(self, s: float) -> tuple[np.ndarray, np.ndarray]:
+        """(θ(s), dθ/ds)."""
+        return self.a + s * (self.b - self.a), self.b - self.a
 
 
 @dataclass(frozen=True)
@@ -99,19 +97,15 @@ class Arc:
     t0: float
     t1: float
 
-    def _at(self, s: float):
+    def at(self, s: float) -> tuple[np.ndarray, np.ndarray]:
+        """(θ(s), dθ/ds) from one evaluation of the reference at t0 + s (t1 - t0)."""
         sc = self.scenario
-        return circle_reference(sc.model, sc.circle, [self.t0 + s * (self.t1 - self.t0)],
-                                elbow=sc.elbow)
-
-    def theta(self, s: float) -> np.ndarray:
-        return linear_loop(self.scenario, self._at(s).q[0]).theta
-
-    def rate(self, s: float) -> np.ndarray:
-        n = self.scenario.model.n
-        d = np.zeros(layout.loop_params(n).size)
-        d[layout.loop_params(n).slice("q")] = self._at(s).qd[0] * (self.t1 - self.t0)
-        return d
+        ref = circle_reference(sc.model, sc.circle, [self.t0 + s * (self.t1 - self.t0)],
+                               elbow=sc.elbow)
+        lay = layout.loop_params(sc.model.n)
+        rate = np.zeros(lay.size)
+        rate[lay.slice("q")] = ref.qd[0] * (self.t1 - self.t0)
+        return linear_loop(sc, ref.q[0]).theta, rate
 
 
 def _clear(n: int, a, b, da, db, w: np.ndarray) -> bool:
@@ -125,16 +119,23 @@ def _clear(n: int, a, b, da, db, w: np.ndarray) -> bool:
 def check_path(n: int, path, depth: int = DEPTH) -> tuple[bool, np.ndarray | None]:
     """(clear, θ of an unstable or unresolved point) along a path between two stable ends."""
     w = frequency_grid()
+    seen: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+
+    def at(s: float) -> tuple[np.ndarray, np.ndarray]:  # each point of the path once
+        if s not in seen:
+            seen[s] = path.at(s)
+        return seen[s]
+
     stack = [(0.0, 1.0, 0)]
     while stack:
         lo, hi, level = stack.pop()
         span = hi - lo
-        if _clear(n, path.theta(lo), path.theta(hi), path.rate(lo) * span,
-                  path.rate(hi) * span, w):
+        (a, da), (b, db) = at(lo), at(hi)
+        if _clear(n, a, b, da * span, db * span, w):
             continue
         mid = 0.5 * (lo + hi)
-        if level >= depth or not _stable(n, path.theta(mid)):
-            return False, path.theta(mid)
+        if level >= depth or not _stable(n, at(mid)[0]):
+            return False, at(mid)[0]
         stack += [(lo, mid, level + 1), (mid, hi, level + 1)]
     return True, None
 
@@ -203,13 +204,13 @@ def certify(scenario: Scenario, box: Box, poses: int, points: int = MIN_POINTS,
                      for i, j in edges]
             checks = list(_mapped(pool, _edge, [(n, path) for path in paths], progress,
                                   "segments"))
-    failures = [{"kind": "point", "box": _point(box, values[g]), "pose": q[p].tolist()}
+    failures = [{"kind": "point", "box": box.labelled(values[g]), "pose": q[p].tolist()}
                 for g, p in zip(*np.nonzero(~stable), strict=True)]
     failures += [{"kind": "segment", "between": [int(i), int(j)], "theta_at": where}
                  for (i, j), (ok, where) in zip(edges, checks, strict=False) if not ok]
     finite = np.where(np.isfinite(pm), pm, np.inf)
     g, p = np.unravel_index(int(np.argmin(finite)), shape)
-    worst = {"box": _point(box, values[g]), "pose": q[p].tolist(),
+    worst = {"box": box.labelled(values[g]), "pose": q[p].tolist(),
              "phase_margin_deg": None if not np.isfinite(pm[g, p]) else float(pm[g, p])}
     mimo = _mimo_margin(n, thetas, finite)
     return Certificate(stable=bool(stable.all() and not failures), points=int(stable.size),
@@ -230,10 +231,6 @@ def _mimo_margin(n: int, thetas: np.ndarray, pm: np.ndarray, count: int = 4) -> 
         if d is not None:
             out.append(abs(d))
     return min(out) if out else None
-
-
-def _point(box: Box, value) -> dict:
-    return {r.label: float(v) for r, v in zip(box.ranges, value, strict=True)}
 
 
 def _neighbours(shape: tuple[int, int], per: int, dim: int) -> list[tuple[int, int]]:

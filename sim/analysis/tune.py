@@ -42,7 +42,7 @@ from fracjoint.derive.rational import METHODS, oustaloup_coefficients, rational_
 from ..core.closed_loop import build_closed_loop, closed_loop_step
 from ..core.scenario import Scenario
 from .sensitivity import crossover_margin
-from .stability import argument_principle, linear_loop, margins
+from .stability import LinearLoop, argument_principle, linear_loop, margins
 from .uncertainty import Box
 
 FREE_KEYS = ("Kp", "Ki", "K1", "lambda1", "lambda2")
@@ -237,6 +237,11 @@ class Problem:
         v = self.values(z)
         return float(v.max()) if np.all(np.isfinite(v)) else math.inf
 
+    def meets(self, min_phase_margin: float | None, mimo_stable: bool) -> bool:
+        """MIMO-stable, with the phase margins at the floor (0.5° of solver tolerance)."""
+        return mimo_stable and (min_phase_margin is None
+                                or min_phase_margin >= self.phase_margin - 0.5)
+
     def count(self, stats: dict) -> None:
         """Add an IPOPT run's evaluations (one rollout per sample each)."""
         self.evaluations["objective"] += len(self.samples) * stats.get("n_call_nlp_g", 0)
@@ -266,19 +271,11 @@ def build_problem(base: Scenario, kind: str, free: tuple[str, ...], box: Box,
     order_max = ORDER_BOUNDS[1] if base.operator.method.startswith("gl") else 0.99
     design = Design(kind, base.model.n, free, order_max)
     objective = Objective(design, base, power)
-    samples_at = _points(box, objective_points)
+    samples_at = box.samples(objective_points)
     samples = [Sample(pt, sc := base.updated(box.assignments(pt)), objective.data(sc))
                for pt in samples_at]
     return Problem(design, base, box, poses, phase_margin, samples,
-                   _points(box, stability_points), objective)
-
-
-def _points(box: Box, per_range: int) -> list[tuple[float, ...]]:
-    """The corners of the box and ``per_range`` values along each range (no repeats)."""
-    seen: dict[tuple, None] = {}
-    for pt in [*box.corners(), *box.lines(per_range)]:
-        seen.setdefault(tuple(round(v, 12) for v in pt), None)
-    return list(seen)
+                   box.samples(stability_points), objective)
 
 
 @dataclass
@@ -294,15 +291,11 @@ class Solution:
 
 def crossovers(theta: np.ndarray, n: int) -> list[float | None]:
     """Each joint's crossover (rad/s) of smallest phase margin, or None."""
-    from .stability import LinearLoop
-
     return [m["crossover_rad_s"] for m in margins(LinearLoop(n, theta))]
 
 
 def min_margin_and_mimo(problem: Problem, z: np.ndarray) -> tuple[float | None, bool]:
     """Smallest phase margin (global scan) and the MIMO verdict over stability points×poses."""
-    from .stability import LinearLoop
-
     n, pms, stable = problem.design.n, [], True
     for th in problem.thetas(z):
         loop = LinearLoop(n, th)
@@ -373,7 +366,7 @@ def solve(problem: Problem, z0: np.ndarray, start: str = "", max_iter: int = 20,
                 if t_value >= value:
                     continue
                 t_pm, t_mimo = min_margin_and_mimo(problem, trial)
-                if t_mimo and (t_pm is None or t_pm >= problem.phase_margin - 0.5):
+                if problem.meets(t_pm, t_mimo):
                     accepted = (trial, t_value, t_pm)
                     break
             if accepted is not None:
@@ -393,19 +386,15 @@ def _margin_terms(problem: Problem, zz: ca.MX, z: np.ndarray):
     """(θ as an expression of z, crossover guesses at z) for every stability point and pose."""
     n = problem.design.n
     lay = layout.loop_params(n)
-    for point, thetas in zip(problem.stability_points, _chunks(problem.thetas(z),
-                                                              len(problem.poses)), strict=True):
+    for point in problem.stability_points:
         sc = problem.scenario(z, point)
-        k_fixed = linear_loop(sc, problem.poses[0]).parts["k"]
+        thetas = [linear_loop(sc, pose).theta for pose in problem.poses]
+        k_fixed = lay.split(thetas[0])["k"]  # the same for every pose
         kz, lam1, lam2 = problem.design.expressions(zz, ca.DM(k_fixed), sc.controller.orders)
         for theta in thetas:
             parts = lay.split(theta)
             theta_sym = ca.vertcat(ca.DM(parts["p"]), kz, lam1, lam2, ca.DM(parts["q"]))
             yield theta_sym, crossovers(theta, n)
-
-
-def _chunks(items: list, size: int) -> list[list]:
-    return [items[i:i + size] for i in range(0, len(items), size)]
 
 
 def starts(problem: Problem, seed: int, count: int, extra: dict[str, np.ndarray],
@@ -448,5 +437,4 @@ def tune(problem: Problem, seed: int = 0, random_starts: int = 1,
 
 
 def feasible(problem: Problem, s: Solution) -> bool:
-    return s.mimo_stable and (s.min_phase_margin is None
-                              or s.min_phase_margin >= problem.phase_margin - 0.5)
+    return problem.meets(s.min_phase_margin, s.mimo_stable)

@@ -79,6 +79,17 @@ class Box:
                 out.append(tuple(point))
         return out
 
+    def samples(self, per_range: int) -> list[tuple[float, ...]]:
+        """The corners and ``per_range`` values along each range, without repeats."""
+        seen: dict[tuple, None] = {}
+        for pt in [*self.corners(), *self.lines(per_range)]:
+            seen.setdefault(tuple(round(v, 12) for v in pt), None)
+        return list(seen)
+
+    def labelled(self, point: Iterable[float]) -> dict[str, float]:
+        """A point as {range label: value} (what reports and tune.json show)."""
+        return {r.label: float(v) for r, v in zip(self.ranges, point, strict=True)}
+
     def to_json(self) -> list[dict]:
         return [{"keys": list(r.keys), "lo": r.lo, "hi": r.hi} for r in self.ranges]
 

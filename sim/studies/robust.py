@@ -44,19 +44,11 @@ KINDS = ("fractional", "integer")
 METRICS = ("e_max", "e_rms", "u_max", "diverged")
 
 
-def verification_points(box: Box, along: int = 9) -> list[tuple[float, ...]]:
-    """The corners of the set and ``along`` values along each range (no repeats)."""
-    seen: dict[tuple, None] = {}
-    for pt in [*box.corners(), *box.lines(along)]:
-        seen.setdefault(tuple(round(v, 12) for v in pt), None)
-    return list(seen)
-
-
 def simulate_set(scenario: Scenario, box: Box, points: list[tuple[float, ...]]) -> list[dict]:
     """Compiled nonlinear runs of ``scenario`` at each point: e_max, e_rms, u_max, diverged."""
     results = run_batch([scenario.updated(box.assignments(p)) for p in points], "compiled",
                         progress=False)
-    return [{"point": _point(box, p), **{k: r.metrics[k] for k in METRICS}}
+    return [{"point": box.labelled(p), **{k: r.metrics[k] for k in METRICS}}
             for p, r in zip(points, results, strict=True)]
 
 
@@ -94,10 +86,6 @@ def grid_search(problem: Problem, budget: int) -> dict:
             "points": int(grid.shape[0]), "per_axis": per, "feasible": False}
 
 
-def _point(box: Box, value) -> dict:
-    return {r.label: float(v) for r, v in zip(box.ranges, value, strict=True)}
-
-
 def robust_design(scenario: Scenario, box: Box, poses: np.ndarray, phase_margin: float,
                   out: Path, kinds: tuple[str, ...] = KINDS, free: tuple[str, ...] = (),
                   seed: int = 0, random_starts: int = 1, points: int = 2000,
@@ -106,7 +94,7 @@ def robust_design(scenario: Scenario, box: Box, poses: np.ndarray, phase_margin:
     ``tune.json`` to ``out``; return the JSON report."""
     say = progress or (lambda text: None)
     start = time.perf_counter()
-    at = verification_points(box)
+    at = box.samples(9)  # the corners and 9 values along each range
     report: dict = {"box": box.to_json(), "poses": poses.tolist(),
                     "phase_margin_floor_deg": phase_margin, "seed": seed, "controllers": {}}
     say("simulating the scenario's own gains over the set")
@@ -116,6 +104,7 @@ def robust_design(scenario: Scenario, box: Box, poses: np.ndarray, phase_margin:
         kind: {"simulation": rows, "worst_e_max": worst_e_max(rows)}
         for kind, rows in paper.items()}}
     chosen: dict[str, Scenario] = {}
+    margin_grids: dict[str, np.ndarray] = {}  # the certificates' (set, pose) phase margins
     for kind in sorted(kinds, key=lambda k: k != "integer"):  # integer first: it seeds
         say(f"{kind}: compiling the rollout and its Jacobian")
         problem = build_problem(scenario, kind, free or FREE_KEYS, box, poses, phase_margin)
@@ -168,12 +157,10 @@ def robust_design(scenario: Scenario, box: Box, poses: np.ndarray, phase_margin:
             "grid_search": {"points": grid["points"], "per_axis": grid["per_axis"],
                             "feasible": grid["feasible"], "gains": gains(
                                 problem.scenario(grid["z"])),
-                            "worst_e_max": worst_e_max(grid_rows)},
-            "_margins": cert.margins_grid}
+                            "worst_e_max": worst_e_max(grid_rows)}}
+        margin_grids[kind] = cert.margins_grid
     say("figures and report")
-    report["figures"] = _figures(report, scenario, chosen, box, poses, out)
-    for entry in report["controllers"].values():
-        del entry["_margins"]
+    report["figures"] = _figures(report, margin_grids, scenario, chosen, box, out)
     report["wall_s"] = time.perf_counter() - start
     write_json(out / "tune.json", report)
     write_text(out / "report.md", report_text(report))
@@ -212,8 +199,8 @@ def _scenario_text(tuned: Scenario, kind: str, box: Box, certified: bool) -> str
     return toml_text(table, header)
 
 
-def _figures(report: dict, scenario: Scenario, chosen: dict[str, Scenario], box: Box,
-             poses: np.ndarray, out: Path) -> list[str]:
+def _figures(report: dict, margin_grids: dict[str, np.ndarray], scenario: Scenario,
+             chosen: dict[str, Scenario], box: Box, out: Path) -> list[str]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -223,8 +210,7 @@ def _figures(report: dict, scenario: Scenario, chosen: dict[str, Scenario], box:
     names = []
     # worst-case phase margin across the set (over poses), per controller
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
-    for kind, entry in report["controllers"].items():
-        pm = entry["_margins"]
+    for kind, pm in margin_grids.items():
         x = np.linspace(r0.lo, r0.hi, pm.shape[0]) if box.dim == 1 else np.arange(pm.shape[0])
         ax.plot(x, np.nanmin(pm, axis=1), label=f"tuned {kind}")
     ax.axhline(report["phase_margin_floor_deg"], color="k", ls=":", label="floor")
@@ -250,7 +236,7 @@ def _figures(report: dict, scenario: Scenario, chosen: dict[str, Scenario], box:
     save_figure(out / "e_max_across_set.png", fig)
     names.append("e_max_across_set.png")
     if "fractional" in chosen:
-        names.append(_gain_map(chosen["fractional"], scenario, report, box, poses, out))
+        names.append(_gain_map(chosen["fractional"], scenario, report, box, out))
     return names
 
 
@@ -259,8 +245,8 @@ def _on_first_range(point: dict, box: Box) -> bool:
     return all(abs(point[r.label] - (r.lo + r.hi) / 2) < 1e-9 for r in others)
 
 
-def _gain_map(tuned: Scenario, paper: Scenario, report: dict, box: Box, poses: np.ndarray,
-              out: Path, size: int = 36) -> str:
+def _gain_map(tuned: Scenario, paper: Scenario, report: dict, box: Box, out: Path,
+              size: int = 36) -> str:
     """MIMO stability over the weakest joint's (Kp, Ki) at the certificate's worst point."""
     import matplotlib.pyplot as plt
     from matplotlib.colors import ListedColormap
