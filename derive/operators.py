@@ -21,7 +21,6 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
-from scipy import signal
 
 from .gl import BlockConvolution, GLStream, gl_apply, gl_weights
 from .rational import (
@@ -183,9 +182,9 @@ class GLOperator(SampledOperator):
         Full memory grows without bound, so its response is that of the whole GL series,
         h^(-α) (1 - 1/z)^α; a short memory is the FIR sum Σ c_j z^-j.
         """
-        wh = np.asarray(w, float) * self.h
+        wh = np.asarray(w) * self.h  # complex ω too: z = e^{jωh} off the unit circle
         if self.full:
-            return self.h ** (-self.alpha) * (1 - np.exp(-1j * wh)) ** self.alpha
+            return self.h ** (-self.alpha) * (-np.expm1(-1j * wh)) ** self.alpha
         return np.exp(-1j * np.outer(wh, np.arange(self.coefficients.size))) @ self.coefficients
 
 
@@ -265,6 +264,8 @@ class SOEOperator(SampledOperator):
 
     def apply(self, u: np.ndarray) -> np.ndarray:
         """The same output, vectorised: an FIR window plus M first-order recursions."""
+        from scipy import signal  # here, not at import: scipy.signal costs a second
+
         u = np.asarray(u, dtype=float)
         flat = u.reshape(u.shape[0], -1)
         W = self.window
@@ -288,7 +289,7 @@ class SOEOperator(SampledOperator):
 
     def freqresp(self, w: np.ndarray) -> np.ndarray:
         """Response at z = e^{jωh}: Σ_{j<W} c_j z^-j + Σ_m b_m z^-W / (1 - r_m z^-1)."""
-        zi = np.exp(-1j * np.asarray(w, float) * self.h)
+        zi = np.exp(-1j * np.asarray(w) * self.h)
         fir = np.polyval(self.coefficients[:self.window][::-1], zi)
         tail = sum(b * zi**self.window / (1 - r * zi) for r, b in zip(self.rates, self.gains,
                                                                        strict=True))
@@ -349,7 +350,7 @@ class FilterOperator(SampledOperator):
     def freqresp(self, w: np.ndarray) -> np.ndarray:
         """Response of the sampled filter at z = e^{jωh}: d + Σ c_i b_i / (z - 1 - delta_i)
         (z - 1 as expm1, exact at low frequencies)."""
-        zm1 = np.expm1(1j * np.asarray(w, float) * self.h)[:, None]
+        zm1 = np.expm1(1j * np.asarray(w) * self.h)[:, None]
         m = self.modal
         return m.d + np.sum(m.c * m.b / (zm1 - m.delta), axis=1)
 

@@ -103,7 +103,7 @@ def test_a_sample_row_is_the_stability_check_and_a_simulation():
         row = mc.evaluate(study, i)
         sc = study.sample(i)[2]
         report = check(sc)
-        margins = [j["phase_margin_deg"] for j in report["joints"]
+        margins = [j["phase_margin_deg"] for j in report["decoupled"]
                    if j["phase_margin_deg"] is not None]
         assert row["mimo_stable"] == report["stable"]
         assert row["unstable_roots"] == report["mimo"]["unstable_roots"]

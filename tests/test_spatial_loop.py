@@ -154,7 +154,7 @@ def test_spatial_stability_check_cli(tmp_path, capsys):
     path = scenario_file(tmp_path, model, '[trajectory]\nkind = "joint"\nq0 = 0.3\n')
     assert main(["stability", "check", "--scenario", str(path), "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
-    assert len(report["joints"]) == 3 and isinstance(report["stable"], bool)
+    assert len(report["decoupled"]) == 3 and isinstance(report["stable"], bool)
 
 
 @pytest.mark.parametrize("body, key", [

@@ -172,8 +172,8 @@ def test_check_cli_json_and_assert(capsys):
     assert main(["stability", "check", "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["stable"] is True and report["mimo"]["unstable_roots"] == 0
-    assert [j["joint"] for j in report["joints"]] == [1, 2]
-    assert report["joints"][0]["phase_margin_deg"] > 0
+    assert [j["joint"] for j in report["decoupled"]] == [1, 2]
+    assert report["decoupled"][0]["phase_margin_deg"] > 0
     assert report["matignon"]["m"] == 10 and report["matignon"]["stable"] is True
     assert report["paper_lemma"]["satisfied"] is False
     change = report["mimo"]["margins"]["voltage_gain_change_to_boundary"]

@@ -12,6 +12,7 @@ import numpy as np
 
 from ..core.scenario import Scenario
 from ..core.simulate import simulate
+from .margins import worst
 from .stability import check
 
 HOLD = {"trajectory.period": 1e9, "controller.v_max": 1e9, "simulation.q0_offset": 0.01,
@@ -40,8 +41,7 @@ def agreement(scenario: Scenario, factors) -> list[dict]:
             predicted = check(scenario.updated(values))
             result = simulate(scenario.updated({**values, **HOLD}), progress=False)
             sim = outcome(result)
-            pm = min((j["phase_margin_deg"] for j in predicted["joints"]
-                      if j["phase_margin_deg"] is not None), default=None)
+            pm = worst(predicted["margins"])["phase_deg"]  # the coupled loop's
             rows.append({"controller": kind, "factor": f,
                          "predicted": "stable" if predicted["stable"] else "unstable",
                          "unstable_roots": predicted["mimo"]["unstable_roots"],

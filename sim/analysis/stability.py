@@ -33,6 +33,7 @@ from fracjoint.derive.stability import det, loop_functions
 
 from ..core.closed_loop import controller_parameters
 from ..core.scenario import Scenario
+from .margins import coupled_loop, coupled_margins, scenario_floors, slowest_rate
 
 W_MIN, W_MAX, POINTS = 1e-6, 1e7, 1500
 
@@ -322,25 +323,49 @@ def boundary_distance(loop: LinearLoop, indices: list[int]) -> float | None:
     return best
 
 
-def check(scenario: Scenario, pose: np.ndarray | None = None) -> dict:
-    """The JSON report of ``fracjoint stability check``."""
+def check(scenario: Scenario, pose: np.ndarray | None = None, digital: bool = False,
+          floors=None) -> dict:
+    """The JSON report of ``fracjoint stability check``.
+
+    ``margins`` are the coupled loop's, broken at the motor voltages (:mod:`.margins`), of
+    the continuous loop or, with ``digital``, of the loop as it runs (sample ``dt``, zero-order
+    hold, ``delay_steps``, the scenario's operator), where ``stable`` is the digital verdict
+    and ``slowest_rate_hz`` the lowest controller rate that keeps the ``floors``.
+    ``decoupled`` holds each joint's loop taken alone (its own inertia, the others frozen).
+    """
     loop = linear_loop(scenario, pose)
     mimo, joints = argument_principle(loop)
     marg = margins(loop)
     lam1, lam2 = loop.lambdas
+    coupled = coupled_loop(scenario, loop.pose, digital)
+    zeros = mimo.unstable_roots if not digital else coupled.unstable_zeros()
+    stable = zeros == 0
+    floors = floors or scenario_floors(scenario)
+    cm = coupled_margins(coupled) if stable else None  # an unstable loop has no margins
     report = {
-        "stable": mimo.stable,
-        "method": "argument principle on the principal sheet (winding of Delta(jw))",
+        "stable": stable,
+        "method": "argument principle on the principal sheet (winding of Delta(jw))"
+                  + ("; digital loop: winding of det(I + L(z)) det(I - A_d/z)" if digital
+                     else ""),
+        "unstable_zeros": zeros,
         "pose": loop.pose.tolist(),
         "orders": [lam1, lam2],
+        "analysis": {"digital": digital, "dt": scenario.dt if digital else None,
+                     "delay_steps": scenario.delay_steps if digital else 0},
         "mimo": {"stable": mimo.stable, "unstable_roots": mimo.unstable_roots,
                  "winding_raw": mimo.raw,
                  "margins": {"voltage_gain_change_to_boundary": boundary_distance(
                      loop, voltage_gain_indices(loop.structure))}},
-        "joints": [{"joint": j + 1, "stable": z.stable, "unstable_roots": z.unstable_roots,
-                    **marg[j]} for j, z in enumerate(joints)],
+        "margins": cm,
+        "floors": floors.to_json(),
+        "shortfalls": floors.shortfalls(cm) if stable else [],
+        "decoupled": [{"joint": j + 1, "stable": z.stable, "unstable_roots": z.unstable_roots,
+                       **marg[j]} for j, z in enumerate(joints)],
         "paper_lemma": paper_lemma(scenario),
     }
+    if digital:
+        report["slowest_rate_hz"] = slowest_rate(scenario, loop.pose, floors) if stable \
+            else None
     mat = matignon(loop)
     if mat is not None:
         report["matignon"] = {"m": mat["m"], **mat["results"][0]}

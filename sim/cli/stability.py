@@ -29,22 +29,50 @@ def joint_values(text: str | None, n: int, flag: str = "--pose",
     return np.array(values)
 
 
+def _fmt_margin(value, unit: str = "", scale: float = 1.0, digits: str = ".3g") -> str:
+    return "none" if value is None else f"{value * scale:{digits}}{unit}"
+
+
+def _margin_row(name: str, m: dict) -> str:
+    return (f"{name}: disk {m['disk']:.3g}, gain {_fmt_margin(m['gain_lower'])} .. "
+            f"{_fmt_margin(m['gain_upper'])}, phase {_fmt_margin(m['phase_deg'], ' deg')}, "
+            f"delay {_fmt_margin(m['delay_s'], ' ms', 1e3)}")
+
+
 def _cmd_check(args: argparse.Namespace) -> int:
     from ..analysis.stability import check
 
     scenario = load_scenario(args.scenario, args.set)
-    report = check(scenario, joint_values(args.pose, scenario.model.n))
+    report = check(scenario, joint_values(args.pose, scenario.model.n), digital=args.digital)
     if args.json:
         print(json.dumps(report))
     else:
-        print(f"MIMO: {'stable' if report['stable'] else 'UNSTABLE'} "
-              f"({report['mimo']['unstable_roots']} zeros of Delta in Re s >= 0)")
-        for j in report["joints"]:
+        a = report["analysis"]
+        what = (f"digital loop (dt = {a['dt']:g} s, zero-order hold, {a['delay_steps']} "
+                "sample(s) of delay, the scenario's operator)" if a["digital"]
+                else "continuous loop (exact s^-lambda)")
+        print(f"MIMO, {what}: {'stable' if report['stable'] else 'UNSTABLE'} "
+              f"({report['unstable_zeros']} closed-loop zeros in the right half-plane)")
+        if report["margins"] is None:
+            print("coupled margins: none (the loop is unstable)")
+        else:
+            print("coupled margins, broken at the motor voltages:")
+            for m in report["margins"]["loop"]:
+                print("  " + _margin_row(f"joint {m['joint']} (others closed)", m))
+            print("  " + _margin_row("all at once", report["margins"]["all"]))
+        for s in report["shortfalls"]:
+            print(f"  below the floor: {s['margin']} {s['value']:.4g} < {s['floor']:.4g}")
+        if a["digital"]:
+            rate = report["slowest_rate_hz"]
+            print("slowest controller rate keeping the floors: "
+                  + ("none (not even at 1/dt)" if rate is None else f"{rate:.4g} Hz"))
+        for j in report["decoupled"]:
             pm, wc = j["phase_margin_deg"], j["crossover_rad_s"]
             margin = ("no crossover" if pm is None
                       else f"phase margin {pm:.3g} deg at {wc:.4g} rad/s")
-            print(f"joint {j['joint']}: {'stable' if j['stable'] else 'UNSTABLE'} "
-                  f"({j['unstable_roots']} zeros), {margin}")
+            print(f"decoupled joint {j['joint']} (alone): "
+                  f"{'stable' if j['stable'] else 'UNSTABLE'} ({j['unstable_roots']} zeros), "
+                  f"{margin}")
         if "matignon" in report:
             m = report["matignon"]
             if "stable" in m:
@@ -100,11 +128,16 @@ def add_stability(sub: argparse._SubParsersAction, scenario_options) -> Callable
     handlers = {}
 
     c = actions.add_parser("check", help="is the loop stable about a pose, with margins",
-                           description="Stability verdict of the MIMO linearised loop and of each "
-                           "joint's decoupled loop, with phase margins and crossovers.")
+                           description="Stability verdict of the MIMO linearised loop, the coupled "
+                           "loop's margins broken at the motor voltages (disk, gain, phase and "
+                           "delay; each joint with the others closed, and all at once), and "
+                           "each joint's decoupled loop taken alone.")
     scenario_options(c, backend=False)
     c.add_argument("--pose", metavar="q1,q2,...", help="operating pose (default: the "
                    "trajectory's start pose, held at static equilibrium)")
+    c.add_argument("--digital", action="store_true", help="analyse the controller as it runs: "
+                   "sampled at simulation.dt with a zero-order hold, simulation.delay_steps "
+                   "samples late, with the scenario's discretised operator")
     c.add_argument("--assert-stable", action="store_true", help="exit 1 when unstable")
     c.add_argument("--json", action="store_true", help="print the report as JSON")
     handlers["check"] = _cmd_check

@@ -110,6 +110,9 @@ RULES: dict[str, dict[str, tuple]] = {
                    "record_every": (lambda v: isinstance(v, int) and not isinstance(v, bool)
                                     and v >= 1, "an integer >= 1 (record every N-th sample)"),
                    "dt": (_pos, "a finite positive step (s)"),
+                   "delay_steps": (lambda v: isinstance(v, int) and not isinstance(v, bool)
+                                   and 0 <= v <= 100, "an integer number of samples in [0, 100] "
+                                   "(the controller's computation delay)"),
                    "q0_offset": (lambda v: _finite(v) or (isinstance(v, list) and len(v) > 0
                                                          and all(map(_finite, v))),
                                  "a finite angle (rad) or a list of them, one per joint")},
@@ -119,7 +122,13 @@ RULES: dict[str, dict[str, tuple]] = {
                "poses": (lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 1,
                          "an integer number of poses >= 1"),
                "phase_margin": (lambda v: _finite(v) and 0 <= v < 90,
-                                "a phase-margin floor in [0, 90) degrees")},
+                                "a phase-margin floor in [0, 90) degrees"),
+               "disk_margin": (lambda v: _finite(v) and 0 <= v < 2,
+                               "a disk-margin floor in [0, 2)"),
+               "delay_margin": (lambda v: _finite(v) and v >= 0,
+                                "a delay-margin floor >= 0 (s)"),
+               "gain_margin": (lambda v: _finite(v) and v >= 1,
+                               "a gain-margin floor >= 1 (a factor)")},
 }
 # v_max: the model's; horizon: T; rest: 0.5 rad; the joint path's keys: kind = "joint" only.
 OPTIONAL = {"controller.v_max", "operator.horizon", "trajectory.normal", "trajectory.rest",
@@ -164,6 +173,7 @@ class Scenario:
     table: dict
     base: Path | None = None  # folder that relative model paths are resolved against
     rest: tuple[float, ...] | None = None  # rest posture of the numerical inverse kinematics
+    delay_steps: int = 0  # samples between the controller's sample and its voltage's output
 
     @property
     def steps(self) -> int:
@@ -210,12 +220,26 @@ def parse_assignment(text: str, source: str = "--set") -> tuple[str, Any]:
 def set_key(table: dict, key: str, value: Any, source: str = "--set") -> None:
     """Set a dotted key in a nested table; the key must exist in the schema."""
     if key not in KEYS:
-        raise InputError(source, key, "a scenario key (one of " + ", ".join(KEYS) + ")")
+        raise InputError(source, key, "a scenario key" + _near(key))
     section, leaf = key.rsplit(".", 1)
     node = table
     for part in section.split("."):
         node = node.setdefault(part, {})
     node[leaf] = value
+
+
+def _near(key: str) -> str:
+    """A hint for an unknown key: the close matches, else the keys of its section."""
+    import difflib
+
+    close = difflib.get_close_matches(key, KEYS, n=3, cutoff=0.6)
+    if close:
+        return " (did you mean " + " or ".join(close) + "?)"
+    section = key.rpartition(".")[0]
+    same = [k for k in KEYS if k.rpartition(".")[0] == section]
+    if same:
+        return " (" + section + " has " + ", ".join(k.rpartition(".")[2] for k in same) + ")"
+    return " (sections: " + ", ".join(dict.fromkeys(k.partition(".")[0] for k in KEYS)) + ")"
 
 
 def load_scenario(path: str | Path | None = None, overrides: Iterable[str] = ()) -> Scenario:
@@ -281,28 +305,42 @@ def scenario_from_table(table: dict, source: str, base: Path | None = None) -> S
     return Scenario(model=model, trajectory=trajectory, elbow=table["trajectory"]["elbow"],
                     rest=rest, controller=controller,
                     operator=spec, T=float(sim["T"]), dt=float(sim["dt"]),
-                    q0_offset=offset,
+                    q0_offset=offset, delay_steps=sim["delay_steps"],
                     source=source, table=table, base=base)
+
+
+MAX_SWEEP_RUNS = 100_000  # runs in one --sweep grid (every run's scenario is held at once)
 
 
 def parse_sweep(texts: Iterable[str]) -> list[list[tuple[str, Any]]]:
     """``KEY=LO:HI:N`` (or ``KEY=a,b,c``) for each text -> the grid of override lists."""
-    axes = []
+    axes, runs = [], 1
     for text in texts:
         key, sep, spec = text.partition("=")
         if key not in KEYS or not sep:
-            raise InputError("--sweep", key or text, "KEY=LO:HI:N with a scenario key")
+            raise InputError("--sweep", key or text, "KEY=LO:HI:N with a scenario key"
+                             + (_near(key) if sep else ""))
         parts = spec.split(":")
         try:
             if len(parts) == 3:
-                values = list(np.linspace(float(parts[0]), float(parts[1]), int(parts[2])))
-                if int(parts[2]) < 1 or not all(map(math.isfinite, values)):
+                lo, hi, count = float(parts[0]), float(parts[1]), int(parts[2])
+                if count < 1 or not (math.isfinite(lo) and math.isfinite(hi)):
                     raise ValueError
-            else:
+                if runs * count > MAX_SWEEP_RUNS:
+                    raise InputError("--sweep", key, f"a grid of at most {MAX_SWEEP_RUNS} runs "
+                                     "in all", f"{runs * count} runs")
+                values = list(np.linspace(lo, hi, count))
+            elif len(parts) == 1:
                 values = [parse_assignment(f"{key}={v}")[1] for v in spec.split(",")]
+            else:
+                raise ValueError
         except ValueError:
             raise InputError("--sweep", key, "LO:HI:N (finite numbers, N >= 1) or a,b,c",
                              spec) from None
+        runs *= len(values)
+        if runs > MAX_SWEEP_RUNS:
+            raise InputError("--sweep", key, f"a grid of at most {MAX_SWEEP_RUNS} runs in all",
+                             f"{runs} runs")
         axes.append([(key, float(v) if isinstance(v, np.floating) else v) for v in values])
     return [list(point) for point in itertools.product(*axes)]
 

@@ -1,0 +1,399 @@
+"""Margins of the coupled loop, broken at the motor voltages, as it runs or in continuous time.
+
+About a frozen pose held at static equilibrium the plant is linear, ẋ = A x + B u (5n states,
+n motor voltages; the CasADi plant differentiated exactly). The controller reads the plant
+state and returns the voltages, u = K_c x, with
+
+    K_c,j = C_j · [e_i - (Ĵm θ''_j + B̂m θ'_j + K̂ θ_j + K̂ K1 G1 q_j) / k̂m],   C_j = Kp + Ki G2
+
+(the paper's law with q_d = 0; θ'' measured from the state, or filtered from θ'). The loop
+broken at the plant input is the n x n matrix
+
+    continuous:  L(s) = -K_c(s) (sI - A)⁻¹ B,            G = s^-λ exactly
+    digital:     L(z) = -z^-d K_c(z) (zI - A_d)⁻¹ B_d,   z = e^{s dt}
+
+where the digital loop samples the state every dt, holds the voltage (zero-order hold:
+A_d = e^{A dt}, B_d = ∫ e^{A t} dt B), applies it d = ``simulation.delay_steps`` samples
+late, and runs the operators G as the scenario discretises them (full or short GL, SOE,
+Tustin or ZOH filters) at z. The closed loop with factors F = diag(f_j) in the voltage
+channels is stable iff Φ_F = det(I + F L) · det(sI - A)/(s + 1)^{5n} (digital: det(I - A_d/z))
+has no zero right of the contour s = σ + jω (σ = 1e-6 rad/s, just right of the operators'
+branch point at s = 0, z = 1): with Φ_F → 1 at infinity and real on the real axis, the
+count is Z = -Δarg Φ_F / π from ω = 0 to ∞ (digital: to π/dt).
+
+Margins (Seiler, Packard and Gahinet, *An introduction to disk margins*, IEEE Control
+Systems 40(5), 2020): the loop reaches its boundary at a factor f exactly when
+det(I + f L(jω)) = 0 for some ω, that is at f = -1/μ for an eigenvalue μ of the loop seen by
+the factor. Loop at a time (channel j, the other loops closed) that loop is the scalar
+ℓ_j = T_jj / (1 - T_jj), T = L (I + L)⁻¹; all at once (the same f in every channel) it is
+L itself. From μ(ω): the symmetric disk margin α = min 2|1 + μ|/|1 - μ| (the loop is stable
+for every f = (1 + δ/2)/(1 - δ/2), |δ| < α), the gain margins where μ crosses the negative
+real axis, the phase margin where |μ| = 1 and the delay margin τ = ((arg μ + π) mod 2π)/ω
+there. For the digital loop τ is a continuous delay in front of the sampled response (as
+in MATLAB's ``allmargin``): exact for whole samples.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import casadi as ca
+import numpy as np
+from scipy.linalg import expm
+from scipy.optimize import minimize_scalar
+
+from fracjoint.derive import layout
+from fracjoint.derive.dynamics import derive_plant
+
+from ..core.closed_loop import controller_parameters, initial_state, operators
+from ..core.scenario import Scenario
+
+SIGMA = 1e-6  # rad/s: the contour's distance right of the imaginary axis
+W_LO, W_HI, POINTS = 1e-8, 1e6, 1400  # frequency grid (rad/s; from σ/100)
+REFINE = 24  # points per bracket and refinement round
+ROUNDS = 3
+
+
+@lru_cache(maxsize=8)
+def _jacobians(structure: layout.Structure) -> ca.Function:
+    """``(x, u, p) -> (A, B)``: the plant's Jacobians (exact, CasADi SX)."""
+    plant = derive_plant(structure)
+    x, u = ca.SX.sym("x", plant.nx), ca.SX.sym("u", plant.n)
+    p = ca.SX.sym("p", layout.plant_params(structure).size)
+    f = plant.ode(x, u, p, ca.SX.zeros(plant.n))
+    return ca.Function("plant_jacobians", [x, u, p], [ca.jacobian(f, x), ca.jacobian(f, u)])
+
+
+def _continuous_operator(order: float):
+    """s -> s^-λ on the principal branch."""
+    return lambda s: np.exp(-order * np.log(s))
+
+
+@dataclass(frozen=True)
+class CoupledLoop:
+    """The linearised loop of a scenario about a pose, continuous or digital (``dt`` set)."""
+
+    A: np.ndarray
+    B: np.ndarray
+    M0: np.ndarray  # (n, 5n) the controller's memoryless rows before C_j
+    M1: np.ndarray  # (n, 5n) what multiplies G1 (the outer integral of the link angle)
+    M2: np.ndarray  # (n, 5n) what multiplies the filtered derivative (zero when exact)
+    Kp: np.ndarray
+    Ki: np.ndarray
+    G1: object  # s -> response of the outer operator
+    G2: object  # s -> response of the inner operator
+    accel_tau: float | None  # the filtered derivative's time constant (None: exact θ'')
+    dt: float | None = None  # sample step of the digital loop (None: continuous)
+    delay_steps: int = 0
+
+    @property
+    def n(self) -> int:
+        return self.B.shape[1]
+
+    @property
+    def digital(self) -> bool:
+        return self.dt is not None
+
+    @property
+    def w_max(self) -> float:
+        """The end of the contour: ∞ (continuous; W_HI stands for it) or the Nyquist rate."""
+        return math.pi / self.dt if self.digital else W_HI
+
+    def grid(self, points: int = POINTS) -> np.ndarray:
+        """ω from 0 to the end of the contour, log-spaced above W_LO."""
+        return np.concatenate([[0.0], np.geomspace(W_LO, self.w_max, points)])
+
+    def _parts(self, w: np.ndarray):
+        s = SIGMA + 1j * np.asarray(w, float)
+        if self.digital:
+            Ad, Bd = self._discrete
+            z = np.exp(s * self.dt)
+            resolvent = np.linalg.solve(z[:, None, None] * np.eye(self.A.shape[0]) - Ad, Bd)
+            resolvent = resolvent * z[:, None, None] ** -self.delay_steps
+            deriv = None if self.accel_tau is None else (
+                np.expm1(s * self.dt) / (self.accel_tau * (np.expm1(s * self.dt)
+                                                           + 1 - math.exp(-self.dt
+                                                                          / self.accel_tau))))
+        else:
+            resolvent = np.linalg.solve(s[:, None, None] * np.eye(self.A.shape[0]) - self.A,
+                                        self.B)
+            deriv = None if self.accel_tau is None else s / (self.accel_tau * s + 1)
+        return s, resolvent, deriv
+
+    @property
+    def _discrete(self) -> tuple[np.ndarray, np.ndarray]:
+        nx = self.A.shape[0]
+        big = np.zeros((nx + self.n, nx + self.n))
+        big[:nx, :nx], big[:nx, nx:] = self.A, self.B
+        e = expm(big * self.dt)
+        return e[:nx, :nx], e[:nx, nx:]
+
+    def matrix(self, w: np.ndarray) -> np.ndarray:
+        """L at s = σ + jω for each ω: shape (N, n, n)."""
+        s, resolvent, deriv = self._parts(w)
+        rows = self.M0[None] + self.G1(s)[:, None, None] * self.M1[None]
+        if deriv is not None:
+            rows = rows + deriv[:, None, None] * self.M2[None]
+        C = self.Kp[None, :] + self.Ki[None, :] * self.G2(s)[:, None]
+        return -(C[:, :, None] * rows) @ resolvent
+
+    def open_loop(self, w: np.ndarray) -> np.ndarray:
+        """det(sI - A)/(s + 1)^{5n}, digital det(I - A_d/z): the plant's poles, → 1 at ∞."""
+        s = SIGMA + 1j * np.asarray(w, float)
+        eig = np.linalg.eigvals(self.A)
+        if self.digital:
+            z = np.exp(s * self.dt)
+            return np.prod(1 - np.exp(eig * self.dt)[None, :] / z[:, None], axis=1)
+        return np.prod((s[:, None] - eig[None, :]) / (s[:, None] + 1), axis=1)
+
+    def characteristic(self, w: np.ndarray, factors=None) -> np.ndarray:
+        """Φ_F on the contour; ``factors(s)`` gives the (N, n) channel factors (default 1)."""
+        L = self.matrix(w)
+        if factors is not None:
+            L = factors(SIGMA + 1j * np.asarray(w, float))[:, :, None] * L
+        return np.linalg.det(np.eye(self.n)[None] + L) * self.open_loop(w)
+
+    def unstable_zeros(self, factors=None) -> int:
+        """Zeros of Φ_F right of the contour (0: the loop with those factors is stable)."""
+        w = self.grid()
+        values = self.characteristic(w, factors)
+        for _ in range(8):  # refine wherever the phase turns fast, so the unwrap is right
+            step = np.abs(np.diff(np.unwrap(np.angle(values))))
+            rough = np.flatnonzero(step > np.pi / 6)
+            if rough.size == 0:
+                break
+            extra = np.concatenate([np.linspace(w[k], w[k + 1], 10)[1:-1] for k in rough])
+            w_all = np.concatenate([w, extra])
+            order = np.argsort(w_all)
+            values = np.concatenate([values, self.characteristic(extra, factors)])[order]
+            w = w_all[order]
+        phase = np.unwrap(np.angle(values))
+        end = 0.0 if not self.digital else (0.0 if values[-1].real > 0 else np.pi)
+        # the end value: Φ → 1 beyond W_HI; real at the Nyquist rate
+        change = phase[-1] + np.angle(np.exp(1j * (end - phase[-1]))) - phase[0]
+        return round(-change / np.pi)
+
+    def loops(self, w: np.ndarray) -> dict[str, np.ndarray]:
+        """The loops the factors see: ``"loop"`` (N, n) scalars ℓ_j, ``"all"`` (N, n) eig L."""
+        L = self.matrix(w)
+        eye = np.eye(self.n)[None]
+        T = np.linalg.solve(np.swapaxes(eye + L, 1, 2), np.swapaxes(L, 1, 2))
+        T = np.swapaxes(T, 1, 2)  # L (I + L)^-1
+        t = np.diagonal(T, axis1=1, axis2=2)
+        return {"loop": t / (1 - t), "all": np.linalg.eigvals(L)}
+
+
+def coupled_loop(scenario: Scenario, pose: np.ndarray | None = None,
+                 digital: bool = False) -> CoupledLoop:
+    """The loop of a scenario about ``pose`` (default: the trajectory's start), continuous or
+    as the digital controller runs it (sample ``simulation.dt``, ``simulation.delay_steps``,
+    the scenario's operator)."""
+    model, ctrl = scenario.model, scenario.controller
+    n, structure = model.n, model.structure
+    if pose is None:
+        pose = scenario.reference([0.0]).q[0]
+    x0 = initial_state(scenario, np.asarray(pose, float))
+    st = layout.state(n)
+    i0 = st.split(x0)["i"]
+    u0 = np.asarray(model.R) * i0
+    A, B = (np.asarray(m) for m in _jacobians(structure)(x0, u0, model.params()))
+    k = layout.controller_params(n).split(controller_parameters(scenario))
+
+    def sel(block: str) -> np.ndarray:
+        E = np.zeros((n, st.size))
+        E[np.arange(n), np.arange(st.slice(block).start, st.slice(block).stop)] = 1.0
+        return E
+
+    km = k["km_hat"]
+    exact = ctrl.accel == "exact"
+    accel_rows = A[st.slice("thetadot")] if exact else np.zeros((n, st.size))
+    M0 = sel("i") - (k["Jm_hat"][:, None] * accel_rows + k["Bm_hat"][:, None] * sel("thetadot")
+                     + k["K_hat"][:, None] * sel("theta")) / km[:, None]
+    M1 = -(k["K_hat"] * k["K1"] / km)[:, None] * sel("q")
+    M2 = np.zeros_like(M0) if exact else -(k["Jm_hat"] / km)[:, None] * sel("thetadot")
+    if digital:
+        outer, inner = operators(scenario)
+
+        def G1(s, op=outer):
+            return op.freqresp(s / 1j)
+
+        def G2(s, op=inner):
+            return op.freqresp(s / 1j)
+    else:
+        lam1, lam2 = ctrl.orders
+        G1, G2 = _continuous_operator(lam1), _continuous_operator(lam2)
+    return CoupledLoop(A=A, B=B, M0=M0, M1=M1, M2=M2, Kp=k["Kp"], Ki=k["Ki"], G1=G1, G2=G2,
+                       accel_tau=None if exact else float(ctrl.accel_tau),
+                       dt=scenario.dt if digital else None,
+                       delay_steps=scenario.delay_steps if digital else 0)
+
+
+# ---------------------------------------------------------------------------------------
+# margins from the loop values μ(ω)
+
+def disk_of(mu: np.ndarray) -> np.ndarray:
+    """|δ| at which f = -1/μ lies on the symmetric disk: 2|1 + μ|/|1 - μ|, along ω."""
+    with np.errstate(divide="ignore"):
+        return 2 * np.abs(1 + mu) / np.abs(1 - mu)
+
+
+def _brackets(sign: np.ndarray) -> np.ndarray:
+    """Indices k where an integer-valued count changes between grid points k and k + 1."""
+    return np.flatnonzero(sign[:-1] != sign[1:])
+
+
+@dataclass
+class _Curve:
+    """μ(ω) of one perturbation channel (``key`` "loop" with ``index`` j, or "all")."""
+
+    key: str
+    index: int | None
+
+    def values(self, loops: dict) -> np.ndarray:
+        v = loops[self.key]
+        return v[:, [self.index]] if self.key == "loop" else v
+
+
+def _refine(loop: CoupledLoop, curve: _Curve, count, lo: float, hi: float
+            ) -> tuple[float, np.ndarray]:
+    """Shrink [lo, hi] where ``count(μ)`` changes; return ω and the μ there (interpolated)."""
+    for _ in range(ROUNDS):
+        w = np.linspace(lo, hi, REFINE + 2)
+        c = count(curve.values(loop.loops(w)))
+        k = _brackets(c)
+        if k.size == 0:  # the change sits at an end point to grid precision
+            break
+        lo, hi = w[k[0]], w[k[0] + 1]
+    w = 0.5 * (lo + hi)
+    return w, curve.values(loop.loops(np.array([w])))[0]
+
+
+def _crossings(loop: CoupledLoop, curve: _Curve, w: np.ndarray, mu: np.ndarray, count, pick):
+    """(ω, μ*) at every change of ``count`` along the grid; μ* = ``pick`` of the set there."""
+    out = []
+    for k in _brackets(count(mu)):
+        wc, values = _refine(loop, curve, count, w[k], w[k + 1])
+        out.append((wc, values[pick(values)]))
+    return out
+
+
+def _margins_of(loop: CoupledLoop, curve: _Curve, w: np.ndarray, mu: np.ndarray) -> dict:
+    """Disk, gain, phase and delay margins of one channel's μ(ω) on a grid (ω > 0)."""
+    d = np.min(disk_of(mu), axis=1)
+    k = int(np.argmin(d))
+    lo, hi = w[max(k - 1, 0)], w[min(k + 1, w.size - 1)]
+
+    def disk_at(x: float) -> float:
+        return float(np.min(disk_of(curve.values(loop.loops(np.array([x])))[0])))
+
+    best = minimize_scalar(disk_at, bounds=(lo, hi), method="bounded",
+                           options={"xatol": 1e-9 * hi})
+    disk, disk_w = min((float(d[k]), float(w[k])), (float(best.fun), float(best.x)))
+
+    phase_cross = _crossings(loop, curve, w, mu, lambda m: np.sum(np.abs(m) > 1, axis=1),
+                             lambda v: int(np.argmin(np.abs(np.log(np.abs(v))))))
+    phases = [(wc, (math.degrees(np.angle(m)) + 360.0) % 360.0 - 180.0) for wc, m in phase_cross]
+    delays = [((np.angle(m) + np.pi) % (2 * np.pi)) / wc for wc, m in phase_cross]
+    real_cross = _crossings(loop, curve, w, mu, lambda m: np.sum(m.imag > 0, axis=1),
+                            lambda v: int(np.argmin(np.abs(v.imag) / np.abs(v))))
+    gains = [-1.0 / m.real for _, m in real_cross if m.real < 0]
+    if loop.digital:  # at the Nyquist rate μ is real: a crossing may sit on the end point
+        gains += [-1.0 / m.real for m in mu[-1] if m.real < 0 and abs(m.imag) < 1e-9 * abs(m)]
+    upper = [g for g in gains if g > 1]
+    lower = [g for g in gains if 0 < g < 1]
+    phase = min(phases, key=lambda p: abs(p[1])) if phases else None
+    return {"disk": disk, "disk_rad_s": disk_w, "gain_upper": min(upper) if upper else None,
+            "gain_lower": max(lower) if lower else None,
+            "phase_deg": None if phase is None else abs(phase[1]),
+            "delay_s": min(delays) if delays else None,
+            "crossover_rad_s": None if phase is None else phase[0]}
+
+
+def coupled_margins(loop: CoupledLoop) -> dict:
+    """``{"loop": [per joint], "all": {...}}``: disk, gain_upper, gain_lower, phase_deg,
+    delay_s (None where no crossing exists), with the crossover of the phase margin."""
+    w = loop.grid()[1:]
+    loops = loop.loops(w)
+    out = {"loop": [], "all": None}
+    for j in range(loop.n):
+        curve = _Curve("loop", j)
+        out["loop"].append({"joint": j + 1, **_margins_of(loop, curve, w, curve.values(loops))})
+    out["all"] = _margins_of(loop, _Curve("all", None), w, loops["all"])
+    return out
+
+
+def worst(margins: dict) -> dict:
+    """The smallest of each margin over the loop-at-a-time and all-at-once figures."""
+    rows = [*margins["loop"], margins["all"]]
+
+    def low(key):
+        v = [r[key] for r in rows if r[key] is not None]
+        return min(v) if v else None
+
+    lowers = [r["gain_lower"] for r in rows if r["gain_lower"] is not None]
+    return {"disk": low("disk"), "gain_upper": low("gain_upper"),
+            "gain_lower": max(lowers) if lowers else None, "phase_deg": low("phase_deg"),
+            "delay_s": low("delay_s")}
+
+
+@dataclass(frozen=True)
+class Floors:
+    """Floors on the coupled margins; each applies to the loop-at-a-time figure of every
+    joint and to the all-at-once figure (None: no floor). A margin without a crossing is
+    infinite and meets its floor."""
+
+    disk: float | None = None
+    delay_s: float | None = None
+    gain: float | None = None  # gain_upper >= gain and gain_lower <= 1/gain
+    phase_deg: float | None = None
+
+    def to_json(self) -> dict:
+        return {"disk": self.disk, "delay_s": self.delay_s, "gain": self.gain,
+                "phase_deg": self.phase_deg}
+
+    def shortfalls(self, margins: dict) -> list[dict]:
+        """The floors the margins miss: ``{"margin", "floor", "value"}`` each."""
+        low = worst(margins)
+        out = []
+
+        def miss(name, floor, value, bad):
+            if floor is not None and value is not None and bad:
+                out.append({"margin": name, "floor": floor, "value": value})
+
+        miss("disk", self.disk, low["disk"], low["disk"] is not None and self.disk is not None
+             and low["disk"] < self.disk)
+        miss("delay_s", self.delay_s, low["delay_s"], self.delay_s is not None
+             and low["delay_s"] is not None and low["delay_s"] < self.delay_s)
+        miss("phase_deg", self.phase_deg, low["phase_deg"], self.phase_deg is not None
+             and low["phase_deg"] is not None and low["phase_deg"] < self.phase_deg)
+        if self.gain is not None:
+            miss("gain_upper", self.gain, low["gain_upper"], low["gain_upper"] is not None
+                 and low["gain_upper"] < self.gain)
+            miss("gain_lower", 1 / self.gain, low["gain_lower"], low["gain_lower"] is not None
+                 and low["gain_lower"] > 1 / self.gain)
+        return out
+
+
+def scenario_floors(scenario: Scenario) -> Floors:
+    """The floors of a scenario's ``[robust]`` table."""
+    return Floors(disk=scenario.value("robust.disk_margin"),
+                  delay_s=scenario.value("robust.delay_margin"),
+                  gain=scenario.value("robust.gain_margin"),
+                  phase_deg=scenario.value("robust.phase_margin"))
+
+
+def slowest_rate(scenario: Scenario, pose: np.ndarray | None, floors: Floors,
+                 factor: float = 2 ** 0.25, limit: int = 40) -> float | None:
+    """The lowest controller rate (Hz), on a grid of ``factor`` steps down from 1/dt, at
+    which the digital loop is stable and keeps the floors (None: not even at 1/dt)."""
+    rate = None
+    dt = scenario.dt
+    for _ in range(limit):
+        loop = coupled_loop(scenario.updated({"simulation.dt": dt}), pose, digital=True)
+        if loop.unstable_zeros() != 0 or floors.shortfalls(coupled_margins(loop)):
+            break
+        rate = 1.0 / dt
+        dt *= factor
+    return rate
