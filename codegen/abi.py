@@ -58,6 +58,10 @@ def problem_fields(structure: layout.Structure | int) -> tuple[Field, ...]:
         Field("inner", "operator", "D^-lambda2 on i_e"),
         Field("accel_filtered", "int", "0: measured theta'', 1: filtered derivative of theta'"),
         Field("record_every", "long", "output rows: every record_every-th sample and the last"),
+        Field("delay_steps", "long", "samples from the controller's sample to its voltage's "
+              "output (0: at once)"),
+        Field("u_hold", "real*", "voltages applied before the first delayed output (FJ_N; "
+              "NULL: zero)"),
     )
 
 

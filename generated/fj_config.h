@@ -41,8 +41,10 @@ typedef struct {
     fj_operator inner;          /* D^-lambda2 on i_e */
     int accel_filtered;         /* 0: measured theta'', 1: filtered derivative of theta' */
     long record_every;          /* output rows: every record_every-th sample and the last */
+    long delay_steps;           /* samples from the controller's sample to its voltage's output (0: at once) */
+    const fj_real *u_hold;      /* voltages applied before the first delayed output (FJ_N; NULL: zero) */
 } fj_problem;
-#define FJ_PROBLEM_FIELDS(X) X(steps) X(dt) X(p) X(k) X(x0) X(q_ref) X(ref_first) X(traj) X(z0) X(outer) X(inner) X(accel_filtered) X(record_every)
+#define FJ_PROBLEM_FIELDS(X) X(steps) X(dt) X(p) X(k) X(x0) X(q_ref) X(ref_first) X(traj) X(z0) X(outer) X(inner) X(accel_filtered) X(record_every) X(delay_steps) X(u_hold)
 
 /* One output row per sample: q, qdot, theta, thetadot, i, u, e, i_d, i_e, v (FJ_N reals each). */
 #define FJ_NCOLS 20

@@ -192,3 +192,32 @@ def test_floors_name_what_they_miss():
     miss = Floors(disk=1.1 * low, delay_s=1.0).shortfalls(m)
     assert [s["margin"] for s in miss] == ["disk", "delay_s"]
     assert miss[0]["value"] == pytest.approx(low)
+
+
+@pytest.mark.needs_cc
+def test_delay_steps_in_both_backends():
+    """Both backends delay the voltage alike; the plant gets v d samples late (the voltages
+    that hold the start first), and a delay past the digital delay margin destabilises the
+    nonlinear loop as the analysis says."""
+    from fracjoint.sim.analysis.agreement import HOLD, outcome
+    from fracjoint.sim.core.simulate import simulate
+
+    sc = load_scenario(None, ["simulation.T=1.0", "simulation.delay_steps=2"])
+    a = simulate(sc, backend="casadi", progress=False)
+    b = simulate(sc, backend="compiled", progress=False)
+    for key in a.signals:
+        np.testing.assert_allclose(a.signals[key], b.signals[key], rtol=0, atol=1e-9)
+    u, v = a.signals["u"], a.signals["v"]
+    np.testing.assert_array_equal(u[2:], v[:-2])  # |v| stays below v_max here
+    model = sc.model
+    i0 = a.signals["i"][0]
+    np.testing.assert_allclose(u[:2], np.tile(np.asarray(model.R) * i0, (2, 1)), rtol=1e-12)
+    base = load_scenario(None, [*STABLE, "simulation.delay_steps=1"])
+    tau = coupled_margins(coupled_loop(base, digital=True))["all"]["delay_s"]
+    beyond = math.ceil(tau / base.dt) + 2  # whole samples past the margin
+    late = base.updated({"simulation.delay_steps": beyond, "operator.method": "gl"})
+    assert coupled_loop(late, digital=True).unstable_zeros() > 0
+    hold = {**HOLD, "simulation.T": 4.0, "operator.method": "gl"}
+    assert outcome(simulate(base.updated(hold), backend="compiled", progress=False)) == "stable"
+    assert outcome(simulate(late.updated(hold), backend="compiled", progress=False)) \
+        == "unstable"

@@ -10,7 +10,7 @@ import pytest
 
 from fracjoint.sim.analysis import tune as T
 from fracjoint.sim.analysis.certify import certify
-from fracjoint.sim.analysis.sensitivity import crossover_margin
+from fracjoint.sim.analysis.margins import Floors
 from fracjoint.sim.analysis.stability import argument_principle, linear_loop
 from fracjoint.sim.analysis.uncertainty import make_box, trajectory_poses
 from fracjoint.sim.cli import main
@@ -28,22 +28,22 @@ def small():
     sc = load_scenario(overrides=[*SHORT, "controller.Kp=0.2", "controller.Ki=0.5",
                                   "controller.K1=0.5"])
     box = make_box(BOX, "test", sc)
-    return T.build_problem(sc, "integer", ("Kp",), box, trajectory_poses(sc, 2), 15.0)
+    return T.build_problem(sc, "integer", ("Kp",), box, trajectory_poses(sc, 2),
+                           Floors(disk=0.25))
 
 
 def test_optimum_matches_a_brute_force_grid(small):
     """No feasible point of a 25 x 25 grid beats the optimum, and the best feasible grid point
-    lies within one grid step of it (feasible: MIMO-stable, margins above the floor)."""
+    lies within one grid step of it (feasible: stable, coupled margins above the floors)."""
     sol = T.solve(small, small.design.encode(small.base))
-    assert sol.mimo_stable
+    assert sol.check.stable and small.meets(sol.check)
     axis = np.linspace(math.log(0.02), math.log(2.0), 25)
     grid = [np.array([a, b]) for a in axis for b in axis]
     values = np.array([small.worst(z) for z in grid])
     order = np.argsort(values)
 
     def feasible(z):
-        pm, mimo = T.min_margin_and_mimo(small, z)
-        return mimo and (pm is None or pm >= small.phase_margin)
+        return small.meets(T.coupled_check(small, z))
 
     better = [i for i in order[:12] if values[i] < sol.worst_J * (1 - 1e-6)]
     assert not any(feasible(grid[i]) for i in better)
@@ -65,18 +65,18 @@ def test_objective_gradient_matches_central_differences(small, rng):
     assert np.allclose(ad, fd, rtol=1e-5, atol=1e-9)
 
 
-def test_margin_constraint_gradient_matches_central_differences(small):
+def test_linearised_slack_predicts_the_exact_one(small):
+    """The round's linear model of a loop's slack above the floors agrees with the exact slack
+    a small step away (and the slack depends on the free gains)."""
     z = small.design.encode(small.base)
-    zz = ca.MX.sym("z", small.design.size)
-    theta_sym, u0s = next(T._margin_terms(small, zz, z))
-    j = next(i for i, u in enumerate(u0s) if u is not None)
-    pm = ca.Function("pm", [zz], [crossover_margin(2, j)(math.log(u0s[j]), theta_sym)[1]])
-    grad = ca.Function("g", [zz], [ca.jacobian(pm(zz), zz)])
-    ad = np.asarray(grad(z)).ravel()
-    h = 1e-6
-    fd = [(float(pm(z + h * e)) - float(pm(z - h * e))) / (2 * h) for e in np.eye(z.size)]
-    assert np.allclose(ad, fd, rtol=1e-5, atol=1e-7)
-    assert np.any(np.abs(ad) > 1e-3)  # the margin does depend on the free gains
+    check = T.coupled_check(small, z)
+    slack, grad = T._linearised_slacks(small, z, check)[0]
+    assert np.any(np.abs(grad) > 1e-3)
+    step = 0.01 * grad / np.linalg.norm(grad)
+    moved = T.coupled_check(small, z + step)
+    pairs = [(i, j) for i in range(len(small.stability_points)) for j in range(len(small.poses))]
+    k = min(range(len(pairs)), key=lambda i: abs(check.slacks[i] - slack))
+    assert moved.slacks[k] == pytest.approx(slack + grad @ step, abs=2e-3 * abs(slack) + 1e-4)
 
 
 def test_fractional_family_contains_the_integer_law(small):
@@ -84,7 +84,7 @@ def test_fractional_family_contains_the_integer_law(small):
     Oustaloup integrator aside), so starting there the tuner cannot end worse."""
     sc = small.base
     frac = T.build_problem(sc, "fractional", ("Kp", "lambda1", "lambda2"), small.box,
-                           small.poses, 0.0)
+                           small.poses, Floors())
     zi = small.design.encode(sc)
     zf = np.r_[zi, 1.0, 1.0]
     assert frac.worst(zf) == pytest.approx(small.worst(zi), rel=2e-2)
@@ -107,6 +107,14 @@ def test_certificate_rejects_an_instability_between_grid_poses():
     assert cert.failures and all(f["kind"] == "segment" for f in cert.failures)
     robust = certify(sc.updated({"controller.Kp": 0.12}), box, 4, points=8, workers=1)
     assert robust.stable and robust.segments == 8 + 4  # two grid lines, four pose steps each
+    # stable everywhere, but a floor above its margins is not certified, and says where
+    floor = 1.5 * robust.margins["disk"]
+    strict = certify(sc.updated({"controller.Kp": 0.12}), box, 4, points=8,
+                     floors=Floors(disk=floor), workers=1)
+    assert strict.stable and not strict.certified
+    miss = strict.shortfalls[0]
+    assert miss["margin"] == "disk" and miss["value"] == pytest.approx(robust.margins["disk"])
+    assert set(miss) >= {"floor", "box", "pose"}
 
 
 @pytest.mark.parametrize(("args", "words"), [
@@ -115,6 +123,9 @@ def test_certificate_rejects_an_instability_between_grid_poses():
     (["--box", "controller.estimates.Jm=-1:2"], "controller.estimates.Jm: expected"),
     (["--free", "Kp,v_max"], "v_max: expected a gain or an order"),
     (["--phase-margin", "95"], "robust.phase_margin: expected"),
+    (["--disk-margin", "-0.1"], "robust.disk_margin: expected"),
+    (["--poses", "0"], "robust.poses: expected"),
+    (["--starts", "-1"], "--starts: expected"),
 ])
 def test_bad_requests_exit_2_naming_the_key(tmp_path, capsys, args, words):
     assert main(["tune", *args, "--out", str(tmp_path / "t")]) == 2
@@ -128,13 +139,18 @@ def test_tune_writes_scenarios_that_reproduce_its_metrics(tmp_path, capsys):
     out = tmp_path / "t"
     code = main(["tune", "--controller", "integer", "--set", "simulation.T=2.0", "--set",
                  "trajectory.period=2.0", "--box", BOX[0], "--poses", "3", "--points", "30",
-                 "--starts", "0", "--set", "controller.Kp=0.2", "--out", str(out), "--json"])
+                 "--starts", "0", "--set", "controller.Kp=0.2", "--disk-margin", "1.9",
+                 "--out", str(out), "--json"])
     report = json.loads(capsys.readouterr().out)
-    assert code in (0, 1)
+    assert code == 1  # no design reaches a disk margin of 1.9: not certified
+    assert not report["controllers"]["integer"]["certificate"]["certified"]
+    assert "integer is NOT certified" in (out / "report.md").read_text()
     entry = report["controllers"]["integer"]
     assert set(entry) >= {"gains", "certificate", "simulation", "worst_e_max", "scenario_file"}
-    assert set(entry["certificate"]) >= {"stable", "points", "min_phase_margin_deg",
-                                         "min_mimo_margin", "worst_point"}
+    assert set(entry["certificate"]) >= {"certified", "stable", "points", "min_disk",
+                                         "min_delay_s", "min_mimo_margin", "worst_point"}
+    assert set(report["floors"]) == {"disk", "delay_s", "gain", "phase_deg"}
+    assert report["analysis"] == {"digital": True, "delay_steps": 1, "dt": 1e-3}
     assert (out / "report.md").is_file() and (out / "tune.json").is_file()
     tuned = load_scenario(out / entry["scenario_file"])
     row = entry["simulation"][0]

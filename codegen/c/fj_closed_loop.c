@@ -41,7 +41,14 @@ long fj_state_size(void)
 long fj_workspace_size(const fj_problem *pb)
 {
     return fj_operator_memory_size(&pb->outer, FJ_N) + fj_operator_memory_size(&pb->inner, FJ_N)
-           + FJ_SZ_W + 1;
+           + FJ_SZ_W + 1 + pb->delay_steps * FJ_N;
+}
+
+/* The delay line of the voltages (oldest first), after the operators and the work. */
+static fj_real *delay_line(const fj_problem *pb, fj_real *work)
+{
+    return work + fj_operator_memory_size(&pb->outer, FJ_N)
+           + fj_operator_memory_size(&pb->inner, FJ_N) + FJ_SZ_W + 1;
 }
 
 long fj_max_rows(const fj_problem *pb)
@@ -125,6 +132,8 @@ void fj_begin(const fj_problem *pb, fj_state *st, fj_real *work)
     int j;
     fj_operator_reset(&pb->outer, mem1, &st->head1, FJ_N);
     fj_operator_reset(&pb->inner, mem2, &st->head2, FJ_N);
+    for (j = 0; j < pb->delay_steps * FJ_N; ++j)
+        delay_line(pb, work)[j] = pb->u_hold != NULL ? pb->u_hold[j % FJ_N] : 0;
     for (j = 0; j < FJ_NX; ++j) st->x[j] = pb->x0[j];
     for (j = 0; j < FJ_NZ; ++j) st->z[j] = pb->z0[j];
     for (j = 0; j < FJ_N; ++j) {
@@ -170,6 +179,16 @@ long fj_advance(const fj_problem *pb, fj_state *st, fj_real *work, long samples,
         arg[5] = &gain1; arg[6] = &gain2; arg[7] = st->filt; arg[8] = pb->k; arg[9] = &pb->dt;
         res[0] = u; res[1] = e; res[2] = i_d; res[3] = i_e; res[4] = v; res[5] = filt_next;
         if (call(controller, arg, res, w)) return -1;
+        if (pb->delay_steps > 0) {  /* apply the oldest voltage, queue the new one */
+            fj_real *line = delay_line(pb, work), newest;
+            long i, size = pb->delay_steps * FJ_N;
+            for (j = 0; j < FJ_N; ++j) {
+                newest = u[j];
+                u[j] = line[j];
+                for (i = j; i + FJ_N < size; i += FJ_N) line[i] = line[i + FJ_N];
+                line[size - FJ_N + j] = newest;
+            }
+        }
         for (j = 0; j < FJ_NX; ++j) row[FJ_COL_Q + j] = x[j];
         arg[0] = x; arg[1] = pb->p;
         res[0] = tip;

@@ -82,7 +82,8 @@ int main(int argc, char **argv)
     fj_problem pb;
     fj_state st;
     FILE *in, *out;
-    fj_real *p, *k, *x0, *traj, *z0, *steps, *dt, *accel, *every, *c1 = NULL, *c2 = NULL;
+    fj_real *p, *k, *x0, *traj, *z0, *steps, *dt, *accel, *every, *delay, *hold;
+    fj_real *c1 = NULL, *c2 = NULL;
     fj_real *work, *rows;
     double metrics[FJ_NMETRICS];
     long count, n, i, j, written = 0;
@@ -103,9 +104,11 @@ int main(int argc, char **argv)
     z0 = traj ? read_field(in, "z0", FJ_NZ, &count) : NULL;
     accel = z0 ? read_field(in, "accel_filtered", 1, &count) : NULL;
     every = accel ? read_field(in, "record_every", 1, &count) : NULL;
-    if (every == NULL || read_operator(in, "outer", &pb.outer, &c1)
+    delay = every ? read_field(in, "delay_steps", 1, &count) : NULL;
+    hold = delay ? read_field(in, "u_hold", FJ_N, &count) : NULL;
+    if (hold == NULL || read_operator(in, "outer", &pb.outer, &c1)
         || read_operator(in, "inner", &pb.inner, &c2) || *steps < 1 || *dt <= 0
-        || *every < 1) {
+        || *every < 1 || *delay < 0) {
         fclose(in);
         return fail("malformed run file (see fj_sim_main.c for the format), or it was made "
                     "for a model with another number of links", argv[1]);
@@ -122,6 +125,8 @@ int main(int argc, char **argv)
     for (i = 0; i < FJ_NZ; ++i) pb.z0[i] = z0[i];
     pb.accel_filtered = *accel != 0;
     pb.record_every = (long)*every;
+    pb.delay_steps = (long)*delay;
+    pb.u_hold = hold;
 
     work = malloc(sizeof(fj_real) * (size_t)fj_workspace_size(&pb));
     rows = malloc(sizeof(fj_real) * (size_t)(CHUNK + 1) * FJ_NCOLS);
@@ -164,5 +169,7 @@ int main(int argc, char **argv)
     free(dt);
     free(accel);
     free(every);
+    free(delay);
+    free(hold);
     return status;
 }

@@ -34,12 +34,12 @@ from fracjoint.derive.layout import Structure
 from fracjoint.derive.stability import loop_functions
 
 from ..core.scenario import Scenario
+from .margins import Floors, combine, coupled_loop, coupled_margins, worst
 from .stability import (
     LinearLoop,
     boundary_distance,
     frequency_grid,
     linear_loop,
-    margins,
     mimo_zeros,
     voltage_gain_indices,
 )
@@ -146,15 +146,24 @@ class Certificate:
     stable: bool
     points: int
     segments: int
-    min_phase_margin_deg: float | None
+    margins: dict  # the worst coupled margins over the grid (:func:`~.margins.combine`)
+    floors: dict
+    shortfalls: list[dict]  # floors missed: margin, floor, value, where
     min_mimo_margin: float | None
     worst_point: dict
     failures: list[dict] = field(default_factory=list)
-    margins_grid: np.ndarray | None = None  # (box points, poses) min phase margin
+    margins_grid: np.ndarray | None = None  # (box points, poses) smallest disk margin
+
+    @property
+    def certified(self) -> bool:
+        """Stable everywhere and every floor met."""
+        return self.stable and not self.shortfalls
 
     def to_json(self) -> dict:
-        return {"stable": self.stable, "points": self.points, "segments": self.segments,
-                "min_phase_margin_deg": self.min_phase_margin_deg,
+        return {"certified": self.certified, "stable": self.stable, "points": self.points,
+                "segments": self.segments, "min_disk": self.margins["disk"],
+                "min_delay_s": self.margins["delay_s"], "margins": self.margins,
+                "floors": self.floors, "shortfalls": self.shortfalls,
                 "min_mimo_margin": self.min_mimo_margin, "worst_point": self.worst_point,
                 "failures": self.failures[:20]}
 
@@ -164,11 +173,16 @@ def grid_size(box: Box, poses: int, points: int = MIN_POINTS) -> int:
     return max(2, math.ceil((points / poses) ** (1 / box.dim)))
 
 
-def _node(args) -> tuple[bool, float | None]:
-    structure, theta = args
-    loop = LinearLoop(structure, theta)
-    pm = [m["phase_margin_deg"] for m in margins(loop) if m["phase_margin_deg"] is not None]
-    return _stable(structure, theta), (min(pm) if pm else None)
+def _node(args) -> tuple[bool, dict | None]:
+    """A grid point: the continuous MIMO verdict (which the segments extend), and the
+    coupled loop as analysed (stable with its worst margins, or None)."""
+    structure, theta, scenario, pose, digital = args
+    if not _stable(structure, theta):
+        return False, None
+    loop = coupled_loop(scenario, pose, digital)
+    if loop.unstable_zeros() != 0:
+        return False, None
+    return True, worst(coupled_margins(loop))
 
 
 def _edge(args) -> tuple[bool, list | None]:
@@ -178,8 +192,12 @@ def _edge(args) -> tuple[bool, list | None]:
 
 
 def certify(scenario: Scenario, box: Box, poses: int, points: int = MIN_POINTS,
-            workers: int | None = None, progress=None) -> Certificate:
-    """Classify a grid of ≥ ``points`` points of box × poses and the segments between them."""
+            floors: Floors | None = None, digital: bool = True, workers: int | None = None,
+            progress=None) -> Certificate:
+    """Classify a grid of ≥ ``points`` points of box × poses and the segments between them;
+    the coupled margins (digital loop, unless ``digital`` is False) at every grid point
+    against the ``floors``."""
+    floors = floors or Floors()
     per = grid_size(box, poses, points)
     values = box.grid(per)
     q = trajectory_poses(scenario, poses)
@@ -189,11 +207,11 @@ def certify(scenario: Scenario, box: Box, poses: int, points: int = MIN_POINTS,
     shape = thetas.shape[:2]
     flat = thetas.reshape(-1, thetas.shape[-1])
     workers = max(1, workers or os.cpu_count() or 1)
+    tasks = [(structure, flat[g * shape[1] + p], at[g], q[p], digital)
+             for g in range(shape[0]) for p in range(shape[1])]
     with ProcessPoolExecutor(max_workers=workers) as pool:
-        nodes = list(_mapped(pool, _node, [(structure, th) for th in flat], progress,
-                             "grid points"))
+        nodes = list(_mapped(pool, _node, tasks, progress, "grid points"))
         stable = np.array([s for s, _ in nodes]).reshape(shape)
-        pm = np.array([np.nan if m is None else m for _, m in nodes]).reshape(shape)
         edges = _neighbours(shape, per, box.dim)
         checks = []
         if stable.all():
@@ -208,17 +226,29 @@ def certify(scenario: Scenario, box: Box, poses: int, points: int = MIN_POINTS,
                 for g, p in zip(*np.nonzero(~stable), strict=True)]
     failures += [{"kind": "segment", "between": [int(i), int(j)], "theta_at": where}
                  for (i, j), (ok, where) in zip(edges, checks, strict=False) if not ok]
-    finite = np.where(np.isfinite(pm), pm, np.inf)
+    lows = [low for _, low in nodes if low is not None]
+    disk = np.array([np.nan if low is None else low["disk"] for _, low in nodes]).reshape(shape)
+    finite = np.where(np.isfinite(disk), disk, np.inf)
     g, p = np.unravel_index(int(np.argmin(finite)), shape)
-    worst = {"box": box.labelled(values[g]), "pose": q[p].tolist(),
-             "phase_margin_deg": None if not np.isfinite(pm[g, p]) else float(pm[g, p])}
+    worst_low = nodes[g * shape[1] + p][1]
+    worst_point = {"box": box.labelled(values[g]), "pose": q[p].tolist(), "margins": worst_low}
+    shortfalls = []
+    for k, (_, low) in enumerate(nodes):  # the worst miss of each floor, and where
+        for miss in ([] if low is None else floors.misses(low)):
+            kept = next((s for s in shortfalls if s["margin"] == miss["margin"]), None)
+            lower_is_worse = miss["margin"] != "gain_lower"
+            if kept is None or (miss["value"] < kept["value"]) == lower_is_worse:
+                if kept is not None:
+                    shortfalls.remove(kept)
+                shortfalls.append({**miss, "box": box.labelled(values[k // shape[1]]),
+                                   "pose": q[k % shape[1]].tolist()})
     mimo = _mimo_margin(structure, thetas, finite)
     return Certificate(stable=bool(stable.all() and not failures), points=int(stable.size),
-                       segments=len(checks),
-                       min_phase_margin_deg=None if not np.isfinite(finite).any()
-                       else float(finite.min()),
-                       min_mimo_margin=mimo, worst_point=worst, failures=failures,
-                       margins_grid=pm)
+                       segments=len(checks), margins=combine(lows) if lows else
+                       {"disk": None, "gain_upper": None, "gain_lower": None,
+                        "phase_deg": None, "delay_s": None},
+                       floors=floors.to_json(), shortfalls=shortfalls, min_mimo_margin=mimo,
+                       worst_point=worst_point, failures=failures, margins_grid=disk)
 
 
 def _mimo_margin(structure: Structure, thetas: np.ndarray, pm: np.ndarray, count: int = 4

@@ -355,7 +355,24 @@ class Floors:
 
     def shortfalls(self, margins: dict) -> list[dict]:
         """The floors the margins miss: ``{"margin", "floor", "value"}`` each."""
-        low = worst(margins)
+        return self.misses(worst(margins))
+
+    def slack(self, low: dict) -> float:
+        """The smallest relative distance of the worst margins ``low`` above their floors
+        (negative where one is missed; inf where no floor applies)."""
+        terms = [low[key] / floor - 1 for key, floor in (("disk", self.disk),
+                                                          ("delay_s", self.delay_s),
+                                                          ("phase_deg", self.phase_deg))
+                 if floor and low[key] is not None]
+        if self.gain is not None and self.gain > 1:
+            if low["gain_upper"] is not None:
+                terms.append(low["gain_upper"] / self.gain - 1)
+            if low["gain_lower"] is not None:
+                terms.append(1 / (self.gain * low["gain_lower"]) - 1)
+        return min(terms, default=math.inf)
+
+    def misses(self, low: dict) -> list[dict]:
+        """The floors that the worst margins ``low`` (:func:`worst`) miss."""
         out = []
 
         def miss(name, floor, value, bad):
@@ -397,3 +414,14 @@ def slowest_rate(scenario: Scenario, pose: np.ndarray | None, floors: Floors,
         rate = 1.0 / dt
         dt *= factor
     return rate
+
+
+def combine(lows: list[dict]) -> dict:
+    """The worst of several :func:`worst` results (None entries: no crossing anywhere)."""
+    out = {}
+    for key in ("disk", "gain_upper", "phase_deg", "delay_s"):
+        v = [low[key] for low in lows if low[key] is not None]
+        out[key] = min(v) if v else None
+    v = [low["gain_lower"] for low in lows if low["gain_lower"] is not None]
+    out["gain_lower"] = max(v) if v else None
+    return out

@@ -42,8 +42,7 @@ from fracjoint.derive.rational import METHODS, oustaloup_coefficients, rational_
 
 from ..core.closed_loop import build_closed_loop, closed_loop_step
 from ..core.scenario import Scenario
-from .sensitivity import crossover_margin
-from .stability import LinearLoop, linear_loop, margins, mimo_zeros
+from .margins import Floors, combine, coupled_loop, coupled_margins, worst
 from .uncertainty import Box
 
 FREE_KEYS = ("Kp", "Ki", "K1", "lambda1", "lambda2")
@@ -223,7 +222,8 @@ class Problem:
     base: Scenario
     box: Box
     poses: np.ndarray
-    phase_margin: float
+    floors: Floors
+    digital: bool
     samples: list[Sample]
     stability_points: list[tuple[float, ...]]
     objective: Objective
@@ -242,10 +242,9 @@ class Problem:
         v = self.values(z)
         return float(v.max()) if np.all(np.isfinite(v)) else math.inf
 
-    def meets(self, min_phase_margin: float | None, mimo_stable: bool) -> bool:
-        """MIMO-stable, with the phase margins at the floor (0.5° of solver tolerance)."""
-        return mimo_stable and (min_phase_margin is None
-                                or min_phase_margin >= self.phase_margin - 0.5)
+    def meets(self, check: Check) -> bool:
+        """Stable at every stability point and pose, with every floor met."""
+        return check.stable and not self.floors.misses(check.worst)
 
     def count(self, stats: dict) -> None:
         """Add an IPOPT run's evaluations (one rollout per sample each)."""
@@ -259,18 +258,24 @@ class Problem:
             values |= self.box.assignments(point)
         return self.base.updated(values)
 
-    def thetas(self, z: np.ndarray) -> list[np.ndarray]:
-        """θ at every stability point and pose (for margins and the MIMO check)."""
+    def loops(self, z: np.ndarray, which: list[tuple[int, int]] | None = None):
+        """The coupled loops at the stability points and poses (``which``: (point, pose)
+        index pairs; default all), analysed as :attr:`digital` says."""
+        which = which or [(i, j) for i in range(len(self.stability_points))
+                          for j in range(len(self.poses))]
+        scenarios: dict[int, Scenario] = {}
         out = []
-        for point in self.stability_points:
-            sc = self.scenario(z, point)
-            out += [linear_loop(sc, pose).theta for pose in self.poses]
+        for i, j in which:
+            if i not in scenarios:
+                scenarios[i] = self.scenario(z, self.stability_points[i])
+            out.append(coupled_loop(scenarios[i], self.poses[j], self.digital))
         return out
 
 
 def build_problem(base: Scenario, kind: str, free: tuple[str, ...], box: Box,
-                  poses: np.ndarray, phase_margin: float, objective_points: int = 3,
-                  stability_points: int = 5, power: int = POWER) -> Problem:
+                  poses: np.ndarray, floors: Floors, digital: bool = True,
+                  objective_points: int = 3, stability_points: int = 5,
+                  power: int = POWER) -> Problem:
     """Sample the box (corners, and evenly along each range) and compile the objective."""
     base = base.updated({"controller.kind": kind})
     order_max = ORDER_BOUNDS[1] if base.operator.method.startswith("gl") else 0.99
@@ -279,34 +284,44 @@ def build_problem(base: Scenario, kind: str, free: tuple[str, ...], box: Box,
     samples_at = box.samples(objective_points)
     samples = [Sample(pt, sc := base.updated(box.assignments(pt)), objective.data(sc))
                for pt in samples_at]
-    return Problem(design, base, box, poses, phase_margin, samples,
+    return Problem(design, base, box, poses, floors, digital, samples,
                    box.samples(stability_points), objective)
+
+
+@dataclass(frozen=True)
+class Check:
+    """The coupled loops at every stability point and pose: all stable?, the worst margins
+    (:func:`~.margins.worst` combined), and each loop's slack above the floors."""
+
+    stable: bool
+    worst: dict
+    slacks: list[float]
 
 
 @dataclass
 class Solution:
     z: np.ndarray
     worst_J: float
-    min_phase_margin: float | None
-    mimo_stable: bool
+    check: Check
     status: str
     start: str
     seconds: float
 
 
-def crossovers(theta: np.ndarray, structure: Structure) -> list[float | None]:
-    """Each joint's crossover (rad/s) of smallest phase margin, or None."""
-    return [m["crossover_rad_s"] for m in margins(LinearLoop(structure, theta))]
-
-
-def min_margin_and_mimo(problem: Problem, z: np.ndarray) -> tuple[float | None, bool]:
-    """Smallest phase margin (global scan) and the MIMO verdict over stability points×poses."""
-    pms, stable = [], True
-    for th in problem.thetas(z):
-        loop = LinearLoop(problem.design.structure, th)
-        stable &= mimo_zeros(loop).stable
-        pms += [m["phase_margin_deg"] for m in margins(loop) if m["phase_margin_deg"] is not None]
-    return (min(pms) if pms else None), bool(stable)
+def coupled_check(problem: Problem, z: np.ndarray) -> Check:
+    """Stability and margins of the coupled loop at every stability point and pose."""
+    lows, slacks, stable = [], [], True
+    for loop in problem.loops(z):
+        if loop.unstable_zeros() != 0:
+            stable = False
+            slacks.append(-math.inf)
+            continue
+        low = worst(coupled_margins(loop))
+        lows.append(low)
+        slacks.append(problem.floors.slack(low))
+    empty = {"disk": None, "gain_upper": None, "gain_lower": None, "phase_deg": None,
+             "delay_s": None}
+    return Check(stable, combine(lows) if lows else empty, slacks)
 
 
 TRUST = {"gain": 0.7, "order": 0.15}  # a round moves log-gains and orders at most this far
@@ -316,13 +331,13 @@ def solve(problem: Problem, z0: np.ndarray, start: str = "", max_iter: int = 20,
           rounds: int = 6) -> Solution:
     """IPOPT from z0 in trust-region rounds.
 
-    Each round may move the log-gains by at most ±0.7 (a factor 2) and the orders by ±0.15;
-    its phase-margin constraints follow the crossovers a global frequency scan finds at the
-    round's start (so a crossover that moves or appears is picked up). A round's result is
-    kept only if the MIMO argument principle finds the loop stable at every stability point
-    and pose and the margins hold on the scan; otherwise the round is redone with half the
-    radius. Since a zero of Δ cannot cross the axis unseen within a small step, this keeps
-    the iterates in the stable set the certificate checks afterwards.
+    Each round may move the log-gains by at most ±0.7 (a factor 2) and the orders by ±0.15.
+    Its margin constraints are the floors' slack of every nearly active loop (stability
+    point × pose) linearised at the round's start (forward differences of the exact coupled
+    margins in z). A round's result is kept only if every loop is stable and meets every
+    floor, checked exactly (:func:`coupled_check`); otherwise it backtracks towards z and
+    then redoes the round with a quarter of the radius. The iterates stay in the feasible
+    set the certificate checks afterwards.
     """
     t0 = time.perf_counter()
     design = problem.design
@@ -330,10 +345,11 @@ def solve(problem: Problem, z0: np.ndarray, start: str = "", max_iter: int = 20,
     radius = np.array([TRUST["gain"] if j is not None else TRUST["order"]
                        for _, j in design.entries()])
     z = np.clip(np.asarray(z0, float), lo, hi)
-    pm, mimo = min_margin_and_mimo(problem, z)
-    if not mimo:
-        return Solution(z=z, worst_J=problem.worst(z), min_phase_margin=pm, mimo_stable=False,
-                        status="start is not MIMO-stable", start=start,
+    check = coupled_check(problem, z)
+    if not problem.meets(check):
+        return Solution(z=z, worst_J=problem.worst(z), check=check,
+                        status="start is not stable with the margin floors" if check.stable
+                        else "start is not MIMO-stable", start=start,
                         seconds=time.perf_counter() - t0)
     status, value = "not run", problem.worst(z)
     for _ in range(rounds):
@@ -341,19 +357,16 @@ def solve(problem: Problem, z0: np.ndarray, start: str = "", max_iter: int = 20,
         zz, tau = x[:-1], x[-1]
         g = [ca.vec(problem.objective.batch(zz, problem.data) - tau)]
         lbg, ubg = [-np.inf] * len(problem.samples), [0.0] * len(problem.samples)
-        for theta_sym, u0s in _margin_terms(problem, zz, z):
-            for j, u0 in enumerate(u0s):
-                if u0 is not None:
-                    g.append((crossover_margin(design.structure, j)(math.log(u0), theta_sym)[1]
-                              - problem.phase_margin) / 100.0)
-                    lbg.append(0.0)
-                    ubg.append(np.inf)
+        for slack, grad in _linearised_slacks(problem, z, check):
+            g.append(slack + ca.dot(ca.DM(grad), zz - z))
+            lbg.append(0.0)
+            ubg.append(np.inf)
         solver = ca.nlpsol("tune", "ipopt", {"x": x, "f": tau, "g": ca.vertcat(*g)}, {
             "ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": max_iter,
             "ipopt.hessian_approximation": "limited-memory", "ipopt.tol": 1e-6,
             "ipopt.acceptable_tol": 1e-4, "ipopt.sb": "yes"})
         step, accepted = radius, None
-        for _ in range(4):  # IPOPT in the trust region, then backtrack towards z if needed
+        for _ in range(3):  # IPOPT in the trust region, then backtrack towards z if needed
             rlo, rhi = np.maximum(lo, z - step), np.minimum(hi, z + step)
             try:
                 sol = solver(x0=np.r_[z, value], lbx=np.r_[rlo, -np.inf],
@@ -365,14 +378,14 @@ def solve(problem: Problem, z0: np.ndarray, start: str = "", max_iter: int = 20,
             problem.count(stats)
             status = stats["return_status"]
             candidate = np.clip(np.asarray(sol["x"]).ravel()[:-1], lo, hi)
-            for alpha in (1.0, 0.5, 0.25, 0.125):
+            for alpha in (1.0, 0.5, 0.25):
                 trial = z + alpha * (candidate - z)
                 t_value = problem.worst(trial)
                 if t_value >= value:
                     continue
-                t_pm, t_mimo = min_margin_and_mimo(problem, trial)
-                if problem.meets(t_pm, t_mimo):
-                    accepted = (trial, t_value, t_pm)
+                t_check = coupled_check(problem, trial)
+                if problem.meets(t_check):
+                    accepted = (trial, t_value, t_check)
                     break
             if accepted is not None:
                 break
@@ -380,26 +393,35 @@ def solve(problem: Problem, z0: np.ndarray, start: str = "", max_iter: int = 20,
         if accepted is None:
             break
         improved = value - accepted[1]
-        z, value, pm = accepted
+        z, value, check = accepted
         if improved < 1e-4 * value:
             break
-    return Solution(z=z, worst_J=value, min_phase_margin=pm, mimo_stable=True, status=status,
-                    start=start, seconds=time.perf_counter() - t0)
+    return Solution(z=z, worst_J=value, check=check, status=status, start=start,
+                    seconds=time.perf_counter() - t0)
 
 
-def _margin_terms(problem: Problem, zz: ca.MX, z: np.ndarray):
-    """(θ as an expression of z, crossover guesses at z) for every stability point and pose."""
-    structure = problem.design.structure
-    lay = layout.loop_params(structure)
-    for point in problem.stability_points:
-        sc = problem.scenario(z, point)
-        thetas = [linear_loop(sc, pose).theta for pose in problem.poses]
-        k_fixed = lay.split(thetas[0])["k"]  # the same for every pose
-        kz, lam1, lam2 = problem.design.expressions(zz, ca.DM(k_fixed), sc.controller.orders)
-        for theta in thetas:
-            parts = lay.split(theta)
-            theta_sym = ca.vertcat(ca.DM(parts["p"]), kz, lam1, lam2, ca.DM(parts["q"]))
-            yield theta_sym, crossovers(theta, structure)
+ACTIVE = 0.5  # loops whose slack is below this are linearised each round
+FD_STEP = 1e-4
+
+
+def _linearised_slacks(problem: Problem, z: np.ndarray, check: Check):
+    """(slack, d slack/dz) of each nearly active loop at z, by forward differences."""
+    pairs = [(i, j) for i in range(len(problem.stability_points))
+             for j in range(len(problem.poses))]
+    active = [pair for pair, slack in zip(pairs, check.slacks, strict=True)
+              if slack < ACTIVE]
+    if not active:
+        return []
+    base = [problem.floors.slack(worst(coupled_margins(loop)))
+            for loop in problem.loops(z, active)]
+    grads = np.zeros((len(active), z.size))
+    for k in range(z.size):
+        dz = np.zeros(z.size)
+        dz[k] = FD_STEP
+        moved = [problem.floors.slack(worst(coupled_margins(loop)))
+                 for loop in problem.loops(z + dz, active)]
+        grads[:, k] = (np.array(moved) - np.array(base)) / FD_STEP
+    return [(b, grads[m]) for m, b in enumerate(base) if math.isfinite(b)]
 
 
 def starts(problem: Problem, seed: int, count: int, extra: dict[str, np.ndarray],
@@ -420,7 +442,7 @@ def starts(problem: Problem, seed: int, count: int, extra: dict[str, np.ndarray]
     ranked = sorted(range(pool), key=lambda i: problem.worst(random[i]))
     found = 0
     for i in ranked[:checks]:
-        if min_margin_and_mimo(problem, random[i])[1]:
+        if coupled_check(problem, random[i]).stable:
             found += 1
             out.append((f"random {found} (of {pool}, seed {seed})", random[i]))
             if found == count:
@@ -442,4 +464,4 @@ def tune(problem: Problem, seed: int = 0, random_starts: int = 1,
 
 
 def feasible(problem: Problem, s: Solution) -> bool:
-    return problem.meets(s.min_phase_margin, s.mimo_stable)
+    return problem.meets(s.check)

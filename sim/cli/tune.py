@@ -17,38 +17,82 @@ CONTROLLERS = {"fractional": ("fractional",), "integer": ("integer",),
                "both": ("fractional", "integer")}
 
 
+FLOORS = (("disk", "disk_margin", "--disk-margin"), ("delay_s", "delay_margin", "--delay-margin"),
+          ("gain", "gain_margin", "--gain-margin"), ("phase_deg", "phase_margin",
+                                                     "--phase-margin"))
+
+
+def _floors(args: argparse.Namespace, scenario):
+    """The margin floors: each flag, else the scenario's robust table."""
+    from ..analysis.margins import Floors
+
+    values = {}
+    for field, key, flag in FLOORS:
+        given = getattr(args, key)
+        value = scenario.value(f"robust.{key}") if given is None else given
+        if given is not None:  # validate a flag as the scenario key would be
+            try:
+                scenario.updated({f"robust.{key}": given})
+            except InputError as exc:
+                raise InputError(flag, exc.key, exc.expected, given) from None
+        values[field] = value
+    return Floors(**values)
+
+
 def _cmd_tune(args: argparse.Namespace) -> int:
-    from ..studies.robust import robust_design
+    from ..studies.robust import front, not_certified, robust_design
 
     scenario = load_scenario(args.scenario, args.set)
+    if args.delay_steps is not None:
+        scenario = scenario.updated({"simulation.delay_steps": args.delay_steps})
     free = parse_free(args.free)
     texts = args.box or scenario.value("robust.box")
     box = make_box(texts, "--box" if args.box else scenario.source, scenario)
-    poses = trajectory_poses(scenario, args.poses or scenario.value("robust.poses"))
-    floor = scenario.value("robust.phase_margin") if args.phase_margin is None \
-        else args.phase_margin
-    if not 0 <= floor < 90:
-        raise InputError("--phase-margin", "robust.phase_margin", "a floor in [0, 90) degrees",
-                         floor)
+    count = scenario.value("robust.poses") if args.poses is None else args.poses
+    if count < 1:
+        raise InputError("--poses", "robust.poses", "an integer number of poses >= 1", count)
+    if args.starts < 0:
+        raise InputError("--starts", "--starts", "an integer >= 0", args.starts)
+    poses = trajectory_poses(scenario, count)
+    floors = _floors(args, scenario)
     out = Path(args.out)
-    report = robust_design(scenario, box, poses, float(floor), out, CONTROLLERS[args.controller],
-                           free, args.seed, args.starts, args.points, _progress())
-    ok = all(c["certificate"]["stable"] and c["worst_e_max"] != float("inf")
+    kinds = CONTROLLERS[args.controller]
+    if args.front:
+        report = front(scenario, box, poses, floors, out, kinds, free, args.seed, args.starts,
+                       args.points, _progress(), digital=not args.continuous)
+        if args.json:
+            print(json.dumps(report))
+        else:
+            for kind, rows in report["controllers"].items():
+                done = [r for r in rows if r["certified"]]
+                print(f"{kind}: {len(done)} of {len(rows)} floors certified; largest "
+                      f"certified worst-case disk margin {report['max_disk'][kind]}")
+            print(f"wrote front.json, front.png and a scenario per point to {out} in "
+                  f"{report['wall_s']:.0f} s")
+        return 0
+    report = robust_design(scenario, box, poses, floors, out, kinds, free, args.seed,
+                           args.starts, args.points, _progress(), digital=not args.continuous)
+    ok = all(c["certificate"]["certified"] and c["worst_e_max"] != float("inf")
              for c in report["controllers"].values())
     if args.json:
         print(json.dumps(report))
     else:
         for kind, c in report["controllers"].items():
             cert = c["certificate"]
+            m = cert["margins"]
+            delay = "none" if m["delay_s"] is None else f"{1e3 * m['delay_s']:.3g} ms"
             print(f"{kind}: worst e_max {c['worst_e_max']:.4g} rad, "
-                  f"{'certified' if cert['stable'] else 'NOT certified'} on {cert['points']} "
-                  f"points (min phase margin {cert['min_phase_margin_deg']:.3g} deg), gains "
-                  f"{json.dumps(c['gains'])}")
+                  f"{'certified' if cert['certified'] else 'NOT certified'} on "
+                  f"{cert['points']} points (min disk margin {m['disk']:.3g}, min delay "
+                  f"margin {delay}), gains {json.dumps(c['gains'])}")
+            if not cert["certified"]:
+                print(f"  why: {not_certified(cert)}")
         print(f"wrote {', '.join(c['scenario_file'] for c in report['controllers'].values())}, "
               f"report.md and tune.json to {out} in {report['wall_s']:.0f} s")
     if not ok:
-        print("fracjoint tune: no certified, non-diverging design for every controller; "
-              "tune.json and report.md hold the best point found", file=sys.stderr)
+        print("fracjoint tune: no certified, non-diverging design for every controller "
+              "(report.md says why); tune.json and report.md hold the best point found",
+              file=sys.stderr)
     return 0 if ok else 1
 
 
@@ -84,8 +128,21 @@ def add_tune(sub: argparse._SubParsersAction, scenario_options) -> object:
                    "default: the scenario's robust.box")
     p.add_argument("--poses", type=int, metavar="N",
                    help="frozen poses along the trajectory (default: robust.poses)")
+    p.add_argument("--disk-margin", type=float, metavar="A", help="floor on the coupled "
+                   "disk margin, loop at a time and all at once (default: robust.disk_margin)")
+    p.add_argument("--delay-margin", type=float, metavar="S", help="floor on the coupled "
+                   "delay margin in seconds (default: robust.delay_margin)")
+    p.add_argument("--gain-margin", type=float, metavar="G", help="floor on the coupled gain "
+                   "margins, a factor >= 1 each way (default: robust.gain_margin)")
     p.add_argument("--phase-margin", type=float, metavar="DEG",
-                   help="floor on every joint's phase margin (default: robust.phase_margin)")
+                   help="floor on the coupled phase margin (default: robust.phase_margin)")
+    p.add_argument("--delay-steps", type=int, default=1, metavar="D", help="computation delay "
+                   "of the digital loop in samples, simulation.delay_steps (default "
+                   "%(default)s: the voltage of a sample is output at the next)")
+    p.add_argument("--continuous", action="store_true", help="margins of the continuous loop "
+                   "(exact s^-lambda) instead of the digital loop as it runs")
+    p.add_argument("--front", action="store_true", help="tune at a series of disk-margin "
+                   "floors and for the largest certifiable one; writes front.json, front.png")
     p.add_argument("--starts", type=int, default=1, metavar="N",
                    help="random starts besides the scenario's gains (default %(default)s)")
     p.add_argument("--points", type=int, default=2000, metavar="N",

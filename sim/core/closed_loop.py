@@ -10,7 +10,7 @@ reference of the whole run is kept when it is small, else computed chunk by chun
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import casadi as ca
 import numpy as np
@@ -171,24 +171,42 @@ def initial_state(scenario: Scenario, q0: np.ndarray) -> np.ndarray:
                                        "thetadot": 0.0, "i": g / np.asarray(model.km)})
 
 
-def closed_loop_step(structure: layout.Structure | int, controller_step: ca.Function
-                     ) -> ca.Function:
-    """Controller at the sample (θ'' exact from the plant state), then one RK4 plant step."""
+def closed_loop_step(structure: layout.Structure | int, controller_step: ca.Function,
+                     delay_steps: int = 0) -> ca.Function:
+    """Controller at the sample (θ'' exact from the plant state), then one RK4 plant step.
+
+    With ``delay_steps`` d > 0 the plant gets the voltage computed d samples earlier: the
+    memory ends with a delay line of d voltage vectors (oldest first), and ``u`` is the
+    voltage applied.
+    """
     plant = derive_plant(structure)
     n = plant.n
     rk4 = rk4_step(plant.ode)
     size = controller_step.size1_in
-    x, mem, q_d = ca.MX.sym("x", plant.nx), ca.MX.sym("mem", size(3)), ca.MX.sym("q_d", n)
+    line = delay_steps * n
+    x, mem, q_d = ca.MX.sym("x", plant.nx), ca.MX.sym("mem", size(3) + line), ca.MX.sym("q_d", n)
     p, k = ca.MX.sym("p", layout.plant_params(structure).size), ca.MX.sym("k", size(4))
     c1, c2 = ca.MX.sym("c1", size(5)), ca.MX.sym("c2", size(6))
     phi, h = ca.MX.sym("phi", n), ca.MX.sym("h")
     thdd = plant.motor_accel(x, p)  # measured exactly
-    u, mem_next, e, i_d, i_e, v = controller_step(x, thdd, q_d, mem, k, c1, c2)
+    u, mem_next, e, i_d, i_e, v = controller_step(x, thdd, q_d, mem[:size(3)], k, c1, c2)
+    if line:
+        queued = mem[size(3):]
+        mem_next = ca.vertcat(mem_next, queued[n:], u)
+        u = queued[:n]
     x_next = rk4(x, u, p, phi, h)
     return ca.Function("closed_loop_step", [x, mem, q_d, p, k, c1, c2, phi, h],
                        [x_next, mem_next, u, e, i_d, i_e, v],
                        ["x", "mem", "q_d", "p", "k", "c1", "c2", "phi", "h"],
                        ["x_next", "mem_next", "u", "e", "i_d", "i_e", "v"])
+
+
+def hold_voltage(loop: ClosedLoop) -> np.ndarray:
+    """The voltages a delayed loop applies before its first output: those that hold the
+    initial state (R i + kb θ')."""
+    x = layout.state(loop.n).split(loop.x0)
+    model = loop.scenario.model
+    return np.asarray(model.R) * x["i"] + np.asarray(model.kb) * x["thetadot"]
 
 
 def controller_parameters(scenario: Scenario) -> np.ndarray:
@@ -250,9 +268,14 @@ def build_closed_loop(scenario: Scenario) -> ClosedLoop:
         ref = None
         q0 = next(reference_chunks(scenario, 1)).q[0]
     x0 = initial_state(scenario, q0 + scenario.q0_offset)
-    return ClosedLoop(scenario=scenario, controller=controller,
-                      step=closed_loop_step(model.structure, controller.step), reference=ref,
-                      x0=x0,
+    loop = ClosedLoop(scenario=scenario, controller=controller,
+                      step=closed_loop_step(model.structure, controller.step,
+                                            scenario.delay_steps),
+                      reference=ref, x0=x0,
                       mem0=controller.initial_memory(layout.state(n).split(x0)["thetadot"]),
                       p=model.params(),
                       k=controller_parameters(scenario), operators=(outer, inner))
+    if scenario.delay_steps:
+        line = np.tile(hold_voltage(loop), scenario.delay_steps)
+        loop = replace(loop, mem0=np.concatenate([loop.mem0, line]))
+    return loop

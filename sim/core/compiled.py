@@ -39,7 +39,7 @@ from fracjoint.derive.gl import GL_BLOCK
 from fracjoint.derive.kinematics import Circle, rest_posture
 from fracjoint.derive.operators import GLOperator, SampledOperator, SOEOperator
 
-from .closed_loop import CHUNK, ClosedLoop, Trace
+from .closed_loop import CHUNK, ClosedLoop, Trace, hold_voltage
 from .record import STATS, Recording, progress_bar, recorded_rows, recorded_samples
 
 _real_p = ctypes.POINTER(ctypes.c_double)
@@ -130,6 +130,8 @@ class _Problem:
             setattr(pb, field,
                     ctypes_operator()(OPERATOR_KINDS[kind], rows, terms, self._ptr(c)))
         pb.accel_filtered = int(loop.controller.accel == "filtered")
+        pb.delay_steps = sc.delay_steps
+        pb.u_hold = self._ptr(hold_voltage(loop))
         self.pb = pb
 
     def _ptr(self, a: np.ndarray):
@@ -252,7 +254,8 @@ def write_run_file(loop: ClosedLoop, path: Path) -> None:
     fields = [("steps", [sc.steps]), ("dt", [sc.dt]), ("p", loop.p), ("k", loop.k),
               ("x0", loop.x0), ("traj", trajectory_vector(sc)), ("z0", z0),
               ("accel_filtered", [int(loop.controller.accel == "filtered")]),
-              ("record_every", [int(sc.value("simulation.record_every") or 1)])]
+              ("record_every", [int(sc.value("simulation.record_every") or 1)]),
+              ("delay_steps", [sc.delay_steps]), ("u_hold", hold_voltage(loop))]
     lines = [f"{name} {len(values)} " + " ".join(repr(float(v)) for v in values)
              for name, values in fields]
     for name, op in zip(("outer", "inner"), loop.operators, strict=True):

@@ -17,6 +17,7 @@ import os
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -25,15 +26,16 @@ from scipy.stats import qmc
 from fracjoint.derive.errors import InputError
 
 from ..analysis.certify import certify
+from ..analysis.margins import Floors, coupled_loop, coupled_margins
 from ..analysis.region import _classify
-from ..analysis.stability import linear_loop, margins
+from ..analysis.stability import linear_loop
 from ..analysis.tune import (
     FREE_KEYS,
     Problem,
     Solution,
     build_problem,
+    coupled_check,
     feasible,
-    min_margin_and_mimo,
     tune,
 )
 from ..analysis.uncertainty import Box
@@ -85,25 +87,29 @@ def grid_search(problem: Problem, budget: int) -> dict:
     for i in order[:8]:
         if not np.isfinite(values[i]):
             break
-        pm, mimo = min_margin_and_mimo(problem, grid[i])
-        if mimo and (pm is None or pm >= problem.phase_margin):
+        if problem.meets(coupled_check(problem, grid[i])):
             return {"z": grid[i], "worst_J": float(values[i]), "points": int(grid.shape[0]),
                     "per_axis": per, "feasible": True}
     return {"z": grid[order[0]], "worst_J": float(values[order[0]]),
             "points": int(grid.shape[0]), "per_axis": per, "feasible": False}
 
 
-def robust_design(scenario: Scenario, box: Box, poses: np.ndarray, phase_margin: float,
+def robust_design(scenario: Scenario, box: Box, poses: np.ndarray, floors: Floors,
                   out: Path, kinds: tuple[str, ...] = KINDS, free: tuple[str, ...] = (),
                   seed: int = 0, random_starts: int = 1, points: int = 2000,
-                  progress: Callable[[str], None] | None = None) -> dict:
+                  progress: Callable[[str], None] | None = None, digital: bool = True,
+                  figures: bool = True) -> dict:
     """Tune, verify and certify each controller; write the scenarios, figures, report and
-    ``tune.json`` to ``out``; return the JSON report."""
+    ``tune.json`` to ``out``; return the JSON report. The margins are the coupled loop's,
+    of the digital loop as it runs (``simulation.dt``, ``simulation.delay_steps``) unless
+    ``digital`` is False."""
     say = progress or (lambda text: None)
     start = time.perf_counter()
     at = box.samples(9)  # the corners and 9 values along each range
-    report: dict = {"box": box.to_json(), "poses": poses.tolist(),
-                    "phase_margin_floor_deg": phase_margin, "seed": seed, "controllers": {}}
+    report: dict = {"box": box.to_json(), "poses": poses.tolist(), "floors": floors.to_json(),
+                    "analysis": {"digital": digital, "delay_steps": scenario.delay_steps,
+                                 "dt": scenario.dt},
+                    "seed": seed, "controllers": {}}
     say("simulating the scenario's own gains over the set")
     paper = {kind: simulate_set(scenario.updated({"controller.kind": kind}), box, at)
              for kind in KINDS}
@@ -114,7 +120,7 @@ def robust_design(scenario: Scenario, box: Box, poses: np.ndarray, phase_margin:
     margin_grids: dict[str, np.ndarray] = {}  # the certificates' (set, pose) phase margins
     for kind in sorted(kinds, key=lambda k: k != "integer"):  # integer first: it seeds
         say(f"{kind}: compiling the rollout and its Jacobian")
-        problem = build_problem(scenario, kind, free or FREE_KEYS, box, poses, phase_margin)
+        problem = build_problem(scenario, kind, free or FREE_KEYS, box, poses, floors, digital)
         extra = {"scenario's gains": problem.design.encode(problem.base)}
         as_fractional = _integer_law(chosen.get("integer")) if kind == "fractional" else None
         if as_fractional is not None:
@@ -138,8 +144,8 @@ def robust_design(scenario: Scenario, box: Box, poses: np.ndarray, phase_margin:
         for candidate in scored:  # the best candidate the certificate accepts
             worst, rows, sol, tuned = candidate
             say(f"{kind}: certifying {points} points of the set")
-            cert = certify(tuned, box, len(poses), points)
-            if cert.stable:
+            cert = certify(tuned, box, len(poses), points, floors, digital)
+            if cert.certified:
                 break
             rejected.append({"start": "tuned integer (λ1 = λ2 = 1)" if sol is None
                              else sol.start, "worst_e_max": worst,
@@ -151,7 +157,7 @@ def robust_design(scenario: Scenario, box: Box, poses: np.ndarray, phase_margin:
         grid = grid_search(problem, budget)
         grid_rows = simulate_set(problem.scenario(grid["z"]), box, at)
         name = f"tuned_{kind}.toml"
-        write_text(out / name, _scenario_text(tuned, kind, box, cert.stable))
+        write_text(out / name, _scenario_text(tuned, kind, box, cert.certified))
         report["controllers"][kind] = {
             "gains": gains(tuned), "certificate": cert.to_json(), "simulation": rows,
             "worst_e_max": worst, "scenario_file": name,
@@ -167,11 +173,100 @@ def robust_design(scenario: Scenario, box: Box, poses: np.ndarray, phase_margin:
                             "worst_e_max": worst_e_max(grid_rows)}}
         margin_grids[kind] = cert.margins_grid
     say("figures and report")
-    report["figures"] = _figures(report, margin_grids, scenario, chosen, box, out)
+    report["figures"] = _figures(report, margin_grids, scenario, chosen, box, out) \
+        if figures else []
     report["wall_s"] = time.perf_counter() - start
     write_json(out / "tune.json", report)
     write_text(out / "report.md", report_text(report))
     return report
+
+
+FRONT = (0.1, 0.2, 0.3, 0.4, 0.5)  # disk-margin floors of the front; it goes on up by 0.1
+
+
+def front(scenario: Scenario, box: Box, poses: np.ndarray, floors: Floors, out: Path,
+          kinds: tuple[str, ...] = KINDS, free: tuple[str, ...] = (), seed: int = 0,
+          random_starts: int = 1, points: int = 2000,
+          progress: Callable[[str], None] | None = None, digital: bool = True,
+          series: tuple[float, ...] = FRONT, step: float = 0.1) -> dict:
+    """Both controllers tuned and certified at a series of disk-margin floors (the other
+    floors as given), continued upwards by ``step`` until a floor certifies for neither.
+
+    Writes each point's tune to ``out/disk_F`` and ``front.json``, ``front.png`` to ``out``.
+    ``max_disk`` is the largest worst-case disk margin certified along the front per
+    controller (the certificates' own minimum, which may exceed its floor).
+    """
+    say = progress or (lambda text: None)
+    start = time.perf_counter()
+    rows: dict[str, list[dict]] = {kind: [] for kind in kinds}
+    levels, k = list(series), 0
+    while k < len(levels):
+        level = round(levels[k], 6)
+        say(f"front: disk-margin floor {level:g}")
+        where = out / f"disk_{level:g}"
+        report = robust_design(scenario, box, poses, replace(floors, disk=level), where, kinds,
+                               free, seed, random_starts, points, progress, digital,
+                               figures=False)
+        for kind, c in report["controllers"].items():
+            cert = c["certificate"]
+            rows[kind].append({"floor": level, "certified": cert["certified"],
+                               "worst_e_max": c["worst_e_max"],
+                               "worst_e_rms": max(r["e_rms"] for r in c["simulation"]),
+                               "min_disk": cert["min_disk"], "min_delay_s": cert["min_delay_s"],
+                               "gains": c["gains"],
+                               "scenario_file": str(Path(where.name) / c["scenario_file"])})
+        certified_here = any(rows[kind][-1]["certified"] for kind in kinds)
+        if k == len(levels) - 1 and certified_here and level + step < 2:
+            levels.append(level + step)
+        k += 1
+    result = {"floors": levels, "analysis": report["analysis"], "other_floors": {
+        key: value for key, value in floors.to_json().items() if key != "disk"},
+        "controllers": rows, "max_disk": {
+            kind: max((r["min_disk"] for r in rows[kind] if r["certified"]), default=None)
+            for kind in kinds}}
+    result["answer"] = front_answer(result)
+    result["wall_s"] = time.perf_counter() - start
+    _front_figure(result, out)
+    write_json(out / "front.json", result)
+    return result
+
+
+def front_answer(front_report: dict) -> list[str]:
+    """Per floor: does fractional order help where both are certified?"""
+    c = front_report["controllers"]
+    if "fractional" not in c or "integer" not in c:
+        return ["Only one controller was tuned, so there is no comparison."]
+    lines = []
+    for f, i in zip(c["fractional"], c["integer"], strict=True):
+        if not (f["certified"] and i["certified"]):
+            which = [k for k, r in (("fractional", f), ("integer", i)) if not r["certified"]]
+            lines.append(f"disk ≥ {f['floor']:g}: not certified for {' and '.join(which)}.")
+            continue
+        gain = 1 - f["worst_e_max"] / i["worst_e_max"]
+        lines.append(f"disk ≥ {f['floor']:g}: fractional {f['worst_e_max']:.4g} rad, integer "
+                     f"{i['worst_e_max']:.4g} rad: "
+                     + (f"fractional {100 * gain:.1f}% lower" if gain >= 0.01 else
+                        "no measurable help (within 1%)" if gain > -0.01 else
+                        f"fractional {100 * -gain:.1f}% higher"))
+    return lines
+
+
+def _front_figure(front_report: dict, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for kind, style in (("fractional", "C0o-"), ("integer", "C3s-")):
+        rows = [r for r in front_report["controllers"].get(kind, []) if r["certified"]]
+        if rows:
+            ax.plot([r["floor"] for r in rows], [r["worst_e_max"] for r in rows], style,
+                    label=f"tuned {kind}")
+    ax.set(xlabel="floor on the coupled disk margin [-]", ylabel="worst e_max over the set "
+           "[rad]", title="The margin front (certified points)")
+    ax.legend(fontsize=8)
+    save_figure(out / "front.png", fig)
 
 
 def _integer_law(integer: Scenario | None) -> Scenario | None:
@@ -188,7 +283,7 @@ def _integer_law(integer: Scenario | None) -> Scenario | None:
 
 def _solution_json(problem: Problem, s: Solution) -> dict:
     return {"start": s.start, "status": s.status, "worst_J": s.worst_J,
-            "min_phase_margin_deg": s.min_phase_margin, "mimo_stable": s.mimo_stable,
+            "margins": s.check.worst, "mimo_stable": s.check.stable,
             "feasible": feasible(problem, s), "seconds": s.seconds,
             "gains": gains(problem.scenario(s.z))}
 
@@ -215,14 +310,16 @@ def _figures(report: dict, margin_grids: dict[str, np.ndarray], scenario: Scenar
 
     r0 = box.ranges[0]
     names = []
-    # worst-case phase margin across the set (over poses), per controller
+    # worst-case coupled disk margin across the set (over poses), per controller
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
-    for kind, pm in margin_grids.items():
-        x = np.linspace(r0.lo, r0.hi, pm.shape[0]) if box.dim == 1 else np.arange(pm.shape[0])
-        ax.plot(x, np.nanmin(pm, axis=1), label=f"tuned {kind}")
-    ax.axhline(report["phase_margin_floor_deg"], color="k", ls=":", label="floor")
-    ax.set(xlabel=r0.label if box.dim == 1 else "grid point", ylabel="min phase margin over "
-           "poses [deg]", title="Worst-case phase margin across the set")
+    for kind, disk in margin_grids.items():
+        x = np.linspace(r0.lo, r0.hi, disk.shape[0]) if box.dim == 1 \
+            else np.arange(disk.shape[0])
+        ax.plot(x, np.nanmin(disk, axis=1), label=f"tuned {kind}")
+    if report["floors"]["disk"]:
+        ax.axhline(report["floors"]["disk"], color="k", ls=":", label="floor")
+    ax.set(xlabel=r0.label if box.dim == 1 else "grid point", ylabel="min disk margin over "
+           "poses [-]", title="Worst-case coupled disk margin across the set")
     ax.legend(fontsize=8)
     save_figure(out / "margin_across_set.png", fig)
     names.append("margin_across_set.png")
@@ -242,8 +339,10 @@ def _figures(report: dict, margin_grids: dict[str, np.ndarray], scenario: Scenar
     ax.legend(fontsize=8)
     save_figure(out / "e_max_across_set.png", fig)
     names.append("e_max_across_set.png")
-    if "fractional" in chosen:
-        names.append(_gain_map(chosen["fractional"], scenario, report, box, out))
+    for kind in ("fractional", "integer"):  # the map of the first tuned controller
+        if kind in chosen:
+            names.append(_gain_map(chosen[kind], kind, scenario, report, box, out))
+            break
     return names
 
 
@@ -252,18 +351,17 @@ def _on_first_range(point: dict, box: Box) -> bool:
     return all(abs(point[r.label] - (r.lo + r.hi) / 2) < 1e-9 for r in others)
 
 
-def _gain_map(tuned: Scenario, paper: Scenario, report: dict, box: Box, out: Path,
+def _gain_map(tuned: Scenario, kind: str, paper: Scenario, report: dict, box: Box, out: Path,
               size: int = 36) -> str:
     """MIMO stability over the weakest joint's (Kp, Ki) at the certificate's worst point."""
     import matplotlib.pyplot as plt
     from matplotlib.colors import ListedColormap
 
-    cert = report["controllers"]["fractional"]["certificate"]
+    cert = report["controllers"][kind]["certificate"]
     point = tuple(cert["worst_point"]["box"][r.label] for r in box.ranges)
     pose = np.array(cert["worst_point"]["pose"])
     at = tuned.updated(box.assignments(point))
-    pms = [m["phase_margin_deg"] for m in margins(linear_loop(at, pose))]
-    joint = int(np.argmin([np.inf if m is None else m for m in pms]))
+    joint = int(np.argmin([m["disk"] for m in coupled_margins(coupled_loop(at, pose))["loop"]]))
     kp0, ki0 = at.controller.Kp[joint], at.controller.Ki[joint]
     kps, kis = np.geomspace(kp0 / 10, kp0 * 10, size), np.geomspace(ki0 / 10, ki0 * 10, size)
     thetas = []
@@ -282,7 +380,7 @@ def _gain_map(tuned: Scenario, paper: Scenario, report: dict, box: Box, out: Pat
     fig, ax = plt.subplots(figsize=(6.0, 4.8))
     ax.pcolormesh(kps, kis, (Z == 0).astype(float), shading="nearest",
                   cmap=ListedColormap(["#f4c7c3", "#c8e6c9"]), vmin=0, vmax=1)
-    ax.loglog([kp0], [ki0], "k*", ms=13, label="tuned fractional")
+    ax.loglog([kp0], [ki0], "k*", ms=13, label=f"tuned {kind}")
     pk, pi = paper.controller.Kp[joint], paper.controller.Ki[joint]
     ax.loglog([pk], [pi], "ko", mfc="none", ms=9, label="paper's gains")
     ax.set(xlabel=f"Kp of joint {joint + 1}", ylabel=f"Ki of joint {joint + 1}",
@@ -297,30 +395,47 @@ def report_text(report: dict) -> str:
     rows = [("paper fractional", report["paper"]["fractional"], None),
             ("paper integer", report["paper"]["integer"], None)]
     rows += [(f"tuned {k}", v, v["certificate"]) for k, v in report["controllers"].items()]
+    fl = report["floors"]
+    an = report["analysis"]
+    loop = (f"the digital loop (dt = {an['dt']:g} s, zero-order hold, {an['delay_steps']} "
+            "sample(s) of computation delay, the scenario's operator)" if an["digital"]
+            else "the continuous loop (exact s^-λ)")
     lines = ["# Robust design", "",
              "| controller | worst e_max [rad] | worst e_rms [rad] | diverged | certified | "
-             "min phase margin [deg] | min MIMO margin |", "|---|---:|---:|---|---|---:|---:|"]
+             "min disk margin [-] | min delay margin [ms] | min phase margin [deg] |",
+             "|---|---:|---:|---|---|---:|---:|---:|"]
     for name, entry, cert in rows:
         sim = entry["simulation"]
+        m = None if cert is None else cert["margins"]
         lines.append(
             f"| {name} | {_fmt(worst_e_max(sim))} | {_fmt(max(r['e_rms'] for r in sim))} | "
             f"{'yes' if any(r['diverged'] for r in sim) else 'no'} | "
-            + ("-" if cert is None else ("yes" if cert["stable"] else "NO")) + " | "
-            + ("-" if cert is None else _fmt(cert["min_phase_margin_deg"])) + " | "
-            + ("-" if cert is None else _fmt(cert["min_mimo_margin"])) + " |")
-    lines += ["", answer(report), "", "## What is checked", "",
+            + ("-" if cert is None else ("yes" if cert["certified"] else "NO")) + " | "
+            + ("-" if m is None else _fmt(m["disk"])) + " | "
+            + ("-" if m is None or m["delay_s"] is None else _fmt(1e3 * m["delay_s"])) + " | "
+            + ("-" if m is None else _fmt(m["phase_deg"])) + " |")
+    lines += ["", answer(report), ""]
+    for kind, v in report["controllers"].items():
+        why = not_certified(v["certificate"])
+        if why:
+            lines += [f"**{kind} is NOT certified:** {why}", ""]
+    lines += ["## What is checked", "",
               f"- Set: {_ranges(report['box'])}, {len(report['poses'])} frozen poses along the "
               "whole trajectory.",
-              "- Certificate: the MIMO argument principle at every point of a grid over "
-              "set × poses, each joint's phase margin there, and a zero-exclusion test on every "
-              "segment between neighbouring grid points (halved where it cannot decide). It "
-              "certifies the frozen-pose linearisation; it is not a proof for the time-varying "
-              "nonlinear loop.",
+              f"- Margins: of the coupled loop broken at the motor voltages, {loop}; each "
+              "joint with the others closed and all joints at once. Floors: "
+              + ", ".join(f"{k} ≥ {v:g}" for k, v in fl.items() if v) + ".",
+              "- Certificate: at every point of a grid over set × poses the MIMO argument "
+              "principle (continuous and as analysed) and the margins against the floors; "
+              "between neighbouring grid points a zero-exclusion test on the continuous loop's "
+              "Δ(jω) (halved where it cannot decide). It certifies the frozen-pose "
+              "linearisation; it is not a proof for the time-varying nonlinear loop.",
               "- Evidence for the nonlinear loop: compiled simulations with the scenario's "
-              "operator at the corners of the set and at 9 values along each range.",
-              f"- Optimiser: IPOPT on a p-mean (p = 48) of the error norm from the rollout with a "
-              f"finite-state operator (Oustaloup for the fractional controller), phase margin "
-              f"≥ {report['phase_margin_floor_deg']:g}° at every sample point and pose."]
+              "operator and delay at the corners of the set and at 9 values along each range.",
+              "- Optimiser: IPOPT on a p-mean (p = 48) of the error norm from the rollout with a "
+              "finite-state operator (Oustaloup for the fractional controller); the floors' "
+              "slack of every nearly active loop linearised each trust-region round, every "
+              "accepted step checked exactly."]
     for kind, v in report["controllers"].items():
         g = v["grid_search"]
         lines.append(f"- {kind}: optimiser {v['optimiser']['seconds']:.0f} s, "
@@ -336,9 +451,25 @@ def report_text(report: dict) -> str:
                         f"(fewer than two per parameter fit")
                      + ", same budget) reaches worst e_max "
                      f"{_fmt(g['worst_e_max'])} rad"
-                     + ("" if g["feasible"] else " (no grid point met the margin floor)") + ".")
+                     + ("" if g["feasible"] else " (no grid point met the margin floors)") + ".")
     lines += ["", "## Figures", ""] + [f"![{f}]({f})" for f in report.get("figures", [])]
     return "\n".join(lines) + "\n"
+
+
+def not_certified(cert: dict) -> str:
+    """Why a certificate fails, in one sentence ('' when it holds)."""
+    if cert["certified"]:
+        return ""
+    parts = []
+    if not cert["stable"]:
+        kinds = sorted({f["kind"] for f in cert["failures"]})
+        parts.append(f"unstable at {len(cert['failures'])} {' and '.join(kinds)}(s) of the grid")
+    for miss in cert["shortfalls"]:
+        parts.append(f"{miss['margin']} {miss['value']:.4g} misses the floor {miss['floor']:g} "
+                     f"(by {abs(miss['value'] - miss['floor']):.3g}) at "
+                     + ", ".join(f"{k} = {v:.3g}" for k, v in miss["box"].items())
+                     + f", pose {np.round(miss['pose'], 3).tolist()}")
+    return "; ".join(parts) + "."
 
 
 def answer(report: dict) -> str:
