@@ -182,7 +182,8 @@ class CoupledLoop:
         T = np.linalg.solve(np.swapaxes(eye + L, 1, 2), np.swapaxes(L, 1, 2))
         T = np.swapaxes(T, 1, 2)  # L (I + L)^-1
         t = np.diagonal(T, axis1=1, axis2=2)
-        return {"loop": t / (1 - t), "all": np.linalg.eigvals(L)}
+        with np.errstate(divide="ignore", invalid="ignore"):  # t -> 1 where |L| -> inf
+            return {"loop": t / (1 - t), "all": np.linalg.eigvals(L)}
 
 
 def coupled_loop(scenario: Scenario, pose: np.ndarray | None = None,
@@ -235,7 +236,7 @@ def coupled_loop(scenario: Scenario, pose: np.ndarray | None = None,
 
 def disk_of(mu: np.ndarray) -> np.ndarray:
     """|δ| at which f = -1/μ lies on the symmetric disk: 2|1 + μ|/|1 - μ|, along ω."""
-    with np.errstate(divide="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore"):
         return 2 * np.abs(1 + mu) / np.abs(1 - mu)
 
 
@@ -282,6 +283,7 @@ def _crossings(loop: CoupledLoop, curve: _Curve, w: np.ndarray, mu: np.ndarray, 
 def _margins_of(loop: CoupledLoop, curve: _Curve, w: np.ndarray, mu: np.ndarray) -> dict:
     """Disk, gain, phase and delay margins of one channel's μ(ω) on a grid (ω > 0)."""
     d = np.min(disk_of(mu), axis=1)
+    d[~np.isfinite(d)] = np.inf  # |L| beyond floating point at the lowest frequencies
     k = int(np.argmin(d))
     lo, hi = w[max(k - 1, 0)], w[min(k + 1, w.size - 1)]
 
