@@ -31,7 +31,6 @@ from dataclasses import dataclass
 
 import mpmath
 import numpy as np
-from scipy.signal import cont2discrete
 
 METHODS = ("oustaloup", "oustaloup-refined", "matsuda")
 DISCRETIZATIONS = ("tustin", "zoh")
@@ -155,6 +154,8 @@ class RationalApprox:
         ``zoh`` (exact for held inputs) or ``tustin`` (prewarped at the band centre when
         that is below Nyquist). The sampled operator uses :meth:`modal` instead, the same
         filter at O(N) per sample; this is the reference it is checked against."""
+        from scipy.signal import cont2discrete  # here, not at import: it costs a second
+
         ss = self.state_space()
         if method == "zoh":
             Ad, Bd, Cd, Dd, _ = cont2discrete((ss.A, ss.B, ss.C, ss.D), h, method="zoh")

@@ -29,7 +29,6 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from scipy.special import gamma
 
 from .gl import gl_weights
 
@@ -67,6 +66,8 @@ def tail_weights(alpha: float, j: np.ndarray) -> np.ndarray:
     The log of Γ(j-α)/Γ(j+1) from Stirling's series, with the large terms cancelled by hand
     (log1p), so that no precision is lost to lgamma's large values.
     """
+    from scipy.special import gamma  # here, not at import (a third of a second)
+
     j = np.asarray(j, dtype=float)
     a, z1, z2 = 1.0 + alpha, j - alpha, j + 1.0
     log_ratio = (-a * np.log(z2) + (z1 - 0.5) * np.log1p(-a / z2) + a

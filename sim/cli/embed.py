@@ -25,9 +25,7 @@ def _cmd_embed(args: argparse.Namespace) -> int:
 def add_embed(sub: argparse._SubParsersAction, scenario_options) -> object:
     from ..studies.embed import DEFAULT_SAMPLES, MIN_SAMPLES
 
-    p = sub.add_parser("embed", help="cross-compile the controller step for a microcontroller "
-                       "and measure it in an emulator",
-                       description="Cross-compile the scenario's controller step (the "
+    p = sub.add_parser("embed", description="Cross-compile the scenario's controller step (the "
                        "generated controller and the operators' history and update) "
                        "freestanding for the target with zig's clang, link a test firmware, "
                        "and run it in the unicorn emulator on controller inputs recorded from "

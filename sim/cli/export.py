@@ -25,7 +25,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
 
 def add_export(sub: argparse._SubParsersAction, scenario_options) -> object:
-    p = sub.add_parser("export", help="export the plant, controller or closed loop as an FMU",
+    p = sub.add_parser("export",
                        description="Export a Co-Simulation FMU (FMI 2.0 or 3.0) built from the "
                        "generated C and the harness: modelDescription.xml, the Linux x86-64 "
                        "library (binaries/linux64 for FMI 2, binaries/x86_64-linux for FMI "

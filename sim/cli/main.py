@@ -8,28 +8,59 @@ something (a C compiler, an optional extra; the message says how to install it).
 from __future__ import annotations
 
 import argparse
+import importlib
+import os
+import re
 import sys
 from collections.abc import Callable, Sequence
-from dataclasses import replace
 
-import numpy as np
-
-from fracjoint.codegen.generate import PRECISIONS
-from fracjoint.derive.errors import EnvironmentFailure, InputError
-from fracjoint.derive.operators import OPERATOR_METHODS, OperatorSpec
-from fracjoint.derive.rational import DISCRETIZATIONS
-
-from ..core.simulate import BACKENDS, DEFAULT_BACKEND
-from .embed import add_embed
-from .export import add_export
-from .montecarlo import add_montecarlo
-from .stability import add_stability, joint_values
-from .tune import add_tune
+# Nothing heavy is imported here: each command's parser is built, and its modules (CasADi,
+# SciPy, matplotlib, ...) imported, only when that command runs, so that `--help`,
+# `--version` and bad flags answer at once. The imports inside functions below are for that.
 
 Handler = Callable[[argparse.Namespace], int]
 
+# name: (module with the function that adds its parser ("" = this one), that function, the
+# one-line help of `fracjoint --help`)
+COMMANDS: dict[str, tuple[str, str, str]] = {
+    "derive": ("", "_add_derive", "print D(q), C(q,dq)dq and g(q) of a model"),
+    "operator": ("", "_add_operator", "inspect a fractional-operator approximation against "
+                 "the ideal operator"),
+    "simulate": ("", "_add_simulate", "run a closed-loop simulation of a scenario"),
+    "reproduce": ("", "_add_reproduce", "reproduce the paper's fractional vs integer study"),
+    "generate": ("", "_add_generate", "generate C sources for plant and controller"),
+    "build": ("", "_add_build", "compile the generated C into a library and an executable"),
+    "bench": ("", "_add_bench", "benchmarks (steps per second, generation and build time)"),
+    "stability": (".stability", "add_stability", "stability check, region and sensitivity "
+                  "analysis"),
+    "tune": (".tune", "add_tune", "robust design of the fractional and integer controller"),
+    "embed": (".embed", "add_embed", "cross-compile the controller step for a microcontroller "
+              "and measure it in an emulator"),
+    "export": (".export", "add_export", "export the plant, controller or closed loop as an "
+               "FMU"),
+    "montecarlo": (".montecarlo", "add_montecarlo", "Monte Carlo robustness study over "
+                   "distributions"),
+}
+OUT_IS_FILE = {"export"}  # commands whose --out names a file (NAME.fmu), not a folder
+EXIT_INTERRUPTED = 130  # 128 + SIGINT, as a shell reports a process ended by Ctrl-C
+EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE: stdout was closed by its reader (`| head`)
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with two changes: a value that starts with a minus and a digit
+    (``--at -0.5,0.3``, ``--alpha -1e-1``) is a value, never a flag (fracjoint has no flag
+    that looks like a number), and a usage error is one line."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = re.compile(r"^-\.?\d")
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
 
 def _cmd_derive(args: argparse.Namespace) -> int:
+    from fracjoint.derive.errors import InputError
     from fracjoint.derive.model import load_model
 
     model = load_model(args.model)
@@ -54,7 +85,11 @@ def _cmd_derive(args: argparse.Namespace) -> int:
 def _derive_at(model, args: argparse.Namespace) -> int:
     import json
 
+    import numpy as np
+
     from fracjoint.derive.dynamics import link_terms
+
+    from .stability import joint_values
 
     q = joint_values(args.at, model.n, "--at")
     qd = joint_values(args.rate, model.n, "--rate", "joint rates v1,...,v{n} (rad/s)")
@@ -75,8 +110,8 @@ def _derive_at(model, args: argparse.Namespace) -> int:
     return 0
 
 
-def _add_derive(sub: argparse._SubParsersAction) -> Handler:
-    p = sub.add_parser("derive", help="print D(q), C(q,dq)dq and g(q) of a model",
+def _add_derive(sub: argparse._SubParsersAction, scenario_options) -> Handler:
+    p = sub.add_parser("derive",
                        description="Print the link dynamics D(q), C(q,dq)dq and g(q) the "
                        "toolchain derives (recursive Newton-Euler and composite rigid bodies): "
                        "symbolically for a planar model (SymPy rendering of the CasADi "
@@ -96,7 +131,10 @@ def _add_derive(sub: argparse._SubParsersAction) -> Handler:
 
 def _cmd_operator(args: argparse.Namespace) -> int:
     import json
+    from dataclasses import replace
     from pathlib import Path
+
+    from fracjoint.derive.operators import OPERATOR_METHODS, OperatorSpec
 
     from ..core.io import write_text
     from ..studies import operator_report as rep
@@ -121,15 +159,17 @@ def _cmd_operator(args: argparse.Namespace) -> int:
     return 0
 
 
-def _add_operator(sub: argparse._SubParsersAction) -> Handler:
+def _add_operator(sub: argparse._SubParsersAction, scenario_options) -> Handler:
+    from fracjoint.derive.operators import OPERATOR_METHODS, OperatorSpec
+    from fracjoint.derive.rational import DISCRETIZATIONS
+
     spec = OperatorSpec()
     p = sub.add_parser(
-        "operator", help="inspect a fractional-operator approximation against the ideal operator",
-        description="Compare a sampled D^alpha with the exact operator: step response against "
-        "t^-alpha/Gamma(1-alpha), the relaxation y + K D^alpha y = 1 against its Mittag-Leffler "
-        "closed form, and the frequency response against (jw)^alpha. Writes step.csv, "
-        "relax.csv, bode.csv, their PNG plots and summary.md to --out (one subfolder per case "
-        "when several methods or orders are given).")
+        "operator", description="Compare a sampled D^alpha with the exact operator: step "
+        "response against t^-alpha/Gamma(1-alpha), the relaxation y + K D^alpha y = 1 against "
+        "its Mittag-Leffler closed form, and the frequency response against (jw)^alpha. Writes "
+        "step.csv, relax.csv, bode.csv, their PNG plots and summary.md to --out (one subfolder "
+        "per case when several methods or orders are given).")
     p.add_argument("--method", required=True, choices=[*OPERATOR_METHODS, "all"])
     p.add_argument("--alpha", required=True, type=float, nargs="+", metavar="A",
                    help="order(s) alpha; the controller's integrals are alpha = -lambda")
@@ -196,17 +236,19 @@ def _scenario_options(p: argparse.ArgumentParser, backend: bool = True) -> None:
                    help="override one scenario key by its dotted path (repeatable), e.g. "
                    "controller.kind=integer")
     if backend:
+        from ..core.simulate import BACKENDS, DEFAULT_BACKEND
+
         p.add_argument("--backend", choices=list(BACKENDS), default=DEFAULT_BACKEND,
                        help="simulation backend (default %(default)s)")
 
 
-def _add_simulate(sub: argparse._SubParsersAction) -> Handler:
-    p = sub.add_parser("simulate", help="run a closed-loop simulation of a scenario",
+def _add_simulate(sub: argparse._SubParsersAction, scenario_options) -> Handler:
+    p = sub.add_parser("simulate",
                        description="Simulate the cascaded PI^lambda voltage control loop of a "
                        "scenario (fixed-step RK4 plant, controller sampled with zero-order hold) "
                        "and print its metrics; --out saves result.npz, result.csv and "
                        "metrics.json.")
-    _scenario_options(p)
+    scenario_options(p)
     p.add_argument("--out", metavar="DIR", help="folder for the results")
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON line")
     p.add_argument("--sweep", action="append", default=[], metavar="KEY=LO:HI:N",
@@ -241,12 +283,12 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
-def _add_reproduce(sub: argparse._SubParsersAction) -> Handler:
-    p = sub.add_parser("reproduce", help="reproduce the paper's fractional vs integer study",
-                       description="Simulate fractional and integer order for actuator "
-                       "estimates 0.2 and 1.8 x (Jm, Bm, K) and exact estimates; write the "
-                       "paper's Figs 2-6, metrics.json and report.md.")
-    _scenario_options(p)
+def _add_reproduce(sub: argparse._SubParsersAction, scenario_options) -> Handler:
+    p = sub.add_parser("reproduce",
+                       description="Simulate fractional and integer order for "
+                       "actuator estimates 0.2 and 1.8 x (Jm, Bm, K) and exact estimates; write "
+                       "the paper's Figs 2-6, metrics.json and report.md.")
+    scenario_options(p)
     p.add_argument("--out", default="out/reproduce", metavar="DIR",
                    help="output folder (default out/reproduce)")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
@@ -257,6 +299,7 @@ def _cmd_generate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from fracjoint.codegen import generate as gen
+    from fracjoint.derive.errors import InputError
     from fracjoint.derive.model import load_model
 
     model = load_model(args.model)
@@ -285,8 +328,10 @@ def _versions(v: dict) -> str:
     return ", ".join(f"{k} {v[k]}" for k in sorted(v)) if v else "unknown versions"
 
 
-def _add_generate(sub: argparse._SubParsersAction) -> Handler:
-    p = sub.add_parser("generate", help="generate C sources for plant and controller",
+def _add_generate(sub: argparse._SubParsersAction, scenario_options) -> Handler:
+    from fracjoint.codegen.generate import PRECISIONS
+
+    p = sub.add_parser("generate",
                        description="Generate C99 sources (plant ODE, RK4 step, motor "
                        "acceleration, forward kinematics, controller, reference) and "
                        "manifest.json for a model. Deterministic and atomic.")
@@ -307,6 +352,7 @@ def _cmd_build(args: argparse.Namespace) -> int:
 
     from fracjoint.codegen.build import build
     from fracjoint.codegen.generate import default_generated_dir
+    from fracjoint.derive.errors import InputError
 
     generated = Path(args.generated) if args.generated else default_generated_dir()
     result = build(generated, Path(args.out) if args.out else None, sanitize=args.sanitize)
@@ -325,8 +371,8 @@ def _cmd_build(args: argparse.Namespace) -> int:
     return 0
 
 
-def _add_build(sub: argparse._SubParsersAction) -> Handler:
-    p = sub.add_parser("build", help="compile the generated C into a library and an executable",
+def _add_build(sub: argparse._SubParsersAction, scenario_options) -> Handler:
+    p = sub.add_parser("build",
                        description="Compile generated sources and the C harness with the "
                        "system compiler: a shared library (name carries a content hash) for "
                        "`simulate --backend compiled` and the standalone fracjoint_sim.")
@@ -353,8 +399,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
-def _add_bench(sub: argparse._SubParsersAction) -> Handler:
-    p = sub.add_parser("bench", help="benchmarks (steps per second, generation and build time)",
+def _add_bench(sub: argparse._SubParsersAction, scenario_options) -> Handler:
+    p = sub.add_parser("bench",
                        description="Closed-loop steps per second of the compiled backend, the "
                        "CasADi backend and a plain NumPy loop on the paper scenario (gl-short "
                        "and oustaloup operators), side by side in one run, with generation "
@@ -363,37 +409,92 @@ def _add_bench(sub: argparse._SubParsersAction) -> Handler:
     return _cmd_bench
 
 
-def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
-    """The argument parser and the handler of each sub-command."""
-    parser = argparse.ArgumentParser(
+def _version() -> str:
+    from importlib import metadata
+
+    try:
+        return metadata.version("fracjoint")
+    except metadata.PackageNotFoundError:  # a source tree that was never installed
+        return "unknown"
+
+
+def build_parser(command: str | None = None) -> tuple[argparse.ArgumentParser,
+                                                      dict[str, Handler]]:
+    """The argument parser with ``command``'s options (the others by name and help only,
+    which is all that ``fracjoint --help`` shows), and the handler of ``command``."""
+    parser = _Parser(
         prog="fracjoint",
         description="Fractional-order PI^lambda voltage control of flexible-joint, "
         "electrically driven robots: models, C code generation, simulation, stability.",
     )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    handlers = {"derive": _add_derive(sub), "operator": _add_operator(sub),
-                "simulate": _add_simulate(sub), "reproduce": _add_reproduce(sub),
-                "generate": _add_generate(sub), "build": _add_build(sub),
-                "bench": _add_bench(sub), "stability": add_stability(sub, _scenario_options),
-                "tune": add_tune(sub, _scenario_options),
-                "embed": add_embed(sub, _scenario_options),
-                "export": add_export(sub, _scenario_options),
-                "montecarlo": add_montecarlo(sub, _scenario_options)}
+    handlers = {}
+    for name, (module, adder, text) in COMMANDS.items():
+        if name != command:
+            sub.add_parser(name, help=text, add_help=False)
+            continue
+        where = importlib.import_module(module, __package__) if module else sys.modules[__name__]
+        handlers[name] = getattr(where, adder)(sub, _scenario_options)
     return parser, handlers
+
+
+def _command(argv: Sequence[str]) -> str | None:
+    """The command named in ``argv`` (None for none, an unknown one, or top-level help)."""
+    for arg in argv:
+        if arg in ("-h", "--help", "--version"):
+            return None
+        if not arg.startswith("-"):
+            return arg if arg in COMMANDS else None
+    return None
+
+
+def _interrupted(args: argparse.Namespace | None) -> str:
+    """What an interrupt leaves behind and how to go on."""
+    if args is not None and args.command == "montecarlo":
+        return (f"the samples finished so far are saved in {args.out}/samples.parquet; run the "
+                "same command with --resume to continue")
+    return "nothing half-written is left (files are written whole); run the command again"
+
+
+def _quiet_stdout() -> None:
+    """After a broken pipe: point stdout at /dev/null, so that the exit flush stays silent."""
+    try:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    except (OSError, ValueError):  # no real file behind sys.stdout (a test's capture)
+        pass
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the exit code (the console script exits with it)."""
-    parser, handlers = build_parser()
-    args = parser.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    command, args = _command(argv), None
     try:
-        return handlers[args.command](args)
-    except InputError as exc:
-        print(f"fracjoint {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except EnvironmentFailure as exc:
-        print(f"fracjoint {args.command}: environment: {exc}", file=sys.stderr)
-        return 3
+        parser, handlers = build_parser(command)
+        args = parser.parse_args(argv)
+        from fracjoint.derive.errors import EnvironmentFailure, InputError  # loads CasADi
+
+        from ..core.io import check_output
+
+        try:
+            if getattr(args, "out", None) is not None:  # before any work starts
+                check_output(args.out, "--out", file=args.command in OUT_IS_FILE)
+            code = handlers[args.command](args)
+            sys.stdout.flush()  # a broken pipe shows here, not at exit
+            return code
+        except InputError as exc:
+            print(f"fracjoint {args.command}: error: {exc}", file=sys.stderr)
+            return 2
+        except EnvironmentFailure as exc:
+            print(f"fracjoint {args.command}: environment: {exc}", file=sys.stderr)
+            return 3
+    except KeyboardInterrupt:
+        print(f"fracjoint{' ' + command if command else ''}: interrupted; "
+              f"{_interrupted(args)}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except BrokenPipeError:
+        _quiet_stdout()
+        return EXIT_BROKEN_PIPE
 
 
 def run() -> None:

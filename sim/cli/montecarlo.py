@@ -10,11 +10,11 @@ from pathlib import Path
 
 from fracjoint.derive.errors import InputError, require
 
-from ..analysis.montecarlo import Study, parse_distributions
 from ..core.scenario import load_scenario
 
 
 def _cmd_montecarlo(args: argparse.Namespace) -> int:
+    from ..analysis.montecarlo import Study, parse_distributions  # SciPy: only when it runs
     from ..studies.montecarlo import run_study, summary_table
 
     if args.samples < 1:
@@ -42,7 +42,7 @@ def _cmd_montecarlo(args: argparse.Namespace) -> int:
 
 
 def add_montecarlo(sub: argparse._SubParsersAction, scenario_options) -> Callable:
-    p = sub.add_parser("montecarlo", help="Monte Carlo robustness study over distributions",
+    p = sub.add_parser("montecarlo",
                        description="Draw scenario keys from distributions and, for every "
                        "sample, record the linear verdict (MIMO argument principle, smallest "
                        "phase margin) and the compiled nonlinear run's e_max, e_rms, u_max and "

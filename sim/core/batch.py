@@ -161,9 +161,11 @@ def _deliver(idx: list[int], out: list, results: list, on_chunk, bar: _Progress)
     bar.update(len(idx))
 
 
-def _die_with_parent(parent: int) -> None:
-    """Worker initialiser: on Linux, end with the process that started it (a killed batch
-    leaves no workers behind)."""
+def _worker_init(parent: int) -> None:
+    """Worker initialiser: Ctrl-C is the parent's to handle (it ends the workers at once),
+    and on Linux a worker ends with the process that started it (a killed batch leaves no
+    workers behind)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
@@ -179,7 +181,7 @@ def _local(task: Task, shared: Any, items: list, chunks: list[list[int]], worker
     missing = dict(enumerate(chunks))
     for attempt in range(RESTARTS + 1):
         pool = ProcessPoolExecutor(max_workers=min(workers, len(missing)),
-                                   initializer=_die_with_parent, initargs=(os.getpid(),))
+                                   initializer=_worker_init, initargs=(os.getpid(),))
         try:
             futures = {pool.submit(_guarded, task, shared, [items[i] for i in idx]): c
                        for c, idx in missing.items()}
@@ -196,8 +198,20 @@ def _local(task: Task, shared: Any, items: list, chunks: list[list[int]], worker
                 raise EnvironmentFailure("local worker processes that stay alive",
                                          f"a worker process died {RESTARTS + 1} times in this "
                                          "batch; check the memory and the system log") from None
+        except BaseException:  # an interrupt: end the running chunks too, not only the queued
+            _terminate(pool)
+            raise
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _terminate(pool: ProcessPoolExecutor) -> None:
+    """End a pool's worker processes now (Python >= 3.14 has this as a method)."""
+    if hasattr(pool, "terminate_workers"):
+        pool.terminate_workers()
+        return
+    for process in list((pool._processes or {}).values()):
+        process.terminate()
 
 
 def _simulate_chunk(backend: str, scenarios: list[Scenario]) -> list[SimResult]:

@@ -10,14 +10,42 @@ from pathlib import Path
 
 import numpy as np
 
+from fracjoint.derive.errors import InputError
+
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)  # read once (umask can only be read by setting it)
+FILE_MODE = 0o666 & ~_UMASK  # what open() gives a new file: mkstemp's 0600 is replaced by it
+
+
+def check_output(path: str | Path, flag: str = "--out", file: bool = False) -> Path:
+    """``path`` as an output folder (or, with ``file``, an output file) that can be written,
+    else an :class:`InputError` naming ``flag``; nothing is created or changed."""
+    path = Path(path)
+    target = path.parent if file else path
+    if file and path.is_dir():
+        raise InputError(None, flag, "a file name, not a folder", str(path))
+    probe = target
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if not probe.is_dir():
+        raise InputError(None, flag, f"a folder, and {probe} is a file", str(path))
+    try:  # the real test: can a folder be made here (access() cannot tell for root or /proc)
+        tempfile.TemporaryDirectory(prefix=".fracjoint-", dir=probe).cleanup()
+    except OSError as exc:
+        raise InputError(None, flag, f"a folder it can write (none can be made in {probe}: "
+                         f"{exc.strerror})", str(path)) from None
+    return path
+
 
 def write_atomic(path: Path, write: Callable[[Path], None]) -> None:
-    """Call ``write(tmp)`` on a temporary file beside ``path``, then rename it into place."""
+    """Call ``write(tmp)`` on a temporary file beside ``path``, then rename it into place
+    (with the mode a plainly created file gets under the user's umask)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)
     os.close(fd)
     try:
         write(Path(tmp))
+        os.chmod(tmp, FILE_MODE)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -94,8 +94,8 @@ def _finished(path: Path, study: Study, samples: int) -> dict[int, dict]:
     want = _plain(definition(study))
     for key in want:
         if meta.get(key) != want[key]:
-            raise InputError(path, key, "the same study as the one being resumed (change "
-                             "--out, or drop --resume to keep that table)",
+            raise InputError(path, key, "the same study as the one being resumed (give "
+                             "another study a new --out folder)",
                              "a different " + key.replace("_", " "))
     if cols["index"].size and int(cols["index"].max()) >= samples:
         raise InputError("--samples", str(samples), f"at least {int(cols['index'].max()) + 1} "
@@ -128,10 +128,12 @@ def run_study(study: Study, samples: int, out: Path, resume: bool = False,
                    chunk=_chunk(len(missing), 512), progress=progress, unit="sample")
         say(f"evaluating {len(missing)} samples ({len(rows)} already done)")
         writer = _Writer(path, study, rows)
-        map_chunks(evaluate_chunk, study, missing, scheduler=scheduler, workers=workers,
-                   progress=progress, unit="sample", on_chunk=writer.add,
-                   prepare=lambda: warm(study))
-        writer.flush()
+        try:
+            map_chunks(evaluate_chunk, study, missing, scheduler=scheduler, workers=workers,
+                       progress=progress, unit="sample", on_chunk=writer.add,
+                       prepare=lambda: warm(study))
+        finally:  # also on an interrupt: every finished sample is kept for --resume
+            writer.flush()
     elif not path.exists():
         write_table(path, study, rows)
     cols, _ = read_table(path)
