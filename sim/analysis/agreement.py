@@ -41,7 +41,8 @@ def agreement(scenario: Scenario, factors) -> list[dict]:
             predicted = check(scenario.updated(values))
             result = simulate(scenario.updated({**values, **HOLD}), progress=False)
             sim = outcome(result)
-            pm = worst(predicted["margins"])["phase_deg"]  # the coupled loop's
+            pm = None if predicted["margins"] is None \
+                else worst(predicted["margins"])["phase_deg"]  # the coupled loop's
             rows.append({"controller": kind, "factor": f,
                          "predicted": "stable" if predicted["stable"] else "unstable",
                          "unstable_roots": predicted["mimo"]["unstable_roots"],
