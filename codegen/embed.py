@@ -55,13 +55,25 @@ class Target:
     cpu: str
     clock_hz: float  # the clock the control-rate estimate is stated at
     unicorn_cpu: str  # the unicorn CPU model (UC_CPU_ARM_*)
+    part: str  # the reference part whose memories the footprint is checked against
+    flash_capacity: int  # its flash, bytes
+    ram_capacity: int  # its RAM, bytes (what .data, .bss and the stack share)
 
 
 TARGETS = {
     "cortex-m4f": Target(
         "cortex-m4f", "ARM Cortex-M4F (ARMv7E-M, single-precision FPU FPv4-SP-D16)",
-        "thumb-freestanding-eabihf", "cortex_m4+vfp4d16sp", 168e6, "UC_CPU_ARM_CORTEX_M4"),
+        "thumb-freestanding-eabihf", "cortex_m4+vfp4d16sp", 168e6, "UC_CPU_ARM_CORTEX_M4",
+        "STM32F407 (1 MiB flash, 192 KiB RAM)", 1024 * 1024, 192 * 1024),
 }
+
+
+def fits(target: Target, flash: int, ram: int, stack: int | None) -> dict:
+    """Whether a footprint fits the target's reference part (stack unknown: counted as 0)."""
+    need = ram + (stack or 0)
+    return {"part": target.part, "flash_capacity_bytes": target.flash_capacity,
+            "ram_capacity_bytes": target.ram_capacity, "flash": flash <= target.flash_capacity,
+            "ram": need <= target.ram_capacity}
 
 # Same floating-point semantics on target and host: no contraction into fused multiply-adds,
 # IEEE arithmetic; errno is not set (freestanding has none, and no result changes).

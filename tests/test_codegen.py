@@ -104,6 +104,7 @@ def test_manifest_describes_the_functions():
     assert [i["name"] for i in ctrl["inputs"]][:3] == ["y", "thdd", "q_d"]
 
 
+@pytest.mark.needs_cc
 def test_manifest_states_the_memory_of_the_full_history_operators(built):
     """gl-soe's fixed memory per operator, and what full-memory GL takes, as the C has it."""
     emb = json.loads((gen.default_generated_dir() / "manifest.json").read_text())[
@@ -118,11 +119,13 @@ def test_manifest_states_the_memory_of_the_full_history_operators(built):
     assert full["memory"] == block_memory_reals(10001, 2) * 8
 
 
+@pytest.mark.needs_cc
 def test_build_names_library_by_content_hash(built):
     assert re.fullmatch(r"libfracjoint-[0-9a-f]{16}\.so", Path(built.library).name)
     assert built.digest in built.library and Path(built.executable).is_file()
 
 
+@pytest.mark.needs_cc
 @pytest.mark.parametrize("method", METHODS)
 def test_compiled_agrees_with_casadi(built, method):
     sc = load_scenario(overrides=[f'operator.method="{method}"'])
@@ -156,6 +159,7 @@ def _run_c_operator(lib, op, u: np.ndarray) -> np.ndarray:
     return out, mem.size
 
 
+@pytest.mark.needs_cc
 @pytest.mark.parametrize("alpha", [-0.8, -0.5, 0.5])
 def test_compiled_block_convolution_equals_direct_summation(built, alpha, rng):
     """The C FFT block convolution (every level, long FFTs depth first, an unpaired third
@@ -174,6 +178,7 @@ def test_compiled_block_convolution_equals_direct_summation(built, alpha, rng):
                        rtol=1e-12)
 
 
+@pytest.mark.needs_cc
 def test_compiled_soe_operator_equals_python(built, rng):
     lib = load_library(built.library)
     op = make_operator(-0.5, 1e-3, OperatorSpec("gl-soe"), 4000)
@@ -183,6 +188,7 @@ def test_compiled_soe_operator_equals_python(built, rng):
     assert np.allclose(y, op.apply(u), rtol=1e-12, atol=1e-12 * np.abs(y).max())
 
 
+@pytest.mark.needs_cc
 def test_the_backend_never_runs_a_build_of_other_sources(built, tmp_path, monkeypatch):
     """A newer build in the cache made from other sources (say, an older harness) is not
     the one the compiled backend loads: it wants the build of exactly these sources."""
@@ -199,6 +205,7 @@ def test_the_backend_never_runs_a_build_of_other_sources(built, tmp_path, monkey
     assert chosen.digest == build_digest(gen.default_generated_dir()) != "0123456789abcdef"
 
 
+@pytest.mark.needs_cc
 def test_compiled_reports_divergence_like_casadi(built):
     sc = load_scenario(overrides=["simulation.T=1.0", "controller.Kp=5.0",
                                   "controller.v_max=1e12", 'controller.kind="integer"'])
@@ -207,6 +214,7 @@ def test_compiled_reports_divergence_like_casadi(built):
     assert (a.steps, a.t_end) == (b.steps, b.t_end)
 
 
+@pytest.mark.needs_cc
 @pytest.mark.parametrize("method, T, every", [("oustaloup", 0.5, 1), ("gl", 10.0, 50),
                                                ("gl-soe", 2.0, 7)])
 def test_standalone_executable_under_sanitizers(cache, tmp_path, capsys, method, T, every):
@@ -231,6 +239,7 @@ def test_standalone_executable_under_sanitizers(cache, tmp_path, capsys, method,
     assert e_max == pytest.approx(ref.metrics["e_max"], rel=1e-9)
 
 
+@pytest.mark.needs_cc
 def test_float_precision_sources_compile(cache, tmp_path):
     gen.generate(load_model(), tmp_path / "gen", precision="float")
     b = build(tmp_path / "gen", cache / "float")
@@ -238,6 +247,7 @@ def test_float_precision_sources_compile(cache, tmp_path):
     assert find_build(2, cache).precision == "double"  # never picked by the backend
 
 
+@pytest.mark.needs_cc
 def test_three_link_workflow(cache, tmp_path, capsys):
     """Edit a model (three links), generate, build, simulate --backend compiled."""
     model = tmp_path / "arm3.toml"
@@ -286,6 +296,7 @@ def test_a_named_compiler_that_is_missing_exits_3(tmp_path, capsys, monkeypatch)
     assert not (tmp_path / "b").exists()
 
 
+@pytest.mark.needs_cc
 def test_a_compiler_error_exits_3_with_its_message(tmp_path, capsys):
     gen.generate(load_model(), tmp_path / "gen")
     source = tmp_path / "gen" / "fj_model.c"

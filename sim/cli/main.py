@@ -354,14 +354,15 @@ def _cmd_build(args: argparse.Namespace) -> int:
     from fracjoint.codegen.generate import default_generated_dir
     from fracjoint.derive.errors import InputError
 
+    from ..core.scenario import load_scenario
+
+    scenario = load_scenario(args.scenario, args.set) if args.scenario or args.set else None
     generated = Path(args.generated) if args.generated else default_generated_dir()
     result = build(generated, Path(args.out) if args.out else None, sanitize=args.sanitize)
-    if args.scenario or args.set:
+    if scenario is not None:  # checked before the build, written after it
         from ..core.closed_loop import build_closed_loop
         from ..core.compiled import write_run_file
-        from ..core.scenario import load_scenario
 
-        scenario = load_scenario(args.scenario, args.set)
         if scenario.model.structure != result.structure:
             raise InputError(scenario.source, "model.file", f"a model with {result.links} "
                              f"{result.kind} joints, like the generated sources",

@@ -68,10 +68,12 @@ def write_json(path: Path, obj: object) -> None:
 
 
 def save_figure(path: Path, fig) -> None:
-    """Save a matplotlib figure as PNG atomically and close it."""
-    import matplotlib.pyplot as plt
+    """Save a matplotlib figure as PNG atomically and close it; the image is cropped to what
+    is drawn (with a small margin), so no axis label is ever cut off at an edge."""
+    import matplotlib.pyplot as plt  # here, not at import: matplotlib costs half a second
 
-    write_atomic(path, lambda tmp: fig.savefig(tmp, format="png", dpi=110))
+    write_atomic(path, lambda tmp: fig.savefig(tmp, format="png", dpi=110,
+                                               bbox_inches="tight", pad_inches=0.1))
     plt.close(fig)
 
 

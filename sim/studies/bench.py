@@ -351,14 +351,30 @@ def urdf_table(u: dict) -> list[str]:
             f"{u['load_average']:.1f} during the figures."]
 
 
+def cli_startup(runs: int = 5) -> float:
+    """Median wall time of ``fracjoint --help`` in a fresh process (what every command costs
+    before it does anything), seconds."""
+    import statistics
+    import subprocess
+    import sys
+
+    times = []
+    for _ in range(runs):
+        start = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "fracjoint.sim.cli", "--help"], check=True,
+                       capture_output=True)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
 def bench(numpy_steps: int = 1000) -> dict:
     """Run every figure; returns the JSON report of ``fracjoint bench --json``."""
     from fracjoint.codegen.build import build
     from fracjoint.codegen.generate import default_generated_dir, render
     from fracjoint.derive.model import load_model
 
-    report: dict = {"compiled_steps_per_s": {}, "casadi_steps_per_s": {},
-                    "numpy_steps_per_s": {}}
+    report: dict = {"cli_help_s": cli_startup(), "compiled_steps_per_s": {},
+                    "casadi_steps_per_s": {}, "numpy_steps_per_s": {}}
     start = time.perf_counter()
     render(load_model())
     report["generate_s"] = time.perf_counter() - start
@@ -400,7 +416,8 @@ def table(report: dict) -> str:
     rows.append("")
     rows.append(f"Generating the C sources took {report['generate_s']:.2f} s, building them "
                 f"{report['build_s']:.2f} s; a 100 x 100 stability region (Kp x Ki) "
-                f"{report['region_100x100_s']:.1f} s on all cores.")
+                f"{report['region_100x100_s']:.1f} s on all cores; `fracjoint --help` "
+                f"{report['cli_help_s']:.2f} s (median of 5).")
     rows += ["", *long_table(report["long_runs"])]
     rows += ["", *batch_table(report["batch"])]
     rows += ["", *urdf_table(report["urdf"])]

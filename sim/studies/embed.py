@@ -151,6 +151,8 @@ def embed(scenario: Scenario, target: str, precision: str, out: Path,
         "flash_bytes": firmware.footprint["flash_bytes"],
         "ram_bytes": firmware.footprint["ram_bytes"],
         "stack_bytes": stack["bytes"],
+        "fits": emb.fits(tgt, firmware.footprint["flash_bytes"], firmware.footprint["ram_bytes"],
+                         stack["bytes"]),
         "sections": firmware.footprint["sections"],
         "stack": {**{root: firmware.stack[root] for root in firmware.stack},
                   "measured_high_water_bytes": run.stack_high_water,
@@ -191,6 +193,14 @@ def summary(report: dict) -> str:
     stack = report["stack"]
     bound = f"{report['stack_bytes']} B" if report["stack_bytes"] is not None else \
         f"unbounded ({stack['fje_reset']['reason']})"
+    fit, over = report["fits"], []
+    if not fit["flash"]:
+        over.append(f"flash {report['flash_bytes']} B > {fit['flash_capacity_bytes']} B")
+    if not fit["ram"]:
+        over.append(f"RAM {report['ram_bytes']} B and the stack > {fit['ram_capacity_bytes']} B")
+    warning = [f"WARNING: does not fit the reference part {fit['part']}: {'; '.join(over)}; "
+               "a fixed-memory operator (gl-soe, gl-short or a rational method) would"] \
+        if over else []
     return "\n".join([
         f"{report['method']} on {report['target']} ({p}): flash {report['flash_bytes']} B, "
         f"RAM {report['ram_bytes']} B, stack {bound} "
@@ -206,6 +216,7 @@ def summary(report: dict) -> str:
         f"{loop['double_simulate']['e_max']:.6g}, e_rms {loop['double_simulate']['e_rms']:.6g}",
         f"math functions: {', '.join(report['math_functions']) or 'none'}; runtime helpers: "
         f"{', '.join(report['runtime_helpers']) or 'none'}",
+        *warning,
     ])
 
 

@@ -15,8 +15,9 @@ from ..core.io import save_figure
 from ..core.simulate import SimResult
 
 STYLE = {"fractional": dict(color="C0", lw=1.3), "integer": dict(color="C3", lw=1.1, ls="--")}
+DESIRED = dict(color="k", lw=2.2, alpha=0.35)  # the reference: a wide grey line under the runs
 FIGURES = {
-    "fig2_joint_angles.png": "Joint angles: desired (black) and actual",
+    "fig2_joint_angles.png": "Joint angles: desired (wide grey) and actual",
     "fig3_task_space.png": "Task-space path against the circle",
     "fig4_error_norm.png": "Norm of the tracking error |e| [rad]",
     "fig5_voltage.png": "Control voltage u [V]",
@@ -56,8 +57,7 @@ def paper_figures(cases: Sequence[tuple[str, Sequence[SimResult]]], out: Path) -
                 ax = axes[j, c]
                 if signal == "q":
                     ref = max(runs, key=lambda r: r.t.size)
-                    ax.plot(ref.t, ref.signals["q_d"][:, j], "k-", lw=2.2, alpha=0.35,
-                            label="desired")
+                    ax.plot(ref.t, ref.signals["q_d"][:, j], label="desired", **DESIRED)
                 for res in runs:
                     y = res.signals[signal][:, j]
                     ax.plot(res.t, y, label=_label(res), **STYLE[res.scenario.controller.kind])
@@ -79,8 +79,7 @@ def paper_figures(cases: Sequence[tuple[str, Sequence[SimResult]]], out: Path) -
         a = np.linspace(0, 2 * np.pi, 361)
         circle = ref.scenario.trajectory
         ax.plot(circle.center[0] + circle.radius * np.cos(a),
-                circle.center[1] + circle.radius * np.sin(a), "k-", lw=2.2, alpha=0.35,
-                label="desired")
+                circle.center[1] + circle.radius * np.sin(a), label="desired", **DESIRED)
         for res in runs:
             ax.plot(res.task[:, 0], res.task[:, 1], label=_label(res),
                     **STYLE[res.scenario.controller.kind])

@@ -196,8 +196,9 @@ def write_outputs(case: OperatorCase, res: OperatorResult, out: Path) -> dict:
 
 def summary_table(reports: list[dict]) -> str:
     """A Markdown table of the error figures of several cases."""
-    head = ("| method | alpha | step max error | relaxation max error | band magnitude error [dB] "
-            "| band phase error [deg] | checked band [rad/s] | states |\n"
+    head = ("| method | alpha | step max error [s^-alpha] | relaxation max error [-] "
+            "| band magnitude error [dB] | band phase error [deg] | checked band [rad/s] "
+            "| states (per signal) |\n"
             "|---|---:|---:|---:|---:|---:|---|---:|\n")
     rows = []
     for r in reports:

@@ -23,6 +23,8 @@ CASES = (("estimates 0.2 x (Jm, Bm, K)", 0.2), ("estimates 1.8 x (Jm, Bm, K)", 1
          ("exact estimates", 1.0))
 KINDS = ("fractional", "integer")
 TABLE_KEYS = ("diverged", "t_end", "e_rms", "e_max", "e_final", "task_max", "u_max", "ie_max")
+UNITS = {"t_end": "s", "e_rms": "rad", "e_max": "rad", "e_final": "rad", "task_max": "m",
+         "u_max": "V", "ie_max": "A"}  # docs/design.md, section 5
 
 
 def case_values(factor: float, kind: str) -> dict:
@@ -102,7 +104,8 @@ def report(grouped, metrics: dict, figures: list[str]) -> str:
 
 
 def metrics_table(metrics: dict) -> str:
-    head = "| case | controller | " + " | ".join(TABLE_KEYS) + " |"
+    head = "| case | controller | " + " | ".join(
+        f"{k} [{UNITS[k]}]" if k in UNITS else k for k in TABLE_KEYS) + " |"
     rows = [head, "|---|---|" + "---:|" * len(TABLE_KEYS)]
     for case in metrics["cases"]:
         for kind in KINDS:
