@@ -25,11 +25,17 @@ class InputError(Exception):
         self.key = key
         self.expected = expected
         self.got = got
-        where = f"{self.source}: " if self.source else ""
-        text = f"{where}{key}: expected {expected}"
+        where = f"{_shown(self.source)}: " if self.source else ""
+        text = f"{where}{_shown(key)}: expected {expected}"
         if got is not _UNSET:
             text += f", got {got!r}"
         super().__init__(text)
+
+
+def _shown(text: str) -> str:
+    """A name as the message shows it: quoted when it holds a newline or another control
+    character, so that the message stays one line."""
+    return text if text.isprintable() else repr(text)
 
 
 class EnvironmentFailure(Exception):

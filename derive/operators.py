@@ -363,7 +363,8 @@ def make_operator(alpha: float, h: float, spec: OperatorSpec, horizon: int) -> S
     if spec.method == "gl":
         return GLOperator(alpha, h, max(horizon, 2), full=True)
     if spec.method == "gl-short":
-        return GLOperator(alpha, h, max(2, min(horizon, round(spec.memory / h) + 1)), full=False)
+        window = min(horizon, round(min(spec.memory / h, horizon)) + 1)  # memory may be huge
+        return GLOperator(alpha, h, max(2, window), full=False)
     if spec.method == "gl-soe":
         samples = horizon if spec.horizon is None else round(spec.horizon / h) + 1
         return SOEOperator(alpha, h, fit_tail(float(alpha), SOE_WINDOW, max(samples, 2),

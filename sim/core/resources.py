@@ -53,7 +53,7 @@ def operator_bytes(scenario: Scenario) -> int:
     if spec.method == "gl":  # weights (and their transients), block convolution
         return 2 * 8 * (4 * samples + block_memory_reals(samples, n))
     if spec.method == "gl-short":
-        window = min(samples, round(spec.memory / scenario.dt) + 1)
+        window = min(samples, round(min(spec.memory / scenario.dt, samples)) + 1)  # may be huge
         return 2 * 8 * (4 * window + n * window)
     if spec.method == "gl-soe":
         return 2 * 8 * (4 * 4096 + (SOE_WINDOW + 80) * (n + 2))

@@ -104,11 +104,13 @@ RULES: dict[str, dict[str, tuple]] = {
         "discretization": _choice(*DISCRETIZATIONS),
         "tolerance": (lambda v: _finite(v) and 1e-10 <= v <= 1e-2,
                       "a gl-soe tolerance in [1e-10, 1e-2] (relative to sum |w_j| max |u|)"),
-        "horizon": (_pos, "a finite positive gl-soe horizon (s); default: simulation.T"),
+        "horizon": (lambda v: _pos(v) and v <= 1e9, "a finite positive gl-soe horizon of "
+                    "at most 1e9 s; default: simulation.T"),
     },
     "simulation": {"T": (_pos, "a finite positive horizon (s)"),
                    "record_every": (lambda v: isinstance(v, int) and not isinstance(v, bool)
-                                    and v >= 1, "an integer >= 1 (record every N-th sample)"),
+                                    and 1 <= v <= 2**62, "an integer in [1, 2**62] (record "
+                                    "every N-th sample)"),
                    "dt": (_pos, "a finite positive step (s)"),
                    "delay_steps": (lambda v: isinstance(v, int) and not isinstance(v, bool)
                                    and 0 <= v <= 100, "an integer number of samples in [0, 100] "
