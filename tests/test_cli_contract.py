@@ -200,6 +200,9 @@ print("LOADED" + json.dumps(sorted({m.split(".")[0] for m in sys.modules} & set(
     (["--help"], set()), (["--version"], set()), (["nosuchcommand"], set()),
     (["derive", "--at"], set()), (["stability", "--help"], {"casadi"}),
     (["derive", "--at", "1"], {"casadi"}),  # the model is loaded to count its joints
+    (["reproduce", "--set", "controller.Kp=oops"], {"casadi"}),
+    (["simulate", "--sweep", "controller.Kp=1:2"], {"casadi"}),
+    (["operator", "--method", "gl", "--alpha", "5", "--out", "/nonexistent/o"], {"casadi"}),
 ])
 def test_help_version_and_bad_flags_load_no_heavy_library(args, allowed):
     run = subprocess.run([sys.executable, "-c", _IMPORTS % (HEAVY,), *args],

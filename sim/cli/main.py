@@ -269,11 +269,12 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from ..core.scenario import load_scenario
+
+    scenario = load_scenario(args.scenario, args.set)  # before matplotlib loads
     from ..studies.reproduce import metrics_table, reproduce
 
     label = (args.scenario or "paper (packaged)") + (" (with --set)" if args.set else "")
-    metrics = reproduce(Path(args.out), load_scenario(args.scenario, args.set), args.backend,
-                        label)
+    metrics = reproduce(Path(args.out), scenario, args.backend, label)
     if args.json:
         print(json.dumps(metrics))
     else:

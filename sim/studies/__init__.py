@@ -1,7 +1,5 @@
-"""Finished studies: the paper's reproduction and figures, the operator report, benchmarks."""
+"""Finished studies: the paper's reproduction and figures, the operator report, benchmarks,
+the robust design, the Monte Carlo study and the microcontroller study (one module each,
+imported where used: they load matplotlib, SymPy or SciPy)."""
 
-from .bench import bench
-from .figures import paper_figures
-from .reproduce import reproduce
-
-__all__ = ["bench", "paper_figures", "reproduce"]
+__all__ = ["bench", "embed", "figures", "montecarlo", "operator_report", "reproduce", "robust"]

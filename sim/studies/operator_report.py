@@ -13,8 +13,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from pymittagleffler import mittag_leffler
-from scipy.special import rgamma
 
 from fracjoint.derive.errors import InputError
 from fracjoint.derive.operators import (
@@ -79,6 +77,8 @@ def check_case(case: OperatorCase, source: str = "command line", keys: dict | No
 
 def exact_step(alpha: float, t: np.ndarray) -> np.ndarray:
     """D^α of the unit step: t^(-α) / Γ(1 - α)."""
+    from scipy.special import rgamma  # here: a bad case is refused before SciPy loads
+
     with np.errstate(divide="ignore"):
         value = np.abs(t) ** (-alpha) * rgamma(1 - alpha)
     return np.where(t > 0, value, 0.0 if alpha < 0 else np.inf)
@@ -86,6 +86,8 @@ def exact_step(alpha: float, t: np.ndarray) -> np.ndarray:
 
 def exact_relaxation(alpha: float, K: float, t: np.ndarray) -> np.ndarray:
     """y + K D^α y = 1 with zero history: E_λ(-K t^λ) for α = -λ < 0, else 1 - E_α(-t^α/K)."""
+    from pymittagleffler import mittag_leffler  # here, like SciPy above
+
     a = abs(alpha)
     z = -(K if alpha < 0 else 1 / K) * t**a
     E = np.real(mittag_leffler(z.astype(complex), a, 1.0))
