@@ -117,7 +117,7 @@ def test_decoupled_plant_gives_each_joints_own_margins():
     for j in range(n):
         A[qd.start + j, q.start + j] = -(K[j] + G[j, j]) / D[j, j]
         A[qd.start + j, th.start + j] = K[j] / D[j, j]
-    ours = coupled_margins(replace(cl, A=A))["loop"]
+    ours = coupled_margins(replace(cl, A=A, poles=np.linalg.eigvals(A)))["loop"]
     theirs = margins(loop)
     for j in range(n):
         assert ours[j]["crossover_rad_s"] == pytest.approx(theirs[j]["crossover_rad_s"], rel=1e-6)
@@ -221,3 +221,49 @@ def test_delay_steps_in_both_backends():
     assert outcome(simulate(base.updated(hold), backend="compiled", progress=False)) == "stable"
     assert outcome(simulate(late.updated(hold), backend="compiled", progress=False)) \
         == "unstable"
+
+
+@pytest.mark.parametrize("digital", [False, True])
+def test_floor_slack_vanishes_at_the_margins(digital):
+    """The certificate's per-frequency slack stays positive for each floor at 0.97 x its
+    margin and reaches zero for the floor at 1.03 x (negative for the disk, whose slack is
+    signed; the others are distances, zero where the perturbed loop meets the critical
+    point; on a fine grid, next to nothing)."""
+    from fracjoint.sim.analysis.margins import floor_slack, worst
+
+    sc = load_scenario(None, [*STABLE, "simulation.delay_steps=1"])
+    cl = coupled_loop(sc, digital=digital)
+    low = worst(coupled_margins(cl))
+    w = np.geomspace(1e-3, cl.w_max, 200000)
+    values = {"disk": low["disk"], "delay_s": low["delay_s"], "phase_deg": low["phase_deg"],
+              "gain": min(low["gain_upper"], 1 / low["gain_lower"])}
+    for key, value in values.items():
+        def at(c, key=key, value=value):
+            floor = 1 + c * (value - 1) if key == "gain" else c * value
+            return float(np.min(floor_slack(cl, Floors(**{key: floor}), w)))
+        inside, beyond = at(0.97), at(1.03)
+        assert inside > 0, key
+        assert beyond < (0 if key == "disk" else 0.05 * inside), (key, inside, beyond)
+
+
+def test_digital_region_and_same_key_on_both_axes(tmp_path, capsys):
+    """`stability region --digital` classifies the loop as it runs: with a long computation
+    delay part of a gain map that is stable in continuous time turns unstable; the same key
+    on both axes is refused (exit 2)."""
+    import json
+
+    from fracjoint.sim.cli import main
+
+    axes = ["--x", "controller.Kp=0.05:0.3:3", "--y", "controller.Ki=0.1:1.0:3"]
+    sets = [a for k in [*STABLE, "simulation.delay_steps=12"] for a in ("--set", k)]
+    assert main(["stability", "region", *axes, *sets, "--out", str(tmp_path / "c"), "--json",
+                 "--workers", "1"]) == 0
+    cont = json.loads(capsys.readouterr().out)
+    assert main(["stability", "region", *axes, *sets, "--digital", "--out",
+                 str(tmp_path / "d"), "--json", "--workers", "1"]) == 0
+    dig = json.loads(capsys.readouterr().out)
+    assert dig["digital"] and not cont["digital"]
+    assert dig["stable_fraction"] < cont["stable_fraction"]
+    assert main(["stability", "region", "--x", "controller.Kp=0.05:0.3:3", "--y",
+                 "controller.Kp=0.1:1.0:3", "--out", str(tmp_path / "e")]) == 2
+    assert "controller.Kp: expected a key that is not on the x axis" in capsys.readouterr().err

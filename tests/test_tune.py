@@ -117,6 +117,19 @@ def test_certificate_rejects_an_instability_between_grid_poses():
     assert set(miss) >= {"floor", "box", "pose"}
 
 
+def test_certificate_carries_the_floors_between_grid_poses():
+    """Kp = 0.12: the worst disk margin at the poses of t = 0, 2.5, 5, 7.5 s is 0.105, but
+    between the first two it dips to 0.096 (a 16-pose scan). A floor of 0.1 holds at every
+    grid point and not between them: not certified, and the report says so; 0.09 holds."""
+    sc = load_scenario(overrides=["controller.Kp=0.12"])
+    box = make_box(["controller.estimates.Jm+controller.estimates.Bm+controller.estimates.K"
+                    "=0.2:0.21"], "test", sc)
+    dip = certify(sc, box, 4, points=8, floors=Floors(disk=0.1), workers=1)
+    assert dip.stable and dip.margins["disk"] > 0.1 and not dip.certified
+    assert [s["margin"] for s in dip.shortfalls] == ["between grid points"]
+    assert certify(sc, box, 4, points=8, floors=Floors(disk=0.09), workers=1).certified
+
+
 @pytest.mark.parametrize(("args", "words"), [
     (["--box", "controller.Kp=1:0.5"], "controller.Kp: expected LO:HI with finite LO < HI"),
     (["--box", "controller.Kq=1:2"], "controller.Kq: expected KEY=LO:HI"),

@@ -1,21 +1,25 @@
-"""A stability certificate over an uncertainty set that does not trust the optimiser.
+"""A stability-and-margin certificate over an uncertainty set that does not trust the optimiser.
 
 The set (a :class:`~.uncertainty.Box` of scenario keys times frozen poses along the
 trajectory) is covered by a dense grid. Every grid point is classified by the MIMO argument
-principle (:func:`~.stability.mimo_zeros`) and gets each joint's phase margin.
-Between neighbouring grid points the stability parameters θ are joined by a path θ(s): a
-straight segment along each range (θ is affine in the keys that scale plant or controller
-parameters), and the trajectory itself from pose to pose round the closed circle. A
-*zero-exclusion* test shows that Δ(jω; θ(t)) ≠ 0 on it: a zero of Δ can only cross the
-imaginary axis where Δ(jω) vanishes, so if at every frequency |Δ| at the ends exceeds what
-its rate of change along the segment (forward-mode AD, with a safety factor) can consume in
-half a segment, no stability boundary lies in between. Segments that fail the test are
-halved (the midpoint classified like a grid point) down to a fixed depth; what is still
-unresolved counts against the certificate.
+principle of the continuous loop (:func:`~.stability.mimo_zeros`) and of the coupled loop as
+analysed (digital by default, :mod:`.margins`), and its coupled margins are held against the
+floors. Between neighbouring grid points the parameters move along a path: a straight
+segment along each range (θ is affine in the keys that scale plant or controller
+parameters), and the trajectory itself from pose to pose round the closed circle. Two
+*zero-exclusion* tests run along it. Δ(jω; θ(t)) ≠ 0 for the continuous loop: a zero of Δ
+can only cross the imaginary axis where Δ(jω) vanishes, so if at every frequency |Δ| at the
+ends exceeds what its rate of change along the segment (forward-mode AD, with a safety
+factor) can consume in half a segment, no stability boundary lies in between. And the same
+argument for the floors' slack of the loop as analysed (:func:`~.margins.floor_slack`,
+rates by forward differences): positive along the path means every floor holds and the
+digital loop keeps its zero count. Segments that fail a test are halved (the midpoint
+checked exactly) down to a fixed depth; what is still unresolved counts against the
+certificate.
 
 What this proves, and what not: it certifies the *frozen-pose linearisation* over the set
-(on the principal sheet, exact operators s^-λ). It is no proof for the time-varying
-nonlinear loop; the nonlinear simulations are the evidence there.
+(on the principal sheet), with sampled frequencies and sampled rates; it is no proof for the
+time-varying nonlinear loop, for which the nonlinear simulations are the evidence.
 """
 
 from __future__ import annotations
@@ -34,7 +38,7 @@ from fracjoint.derive.layout import Structure
 from fracjoint.derive.stability import loop_functions
 
 from ..core.scenario import Scenario
-from .margins import Floors, combine, coupled_loop, coupled_margins, worst
+from .margins import Floors, combine, coupled_loop, coupled_margins, floor_slack, worst
 from .stability import (
     LinearLoop,
     boundary_distance,
@@ -185,10 +189,74 @@ def _node(args) -> tuple[bool, dict | None]:
     return True, worst(coupled_margins(loop))
 
 
-def _edge(args) -> tuple[bool, list | None]:
-    structure, path = args
+@dataclass(frozen=True)
+class Segment:
+    """The scenario along an edge of the grid: the box values from ``a`` to ``b`` at one
+    pose, or, with ``times``, one box point along the trajectory from t0 to t1."""
+
+    scenario: Scenario
+    box: Box
+    a: tuple[float, ...]
+    b: tuple[float, ...]
+    pose: np.ndarray | None = None
+    times: tuple[float, float] | None = None
+
+    def loop(self, s: float, digital: bool):
+        """The coupled loop at ``s`` in [0, 1]."""
+        if self.times is None:
+            v = tuple(x + s * (y - x) for x, y in zip(self.a, self.b, strict=True))
+            return coupled_loop(self.scenario.updated(self.box.assignments(v)), self.pose,
+                                digital)
+        sc = self.scenario.updated(self.box.assignments(self.a))
+        t0, t1 = self.times
+        return coupled_loop(sc, sc.reference([t0 + s * (t1 - t0)]).q[0], digital)
+
+
+def check_floors(segment: Segment, floors: Floors, digital: bool, depth: int = DEPTH
+                 ) -> tuple[bool, float | None]:
+    """(clear, s of a failing point) along a segment whose ends meet the floors.
+
+    The zero-exclusion argument of :func:`check_path` applied to the floors' slack
+    (:func:`~.margins.floor_slack`) of the loop as analysed: at every frequency the slack at
+    both ends must exceed what its rate along the segment (forward differences, safety
+    factor 2) can consume in half of it; where it cannot decide, the segment is halved and
+    its midpoint checked exactly (stable, every floor met).
+    """
+    w = coupled_loop(segment.scenario, segment.pose, digital).grid()[1:]
+    seen: dict[float, np.ndarray] = {}
+
+    def slack(s: float) -> np.ndarray:
+        if s not in seen:
+            seen[s] = floor_slack(segment.loop(s, digital), floors, w)
+        return seen[s]
+
+    stack = [(0.0, 1.0, 0)]
+    while stack:
+        lo, hi, level = stack.pop()
+        span = hi - lo
+        d = 1e-3 * span
+        ma, mb = slack(lo), slack(hi)
+        rate = SAFETY * np.maximum.reduce([np.abs(slack(lo + d) - ma) / d * span,
+                                           np.abs(mb - slack(hi - d)) / d * span,
+                                           np.abs(mb - ma)])
+        if np.all(ma > 0.5 * rate) and np.all(mb > 0.5 * rate):
+            continue
+        mid = 0.5 * (lo + hi)
+        loop = segment.loop(mid, digital)
+        if level >= depth or loop.unstable_zeros() != 0 or \
+                floors.shortfalls(coupled_margins(loop)):
+            return False, mid
+        stack += [(lo, mid, level + 1), (mid, hi, level + 1)]
+    return True, None
+
+
+def _edge(args) -> tuple[bool, list | None, bool]:
+    """(Δ clear, θ where not, floors clear): the floors only where both ends meet them."""
+    structure, path, segment, floors, digital, ends_meet = args
     ok, where = check_path(structure, path)
-    return ok, None if where is None else where.tolist()
+    if not ok:
+        return False, where.tolist(), False
+    return True, None, (not ends_meet) or check_floors(segment, floors, digital)[0]
 
 
 def certify(scenario: Scenario, box: Box, poses: int, points: int = MIN_POINTS,
@@ -216,16 +284,26 @@ def certify(scenario: Scenario, box: Box, poses: int, points: int = MIN_POINTS,
         checks = []
         if stable.all():
             period = scenario.trajectory.period
-            paths = [Arc(at[i // shape[1]], (i % shape[1]) * period / shape[1],
-                         ((i % shape[1]) + 1) * period / shape[1])
-                     if i // shape[1] == j // shape[1] else Chord(flat[i], flat[j])
-                     for i, j in edges]
-            checks = list(_mapped(pool, _edge, [(structure, path) for path in paths], progress,
-                                  "segments"))
+            tasks = []
+            for i, j in edges:
+                gi, pi, gj = i // shape[1], i % shape[1], j // shape[1]
+                if gi == gj:  # along the trajectory, from pose to pose
+                    times = (pi * period / shape[1], (pi + 1) * period / shape[1])
+                    path = Arc(at[gi], *times)
+                    segment = Segment(scenario, box, values[gi], values[gi], q[pi], times)
+                else:  # along a range, at one pose
+                    path = Chord(flat[i], flat[j])
+                    segment = Segment(scenario, box, values[gi], values[gj], q[pi])
+                meet = not (floors.misses(nodes[i][1]) or floors.misses(nodes[j][1]))
+                tasks.append((structure, path, segment, floors, digital, meet))
+            checks = list(_mapped(pool, _edge, tasks, progress, "segments"))
     failures = [{"kind": "point", "box": box.labelled(values[g]), "pose": q[p].tolist()}
                 for g, p in zip(*np.nonzero(~stable), strict=True)]
     failures += [{"kind": "segment", "between": [int(i), int(j)], "theta_at": where}
-                 for (i, j), (ok, where) in zip(edges, checks, strict=False) if not ok]
+                 for (i, j), (ok, where, _) in zip(edges, checks, strict=False) if not ok]
+    floor_segments = [[int(i), int(j)] for (i, j), (ok, _, clear) in zip(edges, checks,
+                                                                          strict=False)
+                      if ok and not clear]
     lows = [low for _, low in nodes if low is not None]
     disk = np.array([np.nan if low is None else low["disk"] for _, low in nodes]).reshape(shape)
     finite = np.where(np.isfinite(disk), disk, np.inf)
@@ -242,6 +320,9 @@ def certify(scenario: Scenario, box: Box, poses: int, points: int = MIN_POINTS,
                     shortfalls.remove(kept)
                 shortfalls.append({**miss, "box": box.labelled(values[k // shape[1]]),
                                    "pose": q[k % shape[1]].tolist()})
+    if floor_segments:
+        shortfalls.append({"margin": "between grid points", "floor": None, "value": None,
+                           "segments": floor_segments[:20], "count": len(floor_segments)})
     mimo = _mimo_margin(structure, thetas, finite)
     return Certificate(stable=bool(stable.all() and not failures), points=int(stable.size),
                        segments=len(checks), margins=combine(lows) if lows else

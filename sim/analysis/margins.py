@@ -42,7 +42,6 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 from scipy.linalg import expm
-from scipy.optimize import minimize_scalar
 
 from fracjoint.derive import layout
 from fracjoint.derive.dynamics import derive_plant
@@ -87,6 +86,9 @@ class CoupledLoop:
     accel_tau: float | None  # the filtered derivative's time constant (None: exact θ'')
     dt: float | None = None  # sample step of the digital loop (None: continuous)
     delay_steps: int = 0
+    Ad: np.ndarray | None = None  # e^{A dt} and ∫ e^{At} dt B: the zero-order-hold plant
+    Bd: np.ndarray | None = None
+    poles: np.ndarray | None = None  # eig A
 
     @property
     def n(self) -> int:
@@ -108,9 +110,9 @@ class CoupledLoop:
     def _parts(self, w: np.ndarray):
         s = SIGMA + 1j * np.asarray(w, float)
         if self.digital:
-            Ad, Bd = self._discrete
             z = np.exp(s * self.dt)
-            resolvent = np.linalg.solve(z[:, None, None] * np.eye(self.A.shape[0]) - Ad, Bd)
+            resolvent = np.linalg.solve(z[:, None, None] * np.eye(self.A.shape[0]) - self.Ad,
+                                        self.Bd)
             resolvent = resolvent * z[:, None, None] ** -self.delay_steps
             deriv = None if self.accel_tau is None else (
                 np.expm1(s * self.dt) / (self.accel_tau * (np.expm1(s * self.dt)
@@ -121,14 +123,6 @@ class CoupledLoop:
                                         self.B)
             deriv = None if self.accel_tau is None else s / (self.accel_tau * s + 1)
         return s, resolvent, deriv
-
-    @property
-    def _discrete(self) -> tuple[np.ndarray, np.ndarray]:
-        nx = self.A.shape[0]
-        big = np.zeros((nx + self.n, nx + self.n))
-        big[:nx, :nx], big[:nx, nx:] = self.A, self.B
-        e = expm(big * self.dt)
-        return e[:nx, :nx], e[:nx, nx:]
 
     def matrix(self, w: np.ndarray) -> np.ndarray:
         """L at s = σ + jω for each ω: shape (N, n, n)."""
@@ -142,7 +136,7 @@ class CoupledLoop:
     def open_loop(self, w: np.ndarray) -> np.ndarray:
         """det(sI - A)/(s + 1)^{5n}, digital det(I - A_d/z): the plant's poles, → 1 at ∞."""
         s = SIGMA + 1j * np.asarray(w, float)
-        eig = np.linalg.eigvals(self.A)
+        eig = self.poles
         if self.digital:
             z = np.exp(s * self.dt)
             return np.prod(1 - np.exp(eig * self.dt)[None, :] / z[:, None], axis=1)
@@ -225,10 +219,18 @@ def coupled_loop(scenario: Scenario, pose: np.ndarray | None = None,
     else:
         lam1, lam2 = ctrl.orders
         G1, G2 = _continuous_operator(lam1), _continuous_operator(lam2)
+    Ad = Bd = None
+    if digital:  # the zero-order hold: one exponential of [[A, B], [0, 0]] dt
+        nx = A.shape[0]
+        big = np.zeros((nx + n, nx + n))
+        big[:nx, :nx], big[:nx, nx:] = A, B
+        e = expm(big * scenario.dt)
+        Ad, Bd = e[:nx, :nx], e[:nx, nx:]
     return CoupledLoop(A=A, B=B, M0=M0, M1=M1, M2=M2, Kp=k["Kp"], Ki=k["Ki"], G1=G1, G2=G2,
                        accel_tau=None if exact else float(ctrl.accel_tau),
                        dt=scenario.dt if digital else None,
-                       delay_steps=scenario.delay_steps if digital else 0)
+                       delay_steps=scenario.delay_steps if digital else 0, Ad=Ad, Bd=Bd,
+                       poles=np.linalg.eigvals(A))
 
 
 # ---------------------------------------------------------------------------------------
@@ -237,93 +239,88 @@ def coupled_loop(scenario: Scenario, pose: np.ndarray | None = None,
 def disk_of(mu: np.ndarray) -> np.ndarray:
     """|δ| at which f = -1/μ lies on the symmetric disk: 2|1 + μ|/|1 - μ|, along ω."""
     with np.errstate(divide="ignore", invalid="ignore"):
-        return 2 * np.abs(1 + mu) / np.abs(1 - mu)
+        d = 2 * np.abs(1 + mu) / np.abs(1 - mu)
+    return np.where(np.isfinite(d), d, np.inf)  # |L| beyond floating point at low ω
 
 
-def _brackets(sign: np.ndarray) -> np.ndarray:
-    """Indices k where an integer-valued count changes between grid points k and k + 1."""
-    return np.flatnonzero(sign[:-1] != sign[1:])
+# What each margin watches along ω, as an integer count of a set of loop values μ (its
+# changes bracket a crossing), and which member of the set crosses there.
+COUNTS = {
+    "phase": (lambda m: np.sum(np.abs(m) > 1, axis=-1),
+              lambda v: int(np.argmin(np.abs(np.log(np.abs(v)))))),
+    "real": (lambda m: np.sum(m.imag > 0, axis=-1),
+             lambda v: int(np.argmin(np.abs(v.imag) / np.abs(v)))),
+}
 
 
-@dataclass
-class _Curve:
-    """μ(ω) of one perturbation channel (``key`` "loop" with ``index`` j, or "all")."""
-
-    key: str
-    index: int | None
-
-    def values(self, loops: dict) -> np.ndarray:
-        v = loops[self.key]
-        return v[:, [self.index]] if self.key == "loop" else v
-
-
-def _refine(loop: CoupledLoop, curve: _Curve, count, lo: float, hi: float
-            ) -> tuple[float, np.ndarray]:
-    """Shrink [lo, hi] where ``count(μ)`` changes; return ω and the μ there (interpolated)."""
-    for _ in range(ROUNDS):
-        w = np.linspace(lo, hi, REFINE + 2)
-        c = count(curve.values(loop.loops(w)))
-        k = _brackets(c)
-        if k.size == 0:  # the change sits at an end point to grid precision
-            break
-        lo, hi = w[k[0]], w[k[0] + 1]
-    w = 0.5 * (lo + hi)
-    return w, curve.values(loop.loops(np.array([w])))[0]
-
-
-def _crossings(loop: CoupledLoop, curve: _Curve, w: np.ndarray, mu: np.ndarray, count, pick):
-    """(ω, μ*) at every change of ``count`` along the grid; μ* = ``pick`` of the set there."""
-    out = []
-    for k in _brackets(count(mu)):
-        wc, values = _refine(loop, curve, count, w[k], w[k + 1])
-        out.append((wc, values[pick(values)]))
-    return out
-
-
-def _margins_of(loop: CoupledLoop, curve: _Curve, w: np.ndarray, mu: np.ndarray) -> dict:
-    """Disk, gain, phase and delay margins of one channel's μ(ω) on a grid (ω > 0)."""
-    d = np.min(disk_of(mu), axis=1)
-    d[~np.isfinite(d)] = np.inf  # |L| beyond floating point at the lowest frequencies
-    k = int(np.argmin(d))
-    lo, hi = w[max(k - 1, 0)], w[min(k + 1, w.size - 1)]
-
-    def disk_at(x: float) -> float:
-        return float(np.min(disk_of(curve.values(loop.loops(np.array([x])))[0])))
-
-    best = minimize_scalar(disk_at, bounds=(lo, hi), method="bounded",
-                           options={"xatol": 1e-9 * hi})
-    disk, disk_w = min((float(d[k]), float(w[k])), (float(best.fun), float(best.x)))
-
-    phase_cross = _crossings(loop, curve, w, mu, lambda m: np.sum(np.abs(m) > 1, axis=1),
-                             lambda v: int(np.argmin(np.abs(np.log(np.abs(v))))))
-    phases = [(wc, (math.degrees(np.angle(m)) + 360.0) % 360.0 - 180.0) for wc, m in phase_cross]
-    delays = [((np.angle(m) + np.pi) % (2 * np.pi)) / wc for wc, m in phase_cross]
-    real_cross = _crossings(loop, curve, w, mu, lambda m: np.sum(m.imag > 0, axis=1),
-                            lambda v: int(np.argmin(np.abs(v.imag) / np.abs(v))))
-    gains = [-1.0 / m.real for _, m in real_cross if m.real < 0]
-    if loop.digital:  # at the Nyquist rate μ is real: a crossing may sit on the end point
-        gains += [-1.0 / m.real for m in mu[-1] if m.real < 0 and abs(m.imag) < 1e-9 * abs(m)]
-    upper = [g for g in gains if g > 1]
-    lower = [g for g in gains if 0 < g < 1]
-    phase = min(phases, key=lambda p: abs(p[1])) if phases else None
-    return {"disk": disk, "disk_rad_s": disk_w, "gain_upper": min(upper) if upper else None,
-            "gain_lower": max(lower) if lower else None,
-            "phase_deg": None if phase is None else abs(phase[1]),
-            "delay_s": min(delays) if delays else None,
-            "crossover_rad_s": None if phase is None else phase[0]}
+def _curves(loops: dict, n: int) -> list[np.ndarray]:
+    """μ(ω) of each channel: every joint's loop (one value), then all at once (n values)."""
+    return [loops["loop"][:, [j]] for j in range(n)] + [loops["all"]]
 
 
 def coupled_margins(loop: CoupledLoop) -> dict:
     """``{"loop": [per joint], "all": {...}}``: disk, gain_upper, gain_lower, phase_deg,
-    delay_s (None where no crossing exists), with the crossover of the phase margin."""
+    delay_s (None where no crossing exists), with the frequencies of the disk and phase
+    margins. Crossings are bracketed on the grid and refined in :data:`ROUNDS` batched
+    rounds of :data:`REFINE` points per bracket; the disk minimum likewise."""
     w = loop.grid()[1:]
-    loops = loop.loops(w)
-    out = {"loop": [], "all": None}
-    for j in range(loop.n):
-        curve = _Curve("loop", j)
-        out["loop"].append({"joint": j + 1, **_margins_of(loop, curve, w, curve.values(loops))})
-    out["all"] = _margins_of(loop, _Curve("all", None), w, loops["all"])
-    return out
+    curves = _curves(loop.loops(w), loop.n)
+    # brackets: (curve, what, lo, hi); what = "disk", "phase" or "real"
+    brackets = []
+    for c, mu in enumerate(curves):
+        k = int(np.argmin(np.min(disk_of(mu), axis=1)))
+        brackets.append([c, "disk", w[max(k - 1, 0)], w[min(k + 1, w.size - 1)]])
+        for what, (count, _) in COUNTS.items():
+            cnt = count(mu)
+            brackets += [[c, what, w[i], w[i + 1]] for i in np.flatnonzero(cnt[:-1] != cnt[1:])]
+    for _ in range(ROUNDS):
+        grids = [np.linspace(lo, hi, REFINE + 2) for _, _, lo, hi in brackets]
+        values = _curves(loop.loops(np.concatenate(grids)), loop.n)
+        start = 0
+        for b, g in zip(brackets, grids, strict=True):
+            mu = values[b[0]][start:start + g.size]
+            start += g.size
+            if b[1] == "disk":
+                k = int(np.argmin(np.min(disk_of(mu), axis=1)))
+                b[2], b[3] = g[max(k - 1, 0)], g[min(k + 1, g.size - 1)]
+            else:
+                cnt = COUNTS[b[1]][0](mu)
+                change = np.flatnonzero(cnt[:-1] != cnt[1:])
+                if change.size:
+                    b[2], b[3] = g[change[0]], g[change[0] + 1]
+    centres = np.array([0.5 * (lo + hi) for _, _, lo, hi in brackets])
+    at = _curves(loop.loops(centres), loop.n)
+    rows = [{"disk": math.inf, "disk_rad_s": None, "phases": [], "delays": [], "gains": []}
+            for _ in curves]
+    for i, (c, what, _, _) in enumerate(brackets):
+        mu, row, wc = at[c][i], rows[c], centres[i]
+        if what == "disk":
+            row["disk"], row["disk_rad_s"] = float(np.min(disk_of(mu[None]))), float(wc)
+            continue
+        m = mu[COUNTS[what][1](mu)]
+        if what == "phase":
+            row["phases"].append((float(wc), (math.degrees(np.angle(m)) + 360.0) % 360.0 - 180.0))
+            row["delays"].append(float(((np.angle(m) + np.pi) % (2 * np.pi)) / wc))
+        elif m.real < 0:
+            row["gains"].append(float(-1.0 / m.real))
+    if loop.digital:  # at the Nyquist rate μ is real: a crossing may sit on the end point
+        for c, mu in enumerate(curves):
+            rows[c]["gains"] += [float(-1.0 / m.real) for m in mu[-1]
+                                 if m.real < 0 and abs(m.imag) < 1e-9 * abs(m)]
+    out = [_summary(row) for row in rows]
+    return {"loop": [{"joint": j + 1, **out[j]} for j in range(loop.n)], "all": out[-1]}
+
+
+def _summary(row: dict) -> dict:
+    upper = [g for g in row["gains"] if g > 1]
+    lower = [g for g in row["gains"] if 0 < g < 1]
+    phase = min(row["phases"], key=lambda p: abs(p[1])) if row["phases"] else None
+    return {"disk": row["disk"], "disk_rad_s": row["disk_rad_s"],
+            "gain_upper": min(upper) if upper else None,
+            "gain_lower": max(lower) if lower else None,
+            "phase_deg": None if phase is None else abs(phase[1]),
+            "delay_s": min(row["delays"]) if row["delays"] else None,
+            "crossover_rad_s": None if phase is None else phase[0]}
 
 
 def worst(margins: dict) -> dict:
@@ -426,4 +423,48 @@ def combine(lows: list[dict]) -> dict:
         out[key] = min(v) if v else None
     v = [low["gain_lower"] for low in lows if low["gain_lower"] is not None]
     out["gain_lower"] = max(v) if v else None
+    return out
+
+
+def _arc_distance(mu: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Distance from -1 to the arcs {μ e^{jψ}: lo <= ψ <= hi} (ψ in radians, hi - lo >= 0)."""
+    r, phi = np.abs(mu), np.angle(mu)
+    full = (hi - lo) >= 2 * np.pi
+    # does the direction π lie within [phi + lo, phi + hi] (mod 2π)?
+    inside = full | (np.mod(np.pi - (phi + lo), 2 * np.pi) <= (hi - lo))
+    ends = np.minimum(np.abs(mu * np.exp(1j * lo) + 1), np.abs(mu * np.exp(1j * hi) + 1))
+    return np.where(inside, np.abs(r - 1), ends)
+
+
+def floor_slack(loop: CoupledLoop, floors: Floors, w: np.ndarray) -> np.ndarray:
+    """At each ω, how far every perturbation the floors allow keeps the loop from its
+    boundary: the smallest distance of the critical point from the perturbed loop values,
+    normalised to [-1, 1]-ish by 1 + |μ|, over every joint's loop and all at once.
+
+    Positive at every ω (with a stable loop) means: every floor holds there, and, since a
+    disk of any radius contains f = 1, the loop's own zero count cannot change (the
+    zero-exclusion function of the certificate's segments).
+    """
+    loops = loop.loops(w)
+    curves = [loops["loop"][:, [j]] for j in range(loop.n)] + [loops["all"]]
+    alpha = floors.disk or 0.0
+    out = np.full(w.size, np.inf)
+    with np.errstate(invalid="ignore"):
+        for mu in curves:
+            scale = 1 + np.abs(mu)
+            terms = [(2 * np.abs(1 + mu) - alpha * np.abs(1 - mu)) / (np.abs(1 + mu)
+                                                                      + np.abs(1 - mu))]
+            if floors.delay_s:
+                psi = (w * floors.delay_s)[:, None] * np.ones(mu.shape[1])
+                terms.append(_arc_distance(mu, -psi, np.zeros_like(psi)) / scale)
+            if floors.phase_deg:
+                psi = np.full(mu.shape, math.radians(floors.phase_deg))
+                terms.append(_arc_distance(mu, -psi, psi) / scale)
+            if floors.gain and floors.gain > 1:
+                unit = mu / np.abs(mu)
+                t = np.clip(-unit.real, np.abs(mu) / floors.gain, np.abs(mu) * floors.gain)
+                terms.append(np.abs(t * unit + 1) / scale)
+            for m in terms:
+                m = np.where(np.isfinite(m), m, np.inf)  # |L| beyond floating point
+                out = np.minimum(out, np.min(m, axis=1))
     return out

@@ -22,6 +22,7 @@ from fracjoint.derive.errors import InputError
 from ..core.batch import map_chunks
 from ..core.io import save_figure, write_csv, write_json
 from ..core.scenario import KEYS, Scenario
+from .margins import coupled_loop
 from .stability import LinearLoop, frequency_response, linear_loop, refined_response, winding
 
 
@@ -118,19 +119,34 @@ def _classify_points(structure, thetas: list[np.ndarray]) -> list[int]:
     return _classify((structure, thetas))
 
 
+def _classify_digital(scenario: Scenario, points: list[dict]) -> list[int]:
+    """Batch task: zero counts of the digital loop (:mod:`.margins`) at grid points."""
+    return [coupled_loop(scenario.updated(values), digital=True).unstable_zeros()
+            for values in points]
+
+
 def region(scenario: Scenario, x: Axis, y: Axis, out: Path, workers: int | None = None,
-           progress: bool = True, scheduler: str | None = None) -> dict:
+           progress: bool = True, scheduler: str | None = None, digital: bool = False) -> dict:
     """Classify the grid, find boundary curves, write region.csv, region.png, region.json.
 
     The grid goes through the batch layer: local processes, or the Dask cluster of
-    ``scheduler`` (default ``$FRACJOINT_SCHEDULER``).
+    ``scheduler`` (default ``$FRACJOINT_SCHEDULER``). With ``digital`` the points are
+    classified as the controller runs (sampled, held, delayed, discretised operator).
     """
+    shared = set(x.keys) & set(y.keys)
+    if shared:
+        raise InputError("--y", sorted(shared)[0], "a key that is not on the x axis as well")
     structure = scenario.model.structure
     corners = _corners(scenario, x, y)  # validates both axes before anything is written
-    thetas = _thetas(scenario, x, y, corners)
-    flat = thetas.reshape(-1, thetas.shape[-1])
-    counts = map_chunks(_classify_points, structure, list(flat), scheduler=scheduler,
-                        workers=workers, progress=progress, unit="point")
+    if digital:
+        points = [{**x.assignments(xv), **y.assignments(yv)} for yv in y.grid for xv in x.grid]
+        counts = map_chunks(_classify_digital, scenario, points, scheduler=scheduler,
+                            workers=workers, progress=progress, unit="point")
+    else:
+        thetas = _thetas(scenario, x, y, corners)
+        flat = thetas.reshape(-1, thetas.shape[-1])
+        counts = map_chunks(_classify_points, structure, list(flat), scheduler=scheduler,
+                            workers=workers, progress=progress, unit="point")
     Z = np.array(counts).reshape(len(y.grid), len(x.grid))
     curves = _boundaries(structure, x, y, corners)
     operating = [_number(scenario.value(x.keys[0])), _number(scenario.value(y.keys[0]))]
@@ -138,7 +154,7 @@ def region(scenario: Scenario, x: Axis, y: Axis, out: Path, workers: int | None 
     write_csv(out / "region.csv", {"x": X.ravel(), "y": Y.ravel(),
                                    "stable": (Z.ravel() == 0).astype(float),
                                    "unstable_roots": Z.ravel().astype(float)})
-    summary = {"x": x.label, "y": y.label, "points": int(Z.size),
+    summary = {"x": x.label, "y": y.label, "points": int(Z.size), "digital": digital,
                "stable_fraction": float(np.mean(Z == 0)), "operating_point": operating,
                "boundary_curves": {f"joint {j + 1}": int(np.isfinite(c[0]).sum())
                                    for j, c in curves.items()}}

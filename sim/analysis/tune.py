@@ -1,11 +1,12 @@
-"""Robust design: gains and orders that track well and stay stable over an uncertainty set.
+"""Robust design: gains and orders that track well over an uncertainty set, with the coupled
+loop's margins at their floors everywhere in it.
 
 The problem, for one controller (fractional or integer) over a :class:`~.uncertainty.Box`
 of scenario keys and frozen poses along the trajectory:
 
     minimise    τ
-    subject to  J_i(z) <= τ                                for every sample point i
-                PM_j(z; i, pose) >= floor                  every joint, pose and point
+    subject to  J_i(z) <= τ                                    for every sample point i
+                every floor of the coupled margins holds         every pose and point
                 bounds on z
 
 z holds the free gains (as logarithms, so they stay positive and are scaled alike) and, for
@@ -13,12 +14,14 @@ the fractional controller, the free orders λ1, λ2 in [0.05, 1] (λ1 = λ2 = 1 
 law, so the fractional family contains the integer controller). J_i is the p-mean
 (p = 48) of the joint-error norm over the whole run, a smooth stand-in for e_max, from the
 nonlinear closed loop simulated as one CasADi Function (``mapaccum``) with a finite-state
-operator: Oustaloup's filter with coefficients that are expressions of λ, or the exact
-integrator. CasADi generates C for J and its Jacobian (algorithmic differentiation), so the
-gradients are exact and fast. PM is each joint's phase margin of the decoupled loop gain,
-differentiated through a rootfinder. IPOPT (bundled with CasADi) solves it from several
-starts; the MIMO argument principle is checked at every sample point and pose of each
-solution, and the certificate (:mod:`.certify`) checks a dense grid afterwards.
+operator (Oustaloup's filter with coefficients that are expressions of λ, or the exact
+integrator) and the scenario's computation delay. CasADi generates C for J and its Jacobian
+(algorithmic differentiation), so those gradients are exact and fast. The margins are the
+coupled loop's broken at the motor voltages (:mod:`.margins`), of the digital loop as it
+runs unless the problem says continuous; each trust-region round linearises the floors'
+slack of the nearly active loops by forward differences, and keeps a step only where the
+exact check passes. IPOPT (bundled with CasADi) solves it from several starts; the
+certificate (:mod:`.certify`) checks a dense grid afterwards.
 """
 
 from __future__ import annotations
@@ -40,7 +43,7 @@ from fracjoint.derive.layout import Structure
 from fracjoint.derive.operators import FilterOperator, OperatorSpec
 from fracjoint.derive.rational import METHODS, oustaloup_coefficients, rational_approx
 
-from ..core.closed_loop import build_closed_loop, closed_loop_step
+from ..core.closed_loop import build_closed_loop, closed_loop_step, hold_voltage
 from ..core.scenario import Scenario
 from .margins import Floors, combine, coupled_loop, coupled_margins, worst
 from .uncertainty import Box
@@ -162,9 +165,10 @@ class Objective:
         self.design, n = design, design.n
         op, self.spec = _operator_template(base, design.kind)
         self.controller = controller = build_controller(n, op, op)
-        step = closed_loop_step(design.structure, controller.step)
+        self.delay = base.delay_steps  # the rollout delays the voltage as the drive does
+        step = closed_loop_step(design.structure, controller.step, self.delay)
         self.steps, self.h = base.steps, base.dt
-        nx, nm = layout.state(n).size, controller.memory_size
+        nx, nm = layout.state(n).size, controller.memory_size + self.delay * n
         nc = op.coefficients.size
         xm, q_d = ca.MX.sym("xm", nx + nm), ca.MX.sym("q_d", n)
         p = ca.MX.sym("p", layout.plant_params(design.structure).size)
@@ -189,7 +193,7 @@ class Objective:
         _, cost = roll(parts["xm0"], ca.reshape(parts["q"], n, self.steps), parts["p"], kz,
                        cz1, cz2)
         J = (ca.sum2(cost) / self.steps) ** (1.0 / power)
-        name = f"fj_tune_{design.kind}_p{power}"
+        name = f"fj_tune_{design.kind}_p{power}_d{self.delay}"
         f = ca.Function(name, [z, data], [J], ["z", "data"], ["J"])
         jac = f.jacobian()
         jac = ca.Function(f"jac_{name}", jac.mx_in(), jac.call(jac.mx_in()), jac.name_in(),
@@ -210,8 +214,9 @@ class Objective:
         loop = build_closed_loop(scenario)
         mem0 = self.controller.initial_memory(layout.state(self.design.n).split(loop.x0)
                                               ["thetadot"])
-        return np.concatenate([loop.x0, mem0, loop.reference.q[:self.steps].ravel(), loop.p,
-                               loop.k])
+        line = np.tile(hold_voltage(loop), self.delay)
+        return np.concatenate([loop.x0, mem0, line, loop.reference.q[:self.steps].ravel(),
+                               loop.p, loop.k])
 
 
 @dataclass

@@ -100,7 +100,7 @@ def _cmd_region(args: argparse.Namespace) -> int:
 
     x, y = parse_axis(args.x, "--x"), parse_axis(args.y, "--y")
     summary = region(load_scenario(args.scenario, args.set), x, y, Path(args.out), args.workers,
-                     scheduler=args.scheduler)
+                     scheduler=args.scheduler, digital=args.digital)
     if args.json:
         print(json.dumps(summary))
     else:
@@ -162,6 +162,9 @@ def add_stability(sub: argparse._SubParsersAction, scenario_options) -> Callable
                    help="horizontal axis; join keys with + to move them together")
     r.add_argument("--y", required=True, metavar="KEY=LO:HI:N", help="vertical axis")
     r.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    r.add_argument("--digital", action="store_true", help="classify the loop as the "
+                   "controller runs (simulation.dt, zero-order hold, simulation.delay_steps, "
+                   "the discretised operator) instead of the continuous loop")
     r.add_argument("--workers", type=int, default=None,
                    help="local processes (default: cores)")
     r.add_argument("--scheduler", metavar="ADDRESS", help="classify on the Dask cluster of "

@@ -465,6 +465,10 @@ def not_certified(cert: dict) -> str:
         kinds = sorted({f["kind"] for f in cert["failures"]})
         parts.append(f"unstable at {len(cert['failures'])} {' and '.join(kinds)}(s) of the grid")
     for miss in cert["shortfalls"]:
+        if miss["value"] is None:  # the floors' zero exclusion between grid points
+            parts.append(f"the floors could not be shown to hold on {miss['count']} "
+                         "segment(s) between grid points")
+            continue
         parts.append(f"{miss['margin']} {miss['value']:.4g} misses the floor {miss['floor']:g} "
                      f"(by {abs(miss['value'] - miss['floor']):.3g}) at "
                      + ", ".join(f"{k} = {v:.3g}" for k, v in miss["box"].items())
