@@ -479,7 +479,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         from ..core.io import check_output
 
         try:
-            if getattr(args, "out", None) is not None:  # before any work starts
+            if getattr(args, "out", None) is not None and not getattr(args, "check", False):
+                # before any work starts (generate --check only reads its --out)
                 check_output(args.out, "--out", file=args.command in OUT_IS_FILE)
             code = handlers[args.command](args)
             sys.stdout.flush()  # a broken pipe shows here, not at exit
