@@ -201,6 +201,7 @@ print("LOADED" + json.dumps(sorted({m.split(".")[0] for m in sys.modules} & set(
     (["derive", "--at"], set()), (["stability", "--help"], {"casadi"}),
     (["derive", "--at", "1"], {"casadi"}),  # the model is loaded to count its joints
     (["reproduce", "--set", "controller.Kp=oops"], {"casadi"}),
+    (["montecarlo", "--samples", "2", "--set", "controller.Kp=oops"], {"casadi"}),
     (["simulate", "--sweep", "controller.Kp=1:2"], {"casadi"}),
     (["operator", "--method", "gl", "--alpha", "5", "--out", "/nonexistent/o"], {"casadi"}),
 ])

@@ -14,14 +14,14 @@ from ..core.scenario import load_scenario
 
 
 def _cmd_montecarlo(args: argparse.Namespace) -> int:
-    from ..analysis.montecarlo import Study, parse_distributions  # SciPy: only when it runs
-    from ..studies.montecarlo import run_study, summary_table
-
     if args.samples < 1:
         raise InputError("--samples", "samples", "a number of samples >= 1", args.samples)
     if args.seed < 0:
         raise InputError("--seed", "seed", "a seed >= 0", args.seed)
     scenario = load_scenario(args.scenario, args.set)
+    from ..analysis.montecarlo import Study, parse_distributions  # SciPy: after the cheap checks
+    from ..studies.montecarlo import run_study, summary_table
+
     dists = parse_distributions({"uniform": args.uniform, "normal": args.normal,
                                  "lognormal": args.lognormal})
     study = Study(scenario, dists, args.seed, args.linear_only)
