@@ -268,3 +268,19 @@ def test_the_float_step_tracks_like_the_double_one(toolchain, tmp_path, method):
     for m in ("e_max", "e_rms"):
         assert double[m] == pytest.approx(ref[m], rel=1e-12)
         assert single[m] == pytest.approx(ref[m], rel=1e-4)
+
+
+@pytest.mark.slow
+@pytest.mark.needs_cc
+def test_summary_warns_when_the_part_cannot_hold_the_footprint(runs):
+    from fracjoint.codegen.embed import TARGETS, fits
+    from fracjoint.sim.studies.embed import summary
+
+    report, _ = runs["oustaloup", "float"]
+    assert report["fits"]["flash"] and report["fits"]["ram"]
+    assert "WARNING" not in summary(report)
+    ram = 1504888  # full-memory gl in float (the README's embed table)
+    big = {**report, "ram_bytes": ram,
+           "fits": fits(TARGETS["cortex-m4f"], report["flash_bytes"], ram, report["stack_bytes"])}
+    warning = summary(big).splitlines()[-1]
+    assert warning.startswith("WARNING") and "STM32F407" in warning and str(ram) in warning
