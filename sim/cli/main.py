@@ -2,7 +2,8 @@
 
 Exit codes: 0 success, 1 the check or analysis says "no", 2 bad input (a one-line message
 naming the file, key and what was expected; never a traceback), 3 the environment lacks
-something (a C compiler, an optional extra; the message says how to install it).
+something (a C compiler, an optional extra; the message says how to install it), 130
+interrupted (one line saying what was kept), 141 stdout closed by its reader (silent).
 """
 
 from __future__ import annotations
@@ -453,7 +454,8 @@ def _command(argv: Sequence[str]) -> str | None:
 
 def _interrupted(args: argparse.Namespace | None) -> str:
     """What an interrupt leaves behind and how to go on."""
-    if args is not None and args.command == "montecarlo":
+    if args is not None and args.command == "montecarlo" and \
+            os.path.exists(os.path.join(args.out, "samples.parquet")):
         return (f"the samples finished so far are saved in {args.out}/samples.parquet; run the "
                 "same command with --resume to continue")
     return "nothing half-written is left (files are written whole); run the command again"
