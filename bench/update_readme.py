@@ -116,23 +116,32 @@ def stability_section(out: Path) -> str:
 
 
 def robust_section(out: Path) -> str:
-    """``fracjoint tune`` on the paper scenario (about 10-25 min); with
-    FRACJOINT_README_REUSE=1 an existing ``OUT/tune/tune.json`` is used as it is."""
+    """``fracjoint tune --front`` on the paper scenario (an hour or so); the scenario's own
+    floor's point is the detailed study. With FRACJOINT_README_REUSE=1 an existing
+    ``OUT/tune/front.json`` is used as it is."""
     target = out / "tune"
-    if not (os.environ.get("FRACJOINT_README_REUSE") and (target / "tune.json").is_file()):
-        _run(["fracjoint", "tune", "--out", str(target)], stdout=subprocess.DEVNULL)
+    if not (os.environ.get("FRACJOINT_README_REUSE") and (target / "front.json").is_file()):
+        _run(["fracjoint", "tune", "--front", "--out", str(target)], stdout=subprocess.DEVNULL)
+    from fracjoint.sim.core.scenario import load_scenario
+    from fracjoint.sim.studies.robust import front_text, report_text
+
+    front = json.loads((target / "front.json").read_text())
+    level = load_scenario().value("robust.disk_margin")
+    point = target / f"disk_{level:g}"
+    report = json.loads((point / "tune.json").read_text())
     figures = ROOT / "docs" / "figures" / "tune"
     figures.mkdir(parents=True, exist_ok=True)
-    report = json.loads((target / "tune.json").read_text())
+    shutil.copyfile(target / "front.png", figures / "front.png")
     for name in report["figures"]:
-        shutil.copyfile(target / name, figures / name)
-    from fracjoint.sim.studies.robust import report_text
-
+        shutil.copyfile(point / name, figures / name)
     body = report_text(report).split("## Figures")[0].replace("# Robust design\n\n", "")
     body = body.replace("## What is checked", "#### What is checked")
     images = "\n".join(f"![{Path(f).stem}](docs/figures/tune/{f})" for f in report["figures"])
-    return (f"`fracjoint tune --out out/tune` on the paper scenario (default set and settings, "
-            f"{report['wall_s'] / 60:.1f} min on this project's 2-core machine):\n\n"
+    return (f"`fracjoint tune --front --out out/tune` on the paper scenario (default set and "
+            f"settings, {front['wall_s'] / 60:.0f} min on this project's 2-core machine):\n\n"
+            + front_text(front) + "\n![front](docs/figures/tune/front.png)\n\n"
+            f"#### At the default floor (disk ≥ {level:g}), in detail\n\n"
+            f"{report['wall_s'] / 60:.1f} min of the front:\n\n"
             + body.strip() + "\n\n" + images + "\n")
 
 

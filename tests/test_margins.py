@@ -117,7 +117,7 @@ def test_decoupled_plant_gives_each_joints_own_margins():
     for j in range(n):
         A[qd.start + j, q.start + j] = -(K[j] + G[j, j]) / D[j, j]
         A[qd.start + j, th.start + j] = K[j] / D[j, j]
-    ours = coupled_margins(replace(cl, A=A, poles=np.linalg.eigvals(A)))["loop"]
+    ours = coupled_margins(replace(cl, A=A, poles=np.linalg.eigvals(A), modes=None))["loop"]
     theirs = margins(loop)
     for j in range(n):
         assert ours[j]["crossover_rad_s"] == pytest.approx(theirs[j]["crossover_rad_s"], rel=1e-6)
@@ -267,3 +267,24 @@ def test_digital_region_and_same_key_on_both_axes(tmp_path, capsys):
     assert main(["stability", "region", "--x", "controller.Kp=0.05:0.3:3", "--y",
                  "controller.Kp=0.1:1.0:3", "--out", str(tmp_path / "e")]) == 2
     assert "controller.Kp: expected a key that is not on the x axis" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("digital", [False, True])
+def test_modal_loop_equals_the_solved_one(digital):
+    """The loop in the plant's modes equals solving (sI - A) at every frequency (digital: the
+    zero-order hold by one matrix exponential), filtered θ'' and integer law included."""
+    from scipy.linalg import expm
+
+    sc = load_scenario(None, ["controller.kind=integer", "controller.accel=filtered",
+                              "simulation.delay_steps=2"])
+    cl = coupled_loop(sc, digital=digital)
+    assert cl.modes is not None
+    nx, n = cl.A.shape[0], cl.n
+    big = np.zeros((nx + n, nx + n))
+    big[:nx, :nx], big[:nx, nx:] = cl.A, cl.B
+    e = expm(big * sc.dt)
+    solved = replace(cl, modes=None, Ad=e[:nx, :nx], Bd=e[:nx, nx:])
+    w = np.geomspace(1e-4, cl.w_max, 400)
+    a, b = cl.matrix(w), solved.matrix(w)
+    scale = np.abs(b).max(axis=(1, 2))[:, None, None]
+    assert np.max(np.abs(a - b) / scale) < 1e-9

@@ -173,3 +173,26 @@ def test_tune_writes_scenarios_that_reproduce_its_metrics(tmp_path, capsys):
     assert run.metrics["e_max"] == pytest.approx(row["e_max"], rel=1e-12)
     assert run.metrics["e_rms"] == pytest.approx(row["e_rms"], rel=1e-12)
     assert main(["stability", "check", "--scenario", str(out / entry["scenario_file"])]) in (0, 1)
+
+
+@pytest.mark.slow
+def test_front_writes_each_floor_and_stops_above_what_certifies(tmp_path):
+    """The front on a small problem: a point per floor with its certified verdict and
+    scenario, continued upwards until no controller certifies; front.json and front.png."""
+    from fracjoint.sim.studies.robust import front
+
+    sc = load_scenario(overrides=[*SHORT, "controller.Kp=0.2", "controller.Ki=0.5",
+                                  "controller.K1=0.5", "simulation.delay_steps=1"])
+    box = make_box(BOX, "test", sc)
+    out = tmp_path / "front"
+    report = front(sc, box, trajectory_poses(sc, 2), Floors(), out, ("integer",), ("Kp",),
+                   random_starts=0, points=16, series=(0.1,), step=0.9)
+    rows = report["controllers"]["integer"]
+    assert [r["floor"] for r in rows] == report["floors"]
+    assert rows[0]["certified"] and rows[0]["min_disk"] >= 0.1
+    assert not rows[-1]["certified"]  # it went on up to a floor it cannot certify
+    assert all(r["min_disk"] >= r["floor"] for r in rows if r["certified"])
+    saved = json.loads((out / "front.json").read_text())
+    assert saved["controllers"]["integer"] == rows and (out / "front.png").is_file()
+    tuned = load_scenario(out / rows[0]["scenario_file"])
+    assert tuned.controller.kind == "integer"

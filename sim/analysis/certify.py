@@ -52,6 +52,7 @@ from .uncertainty import Box, trajectory_poses
 MIN_POINTS = 2000
 SAFETY = 2.0  # the end-point rates of change are trusted up to this factor
 DEPTH = 6  # a segment is halved at most this often (1/64 of a grid step)
+SLACK_POINTS = 600  # frequencies of the floors' zero exclusion, from 1e-4 rad/s
 
 
 @lru_cache(maxsize=4)
@@ -222,7 +223,7 @@ def check_floors(segment: Segment, floors: Floors, digital: bool, depth: int = D
     factor 2) can consume in half of it; where it cannot decide, the segment is halved and
     its midpoint checked exactly (stable, every floor met).
     """
-    w = coupled_loop(segment.scenario, segment.pose, digital).grid()[1:]
+    w = np.geomspace(1e-4, segment.loop(0.0, digital).w_max, SLACK_POINTS)
     seen: dict[float, np.ndarray] = {}
 
     def slack(s: float) -> np.ndarray:

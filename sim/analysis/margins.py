@@ -52,6 +52,7 @@ from ..core.scenario import Scenario
 SIGMA = 1e-6  # rad/s: the contour's distance right of the imaginary axis
 W_LO, W_HI, POINTS = 1e-8, 1e6, 1400  # frequency grid (rad/s; from σ/100)
 REFINE = 24  # points per bracket and refinement round
+COND_MAX = 1e6  # the plant's modes are used where its eigenvector matrix is this well conditioned
 ROUNDS = 3
 
 
@@ -89,6 +90,7 @@ class CoupledLoop:
     Ad: np.ndarray | None = None  # e^{A dt} and ∫ e^{At} dt B: the zero-order-hold plant
     Bd: np.ndarray | None = None
     poles: np.ndarray | None = None  # eig A
+    modes: tuple[np.ndarray, np.ndarray] | None = None  # (V, V⁻¹B) when V is well conditioned
 
     @property
     def n(self) -> int:
@@ -107,20 +109,38 @@ class CoupledLoop:
         """ω from 0 to the end of the contour, log-spaced above W_LO."""
         return np.concatenate([[0.0], np.geomspace(W_LO, self.w_max, points)])
 
-    def _parts(self, w: np.ndarray):
-        s = SIGMA + 1j * np.asarray(w, float)
+    def _resolvent(self, s: np.ndarray) -> np.ndarray:
+        """(sI - A)⁻¹B, digital z^-d (zI - A_d)⁻¹B_d: (N, 5n, n), in the plant's modes
+        A = V Λ V⁻¹ where V is well conditioned (A_d = V e^{Λ dt} V⁻¹, B_d = V diag((e^{λ dt}
+        - 1)/λ) V⁻¹B), else by solving at each frequency."""
+        if self.modes is not None:
+            V, W = self.modes
+            lam = self.poles
+            if self.digital:
+                z = np.exp(s * self.dt)
+                hold = np.where(np.abs(lam * self.dt) < 1e-12, self.dt,
+                                np.expm1(lam * self.dt) / np.where(lam == 0, 1, lam))
+                r = hold[None, :] / (z[:, None] - np.exp(lam * self.dt)[None, :]) \
+                    * z[:, None] ** -self.delay_steps
+            else:
+                r = 1 / (s[:, None] - lam[None, :])
+            return (V[None] * r[:, None, :]) @ W
+        eye = np.eye(self.A.shape[0])
         if self.digital:
             z = np.exp(s * self.dt)
-            resolvent = np.linalg.solve(z[:, None, None] * np.eye(self.A.shape[0]) - self.Ad,
-                                        self.Bd)
-            resolvent = resolvent * z[:, None, None] ** -self.delay_steps
+            return np.linalg.solve(z[:, None, None] * eye - self.Ad, self.Bd) \
+                * z[:, None, None] ** -self.delay_steps
+        return np.linalg.solve(s[:, None, None] * eye - self.A, self.B)
+
+    def _parts(self, w: np.ndarray):
+        s = SIGMA + 1j * np.asarray(w, float)
+        resolvent = self._resolvent(s)
+        if self.digital:
             deriv = None if self.accel_tau is None else (
                 np.expm1(s * self.dt) / (self.accel_tau * (np.expm1(s * self.dt)
                                                            + 1 - math.exp(-self.dt
                                                                           / self.accel_tau))))
         else:
-            resolvent = np.linalg.solve(s[:, None, None] * np.eye(self.A.shape[0]) - self.A,
-                                        self.B)
             deriv = None if self.accel_tau is None else s / (self.accel_tau * s + 1)
         return s, resolvent, deriv
 
@@ -219,8 +239,10 @@ def coupled_loop(scenario: Scenario, pose: np.ndarray | None = None,
     else:
         lam1, lam2 = ctrl.orders
         G1, G2 = _continuous_operator(lam1), _continuous_operator(lam2)
+    poles, V = np.linalg.eig(A)
+    modes = (V, np.linalg.solve(V, B)) if np.linalg.cond(V) < COND_MAX else None
     Ad = Bd = None
-    if digital:  # the zero-order hold: one exponential of [[A, B], [0, 0]] dt
+    if digital and modes is None:  # the zero-order hold: e^{[[A, B], [0, 0]] dt}
         nx = A.shape[0]
         big = np.zeros((nx + n, nx + n))
         big[:nx, :nx], big[:nx, nx:] = A, B
@@ -230,7 +252,7 @@ def coupled_loop(scenario: Scenario, pose: np.ndarray | None = None,
                        accel_tau=None if exact else float(ctrl.accel_tau),
                        dt=scenario.dt if digital else None,
                        delay_steps=scenario.delay_steps if digital else 0, Ad=Ad, Bd=Bd,
-                       poles=np.linalg.eigvals(A))
+                       poles=poles, modes=modes)
 
 
 # ---------------------------------------------------------------------------------------
@@ -351,6 +373,15 @@ class Floors:
     def to_json(self) -> dict:
         return {"disk": self.disk, "delay_s": self.delay_s, "gain": self.gain,
                 "phase_deg": self.phase_deg}
+
+    def raised(self, headroom: float) -> Floors:
+        """Every floor (1 + headroom) times as demanding (a gain floor's excess over 1)."""
+        def up(v):
+            return None if v is None else v * (1 + headroom)
+
+        return Floors(disk=up(self.disk), delay_s=up(self.delay_s),
+                      gain=None if self.gain is None else 1 + (self.gain - 1) * (1 + headroom),
+                      phase_deg=up(self.phase_deg))
 
     def shortfalls(self, margins: dict) -> list[dict]:
         """The floors the margins miss: ``{"margin", "floor", "value"}`` each."""

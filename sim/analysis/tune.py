@@ -351,10 +351,12 @@ def solve(problem: Problem, z0: np.ndarray, start: str = "", max_iter: int = 20,
                        for _, j in design.entries()])
     z = np.clip(np.asarray(z0, float), lo, hi)
     check = coupled_check(problem, z)
+    if check.stable and not problem.meets(check):
+        z, check = restore(problem, z, check, radius)
     if not problem.meets(check):
         return Solution(z=z, worst_J=problem.worst(z), check=check,
-                        status="start is not stable with the margin floors" if check.stable
-                        else "start is not MIMO-stable", start=start,
+                        status="no point meeting the margin floors found from this start"
+                        if check.stable else "start is not MIMO-stable", start=start,
                         seconds=time.perf_counter() - t0)
     status, value = "not run", problem.worst(z)
     for _ in range(rounds):
@@ -405,16 +407,56 @@ def solve(problem: Problem, z0: np.ndarray, start: str = "", max_iter: int = 20,
                     seconds=time.perf_counter() - t0)
 
 
+def restore(problem: Problem, z: np.ndarray, check: Check, radius: np.ndarray,
+            rounds: int = 12) -> tuple[np.ndarray, Check]:
+    """Phase one: from a stable z that misses a floor, raise the smallest slack over the
+    loops (IPOPT on the slacks linearised in a trust region, every step checked exactly)
+    until every floor is met, or no round gains."""
+    design = problem.design
+    lo, hi = design.bounds()
+    for _ in range(rounds):
+        if problem.meets(check):
+            break
+        x = ca.MX.sym("x", design.size + 1)
+        zz, t = x[:-1], x[-1]
+        low = min(check.slacks)
+        terms = _linearised_slacks(problem, z, check, active=low + 0.25)  # the worst loops
+        if not terms:
+            break
+        g = ca.vertcat(*[slack + ca.dot(ca.DM(grad), zz - z) - t for slack, grad in terms])
+        solver = ca.nlpsol("restore", "ipopt", {"x": x, "f": -t, "g": g}, {
+            "ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": 50,
+            "ipopt.sb": "yes"})
+        accepted = None
+        for step in (radius, radius / 4):
+            sol = solver(x0=np.r_[z, low], lbx=np.r_[np.maximum(lo, z - step), -np.inf],
+                         ubx=np.r_[np.minimum(hi, z + step), np.inf], lbg=0.0, ubg=np.inf)
+            candidate = np.clip(np.asarray(sol["x"]).ravel()[:-1], lo, hi)
+            for alpha in (1.0, 0.5, 0.25):
+                trial = z + alpha * (candidate - z)
+                t_check = coupled_check(problem, trial)
+                if t_check.stable and min(t_check.slacks) > low + 1e-4:
+                    accepted = (trial, t_check)
+                    break
+            if accepted is not None:
+                break
+        if accepted is None:
+            break
+        z, check = accepted
+    return z, check
+
+
 ACTIVE = 0.5  # loops whose slack is below this are linearised each round
 FD_STEP = 1e-4
 
 
-def _linearised_slacks(problem: Problem, z: np.ndarray, check: Check):
-    """(slack, d slack/dz) of each nearly active loop at z, by forward differences."""
+def _linearised_slacks(problem: Problem, z: np.ndarray, check: Check, active: float = ACTIVE):
+    """(slack, d slack/dz) of each loop whose slack at z is below ``active``, by forward
+    differences."""
     pairs = [(i, j) for i in range(len(problem.stability_points))
              for j in range(len(problem.poses))]
     active = [pair for pair, slack in zip(pairs, check.slacks, strict=True)
-              if slack < ACTIVE]
+              if slack < active]
     if not active:
         return []
     base = [problem.floors.slack(worst(coupled_margins(loop)))

@@ -36,6 +36,7 @@ from ..analysis.tune import (
     build_problem,
     coupled_check,
     feasible,
+    solve,
     tune,
 )
 from ..analysis.uncertainty import Box
@@ -44,6 +45,10 @@ from ..core.io import save_figure, toml_text, write_json, write_text
 from ..core.scenario import Scenario
 
 KINDS = ("fractional", "integer")
+# The optimiser asks this much more of every floor than the certificate (a semi-infinite
+# problem's optimum sits on its floor at the optimiser's points and may dip below between
+# them); where the certificate still finds a dip, the design is re-solved with the next.
+HEADROOM = (0.03, 0.1, 0.25)
 METRICS = ("e_max", "e_rms", "u_max", "diverged")
 
 
@@ -120,7 +125,8 @@ def robust_design(scenario: Scenario, box: Box, poses: np.ndarray, floors: Floor
     margin_grids: dict[str, np.ndarray] = {}  # the certificates' (set, pose) phase margins
     for kind in sorted(kinds, key=lambda k: k != "integer"):  # integer first: it seeds
         say(f"{kind}: compiling the rollout and its Jacobian")
-        problem = build_problem(scenario, kind, free or FREE_KEYS, box, poses, floors, digital)
+        problem = build_problem(scenario, kind, free or FREE_KEYS, box, poses,
+                                floors.raised(HEADROOM[0]), digital)
         extra = {"scenario's gains": problem.design.encode(problem.base)}
         as_fractional = _integer_law(chosen.get("integer")) if kind == "fractional" else None
         if as_fractional is not None:
@@ -141,15 +147,26 @@ def robust_design(scenario: Scenario, box: Box, poses: np.ndarray, floors: Floor
         scored.sort(key=lambda item: item[0])
         t0 = time.perf_counter()
         rejected = []
-        for candidate in scored:  # the best candidate the certificate accepts
-            worst, rows, sol, tuned = candidate
+        queue, retries = list(scored), list(HEADROOM[1:])
+        while queue:  # the best candidate the certificate accepts
+            worst, rows, sol, tuned = queue.pop(0)
             say(f"{kind}: certifying {points} points of the set")
             cert = certify(tuned, box, len(poses), points, floors, digital)
             if cert.certified:
                 break
             rejected.append({"start": "tuned integer (λ1 = λ2 = 1)" if sol is None
                              else sol.start, "worst_e_max": worst,
-                             "failures": cert.failures[:3]})
+                             "failures": cert.failures[:3], "shortfalls": cert.shortfalls[:3]})
+            if cert.stable and sol is not None and retries:
+                # stable, but a floor dips below between the optimiser's points: ask more
+                headroom = retries.pop(0)
+                problem.floors = floors.raised(headroom)
+                say(f"{kind}: re-solving with the floors {100 * headroom:.0f}% higher")
+                again = solve(problem, sol.z, f"{sol.start}, floors +{100 * headroom:.0f}%")
+                solutions.append(again)
+                if feasible(problem, again):
+                    sc = problem.scenario(again.z)
+                    queue.insert(0, (worst_e_max(r := simulate_set(sc, box, at)), r, again, sc))
         certify_s = time.perf_counter() - t0
         chosen[kind] = tuned
         budget = problem.evaluations["objective"] + problem.evaluations["jacobian"]
@@ -206,7 +223,7 @@ def front(scenario: Scenario, box: Box, poses: np.ndarray, floors: Floors, out: 
         where = out / f"disk_{level:g}"
         report = robust_design(scenario, box, poses, replace(floors, disk=level), where, kinds,
                                free, seed, random_starts, points, progress, digital,
-                               figures=False)
+                               figures=level == floors.disk)
         for kind, c in report["controllers"].items():
             cert = c["certificate"]
             rows[kind].append({"floor": level, "certified": cert["certified"],
@@ -229,6 +246,30 @@ def front(scenario: Scenario, box: Box, poses: np.ndarray, floors: Floors, out: 
     _front_figure(result, out)
     write_json(out / "front.json", result)
     return result
+
+
+def front_text(front_report: dict) -> str:
+    """The front as a Markdown table, with the answer per floor."""
+    an, other = front_report["analysis"], front_report["other_floors"]
+    lines = ["| disk floor | controller | certified | worst e_max [rad] | worst e_rms [rad] | "
+             "min disk | min delay margin [ms] | λ1, λ2 |",
+             "|---:|---|---|---:|---:|---:|---:|---|"]
+    for k, level in enumerate(front_report["floors"]):
+        for kind, rows in front_report["controllers"].items():
+            r = rows[k]
+            delay = "-" if r["min_delay_s"] is None else _fmt(1e3 * r["min_delay_s"])
+            orders = f"{r['gains']['lambda1']:.3g}, {r['gains']['lambda2']:.3g}"
+            lines.append(f"| {level:g} | {kind} | {'yes' if r['certified'] else 'NO'} | "
+                         f"{_fmt(r['worst_e_max'])} | {_fmt(r['worst_e_rms'])} | "
+                         f"{_fmt(r['min_disk'])} | {delay} | {orders} |")
+    floors = ", ".join(f"{k} ≥ {v:g}" for k, v in other.items() if v)
+    lines += ["", f"Every point: the digital loop (dt = {an['dt']:g} s, {an['delay_steps']} "
+              f"sample(s) of delay) certified on the grid and between its points, "
+              f"{floors or 'no other floor'}; largest certified worst-case disk margin: "
+              + ", ".join(f"{k} {_fmt(v)}" for k, v in front_report["max_disk"].items()) + ".",
+              "", "**Does fractional order help, at the margins an engineer requires?**", ""]
+    lines += [f"- {line}" for line in front_report["answer"]]
+    return "\n".join(lines) + "\n"
 
 
 def front_answer(front_report: dict) -> list[str]:
