@@ -155,7 +155,8 @@ def robust_design(scenario: Scenario, box: Box, poses: np.ndarray, floors: Floor
             if cert.certified:
                 break
             rejected.append({"start": "tuned integer (λ1 = λ2 = 1)" if sol is None
-                             else sol.start, "worst_e_max": worst,
+                             else sol.start, "status": "-" if sol is None else sol.status,
+                             "worst_e_max": worst,
                              "failures": cert.failures[:3], "shortfalls": cert.shortfalls[:3]})
             if cert.stable and sol is not None and retries:
                 # stable, but a floor dips below between the optimiser's points: ask more
@@ -263,9 +264,11 @@ def front_text(front_report: dict) -> str:
                          f"{_fmt(r['worst_e_max'])} | {_fmt(r['worst_e_rms'])} | "
                          f"{_fmt(r['min_disk'])} | {delay} | {orders} |")
     floors = ", ".join(f"{k} ≥ {v:g}" for k, v in other.items() if v)
-    lines += ["", f"Every point: the digital loop (dt = {an['dt']:g} s, {an['delay_steps']} "
-              f"sample(s) of delay) certified on the grid and between its points, "
-              f"{floors or 'no other floor'}; largest certified worst-case disk margin: "
+    loop = (f"the digital loop (dt = {an['dt']:g} s, {an['delay_steps']} sample(s) of delay)"
+            if an["digital"] else "the continuous loop")
+    lines += ["", f"Each point is tuned, then certified on the grid and between its points, for "
+              f"{loop}, with {floors or 'no other floor'}; largest certified worst-case disk "
+              "margin: "
               + ", ".join(f"{k} {_fmt(v)}" for k, v in front_report["max_disk"].items()) + ".",
               "", "**Does fractional order help, at the margins an engineer requires?**", ""]
     lines += [f"- {line}" for line in front_report["answer"]]
@@ -483,8 +486,9 @@ def report_text(report: dict) -> str:
                      f"{v['optimiser']['evaluations']['objective']} rollouts and "
                      f"{v['optimiser']['evaluations']['jacobian']} Jacobians; chosen start: "
                      f"{v['optimiser']['chosen']}"
-                     + "".join(f" (the certificate rejected the IPOPT result from the start "
-                               f"'{r['start']}', worst e_max {r['worst_e_max']:.4g} rad)"
+                     + "".join(f" (the certificate rejected the candidate from the start "
+                               f"'{r['start']}' (optimiser: {r['status']}), worst e_max "
+                               f"{r['worst_e_max']:.4g} rad)"
                                for r in v["optimiser"]["rejected_by_certificate"])
                      + f"; certificate {v['certificate_seconds']:.0f} s. A brute-force "
                      + (f"grid of {g['points']} points ({g['per_axis']} per parameter"
