@@ -232,6 +232,18 @@ def test_sensitivity_report():
     assert roots_after_scaling(loop, [i], 1.02 * top["boundary_distance"]) > 0
 
 
+def test_sensitivity_prints_no_solver_warnings():
+    """A Newton refinement that leaves the domain falls back to the bisection value quietly
+    (CasADi printed four NaN warnings before the table)."""
+    import subprocess
+    import sys
+
+    run = subprocess.run([sys.executable, "-m", "fracjoint.sim.cli", "stability", "sensitivity"],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0
+    assert "WARNING" not in run.stderr + run.stdout and "| parameter |" in run.stdout
+
+
 @pytest.mark.parametrize(("args", "words"), [
     (["check", "--pose", "1,2,3"], "--pose: expected 2 finite joint angles"),
     (["check", "--set", "controller.Kp=-1"], "controller.Kp: expected"),

@@ -133,8 +133,11 @@ def boundary_function(structure: Structure | int, i: int, crossing_at_zero: bool
         scale[i] = 1 + z[1]
         re, im = delta(ca.exp(z[0]), th * scale)
         residual, omega = ca.vertcat(re, im), ca.exp(z[0])
+    # an iterate that leaves the domain (a parameter scaled below zero) evaluates to NaN:
+    # Newton then fails and the bisection value stands (refine_boundary), so CasADi's
+    # warning about it is not shown
     rf = ca.rootfinder("boundary", "newton", ca.Function("r", [z, th], [residual]),
-                       {"abstol": 1e-10, "max_iter": 80})
+                       {"abstol": 1e-10, "max_iter": 80, "show_eval_warnings": False})
     z0, thm = ca.MX.sym("z0", z.numel()), ca.MX.sym("theta", size)
     zs = rf(z0, thm)
     t_star = zs[-1]
@@ -168,9 +171,10 @@ def refine_boundary(loop: LinearLoop, i: int, t_guess: float) -> dict | None:
 
 def sensitivity_table(report: dict, rows: int = 15) -> str:
     """The ranked table (weakest joint) as Markdown."""
-    lines = [f"Joint {report['weakest_joint']} (smallest phase margin). PM change per relative "
-             "change of a parameter, θ ∂PM/∂θ; the relative change of that parameter alone that "
-             "reaches the MIMO stability boundary.", "",
+    lines = [f"Joint {report['weakest_joint']} (smallest decoupled phase margin: the joint's "
+             "loop taken alone). PM change per relative change of a parameter, θ ∂PM/∂θ; the "
+             "relative change of that parameter alone that reaches the MIMO stability "
+             "boundary.", "",
              "| parameter | value | ∂PM/∂θ [deg/unit] | θ ∂PM/∂θ [deg] | ∂ω_c/∂θ | to boundary |",
              "|---|---:|---:|---:|---:|---:|"]
     for r in report["ranked"][:rows]:
