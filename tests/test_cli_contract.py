@@ -87,23 +87,24 @@ def test_an_unwritable_or_wrong_out_is_one_line_naming_it(words, tmp_path, capsy
     assert file.read_text() == "x" and not Path("/proc/fracjoint").exists()
 
 
-@pytest.mark.parametrize("words", WALK, ids=" ".join)
+def _input_flag(words: tuple[str, ...]) -> str | None:
+    options = _options(words)
+    return next((f for f in ("--scenario", "--model", "--generated") if f in options), None)
+
+
+@pytest.mark.parametrize("words", [w for w in WALK if _input_flag(w)], ids=" ".join)
 def test_a_missing_input_file_is_one_line_naming_it(words, tmp_path, capsys):
     options = _options(words)
-    flag = next((f for f in ("--scenario", "--model", "--generated") if f in options), None)
-    if flag is None:
-        pytest.skip(f"{' '.join(words)} reads no input file")
+    flag = _input_flag(words)
     missing = str(tmp_path / "missing.toml")
     out = ["--out", str(tmp_path / ("o.fmu" if words[0] == "export" else "o"))] \
         if "--out" in options else []
     _one_error_line(capsys, _run(words, *WALK[words], *out, flag, missing), missing)
 
 
-@pytest.mark.parametrize("words", WALK, ids=" ".join)
+@pytest.mark.parametrize("words", [w for w in WALK if "--set" in _options(w)], ids=" ".join)
 def test_a_bad_set_value_is_one_line_naming_the_key(words, tmp_path, capsys):
     options = _options(words)
-    if "--set" not in options:
-        pytest.skip(f"{' '.join(words)} takes no scenario")
     out = ["--out", str(tmp_path / ("o.fmu" if words[0] == "export" else "o"))] \
         if "--out" in options else []
     _one_error_line(capsys, _run(words, *WALK[words], *out, "--set", "controller.Kp=oops"),

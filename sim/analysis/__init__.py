@@ -1,19 +1,6 @@
-"""Analyses of the closed loop: linear stability, regions, sensitivities, agreement."""
+"""Analyses of the closed loop: linear stability and the coupled margins, regions,
+sensitivities, agreement, uncertainty sets, the robust tuner and its certificate, Monte Carlo
+(one module each, imported where used: they load CasADi and SciPy)."""
 
-from .agreement import agreement
-from .region import Axis, parse_axis, region
-from .sensitivity import sensitivity
-from .stability import LinearLoop, argument_principle, check, linear_loop, margins
-
-__all__ = [
-    "Axis",
-    "LinearLoop",
-    "agreement",
-    "argument_principle",
-    "check",
-    "linear_loop",
-    "margins",
-    "parse_axis",
-    "region",
-    "sensitivity",
-]
+__all__ = ["agreement", "certify", "margins", "montecarlo", "region", "sensitivity",
+           "stability", "tune", "uncertainty"]

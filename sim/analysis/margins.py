@@ -41,7 +41,6 @@ from functools import lru_cache
 
 import casadi as ca
 import numpy as np
-from scipy.linalg import expm
 
 from fracjoint.derive import layout
 from fracjoint.derive.dynamics import derive_plant
@@ -243,6 +242,8 @@ def coupled_loop(scenario: Scenario, pose: np.ndarray | None = None,
     modes = (V, np.linalg.solve(V, B)) if np.linalg.cond(V) < COND_MAX else None
     Ad = Bd = None
     if digital and modes is None:  # the zero-order hold: e^{[[A, B], [0, 0]] dt}
+        from scipy.linalg import expm  # SciPy loads in a second: only where it is needed
+
         nx = A.shape[0]
         big = np.zeros((nx + n, nx + n))
         big[:nx, :nx], big[:nx, nx:] = A, B

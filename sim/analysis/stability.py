@@ -23,7 +23,6 @@ from fractions import Fraction
 import casadi as ca
 import numpy as np
 from numpy.polynomial import Polynomial
-from scipy.optimize import brentq
 
 from fracjoint.codegen.build import compile_functions
 from fracjoint.derive import layout
@@ -192,6 +191,8 @@ def argument_principle(loop: LinearLoop) -> tuple[Winding, list[Winding]]:
 
 def margins(loop: LinearLoop) -> list[dict]:
     """Per joint: crossover frequency and phase margin of the decoupled loop gain."""
+    from scipy.optimize import brentq  # SciPy loads in a second: only where it is needed
+
     w = frequency_grid()
     L = frequency_response(loop, "loop", w)
     out = []

@@ -25,7 +25,7 @@ def joint_values(text: str | None, n: int, flag: str = "--pose",
     except ValueError:
         values = []
     if len(values) != n or not all(np.isfinite(values)):
-        raise InputError(flag, flag, f"{n} finite " + what.format(n=n), text)
+        raise InputError(None, flag, f"{n} finite " + what.format(n=n), text)
     return np.array(values)
 
 

@@ -40,8 +40,6 @@ def _floors(args: argparse.Namespace, scenario):
 
 
 def _cmd_tune(args: argparse.Namespace) -> int:
-    from ..studies.robust import front, not_certified, robust_design
-
     scenario = load_scenario(args.scenario, args.set)
     if args.delay_steps is not None:
         scenario = scenario.updated({"simulation.delay_steps": args.delay_steps})
@@ -57,6 +55,8 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     floors = _floors(args, scenario)
     out = Path(args.out)
     kinds = CONTROLLERS[args.controller]
+    from ..studies.robust import front, not_certified, robust_design  # after the checks
+
     if args.front:
         report = front(scenario, box, poses, floors, out, kinds, free, args.seed, args.starts,
                        args.points, _progress(), digital=not args.continuous)

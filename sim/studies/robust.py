@@ -21,7 +21,6 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from scipy.stats import qmc
 
 from fracjoint.derive.errors import InputError
 
@@ -85,6 +84,8 @@ def grid_search(problem: Problem, budget: int) -> dict:
         axes = [np.linspace(a, b, per) for a, b in zip(lo, hi, strict=True)]
         grid = np.array(np.meshgrid(*axes, indexing="ij")).reshape(design.size, -1).T
     else:
+        from scipy.stats import qmc  # scipy.stats loads in a second: only where it is needed
+
         per = None
         grid = lo + (hi - lo) * qmc.LatinHypercube(d=design.size, seed=0).random(points)
     values = np.array([problem.worst(z) for z in grid])
