@@ -79,6 +79,17 @@ def test_linearised_slack_predicts_the_exact_one(small):
     assert moved.slacks[k] == pytest.approx(slack + grad @ step, abs=2e-3 * abs(slack) + 1e-4)
 
 
+def test_slack_gradients_at_the_upper_order_bound(small):
+    """At λ1 = λ2 = 1 (the integer law, the orders' upper bound) the slack's differences go
+    backwards instead of leaving the orders' range."""
+    frac = T.build_problem(small.base, "fractional", ("Kp", "lambda1", "lambda2"), small.box,
+                           small.poses, Floors(disk=0.05))
+    z = np.r_[small.design.encode(small.base), 1.0, 1.0]
+    terms = T._linearised_slacks(frac, z, T.coupled_check(frac, z), active=math.inf)
+    assert terms and all(np.all(np.isfinite(g)) for _, g in terms)
+    assert any(abs(g[-1]) > 0 for _, g in terms)  # the slack depends on λ2
+
+
 def test_fractional_family_contains_the_integer_law(small):
     """At λ1 = λ2 = 1 the fractional rollout's objective is the integer one's (its band-limited
     Oustaloup integrator aside), so starting there the tuner cannot end worse."""

@@ -43,6 +43,7 @@ from fracjoint.derive.layout import Structure
 from fracjoint.derive.operators import FilterOperator, OperatorSpec
 from fracjoint.derive.rational import METHODS, oustaloup_coefficients, rational_approx
 
+from ..core.batch import map_chunks
 from ..core.closed_loop import build_closed_loop, closed_loop_step, hold_voltage
 from ..core.scenario import Scenario
 from .margins import Floors, combine, coupled_loop, coupled_margins, worst
@@ -263,18 +264,33 @@ class Problem:
             values |= self.box.assignments(point)
         return self.base.updated(values)
 
-    def loops(self, z: np.ndarray, which: list[tuple[int, int]] | None = None):
-        """The coupled loops at the stability points and poses (``which``: (point, pose)
-        index pairs; default all), analysed as :attr:`digital` says."""
+    def reports(self, z: np.ndarray, which: list[tuple[int, int]] | None = None,
+                zeros: bool = True) -> list[dict | None]:
+        """The worst coupled margins (:func:`~.margins.worst`) of the loops at the stability
+        points and poses (``which``: (point, pose) index pairs; default all), analysed as
+        :attr:`digital` says; None for a loop that is unstable (zero counts only with
+        ``zeros``). Spread over local processes."""
         which = which or [(i, j) for i in range(len(self.stability_points))
                           for j in range(len(self.poses))]
         scenarios: dict[int, Scenario] = {}
-        out = []
+        items = []
         for i, j in which:
             if i not in scenarios:
                 scenarios[i] = self.scenario(z, self.stability_points[i])
-            out.append(coupled_loop(scenarios[i], self.poses[j], self.digital))
-        return out
+            items.append((scenarios[i], self.poses[j]))
+        return map_chunks(_loop_reports, (self.digital, zeros), items, progress=False,
+                          unit="loop")
+
+
+def _loop_reports(shared: tuple[bool, bool], items: list) -> list[dict | None]:
+    """Batch task: :meth:`Problem.reports` of (scenario, pose) items."""
+    digital, zeros = shared
+    out = []
+    for scenario, pose in items:
+        loop = coupled_loop(scenario, pose, digital)
+        out.append(None if zeros and loop.unstable_zeros() != 0
+                   else worst(coupled_margins(loop)))
+    return out
 
 
 def build_problem(base: Scenario, kind: str, free: tuple[str, ...], box: Box,
@@ -316,12 +332,11 @@ class Solution:
 def coupled_check(problem: Problem, z: np.ndarray) -> Check:
     """Stability and margins of the coupled loop at every stability point and pose."""
     lows, slacks, stable = [], [], True
-    for loop in problem.loops(z):
-        if loop.unstable_zeros() != 0:
+    for low in problem.reports(z):
+        if low is None:
             stable = False
             slacks.append(-math.inf)
             continue
-        low = worst(coupled_margins(loop))
         lows.append(low)
         slacks.append(problem.floors.slack(low))
     empty = {"disk": None, "gain_upper": None, "gain_lower": None, "phase_deg": None,
@@ -459,15 +474,15 @@ def _linearised_slacks(problem: Problem, z: np.ndarray, check: Check, active: fl
               if slack < active]
     if not active:
         return []
-    base = [problem.floors.slack(worst(coupled_margins(loop)))
-            for loop in problem.loops(z, active)]
+    base = [problem.floors.slack(low) for low in problem.reports(z, active, zeros=False)]
     grads = np.zeros((len(active), z.size))
+    hi = problem.design.bounds()[1]
     for k in range(z.size):
         dz = np.zeros(z.size)
-        dz[k] = FD_STEP
-        moved = [problem.floors.slack(worst(coupled_margins(loop)))
-                 for loop in problem.loops(z + dz, active)]
-        grads[:, k] = (np.array(moved) - np.array(base)) / FD_STEP
+        dz[k] = FD_STEP if z[k] + FD_STEP <= hi[k] else -FD_STEP  # backwards at a bound
+        moved = [problem.floors.slack(low)
+                 for low in problem.reports(z + dz, active, zeros=False)]
+        grads[:, k] = (np.array(moved) - np.array(base)) / dz[k]
     return [(b, grads[m]) for m, b in enumerate(base) if math.isfinite(b)]
 
 
