@@ -14,10 +14,13 @@ from fracjoint.sim.analysis.sensitivity import margin_functions, sensitivity
 from fracjoint.sim.analysis.stability import (
     argument_principle,
     check,
+    frequency_grid,
     frequency_response,
     linear_loop,
     margins,
     matignon,
+    mimo_zeros,
+    winding,
 )
 from fracjoint.sim.cli import main
 from fracjoint.sim.core.scenario import load_scenario
@@ -262,3 +265,20 @@ def test_bad_stability_arguments(tmp_path, capsys, monkeypatch, args, words):
     err = capsys.readouterr().err
     assert words in err and "Traceback" not in err
     assert not (tmp_path / "x").exists()
+
+
+def test_refined_winding_equals_a_dense_grid():
+    """The winding's coarse first grid, refined where the phase turns, counts the zeros a
+    dense grid counts, at designs spread around the stability boundary."""
+    rng = np.random.default_rng(5)
+    dense = frequency_grid(40000)
+    for _ in range(24):
+        g = np.exp(rng.normal(0, 0.6, 2))
+        f = rng.uniform(0.2, 1.8)
+        loop = linear_loop(load_scenario(None, [
+            f"controller.Kp={0.1 * g[0]}", f"controller.Ki={0.5 * g[1]}",
+            *(f"controller.estimates.{k}={f}" for k in ("Jm", "Bm", "K"))]))
+        lam1, lam2 = loop.lambdas
+        reference = round(float(winding(frequency_response(loop, "delta", dense),
+                                        2 * (5 + lam1 + lam2))))
+        assert mimo_zeros(loop).unstable_roots == reference

@@ -35,6 +35,7 @@ from ..core.scenario import Scenario
 from .margins import coupled_loop, coupled_margins, scenario_floors, slowest_rate
 
 W_MIN, W_MAX, POINTS = 1e-6, 1e7, 1500
+WINDING_POINTS = 500  # the winding's first grid: refinement adds points where the phase turns
 
 
 @dataclass(frozen=True)
@@ -134,8 +135,8 @@ class Winding:
         return self.unstable_roots == 0
 
 
-def frequency_grid() -> np.ndarray:
-    return np.logspace(math.log10(W_MIN), math.log10(W_MAX), POINTS)
+def frequency_grid(points: int = POINTS) -> np.ndarray:
+    return np.logspace(math.log10(W_MIN), math.log10(W_MAX), points)
 
 
 def winding(values: np.ndarray, degree: float) -> np.ndarray:
@@ -160,7 +161,7 @@ def refined_response(loop: LinearLoop, name: str, passes: int = 6
     Near the stability boundary a zero sits close to the axis and the phase turns by almost
     π within a narrow band; unrefined, the unwrap could take the turn the wrong way.
     """
-    w = frequency_grid()
+    w = frequency_grid(WINDING_POINTS)
     values = frequency_response(loop, name, w)
     for _ in range(passes):
         step = np.abs(np.diff(np.unwrap(np.angle(values), axis=-1), axis=-1))
