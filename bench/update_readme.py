@@ -115,13 +115,17 @@ def stability_section(out: Path) -> str:
             "simulation):\n\n" + agree)
 
 
+FRONT = ["--points", "500", "--poses", "8"]  # per tune of the front (defaults: 2000, 16)
+
+
 def robust_section(out: Path) -> str:
     """``fracjoint tune --front`` on the paper scenario (an hour or so); the scenario's own
     floor's point is the detailed study. With FRACJOINT_README_REUSE=1 an existing
     ``OUT/tune/front.json`` is used as it is."""
     target = out / "tune"
     if not (os.environ.get("FRACJOINT_README_REUSE") and (target / "front.json").is_file()):
-        _run(["fracjoint", "tune", "--front", "--out", str(target)], stdout=subprocess.DEVNULL)
+        _run(["fracjoint", "tune", "--front", *FRONT, "--out", str(target)],
+             stdout=subprocess.DEVNULL)
     from fracjoint.sim.core.scenario import load_scenario
     from fracjoint.sim.studies.robust import front_text, report_text
 
@@ -137,8 +141,11 @@ def robust_section(out: Path) -> str:
     body = report_text(report).split("## Figures")[0].replace("# Robust design\n\n", "")
     body = body.replace("## What is checked", "#### What is checked")
     images = "\n".join(f"![{Path(f).stem}](docs/figures/tune/{f})" for f in report["figures"])
-    return (f"`fracjoint tune --front --out out/tune` on the paper scenario (default set and "
-            f"settings, {front['wall_s'] / 60:.0f} min on this project's 2-core machine):\n\n"
+    points = next(iter(report["controllers"].values()))["certificate"]["points"]
+    return (f"`fracjoint tune --front {' '.join(FRONT)} --out out/tune` on the paper "
+            f"scenario (default set and settings otherwise; certificate grids of {points} "
+            f"points and the segments between them; {front['wall_s'] / 60:.0f} min on this "
+            "project's 2-core machine):\n\n"
             + front_text(front) + "\n![front](docs/figures/tune/front.png)\n\n"
             f"#### At the default floor (disk ≥ {level:g}), in detail\n\n"
             f"{report['wall_s'] / 60:.1f} min of the front:\n\n"

@@ -199,7 +199,7 @@ def test_front_writes_each_floor_and_stops_above_what_certifies(tmp_path):
     report = front(sc, box, trajectory_poses(sc, 2), Floors(), out, ("integer",), ("Kp",),
                    random_starts=0, points=16, series=(0.1,), step=0.9)
     rows = report["controllers"]["integer"]
-    assert [r["floor"] for r in rows] == report["floors"]
+    assert [r["floor"] for r in rows] == report["floors"] and report["complete"]
     assert rows[0]["certified"] and rows[0]["min_disk"] >= 0.1
     assert not rows[-1]["certified"]  # it went on up to a floor it cannot certify
     assert all(r["min_disk"] >= r["floor"] for r in rows if r["certified"])

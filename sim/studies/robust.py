@@ -238,15 +238,17 @@ def front(scenario: Scenario, box: Box, poses: np.ndarray, floors: Floors, out: 
         if k == len(levels) - 1 and certified_here and level + step < 2:
             levels.append(level + step)
         k += 1
-    result = {"floors": levels, "analysis": report["analysis"], "other_floors": {
-        key: value for key, value in floors.to_json().items() if key != "disk"},
-        "controllers": rows, "max_disk": {
-            kind: max((r["min_disk"] for r in rows[kind] if r["certified"]), default=None)
-            for kind in kinds}}
-    result["answer"] = front_answer(result)
-    result["wall_s"] = time.perf_counter() - start
-    _front_figure(result, out)
-    write_json(out / "front.json", result)
+        done = k == len(levels)
+        result = {"floors": levels[:k], "complete": done, "analysis": report["analysis"],
+                  "other_floors": {key: value for key, value in floors.to_json().items()
+                                   if key != "disk"},
+                  "controllers": rows, "max_disk": {
+                      kind: max((r["min_disk"] for r in rows[kind] if r["certified"]),
+                                default=None) for kind in kinds}}
+        result["answer"] = front_answer(result)
+        result["wall_s"] = time.perf_counter() - start
+        _front_figure(result, out)
+        write_json(out / "front.json", result)  # after every floor: a stopped front keeps it
     return result
 
 
@@ -273,6 +275,9 @@ def front_text(front_report: dict) -> str:
               + ", ".join(f"{k} {_fmt(v)}" for k, v in front_report["max_disk"].items()) + ".",
               "", "**Does fractional order help, at the margins an engineer requires?**", ""]
     lines += [f"- {line}" for line in front_report["answer"]]
+    if not front_report["complete"]:
+        lines += ["", f"The front was stopped after the floor {front_report['floors'][-1]:g}: "
+                  "higher floors were not tried."]
     return "\n".join(lines) + "\n"
 
 
