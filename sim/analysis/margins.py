@@ -50,6 +50,7 @@ from ..core.scenario import Scenario
 
 SIGMA = 1e-6  # rad/s: the contour's distance right of the imaginary axis
 W_LO, W_HI, POINTS = 1e-8, 1e6, 1400  # frequency grid (rad/s; from σ/100)
+MARGIN_W_LO, MARGIN_POINTS = 1e-4, 800  # the margins' grid (below: the integral action's)
 REFINE = 24  # points per bracket and refinement round
 COND_MAX = 1e6  # the plant's modes are used where its eigenvector matrix is this well conditioned
 ROUNDS = 3
@@ -196,7 +197,16 @@ class CoupledLoop:
         T = np.swapaxes(T, 1, 2)  # L (I + L)^-1
         t = np.diagonal(T, axis1=1, axis2=2)
         with np.errstate(divide="ignore", invalid="ignore"):  # t -> 1 where |L| -> inf
-            return {"loop": t / (1 - t), "all": np.linalg.eigvals(L)}
+            return {"loop": t / (1 - t), "all": eigenvalues(L)}
+
+
+def eigenvalues(L: np.ndarray) -> np.ndarray:
+    """Eigenvalues of a stack of square matrices (N, n, n); two by two in closed form."""
+    if L.shape[1] != 2:
+        return np.linalg.eigvals(L)
+    half = 0.5 * (L[:, 0, 0] + L[:, 1, 1])
+    root = np.sqrt(half**2 - (L[:, 0, 0] * L[:, 1, 1] - L[:, 0, 1] * L[:, 1, 0]))
+    return np.stack([half + root, half - root], axis=1)
 
 
 def coupled_loop(scenario: Scenario, pose: np.ndarray | None = None,
@@ -286,7 +296,7 @@ def coupled_margins(loop: CoupledLoop) -> dict:
     delay_s (None where no crossing exists), with the frequencies of the disk and phase
     margins. Crossings are bracketed on the grid and refined in :data:`ROUNDS` batched
     rounds of :data:`REFINE` points per bracket; the disk minimum likewise."""
-    w = loop.grid()[1:]
+    w = np.geomspace(MARGIN_W_LO, loop.w_max, MARGIN_POINTS)
     curves = _curves(loop.loops(w), loop.n)
     # brackets: (curve, what, lo, hi); what = "disk", "phase" or "real"
     brackets = []
