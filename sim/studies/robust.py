@@ -266,7 +266,7 @@ def front_text(front_report: dict) -> str:
             lines.append(f"| {level:g} | {kind} | {'yes' if r['certified'] else 'NO'} | "
                          f"{_fmt(r['worst_e_max'])} | {_fmt(r['worst_e_rms'])} | "
                          f"{_fmt(r['min_disk'])} | {delay} | {orders} |")
-    floors = ", ".join(f"{k} ≥ {v:g}" for k, v in other.items() if v)
+    floors = _floors_text(other)
     loop = (f"the digital loop (dt = {an['dt']:g} s, {an['delay_steps']} sample(s) of delay)"
             if an["digital"] else "the continuous loop")
     lines += ["", f"Each point is tuned, then certified on the grid and between its points, for "
@@ -474,12 +474,13 @@ def report_text(report: dict) -> str:
               "whole trajectory.",
               f"- Margins: of the coupled loop broken at the motor voltages, {loop}; each "
               "joint with the others closed and all joints at once. Floors: "
-              + ", ".join(f"{k} ≥ {v:g}" for k, v in fl.items() if v) + ".",
+              + _floors_text(fl) + ".",
               "- Certificate: at every point of a grid over set × poses the MIMO argument "
               "principle (continuous and as analysed) and the margins against the floors; "
               "between neighbouring grid points a zero-exclusion test on the continuous loop's "
-              "Δ(jω) (halved where it cannot decide). It certifies the frozen-pose "
-              "linearisation; it is not a proof for the time-varying nonlinear loop.",
+              "Δ(jω) and one on the floors' slack of the loop as analysed (halved where they "
+              "cannot decide). It certifies the frozen-pose linearisation at sampled "
+              "frequencies; it is not a proof for the time-varying nonlinear loop.",
               "- Evidence for the nonlinear loop: compiled simulations with the scenario's "
               "operator and delay at the corners of the set and at 9 values along each range.",
               "- Optimiser: IPOPT on a p-mean (p = 48) of the error norm from the rollout with a "
@@ -505,6 +506,15 @@ def report_text(report: dict) -> str:
                      + ("" if g["feasible"] else " (no grid point met the margin floors)") + ".")
     lines += ["", "## Figures", ""] + [f"![{f}]({f})" for f in report.get("figures", [])]
     return "\n".join(lines) + "\n"
+
+
+def _floors_text(floors: dict) -> str:
+    """The floors that ask something (a gain floor of 1 or a phase floor of 0 does not)."""
+    units = {"disk": "", "delay_s": " s", "gain": "", "phase_deg": "°"}
+    shown = [f"{key.removesuffix('_s').removesuffix('_deg')} ≥ {value:g}{units[key]}"
+             for key, value in floors.items()
+             if value is not None and value > (1 if key == "gain" else 0)]
+    return ", ".join(shown) or "none"
 
 
 def not_certified(cert: dict) -> str:
