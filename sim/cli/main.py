@@ -41,8 +41,12 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
                "FMU"),
     "montecarlo": (".montecarlo", "add_montecarlo", "Monte Carlo robustness study over "
                    "distributions"),
+    "experiment": (".identify", "add_experiment", "simulate an excitation and write a log "
+                   "to identify from"),
+    "identify": (".identify", "add_identify", "identify model parameters from logs, with "
+                 "confidence intervals"),
 }
-OUT_IS_FILE = {"export"}  # commands whose --out names a file (NAME.fmu), not a folder
+OUT_IS_FILE = {"export", "experiment"}  # commands whose --out names a file, not a folder
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, as a shell reports a process ended by Ctrl-C
 EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE: stdout was closed by its reader (`| head`)
 

@@ -1,0 +1,165 @@
+"""Identification from logs: recovery of a simulated truth, interval coverage over noise
+seeds, an unidentifiable setup named, and bad logs (exit 2 naming the column)."""
+
+import numpy as np
+import pytest
+
+from fracjoint.derive.model import load_model
+from fracjoint.sim.analysis.experiment import Experiment, run_experiment
+from fracjoint.sim.analysis.identify import identify, parse_params
+from fracjoint.sim.cli.main import main
+from fracjoint.sim.core.io import write_csv
+from fracjoint.sim.core.logs import Log, read_log
+
+ACTUATORS = ["Jm", "Bm", "K", "km", "R", "L", "kb"]
+# The "true" robot: every actuator value of the model file off by 10-30%.
+FACTORS = {"Jm": (1.3, 0.8), "Bm": (0.7, 1.2), "K": (1.25, 0.85), "km": (0.9, 1.1),
+           "R": (1.2, 0.9), "L": (0.8, 1.3), "kb": (1.1, 0.75)}
+NOISE = {"q": 1e-4, "theta": 1e-4, "i": 1e-2}
+
+
+@pytest.fixture(scope="module")
+def model():
+    return load_model()
+
+
+@pytest.fixture(scope="module")
+def truth(model):
+    return model.replace(**{k: np.array(getattr(model, k)) * f for k, f in FACTORS.items()})
+
+
+def as_log(columns: dict) -> Log:
+    n = sum(k.startswith("u_") for k in columns)
+    return Log("test", columns["t"], np.column_stack([columns[f"u_{j + 1}"] for j in range(n)]),
+               {k: v for k, v in columns.items() if k != "t" and not k.startswith("u_")})
+
+
+def true_values(truth, params) -> np.ndarray:
+    return np.array([getattr(truth, p.key)[p.joint] for p in params])
+
+
+def test_noise_free_recovery(model, truth):
+    """Exact data from the perturbed robot: all 14 actuator values to 1e-6 relative,
+    starting from the model file's values."""
+    log = as_log(run_experiment(Experiment(T=1.0, noise={}), truth))
+    params = parse_params(model, ACTUATORS)
+    result = identify(model, [log], params)
+    err = np.abs(result.estimate / true_values(truth, params) - 1)
+    assert err.max() < 1e-6, dict(zip([p.name for p in params], err, strict=True))
+    assert result.identifiable and not result.warnings()
+
+
+def coverage(model, truth, seeds):
+    """Per seed: whether each parameter's 95% interval holds the truth, and its z-score."""
+    params = parse_params(model, ACTUATORS)
+    tv = true_values(truth, params)
+    hits, z = [], []
+    for seed in seeds:
+        log = as_log(run_experiment(Experiment(T=1.0, noise=NOISE, seed=seed), truth))
+        r = identify(model, [log], params)
+        lo, hi = r.ci95().T
+        hits.append((lo <= tv) & (tv <= hi))
+        z.append(np.log(r.estimate / tv) / r.sd_log)
+        for c, sd in r.noise.items():  # the noise SD is estimated, not assumed
+            assert sd == pytest.approx(NOISE[c.split("_")[0]], rel=0.15)
+    return np.array(hits), np.array(z)
+
+
+def test_interval_coverage_few_seeds(model, truth):
+    """4 seeds x 14 parameters: at least 50 of the 56 intervals cover (95% expected)."""
+    hits, _ = coverage(model, truth, range(4))
+    assert hits.sum() >= 50, hits.sum(axis=0)
+
+
+@pytest.mark.slow
+def test_interval_coverage_20_seeds(model, truth):
+    """20 seeds: every parameter covered in 17 to 20 of them, z-scores centred."""
+    hits, z = coverage(model, truth, range(100, 120))
+    assert np.all(hits.sum(axis=0) >= 17), hits.sum(axis=0)
+    assert np.all(np.abs(z.mean(axis=0)) < 3 / np.sqrt(20) + 0.2), z.mean(axis=0)
+
+
+def test_unidentifiable_without_current(model, truth):
+    """No current measured, km, R, L and kb free: i -> i/c with (km, R, L) -> c (km, R, L)
+    leaves every output unchanged, so one direction per joint is named, kb in none."""
+    log = as_log(run_experiment(Experiment(T=0.5, noise={}, measure=("q", "theta")), truth))
+    result = identify(model, [log], parse_params(model, ["km", "R", "L", "kb"]))
+    assert not result.identifiable and len(result.nullspace) == 2
+    named = {k for d in result.nullspace for k in d}
+    assert named == {f"actuators.{k}[{j}]" for k in ("km", "R", "L") for j in (0, 1)}
+    for d in result.nullspace:  # equal log-weights on km, R and L of each joint
+        for j in (0, 1):
+            c = [d[f"actuators.{k}[{j}]"] for k in ("km", "R", "L")]
+            assert np.ptp(c) < 1e-3 * np.abs(c).max(), d
+    assert any("not identifiable" in w and "km[0]" in w for w in result.warnings())
+    assert np.all(np.isnan(result.sd_log[:6])) and np.all(np.isfinite(result.sd_log[6:]))
+
+
+@pytest.fixture(scope="module")
+def good_log(tmp_path_factory, truth):
+    path = tmp_path_factory.mktemp("logs") / "log.csv"
+    write_csv(path, run_experiment(Experiment(T=0.1), truth))
+    return path
+
+
+def broken(tmp_path, good_log, edit) -> str:
+    lines = good_log.read_text().splitlines()
+    header = lines[0].split(",")
+    rows = [line.split(",") for line in lines[1:]]
+    header, rows = edit(header, rows)
+    path = tmp_path / "bad.csv"
+    path.write_text("\n".join(",".join(r) for r in [header, *rows]) + "\n")
+    return str(path)
+
+
+def set_cell(col, row, value):
+    def edit(header, rows):
+        rows[row][header.index(col)] = value
+        return header, rows
+    return edit
+
+
+def drop(prefix):
+    def edit(header, rows):
+        keep = [k for k, h in enumerate(header) if not h.startswith(prefix)]
+        return [header[k] for k in keep], [[r[k] for k in keep] for r in rows]
+    return edit
+
+
+def rename(old, new):
+    def edit(header, rows):
+        return [new if h == old else h for h in header], rows
+    return edit
+
+
+@pytest.mark.parametrize("edit, names", [
+    (set_cell("theta_2", 7, "nan"), "theta_2 (line 9)"),
+    (set_cell("t", 20, "0.0205"), "t (line 22)"),
+    (drop("u_2"), "u_2"),
+    (drop(("q_", "theta_", "i_")), "columns"),
+    (rename("i_2", "i_3"), "i_3"),
+])
+def test_bad_logs_exit_2(tmp_path, good_log, capsys, edit, names):
+    path = broken(tmp_path, good_log, edit)
+    assert main(["identify", "--data", path]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and path in err and f": {names}: expected" in err, err
+
+
+def test_log_round_trip_and_outputs(tmp_path, good_log, truth):
+    """A written log reads back as simulated; identify's files load as a model and a
+    scenario whose box tune accepts."""
+    from fracjoint.sim.analysis.uncertainty import make_box
+    from fracjoint.sim.core.scenario import load_scenario
+
+    log = read_log(good_log, truth.n)
+    assert log.u.shape == (101, 2) and set(log.measured) == {"q_1", "q_2", "theta_1",
+                                                             "theta_2", "i_1", "i_2"}
+    out = tmp_path / "out"
+    assert main(["identify", "--data", str(good_log), "--free", "K,km",
+                 "--fixed", "L=0.025", "--out", str(out)]) == 0
+    identified = load_model(out / "identified.toml")
+    assert identified.n == 2 and identified.L == (0.025, 0.025)
+    scenario = load_scenario(out / "uncertainty.toml")
+    assert scenario.model.K == identified.K
+    assert make_box(scenario.value("robust.box"), "test", scenario).dim == 2
