@@ -39,6 +39,8 @@ WALK = {
     ("embed",): ["--target", "cortex-m4f"],
     ("export", "fmu"): [],
     ("montecarlo",): ["--samples", "3"],
+    ("experiment",): [],
+    ("identify",): ["--data", "log.csv"],
 }
 
 
@@ -81,7 +83,8 @@ def test_the_walk_covers_every_command():
 def test_an_unwritable_or_wrong_out_is_one_line_naming_it(words, tmp_path, capsys):
     file = tmp_path / "a_file"
     file.write_text("x")
-    wrong = tmp_path if words == ("export", "fmu") else file  # a folder where a file goes
+    # a folder where a file goes
+    wrong = tmp_path if words in (("export", "fmu"), ("experiment",)) else file
     for out in ("/proc/fracjoint/out", str(wrong)):
         _one_error_line(capsys, _run(words, *WALK[words], "--out", out), "--out", out)
     assert file.read_text() == "x" and not Path("/proc/fracjoint").exists()
