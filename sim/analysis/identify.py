@@ -55,8 +55,9 @@ class Param:
         return f"{self.section}.{self.key}[{self.joint}]"
 
 
-def parse_params(model, texts: list[str]) -> list[Param]:
-    """``Jm`` (every joint), ``K[1]`` or ``links.m[0]`` as free parameters (InputError)."""
+def parse_params(model, texts: list[str], free: bool = True) -> list[Param]:
+    """``Jm`` (every joint), ``K[1]`` or ``links.m[0]`` as parameters (InputError); ``free``
+    ones must start positive."""
     keys = {("actuators", k) for k in FREE_ACTUATOR}
     if model.structure.kind == "planar":
         keys |= {("links", k) for k in LINK_KEYS}
@@ -73,7 +74,7 @@ def parse_params(model, texts: list[str]) -> list[Param]:
                              "or, planar, a link key (links.l, lc, m, I), with an optional "
                              f"joint index [0..{model.n - 1}]")
         out += [Param(match[0], key, j) for j in joints if Param(match[0], key, j) not in out]
-    for par in out:
+    for par in out if free else ():
         if getattr(model, par.key)[par.joint] <= 0:
             raise InputError(model.source, par.name, "a positive starting value (free values "
                              "are log-parametrised; fix it with --fixed instead)",

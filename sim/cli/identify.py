@@ -66,16 +66,20 @@ def add_experiment(sub: argparse._SubParsersAction, scenario_options) -> Callabl
 
 
 def _cmd_identify(args: argparse.Namespace) -> int:
-    from fracjoint.derive.model import load_model
+    from fracjoint.derive.model import load_model, model_from_dict
 
     from ..analysis.identify import FREE_ACTUATOR, identify, parse_params, with_values
     from ..core.logs import read_log
+    from ..studies.identify import model_table
 
     model = load_model(args.model)
-    fixed = _pairs(args.fixed, "--fixed")
-    pinned = parse_params(model, list(fixed)) if fixed else []
-    values = [fixed[k] for k in fixed for _ in range(len(parse_params(model, [k])))]
-    model = with_values(model, pinned, values)
+    pinned = []
+    for key, value in _pairs(args.fixed, "--fixed").items():
+        params = parse_params(model, [key], free=False)
+        model = with_values(model, params, [value] * len(params))
+        pinned += params
+    if pinned:  # the fixed values obey the model file's rules
+        model = model_from_dict(model_table(model), "--fixed", Path(model.source).parent)
     free = [p for p in parse_params(model, args.free.split(",") if args.free else
                                     list(FREE_ACTUATOR)) if p not in pinned]
     if not free:
