@@ -141,8 +141,9 @@ def add_tune(sub: argparse._SubParsersAction, scenario_options) -> object:
                    "%(default)s: the voltage of a sample is output at the next)")
     p.add_argument("--continuous", action="store_true", help="margins of the continuous loop "
                    "(exact s^-lambda) instead of the digital loop as it runs")
-    p.add_argument("--front", action="store_true", help="tune at a series of disk-margin "
-                   "floors and for the largest certifiable one; writes front.json, front.png")
+    p.add_argument("--front", action="store_true", help="tune both controllers at disk-margin "
+                   "floors 0.1, 0.2, ... upwards while either certifies; writes front.json, "
+                   "front.png and a tune folder per floor")
     p.add_argument("--starts", type=int, default=1, metavar="N",
                    help="random starts besides the scenario's gains (default %(default)s)")
     p.add_argument("--points", type=int, default=2000, metavar="N",
