@@ -326,9 +326,7 @@ def certify(scenario: Scenario, box: Box, poses: int, points: int = MIN_POINTS,
                            "segments": floor_segments[:20], "count": len(floor_segments)})
     mimo = _mimo_margin(structure, thetas, finite)
     return Certificate(stable=bool(stable.all() and not failures), points=int(stable.size),
-                       segments=len(checks), margins=combine(lows) if lows else
-                       {"disk": None, "gain_upper": None, "gain_lower": None,
-                        "phase_deg": None, "delay_s": None},
+                       segments=len(checks), margins=combine(lows),
                        floors=floors.to_json(), shortfalls=shortfalls, min_mimo_margin=mimo,
                        worst_point=worst_point, failures=failures, margins_grid=disk)
 

@@ -358,16 +358,19 @@ def _summary(row: dict) -> dict:
 
 def worst(margins: dict) -> dict:
     """The smallest of each margin over the loop-at-a-time and all-at-once figures."""
-    rows = [*margins["loop"], margins["all"]]
+    return combine([*margins["loop"], margins["all"]])
 
-    def low(key):
-        v = [r[key] for r in rows if r[key] is not None]
-        return min(v) if v else None
 
-    lowers = [r["gain_lower"] for r in rows if r["gain_lower"] is not None]
-    return {"disk": low("disk"), "gain_upper": low("gain_upper"),
-            "gain_lower": max(lowers) if lowers else None, "phase_deg": low("phase_deg"),
-            "delay_s": low("delay_s")}
+def combine(lows: list[dict]) -> dict:
+    """The worst of each margin over several results (None: no crossing in any of them):
+    the smallest disk, upper gain, phase and delay margin, the largest lower gain margin."""
+    out = {}
+    for key in ("disk", "gain_upper", "phase_deg", "delay_s"):
+        v = [low[key] for low in lows if low[key] is not None]
+        out[key] = min(v) if v else None
+    v = [low["gain_lower"] for low in lows if low["gain_lower"] is not None]
+    out["gain_lower"] = max(v) if v else None
+    return out
 
 
 @dataclass(frozen=True)
@@ -416,21 +419,17 @@ class Floors:
         """The floors that the worst margins ``low`` (:func:`worst`) miss."""
         out = []
 
-        def miss(name, floor, value, bad):
-            if floor is not None and value is not None and bad:
+        def miss(name, floor, value, below=True):
+            if floor is not None and value is not None and (value < floor if below
+                                                              else value > floor):
                 out.append({"margin": name, "floor": floor, "value": value})
 
-        miss("disk", self.disk, low["disk"], low["disk"] is not None and self.disk is not None
-             and low["disk"] < self.disk)
-        miss("delay_s", self.delay_s, low["delay_s"], self.delay_s is not None
-             and low["delay_s"] is not None and low["delay_s"] < self.delay_s)
-        miss("phase_deg", self.phase_deg, low["phase_deg"], self.phase_deg is not None
-             and low["phase_deg"] is not None and low["phase_deg"] < self.phase_deg)
+        miss("disk", self.disk, low["disk"])
+        miss("delay_s", self.delay_s, low["delay_s"])
+        miss("phase_deg", self.phase_deg, low["phase_deg"])
         if self.gain is not None:
-            miss("gain_upper", self.gain, low["gain_upper"], low["gain_upper"] is not None
-                 and low["gain_upper"] < self.gain)
-            miss("gain_lower", 1 / self.gain, low["gain_lower"], low["gain_lower"] is not None
-                 and low["gain_lower"] > 1 / self.gain)
+            miss("gain_upper", self.gain, low["gain_upper"])
+            miss("gain_lower", 1 / self.gain, low["gain_lower"], below=False)
         return out
 
 
@@ -455,17 +454,6 @@ def slowest_rate(scenario: Scenario, pose: np.ndarray | None, floors: Floors,
         rate = 1.0 / dt
         dt *= factor
     return rate
-
-
-def combine(lows: list[dict]) -> dict:
-    """The worst of several :func:`worst` results (None entries: no crossing anywhere)."""
-    out = {}
-    for key in ("disk", "gain_upper", "phase_deg", "delay_s"):
-        v = [low[key] for low in lows if low[key] is not None]
-        out[key] = min(v) if v else None
-    v = [low["gain_lower"] for low in lows if low["gain_lower"] is not None]
-    out["gain_lower"] = max(v) if v else None
-    return out
 
 
 def _arc_distance(mu: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

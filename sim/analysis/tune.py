@@ -339,9 +339,7 @@ def coupled_check(problem: Problem, z: np.ndarray) -> Check:
             continue
         lows.append(low)
         slacks.append(problem.floors.slack(low))
-    empty = {"disk": None, "gain_upper": None, "gain_lower": None, "phase_deg": None,
-             "delay_s": None}
-    return Check(stable, combine(lows) if lows else empty, slacks)
+    return Check(stable, combine(lows), slacks)
 
 
 TRUST = {"gain": 0.7, "order": 0.15}  # a round moves log-gains and orders at most this far
