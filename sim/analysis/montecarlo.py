@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import brentq
+from scipy.special import ndtr
 from scipy.stats import beta
 
 from fracjoint.derive.errors import InputError
@@ -55,6 +56,14 @@ class Distribution:
             return float(rng.uniform(self.a, self.b))
         z = float(rng.standard_normal())
         return self.a + self.b * z if self.kind == "normal" else self.a * math.exp(self.b * z)
+
+    def from_normal(self, z: np.ndarray) -> np.ndarray:
+        """The values at standard-normal coordinates ``z`` (the iso-probabilistic map that
+        the sensitivity and rare-event estimators work through)."""
+        z = np.asarray(z, float)
+        if self.kind == "uniform":
+            return self.a + (self.b - self.a) * ndtr(z)
+        return self.a + self.b * z if self.kind == "normal" else self.a * np.exp(self.b * z)
 
     def to_json(self) -> dict:
         names = SPEC[self.kind].lower().split(":")

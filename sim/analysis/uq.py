@@ -1,0 +1,278 @@
+"""Which uncertainty matters and how rare a failure is: Sobol indices, subset simulation and
+the randomised-robustness sample count.
+
+Every estimator works in standard-normal coordinates z (one per distribution, mapped to the
+sampled value by :meth:`Distribution.from_normal`), and takes the model as a vectorised
+function of a batch of points, so the same code serves a closed-form test function and the
+fracjoint study, whose batches go through the batch layer (:mod:`fracjoint.sim.core.batch`).
+
+- :func:`sobol_design` / :func:`sobol_indices`: Saltelli's design on a scrambled Sobol
+  sequence and the Saltelli–Jansen estimators of the first-order and total indices, with
+  bootstrap 95% intervals (SALib, the ``[uq]`` extra).
+- :func:`subset_simulation`: Au and Beck's subset simulation (conditional probability 0.1
+  per level) with conditional sampling in standard-normal space (Papaioannou et al., 2015),
+  its coefficient of variation from the chains' correlation, and the most probable failure
+  point found.
+- :func:`robustness_samples`: N = ⌈ln(1/δ)/ε⌉, the samples that, all without failure, give
+  P(failure) ≤ ε with confidence 1 − δ.
+
+:func:`evaluate_points` gives a sample's outputs: the compiled run's e_max, e_rms, peak
+current and peak voltage, and the worst coupled margins (disk, delay) of the digital loop
+about the start pose; an unstable loop has margins 0.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import ndtri
+
+from fracjoint.derive.errors import InputError, require
+
+from ..core.scenario import Scenario
+from .montecarlo import Distribution, assignments
+
+# output: (what it is, unit); margins are the worst over the loop-at-a-time and all-at-once
+OUTPUTS = {"e_max": ("largest tracking error", "rad"),
+           "e_rms": ("RMS tracking error", "rad"),
+           "i_max": ("peak armature current", "A"),
+           "u_max": ("peak applied voltage", "V"),
+           "disk_margin": ("coupled disk margin (digital loop, start pose)", ""),
+           "delay_margin": ("coupled delay margin (digital loop, start pose)", "s"),
+           "unstable": ("coupled digital loop unstable (1) or stable (0)", ""),
+           "diverged": ("the run diverged (1) or finished (0)", "")}
+SIMULATED = ("e_max", "e_rms", "i_max", "u_max", "diverged")
+MARGINS = ("disk_margin", "delay_margin", "unstable")
+CONTINUOUS = tuple(k for k in OUTPUTS if k not in ("unstable", "diverged"))
+P0 = 0.1  # subset simulation: the conditional probability of each level
+MAX_LEVELS = 20
+
+
+# --- events --------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Event:
+    """A failure: ``output > threshold``, ``output < threshold``, or a flag (``unstable``,
+    ``diverged``) being set."""
+
+    output: str
+    above: bool = True
+    threshold: float = 0.5
+
+    @property
+    def text(self) -> str:
+        if self.output in ("unstable", "diverged"):
+            return self.output
+        return f"{self.output}{'>' if self.above else '<'}{self.threshold:g}"
+
+    def severity(self, values: np.ndarray) -> np.ndarray:
+        """Signed distance into failure (> 0: failed); NaN (a run without a value) counts as
+        failed."""
+        v = np.asarray(values, float)
+        s = v - self.threshold if self.above else self.threshold - v
+        return np.where(np.isnan(s), np.inf, s)
+
+
+def parse_event(text: str, flag: str, continuous: bool = False) -> Event:
+    """``OUTPUT>VALUE``, ``OUTPUT<VALUE``, or ``unstable`` / ``diverged`` (not where the
+    estimator needs a continuous output)."""
+    text = text.strip()
+    names = CONTINUOUS if continuous else tuple(OUTPUTS)
+    if text in ("unstable", "diverged") and not continuous:
+        return Event(text)
+    m = re.fullmatch(r"([a-z_]+)\s*([<>])\s*(\S+)", text)
+    expected = ("OUTPUT>VALUE or OUTPUT<VALUE with OUTPUT one of " + ", ".join(CONTINUOUS)
+                + ("" if continuous else ", or unstable, diverged"))
+    if not m or m.group(1) not in CONTINUOUS:
+        raise InputError(flag, "event", expected, text)
+    try:
+        threshold = float(m.group(3))
+    except ValueError:
+        raise InputError(flag, "event", expected + " (VALUE a finite number)", text) from None
+    if not math.isfinite(threshold) or m.group(1) not in names:
+        raise InputError(flag, "event", expected, text)
+    return Event(m.group(1), m.group(2) == ">", threshold)
+
+
+# --- evaluating points ---------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Points:
+    """What a worker needs to evaluate points given in standard-normal coordinates."""
+
+    scenario: Scenario
+    distributions: tuple[Distribution, ...]
+    outputs: tuple[str, ...]
+
+    def values(self, z: Sequence[float]) -> tuple[float, ...]:
+        return tuple(float(d.from_normal(x)) for d, x in zip(self.distributions, z,
+                                                               strict=True))
+
+    def scenario_at(self, z: Sequence[float]) -> Scenario:
+        return self.scenario.updated(assignments(self.distributions, self.values(z)))
+
+
+def evaluate_points(points: Points, zs: list) -> list[dict[str, float]]:
+    """Batch task: the outputs asked for at each point (standard-normal coordinates)."""
+    return [evaluate(points.scenario_at(z), points.outputs) for z in zs]
+
+
+def evaluate(sc: Scenario, outputs: Sequence[str]) -> dict[str, float]:
+    """The outputs of one scenario (see :data:`OUTPUTS`); margins without a crossing are
+    infinite."""
+    row: dict[str, float] = {}
+    if any(k in SIMULATED for k in outputs):
+        from ..core.runs import run_result
+
+        r = run_result(full_recording(sc), "compiled")
+        m = r.metrics
+        row |= {"e_max": m["e_max"], "e_rms": m["e_rms"], "u_max": m["u_max"],
+                "i_max": float(np.max(np.abs(r.signals["i"]))) if r.signals["i"].size
+                else math.nan, "diverged": float(m["diverged"])}
+    if any(k in MARGINS for k in outputs):
+        from ..core.runs import start_pose
+        from .margins import coupled_loop, coupled_margins, worst
+
+        loop = coupled_loop(sc, start_pose(sc), digital=True)
+        unstable = loop.unstable_zeros() != 0
+        low = {} if unstable else worst(coupled_margins(loop))
+        row |= {"unstable": float(unstable),
+                **{key: 0.0 if unstable else math.inf if low[name] is None else low[name]
+                   for key, name in (("disk_margin", "disk"), ("delay_margin", "delay_s"))}}
+    return {k: row[k] for k in outputs}
+
+
+def full_recording(sc: Scenario) -> Scenario:
+    """``sc`` recording every sample (the peak current is read from the recording)."""
+    return sc if sc.table["simulation"]["record_every"] == 1 else \
+        sc.updated({"simulation.record_every": 1})
+
+
+# --- Sobol indices ---------------------------------------------------------------------------
+
+def _problem(names: Sequence[str]) -> dict:
+    return {"num_vars": len(names), "names": list(names), "bounds": [[0.0, 1.0]] * len(names)}
+
+
+def sobol_design(base: int, dims: int, seed: int) -> np.ndarray:
+    """Saltelli's design for first-order and total indices: ``base * (dims + 2)`` points in
+    standard-normal coordinates (a scrambled Sobol sequence mapped through Φ⁻¹); ``base`` a
+    power of two."""
+    sobol = require("SALib.sample.sobol", "uq")
+    unit = sobol.sample(_problem([f"x{i}" for i in range(dims)]), base,
+                        calc_second_order=False, scramble=True, seed=seed)
+    return ndtri(np.clip(unit, 1e-12, 1 - 1e-12))
+
+
+def sobol_indices(y: np.ndarray, names: Sequence[str], seed: int, resamples: int = 1000
+                  ) -> dict[str, dict]:
+    """First-order and total indices of one output over :func:`sobol_design`'s points, each
+    with its bootstrap 95% interval (estimate ± 1.96 bootstrap standard deviations)."""
+    analyze = require("SALib.analyze.sobol", "uq")
+    res = analyze.analyze(_problem(names), np.asarray(y, float), calc_second_order=False,
+                          num_resamples=resamples, conf_level=0.95, seed=seed)
+    out = {}
+    for i, name in enumerate(names):
+        s1, c1, st, ct = (float(res[k][i]) for k in ("S1", "S1_conf", "ST", "ST_conf"))
+        out[name] = {"S1": s1, "S1_ci95": [s1 - c1, s1 + c1], "ST": st,
+                     "ST_ci95": [st - ct, st + ct]}
+    return out
+
+
+# --- subset simulation ---------------------------------------------------------------------
+
+@dataclass
+class RareResult:
+    estimate: float
+    cov: float
+    runs: int
+    levels: list[float]  # the intermediate thresholds of the severity
+    design_point: np.ndarray | None  # the failure point nearest the origin (z)
+
+
+def _gamma(indicators: np.ndarray) -> float:
+    """Au and Beck's correlation factor γ of a level's estimate from its chains' failure
+    indicators (chains × steps)."""
+    steps = indicators.shape[1]
+    p = indicators.mean()
+    r0 = p * (1 - p)
+    if steps < 2 or r0 == 0:
+        return 0.0
+    gamma = 0.0
+    for tau in range(1, steps):
+        r = np.mean(indicators[:, :-tau] * indicators[:, tau:]) - p * p
+        gamma += 2 * (1 - tau / steps) * r / r0
+    return max(gamma, 0.0)
+
+
+def subset_simulation(severity: Callable[[np.ndarray], np.ndarray], dims: int, samples: int,
+                      seed: int, spread: float = 0.6, p0: float = P0,
+                      max_levels: int = MAX_LEVELS) -> RareResult:
+    """P(severity(z) > 0) for z standard normal in ``dims`` dimensions.
+
+    ``severity`` maps a batch of points (rows) to their severities. Each level keeps the
+    ``p0 * samples`` most severe points and grows a chain from each by conditional sampling
+    (z' = ρ z + √(1 − ρ²) ξ componentwise, ρ = √(1 − spread²), kept if it stays above the
+    level), so the chains stay in the conditional normal distribution. The coefficient of
+    variation is √(Σ δ_i²), δ_i² = (1 − p_i)/(p_i N) (1 + γ_i). The last level (the first
+    whose most severe ``p0`` share fails, or level ``max_levels``) counts the failures."""
+    rng = np.random.default_rng(seed)
+    seeds = max(1, round(p0 * samples))
+    steps = max(1, samples // seeds)
+    z = rng.standard_normal((samples, dims))
+    s = np.asarray(severity(z), float)
+    runs, chains = samples, None  # chains: the last level's indicators' layout (seeds, steps)
+    rho = math.sqrt(1 - spread**2)
+    estimate, var, levels = 1.0, 0.0, []
+    for _ in range(max_levels + 1):
+        order = np.argsort(-s, kind="stable")
+        level = 0.5 * (s[order[seeds - 1]] + s[order[seeds]]) if seeds < s.size else s.max()
+        final = level >= 0 or len(levels) == max_levels
+        hit = s > (0.0 if final else level)
+        p = hit.mean() if final else seeds / s.size
+        ind = hit.reshape(chains).astype(float) if chains else None
+        gamma = _gamma(ind) if ind is not None else 0.0
+        if p > 0:
+            var += (1 - p) / (p * s.size) * (1 + gamma)
+        estimate *= p
+        if final:
+            failed = np.flatnonzero(s > 0)
+            point = z[failed[np.argmin(np.sum(z[failed] ** 2, axis=1))]] if failed.size \
+                else None
+            cov = math.sqrt(var) if estimate > 0 else math.inf
+            return RareResult(estimate, cov, runs, levels, point)
+        levels.append(float(level))
+        cur_z, cur_s = z[order[:seeds]], s[order[:seeds]]
+        zs, ss = [cur_z], [cur_s]
+        for _ in range(steps - 1):
+            cand = rho * cur_z + spread * rng.standard_normal(cur_z.shape)
+            cand_s = np.asarray(severity(cand), float)
+            runs += seeds
+            keep = cand_s > level
+            cur_z = np.where(keep[:, None], cand, cur_z)
+            cur_s = np.where(keep, cand_s, cur_s)
+            zs.append(cur_z)
+            ss.append(cur_s)
+        z = np.stack(zs, axis=1).reshape(-1, dims)  # chain by chain
+        s = np.stack(ss, axis=1).reshape(-1)
+        chains = (seeds, steps)
+    raise AssertionError("unreachable")
+
+
+# --- randomised robustness -----------------------------------------------------------------
+
+def robustness_samples(epsilon: float, delta: float) -> int:
+    """N = ⌈ln(1/δ)/ε⌉: N samples without failure give P(failure) ≤ ε with confidence
+    1 − δ (as (1 − ε)^N ≤ e^{−εN} ≤ δ)."""
+    if not (0 < epsilon < 1 and 0 < delta < 1):
+        raise ValueError("need 0 < epsilon < 1 and 0 < delta < 1")
+    return math.ceil(math.log(1 / delta) / epsilon)
+
+
+def proven_epsilon(samples: int, delta: float) -> float:
+    """The ε that ``samples`` failure-free samples prove at confidence 1 − δ."""
+    return math.log(1 / delta) / samples

@@ -1,0 +1,242 @@
+"""`fracjoint montecarlo --sobol / --rare / --epsilon`: the sensitivity study, the rare-event
+estimate and the randomised-robustness statement, with their files.
+
+Each evaluates its points through the batch layer (local processes or a Dask cluster) in
+batches: the whole Saltelli design at once, one batch per step of the subset simulation's
+chains, the plain samples at once. Files are written atomically: ``sobol.json`` and
+``sobol.png``; ``rare.json`` and ``design_point.toml`` (a scenario that reproduces the most
+probable failure found); ``robustness.json``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from fracjoint.derive.errors import InputError
+
+from ..analysis import uq
+from ..analysis.montecarlo import Distribution, Study, assignments, proportion
+from ..core.batch import map_chunks
+from ..core.io import save_figure, toml_text, write_json, write_text
+from ..core.scenario import Scenario
+
+SOBOL_OUTPUTS = uq.CONTINUOUS
+RESAMPLES = 1000  # bootstrap resamples of the Sobol intervals
+DESIGN_POINT = "design_point.toml"
+
+Say = Callable[[str], None]
+
+
+class _Batches:
+    """Evaluates batches of points on the batch layer, counting the runs."""
+
+    def __init__(self, points: uq.Points, scheduler: str | None, workers: int | None,
+                 progress: bool):
+        self.points, self.scheduler, self.workers, self.progress = \
+            points, scheduler, workers, progress
+        self.runs = 0
+
+    def validate(self, zs: np.ndarray) -> None:
+        map_chunks(_validate_points, self.points, [tuple(z) for z in zs],
+                   scheduler=self.scheduler, workers=self.workers, progress=False)
+
+    def __call__(self, zs: np.ndarray) -> list[dict[str, float]]:
+        self.runs += len(zs)
+        return map_chunks(uq.evaluate_points, self.points, [tuple(z) for z in zs],
+                          scheduler=self.scheduler, workers=self.workers,
+                          progress=self.progress, unit="run",
+                          prepare=lambda: uq.evaluate_points(self.points, [tuple(zs[0])]))
+
+
+def _validate_points(points: uq.Points, zs: list) -> list[None]:
+    """Batch task: build every point's scenario (raises on the first the schema rejects)."""
+    for z in zs:
+        try:
+            points.scenario_at(z)
+        except InputError as exc:
+            kinds = "/".join(sorted({f"--{d.kind}" for d in points.distributions}))
+            raise InputError(f"{kinds} (values {points.values(z)})", exc.key, exc.expected,
+                             exc.got) from None
+    return [None] * len(zs)
+
+
+def _labels(dists: Sequence[Distribution]) -> list[str]:
+    return [d.label for d in dists]
+
+
+# --- Sobol indices ---------------------------------------------------------------------------
+
+def sobol_study(scenario: Scenario, dists: tuple[Distribution, ...], base: int, seed: int,
+                out: Path, scheduler: str | None = None, workers: int | None = None,
+                progress: bool = True, say: Say | None = None) -> dict:
+    """First-order and total Sobol indices of every output over the distributions; writes
+    ``sobol.json`` and ``sobol.png``. An output that is not finite at every point (a margin
+    without a crossing) or that does not vary is listed under ``skipped`` with the reason."""
+    say = say or (lambda text: None)
+    start = time.perf_counter()
+    z = uq.sobol_design(base, len(dists), seed)
+    batches = _Batches(uq.Points(scenario, dists, SOBOL_OUTPUTS), scheduler, workers, progress)
+    say(f"checking {len(z)} points")
+    batches.validate(z)
+    say(f"evaluating {len(z)} points ({base} x ({len(dists)} + 2), Saltelli's design)")
+    rows = batches(z)
+    names = _labels(dists)
+    outputs, skipped = {}, {}
+    for key in SOBOL_OUTPUTS:
+        y = np.array([r[key] for r in rows], float)
+        bad = int(np.sum(~np.isfinite(y)))
+        if bad:
+            skipped[key] = f"not finite at {bad} of {y.size} points"
+        elif np.ptp(y) == 0:
+            skipped[key] = "the same at every point"
+        else:
+            outputs[key] = uq.sobol_indices(y, names, seed, RESAMPLES)
+    report = {"samples": len(z), "base": base, "seed": seed,
+              "distributions": [d.to_json() for d in dists], "scenario": scenario.source,
+              "outputs": outputs, "skipped": skipped, "wall_s": time.perf_counter() - start}
+    out = Path(out)
+    plot_sobol(report, out / "sobol.png")
+    write_json(out / "sobol.json", report)
+    return report
+
+
+def plot_sobol(report: dict, path: Path) -> None:
+    """One panel per output: S1 and ST of each key, with their 95% intervals."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    outputs = report["outputs"]
+    names = [d["keys"] for d in report["distributions"]]
+    short = ["+".join(k.split(".")[-1] if k.count(".") < 2 else ".".join(k.split(".")[-2:])
+                      for k in keys) for keys in names]
+    cols = min(3, max(1, len(outputs)))
+    rows = max(1, math.ceil(len(outputs) / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols, 0.35 * len(short) * rows + 1.6),
+                             squeeze=False)
+    y = np.arange(len(short))
+    for ax, (out, idx) in zip(axes.ravel(), outputs.items(), strict=False):
+        for shift, key, color in ((-0.18, "S1", "#4c72b0"), (0.18, "ST", "#dd8452")):
+            est = np.array([idx[n][key] for n in idx])
+            ci = np.array([idx[n][key + "_ci95"] for n in idx])
+            ax.barh(y + shift, est, height=0.36, color=color, label=key,
+                    xerr=np.abs(ci.T - est), error_kw={"elinewidth": 0.8, "capsize": 2})
+        ax.set_yticks(y, short, fontsize=8)
+        ax.invert_yaxis()
+        ax.axvline(0, color="0.3", lw=0.6)
+        ax.set_title(f"{out}: {uq.OUTPUTS[out][0]}", fontsize=9)
+        ax.set_xlabel("Sobol index")
+    for ax in axes.ravel()[len(outputs):]:
+        ax.axis("off")
+    axes.ravel()[0].legend(fontsize=8)
+    fig.suptitle(f"Sobol indices, {report['samples']} runs (95% bootstrap intervals)",
+                 fontsize=10)
+    fig.tight_layout()
+    save_figure(path, fig)
+
+
+def sobol_text(report: dict) -> str:
+    """The indices as Markdown tables, one per output (README, terminal)."""
+    parts = []
+    for out, idx in report["outputs"].items():
+        rows = [f"**{out}** ({uq.OUTPUTS[out][0]}):", "",
+                "| key | S1 [95% CI] | ST [95% CI] |", "|---|---|---|"]
+        for name, v in idx.items():
+            rows.append(f"| `{name}` | {v['S1']:.3f} [{v['S1_ci95'][0]:.3f}, "
+                        f"{v['S1_ci95'][1]:.3f}] | {v['ST']:.3f} [{v['ST_ci95'][0]:.3f}, "
+                        f"{v['ST_ci95'][1]:.3f}] |")
+        parts.append("\n".join(rows))
+    parts += [f"**{k}**: skipped, {why}." for k, why in report["skipped"].items()]
+    return "\n\n".join(parts) + "\n"
+
+
+# --- rare events -----------------------------------------------------------------------------
+
+def rare_study(scenario: Scenario, dists: tuple[Distribution, ...], event: uq.Event,
+               samples: int, seed: int, out: Path, scheduler: str | None = None,
+               workers: int | None = None, progress: bool = True, say: Say | None = None
+               ) -> dict:
+    """P(event) by subset simulation with ``samples`` points per level; writes ``rare.json``
+    and, where a failure was found, ``design_point.toml``."""
+    say = say or (lambda text: None)
+    points = uq.Points(scenario, dists, (event.output,))
+    batches = _Batches(points, scheduler, workers, progress=False)
+
+    def severity(zs: np.ndarray) -> np.ndarray:
+        say(f"{batches.runs} runs so far; evaluating {len(zs)}")
+        return event.severity([r[event.output] for r in batches(zs)])
+
+    start = time.perf_counter()
+    result = uq.subset_simulation(severity, len(dists), samples, seed)
+    out = Path(out)
+    design, scenario_file = None, None
+    if result.design_point is not None:
+        values = points.values(result.design_point)
+        design = assignments(dists, values)
+        here = points.scenario_at(result.design_point)
+        write_text(out / DESIGN_POINT, scenario_text(
+            here, f"The most probable failure found by `fracjoint montecarlo --rare "
+            f"'{event.text}'` (seed {seed}): {event.output} = "
+            f"{uq.evaluate(here, (event.output,))[event.output]:.6g} here.\n"
+            f"Standard-normal distance from the median: "
+            f"{float(np.linalg.norm(result.design_point)):.4g}."))
+        scenario_file = DESIGN_POINT
+    report = {"event": event.text, "estimate": result.estimate, "cov": result.cov,
+              "runs": result.runs,
+              "method": f"subset simulation ({samples} samples per level, conditional "
+                        f"probability {uq.P0:g}, {len(result.levels) + 1} levels)",
+              "design_point": design, "scenario_file": scenario_file}
+    write_json(out / "rare.json", report)
+    return report | {"wall_s": time.perf_counter() - start}
+
+
+def scenario_text(scenario: Scenario, header: str) -> str:
+    """A complete scenario file of ``scenario`` (a relative model file made absolute)."""
+    table = {**scenario.table, "model": dict(scenario.table["model"])}
+    model = Path(table["model"]["file"])
+    if scenario.base is not None and not model.is_absolute() and \
+            (scenario.base / model).is_file():
+        table["model"]["file"] = str((scenario.base / model).resolve())
+    return toml_text(table, header)
+
+
+# --- randomised robustness -------------------------------------------------------------------
+
+def _evaluate_samples(shared: tuple[Study, tuple[str, ...]], indices: list[int]) -> list[dict]:
+    """Batch task: the outputs of the plain Monte Carlo samples ``indices``."""
+    study, outputs = shared
+    return [uq.evaluate(study.sample(i)[2], outputs) for i in indices]
+
+
+def robustness_study(study: Study, event: uq.Event, samples: int, delta: float,
+                     out: Path, scheduler: str | None = None, workers: int | None = None,
+                     progress: bool = True, say: Say | None = None) -> dict:
+    """``samples`` independent samples (the plain study's draws) checked for ``event``;
+    passed when none fails, which proves P(event) ≤ ln(1/δ)/samples with confidence 1 − δ.
+    Writes ``robustness.json``."""
+    say = say or (lambda text: None)
+    start = time.perf_counter()
+    say(f"evaluating {samples} samples for {event.text}")
+    rows = map_chunks(_evaluate_samples, (study, (event.output,)), list(range(samples)),
+                      scheduler=scheduler, workers=workers, progress=progress, unit="sample")
+    failed = [i for i, r in enumerate(rows) if event.severity([r[event.output]])[0] > 0]
+    epsilon = uq.proven_epsilon(samples, delta)
+    passed = not failed
+    statement = (f"no {event.text} in {samples} independent samples: P({event.text}) <= "
+                 f"{epsilon:.4g} with confidence {1 - delta:g}" if passed else
+                 f"{len(failed)} of {samples} samples have {event.text} (the first: sample "
+                 f"{failed[0]}): the design does not pass; P({event.text}) is estimated at "
+                 f"{len(failed) / samples:.4g}")
+    report = {"event": event.text, "epsilon": epsilon, "delta": delta, "samples": samples,
+              "failures": len(failed), "failed_samples": failed[:100], "passed": passed,
+              "p_event": proportion(len(failed), samples), "statement": statement,
+              "seed": study.seed, "distributions": [d.to_json() for d in study.distributions],
+              "scenario": study.scenario.source, "wall_s": time.perf_counter() - start}
+    write_json(Path(out) / "robustness.json", report)
+    return report
