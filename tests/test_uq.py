@@ -233,3 +233,24 @@ def test_distributions_map_standard_normal_coordinates():
     assert u.from_normal(z) == pytest.approx(0.5 + norm.cdf(z))
     assert n.from_normal(z) == pytest.approx(norm(0.1, 0.01).ppf(norm.cdf(z)))
     assert ln.from_normal(z) == pytest.approx(0.5 * np.exp(0.2 * z))
+
+
+@pytest.mark.slow
+@pytest.mark.needs_cc
+def test_rare_estimate_agrees_with_plain_monte_carlo_at_one_percent(tmp_path):
+    """e_max > 0.163 rad (the 99% quantile of the two-key study at T = 0.5 s): subset
+    simulation and 3000 plain samples agree within their intervals."""
+    from fracjoint.sim.analysis.montecarlo import Study
+    from fracjoint.sim.studies.uq import rare_study, robustness_study
+
+    sc = load_scenario(overrides=["simulation.T=0.5", 'operator.method="oustaloup"'])
+    dists = parse_distributions({"uniform": [KEYS[1]], "lognormal": [KEYS[3]]})
+    event = uq.parse_event("e_max>0.163", "--rare", continuous=True)
+    rare = rare_study(sc, dists, event, 500, 4, tmp_path / "rare", workers=2, progress=False)
+    plain = robustness_study(Study(sc, dists, 9), event, 3000, 0.05, tmp_path / "plain",
+                             workers=2, progress=False)
+    lo, hi = plain["p_event"]["ci95"]
+    assert 0.003 < plain["p_event"]["estimate"] < 0.03  # the event is at about 1e-2
+    est, cov = rare["estimate"], rare["cov"]
+    assert est * (1 - 2 * cov) <= hi and est * (1 + 2 * cov) >= lo, (est, cov, lo, hi)
+    assert rare["runs"] < 1500 and 0 < cov < 0.5

@@ -244,7 +244,7 @@ def subset_simulation(severity: Callable[[np.ndarray], np.ndarray], dims: int, s
             point = z[failed[np.argmin(np.sum(z[failed] ** 2, axis=1))]] if failed.size \
                 else None
             cov = math.sqrt(var) if estimate > 0 else math.inf
-            return RareResult(estimate, cov, runs, levels, point)
+            return RareResult(float(estimate), cov, runs, levels, point)
         levels.append(float(level))
         cur_z, cur_s = z[order[:seeds]], s[order[:seeds]]
         zs, ss = [cur_z], [cur_s]

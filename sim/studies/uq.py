@@ -3,10 +3,10 @@ estimate and the randomised-robustness statement, with their files.
 
 Each evaluates its points through the batch layer (local processes or a Dask cluster) in
 batches: the whole Saltelli design at once, one batch per step of the subset simulation's
-chains, the plain samples at once. Files are written atomically: ``sobol.json`` and
-``sobol.png``; ``rare.json`` and ``design_point.toml`` (a scenario that reproduces the most
-probable failure found); ``robustness.json``.
-"""
+chains, the plain samples at once. Files are written atomically: ``sobol.json``,
+``sobol.png`` and ``sobol_points.csv`` (every point's values and outputs); ``rare.json`` and
+``design_point.toml`` (a scenario that reproduces the most probable failure found);
+``robustness.json``."""
 
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ from fracjoint.derive.errors import InputError
 from ..analysis import uq
 from ..analysis.montecarlo import Distribution, Study, assignments, proportion
 from ..core.batch import map_chunks
-from ..core.io import save_figure, toml_text, write_json, write_text
+from ..core.io import save_figure, toml_text, write_csv, write_json, write_text
 from ..core.scenario import Scenario
 
 SOBOL_OUTPUTS = uq.CONTINUOUS
@@ -100,6 +100,10 @@ def sobol_study(scenario: Scenario, dists: tuple[Distribution, ...], base: int, 
               "distributions": [d.to_json() for d in dists], "scenario": scenario.source,
               "outputs": outputs, "skipped": skipped, "wall_s": time.perf_counter() - start}
     out = Path(out)
+    columns = {name: [v[i] for v in map(batches.points.values, z)]
+               for i, name in enumerate(names)}
+    write_csv(out / "sobol_points.csv", columns | {k: [r[k] for r in rows]
+                                                    for k in SOBOL_OUTPUTS})
     plot_sobol(report, out / "sobol.png")
     write_json(out / "sobol.json", report)
     return report
