@@ -312,8 +312,9 @@ def panda_bench_section(out: Path) -> str:
 
 def fmi_variables_section(out: Path) -> str:
     """Every FMU kind's variables for the paper scenario, from the list the export uses."""
-    from fracjoint.codegen.fmu import KINDS, variables, variables_table
+    from fracjoint.codegen.fmu import KINDS, variables_table
     from fracjoint.sim.core.scenario import load_scenario
+    from fracjoint.sim.studies.fmu import variables
 
     sc = load_scenario()
     blocks = []

@@ -1,8 +1,9 @@
 """The C ABI of the harness, described once.
 
-The ``fj_operator`` and ``fj_problem`` structs, the operator kinds and the columns of an
-output row are listed here; ``fracjoint generate`` writes them into ``fj_config.h`` and
-the ctypes binding of the compiled backend is built from the same lists. The library
+The ``fj_operator`` and ``fj_problem`` structs and the columns of an output row are listed
+here, the operator kinds in the operator registry (:data:`fracjoint.derive.methods.C_KINDS`);
+``fracjoint generate`` writes them into ``fj_config.h`` and the ctypes binding of the
+compiled backend is built from the same lists. The library
 exports ``sizeof`` and ``offsetof`` of both structs (``fj_abi_problem``,
 ``fj_abi_operator``) so that a test can hold the two sides together.
 """
@@ -15,9 +16,10 @@ from functools import cache
 
 from fracjoint.derive import layout
 from fracjoint.derive.kinematics import Circle
+from fracjoint.derive.methods import C_KINDS as OPERATOR_KINDS
 
-#: Operator kinds as the harness knows them (C enum ``FJ_GL``, ``FJ_FILTER``, ...).
-OPERATOR_KINDS = {"gl": 0, "filter": 1, "gl_full": 2, "gl_soe": 3}
+__all__ = ["OPERATOR_FIELDS", "OPERATOR_KINDS", "c_declarations", "ctypes_operator",
+           "ctypes_problem", "problem_fields", "trajectory_vector"]
 
 
 @dataclass(frozen=True)
@@ -30,8 +32,9 @@ class Field:
     count: int | None = None  # a fixed array of this many
 
 
+_KIND_NAMES = [f"FJ_{k.upper()}" for k in OPERATOR_KINDS]
 OPERATOR_FIELDS = (
-    Field("kind", "int", "FJ_GL, FJ_FILTER, FJ_GL_FULL or FJ_GL_SOE"),
+    Field("kind", "int", ", ".join(_KIND_NAMES[:-1]) + " or " + _KIND_NAMES[-1]),
     Field("rows", "int", "GL kinds: weights - 1; filter: number of states"),
     Field("terms", "int", "GL_FULL: direct block; GL_SOE: exponentials"),
     Field("c", "real*", "coefficients (see fj_operator.h)"),

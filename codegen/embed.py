@@ -29,8 +29,9 @@ import numpy as np
 from fracjoint.derive import layout
 from fracjoint.derive.controller import ACCEL_SOURCES, controller_core
 from fracjoint.derive.errors import EnvironmentFailure, InputError, require
-from fracjoint.derive.gl import block_memory_reals
+from fracjoint.derive.methods import c_memory_reals
 from fracjoint.derive.model import Model
+from fracjoint.derive.operators import CRecord
 
 from . import elf as elfmod
 from .abi import OPERATOR_KINDS
@@ -96,13 +97,13 @@ _CALL = re.compile(r"(?<![\w.])(" + "|".join(MATH_DOUBLE) + r")\(")
 
 def check_target(name: str) -> Target:
     if name not in TARGETS:
-        raise InputError("--target", "target", "one of " + ", ".join(TARGETS), name)
+        raise InputError(None, "target", "one of " + ", ".join(TARGETS), name)
     return TARGETS[name]
 
 
 def check_precision(name: str) -> str:
     if name not in PRECISIONS:
-        raise InputError("--precision", "precision", "one of " + ", ".join(PRECISIONS), name)
+        raise InputError(None, "precision", "one of " + ", ".join(PRECISIONS), name)
     return name
 
 
@@ -149,26 +150,6 @@ def _run(cmd: list[str], env: dict | None = None) -> str:
 # ---- the sources --------------------------------------------------------------------------
 
 @dataclass(frozen=True)
-class OperatorData:
-    """An operator as the C harness reads it (kind of ``abi.OPERATOR_KINDS``)."""
-
-    kind: str
-    rows: int
-    terms: int
-    coefficients: np.ndarray
-
-    def memory_reals(self, channels: int) -> int:
-        """``fj_operator_memory_size`` of this operator."""
-        if self.kind == "gl_full":
-            return block_memory_reals(self.rows + 1, channels, self.terms)
-        if self.kind == "gl_soe":
-            return (self.rows + self.terms) * channels
-        if self.kind == "filter":
-            return self.rows * channels
-        return self.rows * channels
-
-
-@dataclass(frozen=True)
 class ControllerData:
     """One controller for the embedded step: what fje_params.[ch] hold."""
 
@@ -177,8 +158,8 @@ class ControllerData:
     accel: str  # "exact" or "filtered"
     k: np.ndarray
     dt: float
-    outer: OperatorData
-    inner: OperatorData
+    outer: CRecord  # the operators as the C harness reads them
+    inner: CRecord
 
 
 def _literal(x: float, precision: str) -> str:
@@ -227,8 +208,8 @@ def params_sources(ctl: ControllerData, precision: str) -> dict[str, bytes]:
         " * written by `fracjoint embed`, do not edit. */",
         "#ifndef FJE_PARAMS_H", "#define FJE_PARAMS_H", "", '#include "fj_config.h"', "",
         f"#define FJE_DT {_literal(ctl.dt, precision)}",
-        f"#define FJE_MEM1 {ctl.outer.memory_reals(n)}L  /* reals of D^-lambda1's memory */",
-        f"#define FJE_MEM2 {ctl.inner.memory_reals(n)}L  /* reals of D^-lambda2's memory */",
+        f"#define FJE_MEM1 {c_memory_reals(ctl.outer, n)}L  /* reals of D^-lambda1's memory */",
+        f"#define FJE_MEM2 {c_memory_reals(ctl.inner, n)}L  /* reals of D^-lambda2's memory */",
         f"#define FJE_CONTROLLER fj_controller_{ctl.accel}", "",
         "extern const fj_operator fje_outer, fje_inner;",
         "extern const fj_real fje_k[FJ_NK];", "", "#endif", ""]
@@ -300,7 +281,7 @@ def build_firmware(ctl: ControllerData, target: Target, precision: str, out: Pat
     if obj.exists():
         shutil.rmtree(obj)
     obj.mkdir(parents=True)
-    state = sum(op.memory_reals(ctl.model.n) for op in (ctl.outer, ctl.inner))
+    state = sum(c_memory_reals(op, ctl.model.n) for op in (ctl.outer, ctl.inner))
     size = 4 if precision == "float" else 8
     ram = ram_bytes or max(128 * 1024, _round_up(state * size + 64 * 1024, 64 * 1024))
     (obj / "fje.ld").write_text((src / "fje.ld").read_text().replace("@FLASH@", "1024K")

@@ -11,13 +11,17 @@ parameter checks, stepping, saved states), and a thin layer per FMI version
 calls the generated model functions and the harness (``fj_closed_loop.h``,
 ``fj_operator.h``) unchanged.
 
-The archive is deterministic: entries in a fixed order with fixed timestamps and modes, the
-library compiled from relative paths with the strict flags, the GUID a hash of the contents.
+The export reads a plain description of the loop, :class:`LoopData`, which
+:mod:`fracjoint.sim.studies.fmu` builds from a scenario (as :mod:`.embed` reads its
+``ControllerData``). The archive is deterministic: entries in a fixed order with fixed
+timestamps and modes, the library compiled from relative paths with the strict flags, the
+GUID a hash of the contents.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import subprocess
 import tempfile
 import zipfile
@@ -30,12 +34,13 @@ import numpy as np
 
 from fracjoint.derive import layout
 from fracjoint.derive.dynamics import derive_plant
-from fracjoint.derive.errors import InputError
+from fracjoint.derive.errors import EnvironmentFailure, InputError, require
 from fracjoint.derive.gl import GL_BLOCK
-from fracjoint.derive.kinematics import Circle, rest_posture
+from fracjoint.derive.model import Model
+from fracjoint.derive.operators import CRecord
 
-from .abi import trajectory_vector
 from .build import HARNESS, HARNESS_DIR, PORTABLE, STRICT, compiler
+from .generate import default_generated_dir, generate
 
 KINDS = ("plant", "controller", "closed-loop")
 KIND_CODE = {"plant": 0, "controller": 1, "closed-loop": 2}
@@ -47,7 +52,6 @@ FMI_HEADERS = {2: ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.
 PLATFORM = {2: "linux64", 3: "x86_64-linux"}  # binaries/<platform>/ of each version
 EXTRA = "fj_fmu_extra"  # CasADi C of the static-equilibrium gravity term
 ZIP_TIME = (1980, 1, 1, 0, 0, 0)
-GL_METHODS = ("gl", "gl-short")
 
 #: SI unit and description of every block, by layout block name.
 UNITS = {
@@ -83,6 +87,29 @@ BOUNDS = {"gravity": (0, 2), "l": (0, 1), "lc": (0, 2), "m": (0, 1), "I": (0, 1)
           "dt": (0, 1), "radius": (0, 1), "period": (0, 1), "substep": (0, 1)}
 #: Result columns of a closed-loop run (sim.core.simulate.SIGNALS), in result.csv order.
 RESULT_SIGNALS = ("q", "q_d", "qdot", "theta", "thetadot", "i", "i_d", "i_e", "u", "v", "e")
+
+
+@dataclass(frozen=True)
+class LoopData:
+    """A scenario's closed loop as the FMU export reads it."""
+
+    model: Model
+    source: str  # the scenario file (named by errors)
+    p: np.ndarray  # plant parameters (the true plant)
+    k: np.ndarray  # controller parameters
+    x0: np.ndarray  # initial state
+    orders: tuple[float, float]  # (lambda1, lambda2) as used
+    dt: float
+    T: float
+    accel: str  # "exact" or "filtered"
+    method: str  # the operators' name ("integer" for the integer law)
+    weights_in_c: bool  # the FMU computes the GL weights from the (tunable) orders
+    outer: CRecord  # the operators as the C harness reads them
+    inner: CRecord
+    circle: bool  # the trajectory is a circle (else a joint path)
+    traj: tuple[float, ...]  # fj_problem.traj
+    q0_offset: np.ndarray
+    rest: np.ndarray  # rest posture of the numerical inverse kinematics
 
 
 @dataclass(frozen=True)
@@ -140,15 +167,12 @@ class Spec:
         raise KeyError(name)
 
 
-def variables(kind: str, scenario) -> Spec:
-    """The variables of the ``kind`` FMU of ``scenario`` (start values from it), with the
-    C constants that place them in the wrapper's array."""
+def variables(kind: str, loop: LoopData) -> Spec:
+    """The variables of the ``kind`` FMU of ``loop`` (start values from it), with the C
+    constants that place them in the wrapper's array."""
     if kind not in KINDS:
-        raise InputError("--kind", "kind", f"one of {', '.join(KINDS)}", kind)
-    from fracjoint.sim.core.closed_loop import build_closed_loop
-
-    loop = build_closed_loop(scenario)
-    model, n, sc = scenario.model, scenario.model.n, scenario
+        raise InputError(None, "kind", f"one of {', '.join(KINDS)}", kind)
+    model, n, sc = loop.model, loop.model.n, loop
     vs: list[Variable] = []
     offsets: dict[str, int] = {}
 
@@ -168,15 +192,15 @@ def variables(kind: str, scenario) -> Spec:
     if ctrl:
         group("FJ_FMU_VR_K", _block_vars(layout.controller_params(n), loop.k, "parameter",
                                          "tunable"))
-        lam1, lam2 = sc.controller.orders
-        order_note = "" if _gl(sc) else f" (fixed at export for {sc.operator.method})"
+        lam1, lam2 = sc.orders
+        order_note = "" if sc.weights_in_c else f" (fixed at export for {sc.method})"
         scalar("FJ_FMU_VR_LAMBDA1", "lambda1", lam1, "fixed", "1",
                "order of D^-lambda1 on e, in (0, 1]" + order_note)
         scalar("FJ_FMU_VR_LAMBDA2", "lambda2", lam2, "fixed", "1",
                "order of D^-lambda2 on i_e, in (0, 1]" + order_note)
         scalar("FJ_FMU_VR_DT", "dt", sc.dt, "fixed", "s", "controller sample (and RK4 step)")
     if kind == "closed-loop":
-        traj = trajectory_vector(sc)
+        traj = sc.traj
         group("FJ_FMU_VR_TRAJ", [
             Variable("center_x", "parameter", "fixed", "m", "circle centre, x", traj[0],
                      "center"),
@@ -243,34 +267,26 @@ def variables(kind: str, scenario) -> Spec:
         "FJ_FMU_NEXT": max(constants_next, 1),
         "FJ_FMU_P_K": p_lay.offset("K"), "FJ_FMU_P_KM": p_lay.offset("km"),
         "FJ_FMU_STOP": repr(float(sc.T)),
-        "FJ_FMU_ACCEL_FILTERED": int(sc.controller.accel == "filtered"),
-        "FJ_FMU_GL": int(_gl(sc)), "FJ_FMU_GL_FULL": int(_gl(sc) and sc.operator.method == "gl"),
+        "FJ_FMU_ACCEL_FILTERED": int(sc.accel == "filtered"),
+        "FJ_FMU_GL": int(sc.weights_in_c),
+        "FJ_FMU_GL_FULL": int(sc.weights_in_c and sc.outer.kind == "gl_full"),
         "FJ_FMU_GL_BLOCK": GL_BLOCK,
-        "FJ_FMU_WINDOW": loop.operators[0].coefficients.size if _gl(sc) else 0,
-        "FJ_FMU_METHOD": '"{}"'.format(sc.operator.method if sc.controller.kind != "integer"
-                                       else "integer"),
+        "FJ_FMU_WINDOW": sc.outer.coefficients.size if sc.weights_in_c else 0,
+        "FJ_FMU_METHOD": f'"{sc.method}"',
     }
-    rest = rest_posture(model, sc.rest)
+    rest = sc.rest
     tables = {"fj_fmu_z0": ("double", np.r_[rest, 0.0, 0.0, rest]
                             if n != 2 else np.zeros(layout.reference_state(n).size))}
-    if ctrl and not _gl(sc):
-        from fracjoint.sim.core.compiled import operator_fields
-
-        from .abi import OPERATOR_KINDS
-        for i, op in enumerate(loop.operators, start=1):
-            kind_name, rows, terms, c = operator_fields(op)
+    if ctrl and not sc.weights_in_c:
+        for i, op in enumerate((sc.outer, sc.inner), start=1):
+            kind_name, rows, terms, c = op
             constants.update({f"FJ_FMU_KIND{i}": f"FJ_{kind_name.upper()}",
                               f"FJ_FMU_ROWS{i}": rows, f"FJ_FMU_TERMS{i}": terms,
                               f"FJ_FMU_NC{i}": c.size})
-            assert kind_name in OPERATOR_KINDS
             tables[f"fj_fmu_c{i}"] = ("double", c)
     if kind == "closed-loop":
         tables["fj_fmu_out_source"] = ("int", [v.source for v in vs if v.causality == "output"])
     return Spec(kind, tuple(vs), offsets, constants, tables)
-
-
-def _gl(scenario) -> bool:
-    return scenario.controller.kind != "integer" and scenario.operator.method in GL_METHODS
 
 
 def _named(blocks, n, causality, variability, start, measured=False) -> list[Variable]:
@@ -348,8 +364,6 @@ def extra_sources(model) -> dict[str, bytes]:
 
 def fmi_headers() -> Path:
     """The FMI headers that FMPy ships (its ``c-code`` folder)."""
-    from fracjoint.derive.errors import require
-
     fmpy = require("fmpy", "fmu")
     return Path(fmpy.__file__).parent / "c-code"
 
@@ -394,7 +408,6 @@ def compile_library(files: dict[str, bytes], identifier: str, units: tuple[str, 
 def _run_in(folder: str, cmd: list[str]) -> None:
     proc = subprocess.run(cmd, cwd=folder, capture_output=True, text=True)
     if proc.returncode != 0:
-        from fracjoint.derive.errors import EnvironmentFailure
         raise EnvironmentFailure(f"the C compiler {cmd[0]} failed on the FMU sources",
                                  "check the compiler installation (and CC)",
                                  proc.stderr.strip()[-2000:])
@@ -420,7 +433,8 @@ def _variable(vr: int, v: Variable) -> tuple[str, str]:
             f"description={quoteattr(v.description)}", f'unit="{v.unit}"{mn}{start}')
 
 
-def model_description(spec: Spec, identifier: str, guid: str, scenario, fmi: int = 2) -> str:
+def model_description(spec: Spec, identifier: str, guid: str, loop: LoopData, fmi: int = 2
+                      ) -> str:
     """``modelDescription.xml`` (FMI ``fmi``.0, Co-Simulation) from :func:`variables`."""
     three = fmi == 3
     s = "S" if three else "s"  # FMI 3 spells FMUState, FMI 2 FMUstate
@@ -446,8 +460,8 @@ def model_description(spec: Spec, identifier: str, guid: str, scenario, fmi: int
     lines += ["  </UnitDefinitions>", "  <LogCategories>",
               '    <Category name="logStatusError" description="errors"/>',
               "  </LogCategories>",
-              f'  <DefaultExperiment startTime="0.0" stopTime="{float(scenario.T)!r}" '
-              f'stepSize="{float(scenario.dt)!r}"/>', "  <ModelVariables>"]
+              f'  <DefaultExperiment startTime="0.0" stopTime="{float(loop.T)!r}" '
+              f'stepSize="{float(loop.dt)!r}"/>', "  <ModelVariables>"]
     for vr, v in enumerate(spec.variables):
         variable, real = _variable(vr, v)
         if three:
@@ -485,37 +499,33 @@ def build_description(identifier: str, units: tuple[str, ...]) -> str:
 
 # ------------------------------------------------------------------------------ export
 
-def export_fmu(kind: str, scenario, out: Path, fmi: int = 2) -> Path:
-    """Write the ``kind`` FMU (FMI ``fmi``.0) of ``scenario`` to ``out`` (a deterministic
-    zip)."""
-    from fracjoint.derive.errors import require
-
+def export_fmu(kind: str, loop: LoopData, out: Path, fmi: int = 2) -> Path:
+    """Write the ``kind`` FMU (FMI ``fmi``.0) of ``loop`` to ``out`` (a deterministic zip)."""
     require("fmpy", "fmu")
     if fmi not in FMI_VERSIONS:
-        raise InputError("--fmi", "fmi", " or ".join(map(str, FMI_VERSIONS)), fmi)
+        raise InputError(None, "fmi", " or ".join(map(str, FMI_VERSIONS)), fmi)
     out = Path(out)
     if out.suffix != ".fmu":
-        raise InputError("--out", "out", "a file name ending in .fmu", str(out))
-    if scenario.model.structure.kind != "planar":
-        raise InputError(scenario.source, "model.file", "a planar model (FMU export of "
-                         "spatial, URDF models is not supported yet)", scenario.model.name)
-    if kind == "closed-loop" and not isinstance(scenario.trajectory, Circle):
-        raise InputError(scenario.source, "trajectory.kind", "'circle' for a closed-loop FMU "
+        raise InputError(None, "out", "a file name ending in .fmu", str(out))
+    if loop.model.structure.kind != "planar":
+        raise InputError(loop.source, "model.file", "a planar model (FMU export of "
+                         "spatial, URDF models is not supported yet)", loop.model.name)
+    if kind == "closed-loop" and not loop.circle:
+        raise InputError(loop.source, "trajectory.kind", "'circle' for a closed-loop FMU "
                          "(it computes the circle's reference itself)", "joint")
-    spec = variables(kind, scenario)
+    spec = variables(kind, loop)
     identifier = "fracjoint_" + kind.replace("-", "_")
-    generated = generated_dir(scenario.model)
-    draft = sources(spec, generated, "{00000000-0000-0000-0000-000000000000}", scenario.model,
-                    fmi)
+    generated = generated_dir(loop.model)
+    draft = sources(spec, generated, "{00000000-0000-0000-0000-000000000000}", loop.model, fmi)
     h = hashlib.sha256()
     for name in sorted(draft):
         h.update(name.encode() + b"\0" + draft[name] + b"\0")
     d = h.hexdigest()
     guid = "{" + f"{d[:8]}-{d[8:12]}-{d[12:16]}-{d[16:20]}-{d[20:32]}" + "}"
-    files = sources(spec, generated, guid, scenario.model, fmi)
+    files = sources(spec, generated, guid, loop.model, fmi)
     units = c_units(fmi)
     library = compile_library(files, identifier, units)
-    entries = {"modelDescription.xml": model_description(spec, identifier, guid, scenario,
+    entries = {"modelDescription.xml": model_description(spec, identifier, guid, loop,
                                                          fmi).encode(),
                f"binaries/{PLATFORM[fmi]}/{identifier}.so": library}
     entries.update({f"sources/{name}": data for name, data in files.items()})
@@ -536,10 +546,6 @@ def export_fmu(kind: str, scenario, out: Path, fmi: int = 2) -> Path:
 
 def generated_dir(model) -> Path:
     """Generated sources of the model's structure: the packaged ones for two links."""
-    import json
-
-    from .generate import default_generated_dir, generate
-
     packaged = default_generated_dir()
     if json.loads((packaged / "manifest.json").read_text())["model"]["links"] == model.n:
         return packaged

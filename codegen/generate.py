@@ -23,9 +23,10 @@ from pathlib import Path
 import casadi as ca
 
 from fracjoint.derive import layout
+from fracjoint.derive.gl import GL_BLOCK, block_memory_reals
+from fracjoint.derive.methods import footprint_operators
 from fracjoint.derive.model import Model
-from fracjoint.derive.operators import FilterOperator, OperatorSpec, make_operator
-from fracjoint.derive.rational import METHODS
+from fracjoint.derive.operators import OperatorSpec
 
 from .abi import c_declarations
 from .functions import model_functions
@@ -111,20 +112,11 @@ def _footprint(n: int, precision: str) -> dict:
     and M exponential states per joint whatever the length of the run, and full-memory GL
     the whole run's inputs, future history terms and FFT work (block convolution).
     """
-    from fracjoint.derive.gl import GL_BLOCK, block_memory_reals
-
     size = 8 if precision == "double" else 4
     spec = OperatorSpec()
-    operators = {m: make_operator(-0.5, 1e-3, OperatorSpec(method=m), 2) for m in METHODS}
-    operators["integrator"] = FilterOperator.integrator(1e-3)
     per_operator = {m: {"states": op.memory_rows, "memory": n * op.memory_rows * size,
                         "coefficients": op.coefficients.size * size}
-                    for m, op in operators.items()}
-    for horizon in (10.0, 1e4):
-        soe = make_operator(-0.5, 1e-3, OperatorSpec(method="gl-soe", horizon=horizon), 2)
-        per_operator[f"gl-soe, horizon {horizon:g} s"] = {
-            "states": soe.memory_rows, "memory": n * soe.memory_rows * size,
-            "coefficients": soe.coefficients.size * size}
+                    for m, op in footprint_operators().items()}
     full = {f"{T:g} s": {"samples": round(T / 1e-3) + 1, "memory": block_memory_reals(
         round(T / 1e-3) + 1, n, GL_BLOCK) * size, "coefficients": (round(T / 1e-3) + 1) * size}
         for T in (10.0, 1e3)}

@@ -18,23 +18,14 @@ so one generated step serves every order α and step h.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import casadi as ca
 import numpy as np
 
-from .gl import BlockConvolution, GLStream, gl_apply, gl_weights
-from .rational import (
-    DISCRETIZATIONS,
-    METHODS,
-    Modal,
-    RationalApprox,
-    StateSpace,
-    rational_approx,
-)
-from .soe import ExpSum, fit_tail
-
-OPERATOR_METHODS = ("gl", "gl-short", "gl-soe", *METHODS)
-SOE_WINDOW = 8  # exact weights w_0 .. w_7 of gl-soe
+from .gl import GL_BLOCK, BlockConvolution, GLStream, gl_apply, gl_weights
+from .rational import Modal, RationalApprox, StateSpace
+from .soe import ExpSum
 
 
 @dataclass(frozen=True)
@@ -48,6 +39,16 @@ class OperatorSpec:
     discretization: str = "tustin"  # rational methods: tustin (prewarped) or zoh
     tolerance: float = 1e-6  # gl-soe: error relative to Σ|w_j| max|u|
     horizon: float | None = None  # gl-soe: seconds the bound holds for (None: the run)
+
+
+class CRecord(NamedTuple):
+    """An operator as the C harness's ``fj_operator`` holds it (kind: a name of
+    :data:`fracjoint.derive.methods.C_KINDS`)."""
+
+    kind: str
+    rows: int
+    terms: int
+    coefficients: np.ndarray
 
 
 class SampledOperator:
@@ -75,6 +76,10 @@ class SampledOperator:
 
     def update_expression(self, mem, u, c):
         """The next memory matrix after input column ``u``."""
+        raise NotImplementedError
+
+    def c_record(self) -> CRecord:
+        """The operator as the C harness reads it."""
         raise NotImplementedError
 
     def step_expression(self, mem, u, c):
@@ -149,6 +154,12 @@ class GLOperator(SampledOperator):
 
     def update_expression(self, mem, u, c):
         return ca.vertcat(u.T, mem[:-1, :])
+
+    def c_record(self) -> CRecord:
+        """``FJ_GL_FULL`` (block convolution) for full memory, else ``FJ_GL`` (a ring)."""
+        c = np.ascontiguousarray(self.coefficients, dtype=float)
+        return CRecord("gl_full", self.memory_rows, GL_BLOCK, c) if self.full else \
+            CRecord("gl", self.memory_rows, 0, c)
 
     def apply(self, u: np.ndarray) -> np.ndarray:
         """D^α of the samples ``u`` by FFT convolution (same sum as the step, faster)."""
@@ -262,6 +273,11 @@ class SOEOperator(SampledOperator):
         states = ca.repmat(r, 1, channels) * mem[W - 1:, :] + ca.repmat(mem[W - 2, :], M, 1)
         return ca.vertcat(shifted, states)
 
+    def c_record(self) -> CRecord:
+        """``FJ_GL_SOE``: the W - 1 inputs' ring and M exponential states."""
+        return CRecord("gl_soe", self.window - 1, self.terms,
+                       np.ascontiguousarray(self.coefficients, dtype=float))
+
     def apply(self, u: np.ndarray) -> np.ndarray:
         """The same output, vectorised: an FIR window plus M first-order recursions."""
         from scipy import signal  # here, not at import: scipy.signal costs a second
@@ -332,6 +348,11 @@ class FilterOperator(SampledOperator):
         """
         return cls(Modal(np.zeros(1), np.array([h]), np.ones(1), h), -1.0, h, "integrator")
 
+    def c_record(self) -> CRecord:
+        """``FJ_FILTER``: one state per pole."""
+        return CRecord("filter", self.memory_rows, 0,
+                       np.ascontiguousarray(self.coefficients, dtype=float))
+
     def _parts(self, c):
         r = self.memory_rows
         return c[:r], c[r:2 * r], c[2 * r:3 * r].T, c[3 * r]
@@ -353,25 +374,3 @@ class FilterOperator(SampledOperator):
         zm1 = np.expm1(1j * np.asarray(w) * self.h)[:, None]
         m = self.modal
         return m.d + np.sum(m.c * m.b / (zm1 - m.delta), axis=1)
-
-
-def make_operator(alpha: float, h: float, spec: OperatorSpec, horizon: int) -> SampledOperator:
-    """The sampled D^α of ``spec`` for step ``h`` over a run of ``horizon`` samples.
-
-    ``gl-soe`` is fitted over ``spec.horizon`` seconds when given, else over the run.
-    """
-    if spec.method == "gl":
-        return GLOperator(alpha, h, max(horizon, 2), full=True)
-    if spec.method == "gl-short":
-        window = min(horizon, round(min(spec.memory / h, horizon)) + 1)  # memory may be huge
-        return GLOperator(alpha, h, max(2, window), full=False)
-    if spec.method == "gl-soe":
-        samples = horizon if spec.horizon is None else round(spec.horizon / h) + 1
-        return SOEOperator(alpha, h, fit_tail(float(alpha), SOE_WINDOW, max(samples, 2),
-                                              float(spec.tolerance)))
-    if spec.method in METHODS:
-        if spec.discretization not in DISCRETIZATIONS:
-            raise ValueError(f"discretization must be one of {DISCRETIZATIONS}")
-        return FilterOperator.rational(rational_approx(spec.method, alpha, spec.band,
-                                                       spec.order), h, spec.discretization)
-    raise ValueError(f"method must be one of {OPERATOR_METHODS}")

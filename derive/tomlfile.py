@@ -15,7 +15,8 @@ else:  # pragma: no cover - exercised on Python 3.10 only
 
 from .errors import InputError
 
-__all__ = ["check_keys", "number", "number_list", "read_toml", "tomllib"]
+__all__ = ["check_keys", "is_finite", "is_positive", "number", "number_list", "read_toml",
+           "tomllib"]
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:
@@ -47,6 +48,16 @@ def check_keys(
         allowed = ", ".join(sorted(required | optional))
         raise InputError(source, _join(prefix, unknown[0]), f"a known key (one of {allowed})")
     return table
+
+
+def is_finite(v: object) -> bool:
+    """Whether ``v`` is a finite TOML number (an integer or a float, not a boolean)."""
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def is_positive(v: object) -> bool:
+    """Whether ``v`` is a finite positive TOML number."""
+    return is_finite(v) and v > 0
 
 
 def number(source: object, key: str, value: object, rule: str = "any") -> float:

@@ -15,9 +15,10 @@ from fracjoint.codegen.abi import OPERATOR_KINDS, ctypes_operator
 from fracjoint.codegen.build import build, build_digest, find_build
 from fracjoint.derive import load_model, packaged_model_path
 from fracjoint.derive.gl import GL_BLOCK, block_memory_reals, gl_direct, gl_weights
-from fracjoint.derive.operators import OperatorSpec, make_operator
+from fracjoint.derive.methods import make_operator, operator_fields
+from fracjoint.derive.operators import OperatorSpec
 from fracjoint.sim.cli import main
-from fracjoint.sim.core.compiled import library_for, load_library, operator_fields
+from fracjoint.sim.core.compiled import library_for, load_library
 from fracjoint.sim.core.scenario import load_scenario
 from fracjoint.sim.core.simulate import simulate
 

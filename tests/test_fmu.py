@@ -35,7 +35,7 @@ def _fmpy():
 def fmus(tmp_path_factory):
     """One FMU of each kind and FMI version for the paper scenario (T shortened to 2 s)."""
     _fmpy()
-    from fracjoint.codegen.fmu import export_fmu
+    from fracjoint.sim.studies.fmu import export_fmu
 
     folder = tmp_path_factory.mktemp("fmu")
     sc = load_scenario(None, ["simulation.T=2.0"])
@@ -264,7 +264,7 @@ def test_every_function_of_the_standard_is_exported(fmus, tmp_path, fmi):
 
 @pytest.mark.parametrize("fmi", VERSIONS)
 def test_fmu_archive_is_deterministic(fmus, tmp_path, fmi):
-    from fracjoint.codegen.fmu import export_fmu
+    from fracjoint.sim.studies.fmu import export_fmu
 
     sc, paths = fmus
     again = export_fmu("closed-loop", sc, tmp_path / "again.fmu", fmi)

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from fracjoint.derive.operators import FilterOperator, OperatorSpec, make_operator
+from fracjoint.derive.methods import make_operator
+from fracjoint.derive.operators import FilterOperator, OperatorSpec
 from fracjoint.derive.rational import (
     METHODS,
     oustaloup_coefficients,

@@ -12,7 +12,9 @@ from ..core.scenario import load_scenario
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from fracjoint.codegen.fmu import FMI_VERSIONS, export_fmu
+    from fracjoint.codegen.fmu import FMI_VERSIONS
+
+    from ..studies.fmu import export_fmu  # the closed loop loads CasADi
 
     if args.fmi not in FMI_VERSIONS:
         raise InputError("--fmi", "fmi", " or ".join(map(str, FMI_VERSIONS)), args.fmi)

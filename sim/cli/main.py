@@ -139,12 +139,13 @@ def _cmd_operator(args: argparse.Namespace) -> int:
     from dataclasses import replace
     from pathlib import Path
 
-    from fracjoint.derive.operators import OPERATOR_METHODS, OperatorSpec
+    from fracjoint.derive.methods import METHODS
+    from fracjoint.derive.operators import OperatorSpec
 
     from ..core.io import write_text
     from ..studies import operator_report as rep
 
-    methods = list(OPERATOR_METHODS) if args.method == "all" else [args.method]
+    methods = list(METHODS) if args.method == "all" else [args.method]
     spec = OperatorSpec(memory=args.memory, band=tuple(args.band), order=args.order,
                         discretization=args.discretization)
     cases = [rep.OperatorCase(m, a, replace(spec, method=m), args.dt, args.T, args.K)
@@ -165,7 +166,8 @@ def _cmd_operator(args: argparse.Namespace) -> int:
 
 
 def _add_operator(sub: argparse._SubParsersAction, scenario_options) -> Handler:
-    from fracjoint.derive.operators import OPERATOR_METHODS, OperatorSpec
+    from fracjoint.derive.methods import METHODS
+    from fracjoint.derive.operators import OperatorSpec
     from fracjoint.derive.rational import DISCRETIZATIONS
 
     spec = OperatorSpec()
@@ -175,7 +177,7 @@ def _add_operator(sub: argparse._SubParsersAction, scenario_options) -> Handler:
         "its Mittag-Leffler closed form, and the frequency response against (jw)^alpha. Writes "
         "step.csv, relax.csv, bode.csv, their PNG plots and summary.md to --out (one subfolder "
         "per case when several methods or orders are given).")
-    p.add_argument("--method", required=True, choices=[*OPERATOR_METHODS, "all"])
+    p.add_argument("--method", required=True, choices=[*METHODS, "all"])
     p.add_argument("--alpha", required=True, type=float, nargs="+", metavar="A",
                    help="order(s) alpha; the controller's integrals are alpha = -lambda")
     p.add_argument("--band", type=float, nargs=2, default=list(spec.band), metavar=("LO", "HI"),
@@ -183,7 +185,8 @@ def _add_operator(sub: argparse._SubParsersAction, scenario_options) -> Handler:
     p.add_argument("--order", type=int, default=spec.order, metavar="N",
                    help="rational methods: 2N+1 pole/zero pairs (default %(default)s)")
     p.add_argument("--memory", type=float, default=spec.memory, metavar="SEC",
-                   help="gl-short: memory length in seconds (default %(default)s)")
+                   help=", ".join(m for m, d in METHODS.items() if "memory" in d.keys)
+                   + ": memory length in seconds (default %(default)s)")
     p.add_argument("--discretization", choices=DISCRETIZATIONS, default=spec.discretization,
                    help="rational methods: tustin (prewarped at the band centre) or zoh "
                    "(default %(default)s)")
@@ -473,6 +476,14 @@ def _quiet_stdout() -> None:
         pass
 
 
+def _flagged(exc, args: argparse.Namespace):
+    """A library error naming one of the command's arguments (and no file), as naming its
+    flag: the library speaks of ``kind``, the command line of ``--kind``."""
+    if exc.source is None and exc.key in vars(args):
+        return type(exc)("--" + exc.key.replace("_", "-"), exc.key, exc.expected, exc.got)
+    return exc
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the exit code (the console script exits with it)."""
     argv = sys.argv[1:] if argv is None else list(argv)
@@ -492,7 +503,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             sys.stdout.flush()  # a broken pipe shows here, not at exit
             return code
         except InputError as exc:
-            print(f"fracjoint {args.command}: error: {exc}", file=sys.stderr)
+            print(f"fracjoint {args.command}: error: {_flagged(exc, args)}", file=sys.stderr)
             return 2
         except EnvironmentFailure as exc:
             print(f"fracjoint {args.command}: environment: {exc}", file=sys.stderr)

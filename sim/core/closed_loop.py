@@ -20,18 +20,11 @@ from fracjoint.derive.controller import Controller, build_controller
 from fracjoint.derive.dynamics import derive_plant, rk4_step
 from fracjoint.derive.errors import InputError
 from fracjoint.derive.gl import BlockConvolution
-from fracjoint.derive.operators import (
-    FilterOperator,
-    SampledOperator,
-    StreamedHistory,
-    make_operator,
-)
+from fracjoint.derive.methods import make_operator
+from fracjoint.derive.operators import FilterOperator, SampledOperator, StreamedHistory
 
+from .resources import CHUNK, REFERENCE_BYTES, REFERENCE_CHUNK, check_resources, reference_bytes
 from .scenario import Scenario
-
-CHUNK = 4096  # samples per chunk of a run
-REFERENCE_CHUNK = 65536  # samples per evaluation of the reference
-REFERENCE_BYTES = 256 * 2**20  # the whole run's reference is kept up to this size
 
 
 @dataclass(frozen=True)
@@ -41,11 +34,6 @@ class Reference:
     first: int
     q: np.ndarray
     x: np.ndarray
-
-
-def reference_bytes(scenario: Scenario) -> int:
-    """Bytes of the whole run's reference table (q and x)."""
-    return (scenario.steps + 1) * (scenario.model.n + scenario.model.structure.task_dim) * 8
 
 
 def reference_chunks(scenario: Scenario, size: int = REFERENCE_CHUNK) -> Iterator[Reference]:
@@ -249,8 +237,6 @@ def build_closed_loop(scenario: Scenario) -> ClosedLoop:
 
     A run too large for this machine is refused first (:func:`.resources.check_resources`).
     """
-    from .resources import check_resources  # it sizes what is built here
-
     check_resources(scenario)
     model, ctrl = scenario.model, scenario.controller
     n = model.n

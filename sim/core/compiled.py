@@ -35,12 +35,12 @@ from fracjoint.codegen.build import (
 from fracjoint.codegen.generate import default_generated_dir
 from fracjoint.derive import layout
 from fracjoint.derive.errors import InputError
-from fracjoint.derive.gl import GL_BLOCK
 from fracjoint.derive.kinematics import Circle, rest_posture
-from fracjoint.derive.operators import GLOperator, SampledOperator, SOEOperator
+from fracjoint.derive.methods import operator_fields
 
-from .closed_loop import CHUNK, ClosedLoop, Trace, hold_voltage
+from .closed_loop import ClosedLoop, Trace, hold_voltage
 from .record import STATS, Recording, progress_bar, recorded_rows, recorded_samples
+from .resources import CHUNK
 
 _real_p = ctypes.POINTER(ctypes.c_double)
 METRICS = (*STATS, "diverged", "finished")  # fj_metrics, in order (FJ_METRIC_NAMES)
@@ -77,11 +77,11 @@ def library_for(structure: layout.Structure | int) -> Build:
         return found
     found, what = find_build(s), f"{s.n} {s.kind} joints"
     if found is None:
-        raise InputError("--backend compiled", "model", f"a build for {what}: run "
+        raise InputError(cache_dir(), "model", f"a build for {what}: run "
                          "`fracjoint generate --model FILE --out DIR` and `fracjoint build "
                          "--generated DIR` first", f"no build in the cache for {what}")
     if not abi_matches(found):
-        raise InputError("--backend compiled", "model", f"a build for {what} made by this "
+        raise InputError(cache_dir(), "model", f"a build for {what} made by this "
                          "fracjoint: run `fracjoint generate --model FILE --out DIR` and "
                          "`fracjoint build --generated DIR` again", f"{found.library} has "
                          "another ABI")
@@ -101,17 +101,6 @@ def abi_matches(b: Build) -> bool:
                 getattr(struct, f.name).offset for f in fields]:
             return False
     return True
-
-
-def operator_fields(op: SampledOperator) -> tuple[str, int, int, np.ndarray]:
-    """(kind, rows, terms, coefficients) of an operator as the C harness reads them."""
-    c = np.ascontiguousarray(op.coefficients, dtype=float)
-    if isinstance(op, GLOperator):
-        return ("gl_full", op.memory_rows, GL_BLOCK, c) if op.full else \
-            ("gl", op.memory_rows, 0, c)
-    if isinstance(op, SOEOperator):
-        return "gl_soe", op.window - 1, op.terms, c
-    return "filter", op.memory_rows, 0, c
 
 
 class _Problem:

@@ -15,13 +15,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from fracjoint.derive.errors import InputError
-from fracjoint.derive.gl import block_memory_reals
-from fracjoint.derive.operators import SOE_WINDOW
+from fracjoint.derive.methods import METHODS
 
-from .closed_loop import CHUNK, REFERENCE_BYTES, REFERENCE_CHUNK, reference_bytes
 from .record import IN_MEMORY_BYTES, recorded_rows, recording_bytes, row_width
 from .scenario import Scenario
 
+CHUNK = 4096  # samples per chunk of a run
+REFERENCE_CHUNK = 65536  # samples per evaluation of the reference
+REFERENCE_BYTES = 256 * 2**20  # the whole run's reference is kept up to this size
 MEMORY_FRACTION = 0.8  # of what the system reports available
 C_INT_MAX = 2**31 - 1  # fj_operator.rows is an int
 
@@ -41,23 +42,22 @@ class Need:
         return self.operators + self.reference + self.recording + self.scratch
 
 
+def reference_bytes(scenario: Scenario) -> int:
+    """Bytes of the whole run's reference table (q and x)."""
+    return (scenario.steps + 1) * (scenario.model.n + scenario.model.structure.task_dim) * 8
+
+
 def record_every(scenario: Scenario) -> int:
     return int(scenario.value("simulation.record_every") or 1)
 
 
 def operator_bytes(scenario: Scenario) -> int:
     """Both operators' memory and coefficients, the larger of the two backends' figures."""
-    n, samples, spec = scenario.model.n, scenario.steps + 1, scenario.operator
+    spec = scenario.operator
     if scenario.controller.kind == "integer":
         return 0
-    if spec.method == "gl":  # weights (and their transients), block convolution
-        return 2 * 8 * (4 * samples + block_memory_reals(samples, n))
-    if spec.method == "gl-short":
-        window = min(samples, round(min(spec.memory / scenario.dt, samples)) + 1)  # may be huge
-        return 2 * 8 * (4 * window + n * window)
-    if spec.method == "gl-soe":
-        return 2 * 8 * (4 * 4096 + (SOE_WINDOW + 80) * (n + 2))
-    return 2 * 8 * (2 * spec.order + 3) ** 2 * 4
+    return 2 * METHODS[spec.method].memory_bytes(spec, scenario.steps + 1, scenario.dt,
+                                                 scenario.model.n)
 
 
 def run_need(scenario: Scenario) -> Need:
@@ -112,21 +112,23 @@ def check_resources(scenario: Scenario, spill_dir: str | None = None) -> Need:
     """Raise :class:`InputError` unless the run's memory and disk needs can be met."""
     need = run_need(scenario)
     source, method = scenario.source, scenario.operator.method
+    alternative = METHODS[method].fixed_memory_alternative
     avail = available_memory()
     if avail is not None and need.memory > MEMORY_FRACTION * avail:
         what = (f"the {method} operators' history {_bytes(need.operators)}"
                 if need.operators >= need.memory / 2 else
                 f"operators {_bytes(need.operators)}, recording {_bytes(need.recording)}")
-        hint = ("; a fixed-memory full history is operator.method = \"gl-soe\""
-                if method == "gl" else "")
+        hint = (f"; a fixed-memory full history is operator.method = \"{alternative}\""
+                if alternative else "")
         raise InputError(source, "simulation.T", f"a run that fits in memory: {scenario.steps:.4g} "
                          f"steps need {_bytes(need.memory)} ({what}) and "
                          f"{_bytes(MEMORY_FRACTION * avail)} can be had; shorten the run "
                          f"or lengthen simulation.dt{hint}", scenario.T)
-    if method == "gl" and scenario.controller.kind != "integer" and scenario.steps >= C_INT_MAX:
-        raise InputError(source, "simulation.T", f"a full-memory gl run of fewer than {C_INT_MAX} "
-                         f"samples (this is {scenario.steps + 1}); use operator.method = "
-                         "\"gl-soe\" for a fixed-memory full history", scenario.T)
+    if alternative and scenario.controller.kind != "integer" and scenario.steps >= C_INT_MAX:
+        raise InputError(source, "simulation.T", f"a full-memory {method} run of fewer than "
+                         f"{C_INT_MAX} samples (this is {scenario.steps + 1}); use "
+                         f"operator.method = \"{alternative}\" for a fixed-memory full history",
+                         scenario.T)
     if need.spill:
         folder = spill_dir or tempfile.gettempdir()
         free = free_disk(folder)

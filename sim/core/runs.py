@@ -23,7 +23,6 @@ from fracjoint.derive.errors import InputError
 from fracjoint.derive.operators import SampledOperator
 
 from .closed_loop import (
-    REFERENCE_BYTES,
     ClosedLoop,
     Reference,
     closed_loop_step,
@@ -34,6 +33,7 @@ from .closed_loop import (
     reference_chunks,
     whole_reference,
 )
+from .resources import REFERENCE_BYTES
 from .scenario import Scenario
 from .simulate import BACKENDS, SimResult, result_from_trace
 

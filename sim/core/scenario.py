@@ -29,9 +29,11 @@ from fracjoint.derive.kinematics import (
     joint_reference,
 )
 from fracjoint.derive.layout import PLANT_BLOCKS
+from fracjoint.derive.methods import KEY_RULES, METHODS
 from fracjoint.derive.model import Model, SpatialModel, load_model, packaged_model_path
-from fracjoint.derive.operators import OPERATOR_METHODS, OperatorSpec
-from fracjoint.derive.rational import DISCRETIZATIONS
+from fracjoint.derive.operators import OperatorSpec
+from fracjoint.derive.tomlfile import is_finite as _finite
+from fracjoint.derive.tomlfile import is_positive as _pos
 from fracjoint.derive.tomlfile import read_toml, tomllib
 
 PAPER_SCENARIO = Path(__file__).parents[1] / "scenarios" / "paper.toml"
@@ -42,14 +44,6 @@ def _defaults() -> dict[str, Any]:
 
 
 # Leaf rules: name -> (check(value) -> bool, what is expected).
-def _finite(v: object) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-
-
-def _pos(v: object) -> bool:
-    return _finite(v) and v > 0
-
-
 def _gain(v: object) -> bool:
     return _pos(v) or (isinstance(v, list) and len(v) > 0 and all(_pos(x) for x in v))
 
@@ -94,19 +88,7 @@ RULES: dict[str, dict[str, tuple]] = {
     },
     "controller.estimates": {k: (_pos, "a finite positive factor on the true value")
                              for k in ("Jm", "Bm", "K", "km")},
-    "operator": {
-        "method": _choice(*OPERATOR_METHODS),
-        "memory": (_pos, "a finite positive memory length (s)"),
-        "band": (lambda v: isinstance(v, list) and len(v) == 2 and all(map(_pos, v))
-                 and v[0] < v[1], "[LO, HI] with 0 < LO < HI (rad/s)"),
-        "order": (lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 1,
-                  "an integer N >= 1"),
-        "discretization": _choice(*DISCRETIZATIONS),
-        "tolerance": (lambda v: _finite(v) and 1e-10 <= v <= 1e-2,
-                      "a gl-soe tolerance in [1e-10, 1e-2] (relative to sum |w_j| max |u|)"),
-        "horizon": (lambda v: _pos(v) and v <= 1e9, "a finite positive gl-soe horizon of "
-                    "at most 1e9 s; default: simulation.T"),
-    },
+    "operator": KEY_RULES,  # the registry's: the methods declare them
     "simulation": {"T": (_pos, "a finite positive horizon (s)"),
                    "record_every": (lambda v: isinstance(v, int) and not isinstance(v, bool)
                                     and 1 <= v <= 2**62, "an integer in [1, 2**62] (record "
@@ -285,15 +267,14 @@ def scenario_from_table(table: dict, source: str, base: Path | None = None) -> S
     if sim["T"] < sim["dt"]:
         raise InputError(source, "simulation.T", f"a horizon of at least one step dt = "
                          f"{sim['dt']}", sim["T"])
-    if ctrl["kind"] == "fractional" and spec.method not in ("gl", "gl-short", "gl-soe"):
+    method = METHODS[spec.method]
+    if ctrl["kind"] == "fractional" and method.below_one:
         for key in ("lambda1", "lambda2"):
             if ctrl[key] >= 1:
                 raise InputError(source, f"controller.{key}", f"an order below 1 for the "
                                  f"rational method {spec.method} (use kind = 'integer' for "
                                  "order 1)", ctrl[key])
-    if spec.method == "gl-short" and spec.memory < 2 * sim["dt"]:
-        raise InputError(source, "operator.memory", "at least two steps of memory (s)",
-                         spec.memory)
+    method.check(spec, sim["dt"], source)
     if ctrl["accel"] == "filtered" and ctrl["accel_tau"] < sim["dt"]:
         raise InputError(source, "controller.accel_tau", f"a time constant of at least one "
                          f"step dt = {sim['dt']}", ctrl["accel_tau"])

@@ -23,10 +23,10 @@ from fracjoint.derive import layout
 from fracjoint.derive.dynamics import derive_plant
 from fracjoint.derive.errors import InputError
 
-from .closed_loop import CHUNK, ClosedLoop, Trace, build_closed_loop
+from .closed_loop import ClosedLoop, Trace, build_closed_loop
 from .io import write_atomic, write_json
 from .record import Recording, Stats, progress_bar, recorded_rows, recorded_samples
-from .resources import free_disk, record_every
+from .resources import CHUNK, free_disk, record_every
 from .scenario import Scenario
 
 DIVERGENCE_LIMIT = 1e6

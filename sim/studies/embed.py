@@ -23,9 +23,9 @@ from fracjoint.codegen.generate import default_generated_dir
 from fracjoint.derive import layout
 from fracjoint.derive.dynamics import derive_plant, rk4_step
 from fracjoint.derive.errors import InputError
+from fracjoint.derive.methods import METHODS, operator_fields
 
 from ..core.closed_loop import ClosedLoop, build_closed_loop
-from ..core.compiled import operator_fields
 from ..core.io import write_atomic, write_json
 from ..core.scenario import Scenario
 from ..core.simulate import DIVERGENCE_LIMIT, simulate
@@ -43,8 +43,13 @@ def method_name(scenario: Scenario) -> str:
 
 
 def controller_data(scenario: Scenario, loop: ClosedLoop | None = None) -> emb.ControllerData:
+    if scenario.controller.kind != "integer" and not METHODS[scenario.operator.method].embedded:
+        raise InputError(scenario.source, "operator.method", "a method the embedded step "
+                         "supports (one of " + ", ".join(m for m, d in METHODS.items()
+                                                          if d.embedded) + ")",
+                         scenario.operator.method)
     loop = loop or build_closed_loop(scenario)
-    outer, inner = (emb.OperatorData(*operator_fields(op)) for op in loop.operators)
+    outer, inner = (operator_fields(op) for op in loop.operators)
     return emb.ControllerData(scenario.model, method_name(scenario), loop.controller.accel,
                               np.asarray(loop.k, float), scenario.dt, outer, inner)
 
@@ -106,7 +111,7 @@ def closed_loop(host: emb.HostStep, scenario: Scenario, loop: ClosedLoop) -> dic
 def check_samples(samples: int, scenario: Scenario) -> int:
     total = scenario.steps + 1
     if not MIN_SAMPLES <= samples <= total:
-        raise InputError("--samples", "samples", f"an integer from {MIN_SAMPLES} to the run's "
+        raise InputError(None, "samples", f"an integer from {MIN_SAMPLES} to the run's "
                          f"{total} samples", samples)
     return samples
 
@@ -134,14 +139,14 @@ def embed(scenario: Scenario, target: str, precision: str, out: Path,
     loop_metrics = closed_loop(host, scenario, loop)
     ipc = run.instructions
     stack = firmware.stack["fje_reset"]
+    method = METHODS.get(ctl.method)  # None: the integer law's integrator
     report = {
         "target": tgt.name,
         "target_description": tgt.description,
         "precision": precision,
         "method": ctl.method,
         "accel": ctl.accel,
-        "order": scenario.operator.order if ctl.method in ("oustaloup", "oustaloup-refined",
-                                                          "matsuda") else None,
+        "order": scenario.operator.order if "order" in getattr(method, "keys", ()) else None,
         "joints": scenario.model.n,
         "scenario": scenario.source,
         "toolchain": {**versions, "target_flags": ["-target", tgt.triple, f"-mcpu={tgt.cpu}",

@@ -15,13 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from fracjoint.derive.errors import InputError
-from fracjoint.derive.operators import (
-    OPERATOR_METHODS,
-    FilterOperator,
-    OperatorSpec,
-    SOEOperator,
-    make_operator,
-)
+from fracjoint.derive.methods import METHODS, make_operator
+from fracjoint.derive.operators import FilterOperator, OperatorSpec, SOEOperator
 from fracjoint.derive.rational import DISCRETIZATIONS
 
 from ..core.io import save_figure, write_csv
@@ -52,13 +47,8 @@ def check_case(case: OperatorCase, source: str = "command line", keys: dict | No
             raise InputError(source, keys[key], expected, got)
 
     finite = lambda *v: all(math.isfinite(x) for x in v)  # noqa: E731
-    need(case.method in OPERATOR_METHODS, "method", f"one of {', '.join(OPERATOR_METHODS)}",
-         case.method)
-    rational = case.method not in ("gl", "gl-short", "gl-soe")
-    small = abs(case.alpha) < 1 if rational else abs(case.alpha) <= 2
-    bound = "< 1" if rational else "<= 2"
-    if case.method == "gl-soe":  # the weights are completely monotone for -1 <= alpha < 1
-        small, bound = -1 <= case.alpha < 1, "< 1 (or alpha = -1)"
+    need(case.method in METHODS, "method", f"one of {', '.join(METHODS)}", case.method)
+    small, bound = METHODS[case.method].admits(case.alpha)
     need(finite(case.alpha) and case.alpha != 0 and small, "alpha",
          f"a finite order with 0 < |alpha| {bound} for {case.method} "
          "(alpha = 0 is the identity)", case.alpha)
