@@ -161,10 +161,7 @@ MC_STUDY = ["--samples", "2000", "--uniform",
 def montecarlo_section(out: Path) -> str:
     """2000 samples of the estimate factor and the payload, for the paper's gains and for
     the tuned fractional controller (from the robust section's run, or a run made here)."""
-    tuned = out / "tune" / "tuned_fractional.toml"
-    if not tuned.is_file():
-        _run(["fracjoint", "tune", "--controller", "fractional", "--out", str(out / "tune")],
-             stdout=subprocess.DEVNULL)
+    tuned = _tuned(out)
     figures = ROOT / "docs" / "figures" / "montecarlo"
     figures.mkdir(parents=True, exist_ok=True)
     from fracjoint.sim.studies.montecarlo import summary_table
@@ -186,10 +183,100 @@ def montecarlo_section(out: Path) -> str:
                            for f in summary["figures"])
         parts.append(f"**{label.capitalize()}** ({summary['wall_s']:.0f} s on this project's "
                      f"2-core machine):\n\n{summary_table(summary)}\n{images}\n")
-    shown = " ".join(a if " " not in a and '"' not in a else f"'{a}'" for a in MC_STUDY)
+    shown = _shown(MC_STUDY)
     return (f"`fracjoint montecarlo {shown} --out DIR` ([--scenario tuned_fractional.toml]), "
             "the estimate factor of Jm, Bm and K uniform on [0.2, 1.8] and the link masses "
             "lognormal (median 1, σ = 0.25):\n\n" + "\n".join(parts))
+
+
+UQ_KEYS = ["--uniform", "controller.estimates.Jm=0.6:1.4", "--uniform",
+           "controller.estimates.Bm=0.6:1.4", "--uniform", "controller.estimates.K=0.6:1.4",
+           "--uniform", "controller.estimates.km=0.9:1.1", "--lognormal", "model.scale.Jm=1:0.1",
+           "--lognormal", "model.scale.K=1:0.1", "--lognormal", "model.scale.R=1:0.1",
+           "--lognormal", "model.scale.L=1:0.1", "--lognormal", "model.scale.kb=1:0.1",
+           "--lognormal", "model.scale.m=1:0.25", "--set", 'operator.method="oustaloup"',
+           "--seed", "1"]
+UQ_SOBOL = 1024  # Saltelli base samples: 1024 x (10 + 2) runs
+UQ_EVENT, UQ_LEVEL, UQ_CHECK = "disk_margin<0.3", 1000, 10000  # rare event, per level, plain
+UQ_TAIL, UQ_TAIL_LEVEL = "e_max>0.22", 2000  # a failure at about 1e-5: runs and CoV
+UQ_EPSILON, UQ_DELTA = 0.01, 0.01
+
+
+def _shown(args: list[str]) -> str:
+    return " ".join(a if " " not in a and '"' not in a and "<" not in a and ">" not in a
+                    else f"'{a}'" for a in args)
+
+
+def _tuned(out: Path) -> Path:
+    """The tuned fractional design: the robust section's at the default floor, else one
+    tuned here."""
+    from fracjoint.sim.core.scenario import load_scenario
+
+    level = load_scenario().value("robust.disk_margin")
+    for path in (out / "tune" / f"disk_{level:g}" / "tuned_fractional.toml",
+                 out / "tune" / "tuned_fractional.toml"):
+        if path.is_file():
+            return path
+    _run(["fracjoint", "tune", "--controller", "fractional", "--out", str(out / "tune")],
+         check=True, stdout=subprocess.DEVNULL)
+    return out / "tune" / "tuned_fractional.toml"
+
+
+def uq_section(out: Path) -> str:
+    """Sobol indices of the tuned fractional design over ten keys, a rare-event estimate of
+    a margin below the design's floor with its brute-force check by plain samples, a rarer
+    failure, and an epsilon/delta statement (half an hour or so)."""
+    import numpy as np
+
+    target = out / "uq"
+    shutil.rmtree(target, ignore_errors=True)
+    base = ["fracjoint", "montecarlo", "--scenario", str(_tuned(out)), *UQ_KEYS]
+
+    def json_of(args: list[str], folder: str) -> dict:
+        proc = _run([*base, *args, "--out", str(target / folder), "--json"],
+                    capture_output=True, text=True)
+        if proc.returncode not in (0, 1):
+            raise RuntimeError(proc.stderr)
+        return json.loads(proc.stdout)
+
+    sobol = json_of(["--sobol", str(UQ_SOBOL)], "sobol")
+    rare = json_of(["--rare", UQ_EVENT, "--samples", str(UQ_LEVEL)], "rare")
+    check = json_of(["--event", UQ_EVENT, "--samples", str(UQ_CHECK), "--delta", "0.05"],
+                    "check")
+    tail = json_of(["--rare", UQ_TAIL, "--samples", str(UQ_TAIL_LEVEL)], "tail")
+    proof = json_of(["--epsilon", str(UQ_EPSILON), "--delta", str(UQ_DELTA)], "proof")
+    figures = ROOT / "docs" / "figures" / "uq"
+    figures.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(target / "sobol" / "sobol.png", figures / "sobol.png")
+    from fracjoint.sim.studies.uq import sobol_text
+
+    widths = [v[k + "_ci95"][1] - v[k + "_ci95"][0] for idx in sobol["outputs"].values()
+              for v in idx.values() for k in ("S1", "ST")]
+    lo, hi = check["p_event"]["ci95"]
+    est, cov = rare["estimate"], rare["cov"]
+    point = ", ".join(f"`{k.split('.', 1)[1]}` = {v:.3g}" for k, v in
+                      rare["design_point"].items()) if rare["design_point"] else "none"
+    shown = _shown([*base[:2], "--scenario", "tuned_fractional.toml", *UQ_KEYS])
+    return (f"`{shown} --sobol {UQ_SOBOL} --out DIR` on the tuned fractional design (the "
+            f"robust section's, `tuned_fractional.toml`): {sobol['samples']} runs in "
+            f"{sobol['wall_s'] / 60:.1f} min on this project's 2-core machine; the widest "
+            f"95% interval is {max(widths):.3f} wide, the median one {np.median(widths):.3f}."
+            "\n\n" + sobol_text(sobol) + "\n![Sobol indices](docs/figures/uq/sobol.png)\n\n"
+            f"**A margin below the design's floor**: `--rare '{UQ_EVENT}' --samples "
+            f"{UQ_LEVEL}` estimates P = {est:.3g} (coefficient of variation {cov:.2f}, "
+            f"so about [{max(0.0, est * (1 - 2 * cov)):.3g}, {est * (1 + 2 * cov):.3g}] at two of "
+            f"them) from {rare['runs']} runs in {rare['wall_s']:.0f} s ({rare['method']}); "
+            f"the brute-force check, `--event '{UQ_EVENT}' --samples {UQ_CHECK} --delta "
+            f"0.05`, finds {check['failures']} in {check['samples']} plain samples: "
+            f"P = {check['p_event']['estimate']:.3g}, 95% interval [{lo:.3g}, {hi:.3g}] "
+            f"({check['wall_s']:.0f} s). The most probable failure found: {point} "
+            "(`design_point.toml`).\n\n"
+            f"**A rarer failure**: `--rare '{UQ_TAIL}' --samples {UQ_TAIL_LEVEL}` estimates "
+            f"P = {tail['estimate']:.3g} (coefficient of variation {tail['cov']:.2f}) from "
+            f"{tail['runs']} runs in {tail['wall_s'] / 60:.1f} min.\n\n"
+            f"**The randomised-robustness statement**: `--epsilon {UQ_EPSILON} --delta "
+            f"{UQ_DELTA}` ran {proof['samples']} samples: {proof['statement']} "
+            f"({'passed' if proof['passed'] else 'exit 1'}).\n")
 
 
 EMBED_OPERATORS = ("oustaloup", "oustaloup-refined", "matsuda", "gl-soe", "gl-short", "gl",
@@ -328,15 +415,15 @@ def fmi_variables_section(out: Path) -> str:
 SECTIONS = {"operator-table": operator_table, "reproduce": reproduce_section,
             "manifest": manifest_table, "bench": bench_table, "stability": stability_section,
             "stability-check": stability_check_text, "robust": robust_section,
-            "montecarlo": montecarlo_section, "embed": embed_section,
+            "montecarlo": montecarlo_section, "uq": uq_section, "embed": embed_section,
             "panda-model": panda_model_section, "panda-derive": panda_derive_section,
             "panda-check": panda_check_section, "panda-bench": panda_bench_section,
             "fmi-variables": fmi_variables_section}
 DETERMINISTIC = ("manifest", "stability-check", "panda-model", "panda-derive",
                  "panda-check", "fmi-variables")  # no timings: --check compares them
 NEEDS_PANDA_URDF = ("panda-derive", "panda-check")  # skipped, saying why, without it
-# montecarlo is not: its tables are reproducible for a seed, but it shows timings and takes
-# minutes, so --check leaves it out like the other studies. Nor is embed: its figures are
+# montecarlo and uq are not: their tables are reproducible for a seed, but they show timings
+# and take minutes, so --check leaves them out like the other studies. Nor is embed: its figures are
 # exact for one zig (clang) version, but it needs the [embedded] extra and takes minutes.
 
 

@@ -146,17 +146,20 @@ def plot_sobol(report: dict, path: Path) -> None:
 
 
 def sobol_text(report: dict) -> str:
-    """The indices as Markdown tables, one per output (README, terminal)."""
+    """The indices as two Markdown tables, first-order and total, a row per key and a
+    column per output, each with its 95% interval (README, terminal)."""
+    outputs = report["outputs"]
+    names = list(next(iter(outputs.values()))) if outputs else []
     parts = []
-    for out, idx in report["outputs"].items():
-        rows = [f"**{out}** ({uq.OUTPUTS[out][0]}):", "",
-                "| key | S1 [95% CI] | ST [95% CI] |", "|---|---|---|"]
-        for name, v in idx.items():
-            rows.append(f"| `{name}` | {v['S1']:.3f} [{v['S1_ci95'][0]:.3f}, "
-                        f"{v['S1_ci95'][1]:.3f}] | {v['ST']:.3f} [{v['ST_ci95'][0]:.3f}, "
-                        f"{v['ST_ci95'][1]:.3f}] |")
+    for key, title in (("S1", "First-order"), ("ST", "Total")):
+        rows = [f"{title} indices {key} [95% interval]:", "",
+                "| key | " + " | ".join(outputs) + " |", "|---|" + "---|" * len(outputs)]
+        for name in names:
+            cells = [f"{v[name][key]:.3f} [{v[name][key + '_ci95'][0]:.3f}, "
+                     f"{v[name][key + '_ci95'][1]:.3f}]" for v in outputs.values()]
+            rows.append(f"| `{name}` | " + " | ".join(cells) + " |")
         parts.append("\n".join(rows))
-    parts += [f"**{k}**: skipped, {why}." for k, why in report["skipped"].items()]
+    parts += [f"{k}: skipped, {why}." for k, why in report["skipped"].items()]
     return "\n\n".join(parts) + "\n"
 
 
