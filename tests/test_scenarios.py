@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from fracjoint.sim.cli import main
-from fracjoint.sim.core.scenario import load_scenario, parse_sweep
+from fracjoint.sim.cli.syntax import parse_sweep
+from fracjoint.sim.core.scenario import load_scenario
 
 # (id, scenario text, key named in the message, words of the expectation)
 CASES = [

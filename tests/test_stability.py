@@ -208,7 +208,8 @@ def test_region_cli(tmp_path, capsys):
 
 def test_region_over_a_model_parameter(tmp_path):
     """Model parameters move the pose (nonlinearly): the exact per-point path is taken."""
-    from fracjoint.sim.analysis.region import parse_axis, region
+    from fracjoint.sim.analysis.region import region
+    from fracjoint.sim.cli.syntax import parse_axis
 
     summary = region(load_scenario(), parse_axis("model.scale.l=1.0:1.2:3", "--x"),
                      parse_axis("model.scale.K=0.5:2.0:3", "--y"), tmp_path, workers=1)

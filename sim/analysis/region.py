@@ -10,7 +10,6 @@ D-decomposition: Δ_j(jω) = A + x B + y C = 0 solved for (x, y) at each ω.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,7 +20,7 @@ from fracjoint.derive.errors import InputError
 
 from ..core.batch import map_chunks
 from ..core.io import save_figure, write_csv, write_json
-from ..core.scenario import KEYS, Scenario
+from ..core.scenario import Scenario
 from .margins import coupled_loop
 from .stability import LinearLoop, frequency_response, linear_loop, refined_response, winding
 
@@ -40,24 +39,6 @@ class Axis:
     def assignments(self, value: float) -> dict[str, float]:
         """Every key of the axis at ``value``."""
         return {k: float(value) for k in self.keys}
-
-
-def parse_axis(text: str, flag: str) -> Axis:
-    """``KEY[+KEY...]=LO:HI:N``."""
-    key, sep, spec = text.partition("=")
-    keys = tuple(k for k in key.split("+") if k)
-    bad = [k for k in keys if k not in KEYS]
-    if not sep or not keys or bad:
-        raise InputError(flag, (bad or [key or text])[0], "KEY=LO:HI:N with scenario keys (join "
-                         "several with +)")
-    try:
-        lo, hi, n = spec.split(":")
-        lo, hi, n = float(lo), float(hi), int(n)
-        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi and n >= 2):
-            raise ValueError
-    except ValueError:
-        raise InputError(flag, key, "LO:HI:N with finite LO < HI and N >= 2", spec) from None
-    return Axis(keys, np.linspace(lo, hi, n))
 
 
 def _theta(scenario: Scenario, x: Axis, y: Axis, xv: float, yv: float) -> np.ndarray:
@@ -135,7 +116,7 @@ def region(scenario: Scenario, x: Axis, y: Axis, out: Path, workers: int | None 
     """
     shared = set(x.keys) & set(y.keys)
     if shared:
-        raise InputError("--y", sorted(shared)[0], "a key that is not on the x axis as well")
+        raise InputError(None, "y", "keys that are not on the x axis as well", sorted(shared)[0])
     structure = scenario.model.structure
     corners = _corners(scenario, x, y)  # validates both axes before anything is written
     if digital:

@@ -202,8 +202,9 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from ..core.scenario import load_scenario, parse_sweep
+    from ..core.scenario import load_scenario
     from ..core.simulate import simulate
+    from .syntax import parse_sweep
 
     scenario = load_scenario(args.scenario, args.set)
     if args.sweep:

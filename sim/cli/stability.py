@@ -96,7 +96,8 @@ def _cmd_agreement(args: argparse.Namespace) -> int:
 def _cmd_region(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from ..analysis.region import parse_axis, region
+    from ..analysis.region import region
+    from .syntax import parse_axis
 
     x, y = parse_axis(args.x, "--x"), parse_axis(args.y, "--y")
     summary = region(load_scenario(args.scenario, args.set), x, y, Path(args.out), args.workers,

@@ -9,8 +9,6 @@ file, the dotted key and what was expected.
 from __future__ import annotations
 
 import copy
-import itertools
-import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from functools import lru_cache
@@ -204,7 +202,7 @@ def parse_assignment(text: str, source: str = "--set") -> tuple[str, Any]:
 def set_key(table: dict, key: str, value: Any, source: str = "--set") -> None:
     """Set a dotted key in a nested table; the key must exist in the schema."""
     if key not in KEYS:
-        raise InputError(source, key, "a scenario key" + _near(key))
+        raise InputError(source, key, "a scenario key" + key_hint(key))
     section, leaf = key.rsplit(".", 1)
     node = table
     for part in section.split("."):
@@ -212,7 +210,7 @@ def set_key(table: dict, key: str, value: Any, source: str = "--set") -> None:
     node[leaf] = value
 
 
-def _near(key: str) -> str:
+def key_hint(key: str) -> str:
     """A hint for an unknown key: the close matches, else the keys of its section."""
     import difflib
 
@@ -290,42 +288,6 @@ def scenario_from_table(table: dict, source: str, base: Path | None = None) -> S
                     operator=spec, T=float(sim["T"]), dt=float(sim["dt"]),
                     q0_offset=offset, delay_steps=sim["delay_steps"],
                     source=source, table=table, base=base)
-
-
-MAX_SWEEP_RUNS = 100_000  # runs in one --sweep grid (every run's scenario is held at once)
-
-
-def parse_sweep(texts: Iterable[str]) -> list[list[tuple[str, Any]]]:
-    """``KEY=LO:HI:N`` (or ``KEY=a,b,c``) for each text -> the grid of override lists."""
-    axes, runs = [], 1
-    for text in texts:
-        key, sep, spec = text.partition("=")
-        if key not in KEYS or not sep:
-            raise InputError("--sweep", key or text, "KEY=LO:HI:N with a scenario key"
-                             + (_near(key) if sep else ""))
-        parts = spec.split(":")
-        try:
-            if len(parts) == 3:
-                lo, hi, count = float(parts[0]), float(parts[1]), int(parts[2])
-                if count < 1 or not (math.isfinite(lo) and math.isfinite(hi)):
-                    raise ValueError
-                if runs * count > MAX_SWEEP_RUNS:
-                    raise InputError("--sweep", key, f"a grid of at most {MAX_SWEEP_RUNS} runs "
-                                     "in all", f"{runs * count} runs")
-                values = list(np.linspace(lo, hi, count))
-            elif len(parts) == 1:
-                values = [parse_assignment(f"{key}={v}")[1] for v in spec.split(",")]
-            else:
-                raise ValueError
-        except ValueError:
-            raise InputError("--sweep", key, "LO:HI:N (finite numbers, N >= 1) or a,b,c",
-                             spec) from None
-        runs *= len(values)
-        if runs > MAX_SWEEP_RUNS:
-            raise InputError("--sweep", key, f"a grid of at most {MAX_SWEEP_RUNS} runs in all",
-                             f"{runs} runs")
-        axes.append([(key, float(v) if isinstance(v, np.floating) else v) for v in values])
-    return [list(point) for point in itertools.product(*axes)]
 
 
 def _check_structure(table: dict, source: str) -> None:

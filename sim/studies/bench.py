@@ -387,12 +387,12 @@ def bench(numpy_steps: int = 1000) -> dict:
         report["compiled_steps_per_s"][method] = _steps_per_s(loop, "compiled", 7)
         report["casadi_steps_per_s"][method] = _steps_per_s(loop, "casadi", 1)
         report["numpy_steps_per_s"][method] = numpy_steps / NumpyLoop(loop).run(numpy_steps)
-    from ..analysis.region import parse_axis, region
+    from ..analysis.region import Axis, region
 
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
-        region(load_scenario(), parse_axis("controller.Kp=0.02:0.6:100", "--x"),
-               parse_axis("controller.Ki=0.05:2.0:100", "--y"), Path(tmp), progress=False)
+        region(load_scenario(), Axis(("controller.Kp",), np.linspace(0.02, 0.6, 100)),
+               Axis(("controller.Ki",), np.linspace(0.05, 2.0, 100)), Path(tmp), progress=False)
         report["region_100x100_s"] = time.perf_counter() - start
     report["compiled_over_casadi"] = {m: report["compiled_steps_per_s"][m]
                                       / report["casadi_steps_per_s"][m] for m in METHODS}
