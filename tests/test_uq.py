@@ -140,8 +140,9 @@ def test_outputs_are_the_simulation_and_margins_of_the_scenario():
 
 def _run(args, tmp_path, capsys, code=0):
     out = tmp_path / "uq"
+    workers = [] if "--workers" in args or "--scheduler" in args else ["--workers", "2"]
     assert main(["montecarlo", *KEYS, *FAST, *args, "--out", str(out), "--json",
-                 "--workers", "2"]) == code
+                 *workers]) == code
     return out, json.loads(capsys.readouterr().out)
 
 
@@ -254,3 +255,19 @@ def test_rare_estimate_agrees_with_plain_monte_carlo_at_one_percent(tmp_path):
     est, cov = rare["estimate"], rare["cov"]
     assert est * (1 - 2 * cov) <= hi and est * (1 + 2 * cov) >= lo, (est, cov, lo, hi)
     assert rare["runs"] < 1500 and 0 < cov < 0.5
+
+
+@pytest.mark.needs_cc
+def test_a_dask_cluster_gives_the_local_indices_and_estimate(tmp_path, capsys):
+    distributed = pytest.importorskip("distributed")
+    pytest.importorskip("SALib")
+    runs = [["--sobol", "2"], ["--rare", "e_max>0.1", "--samples", "20", "--seed", "2"]]
+    local = [_run([*args, "--workers", "1"], tmp_path / f"l{i}", capsys)[1]
+             for i, args in enumerate(runs)]
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False,
+                                  dashboard_address=None) as lc:
+        remote = [_run([*args, "--scheduler", lc.scheduler_address], tmp_path / f"r{i}",
+                       capsys)[1] for i, args in enumerate(runs)]
+    for a, b in zip(local, remote, strict=True):
+        a.pop("wall_s"), b.pop("wall_s")
+        assert a == b

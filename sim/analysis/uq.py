@@ -50,6 +50,7 @@ MARGINS = ("disk_margin", "delay_margin", "unstable")
 CONTINUOUS = tuple(k for k in OUTPUTS if k not in ("unstable", "diverged"))
 P0 = 0.1  # subset simulation: the conditional probability of each level
 MAX_LEVELS = 20
+UNSEEDED = 2**32  # SALib draws a seed of 0's bootstrap from NumPy's global generator
 
 
 # --- events --------------------------------------------------------------------------------
@@ -113,7 +114,15 @@ class Points:
                                                                strict=True))
 
     def scenario_at(self, z: Sequence[float]) -> Scenario:
-        return self.scenario.updated(assignments(self.distributions, self.values(z)))
+        """The validated scenario at ``z``; values the schema rejects are bad input naming
+        the values and the key."""
+        values = self.values(z)
+        try:
+            return self.scenario.updated(assignments(self.distributions, values))
+        except InputError as exc:
+            kinds = "/".join(sorted({f"--{d.kind}" for d in self.distributions}))
+            raise InputError(f"{kinds} (values {values})", exc.key, exc.expected,
+                             exc.got) from None
 
 
 def evaluate_points(points: Points, zs: list) -> list[dict[str, float]]:
@@ -174,7 +183,8 @@ def sobol_indices(y: np.ndarray, names: Sequence[str], seed: int, resamples: int
     with its bootstrap 95% interval (estimate ± 1.96 bootstrap standard deviations)."""
     analyze = require("SALib.analyze.sobol", "uq")
     res = analyze.analyze(_problem(names), np.asarray(y, float), calc_second_order=False,
-                          num_resamples=resamples, conf_level=0.95, seed=seed)
+                          num_resamples=resamples, conf_level=0.95,
+                          seed=seed or UNSEEDED)
     out = {}
     for i, name in enumerate(names):
         s1, c1, st, ct = (float(res[k][i]) for k in ("S1", "S1_conf", "ST", "ST_conf"))

@@ -17,8 +17,6 @@ from pathlib import Path
 
 import numpy as np
 
-from fracjoint.derive.errors import InputError
-
 from ..analysis import uq
 from ..analysis.montecarlo import Distribution, Study, assignments, proportion
 from ..core.batch import map_chunks
@@ -56,12 +54,7 @@ class _Batches:
 def _validate_points(points: uq.Points, zs: list) -> list[None]:
     """Batch task: build every point's scenario (raises on the first the schema rejects)."""
     for z in zs:
-        try:
-            points.scenario_at(z)
-        except InputError as exc:
-            kinds = "/".join(sorted({f"--{d.kind}" for d in points.distributions}))
-            raise InputError(f"{kinds} (values {points.values(z)})", exc.key, exc.expected,
-                             exc.got) from None
+        points.scenario_at(z)
     return [None] * len(zs)
 
 
