@@ -131,6 +131,8 @@ def test_outputs_are_the_simulation_and_margins_of_the_scenario():
     assert got["u_max"] == pytest.approx(ref.metrics["u_max"], rel=1e-6)
     assert got["i_max"] == pytest.approx(np.abs(ref.signals["i"]).max(), rel=1e-6)
     assert got["diverged"] == 0.0 and got["unstable"] == 0.0
+    assert uq.evaluate(sc, ("e_max", "e_rms", "u_max")) == {k: got[k] for k in
+                                                             ("e_max", "e_rms", "u_max")}
     assert 0 < got["disk_margin"] < 2 and 0 < got["delay_margin"] < 1
     unstable = uq.evaluate(sc.updated({"controller.Ki": 50.0}), ("disk_margin", "unstable"))
     assert unstable == {"disk_margin": 0.0, "unstable": 1.0}

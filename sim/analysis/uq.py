@@ -135,13 +135,14 @@ def evaluate(sc: Scenario, outputs: Sequence[str]) -> dict[str, float]:
     infinite."""
     row: dict[str, float] = {}
     if any(k in SIMULATED for k in outputs):
-        from ..core.runs import run_result
+        from ..core.runs import run_metrics, run_result
 
-        r = run_result(full_recording(sc), "compiled")
-        m = r.metrics
-        row |= {"e_max": m["e_max"], "e_rms": m["e_rms"], "u_max": m["u_max"],
-                "i_max": float(np.max(np.abs(r.signals["i"]))) if r.signals["i"].size
-                else math.nan, "diverged": float(m["diverged"])}
+        if "i_max" in outputs:  # read from the recording
+            r = run_result(full_recording(sc), "compiled")
+            m = r.metrics | {"i_max": float(np.max(np.abs(r.signals["i"])))}
+        else:  # the metrics alone: one C call
+            m = run_metrics(sc, "compiled")
+        row |= {k: float(m[k]) for k in SIMULATED if k in m}
     if any(k in MARGINS for k in outputs):
         from ..core.runs import start_pose
         from .margins import coupled_loop, coupled_margins, worst
