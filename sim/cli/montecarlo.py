@@ -133,7 +133,10 @@ def add_montecarlo(sub: argparse._SubParsersAction, scenario_options) -> Callabl
                        "divergence. Writes samples.parquet (as results arrive; --resume "
                        "computes only what is missing), summary.json (Clopper-Pearson 95% "
                        "intervals, quantiles, agreement) and figures. Needs the [dask] extra "
-                       "(pyarrow).")
+                       "(pyarrow). Instead of this plain study: --sobol (global "
+                       "sensitivity), --rare (a small failure probability) or --epsilon/"
+                       "--delta (the randomised-robustness statement), over the same "
+                       "distributions.")
     scenario_options(p, backend=False)
     p.add_argument("--samples", type=int, metavar="N", help="number of samples (--rare: per "
                    f"level, default {RARE_SAMPLES}; with --delta: the samples to check)")
