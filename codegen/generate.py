@@ -22,6 +22,7 @@ from pathlib import Path
 
 import casadi as ca
 
+import fracjoint.generated
 from fracjoint.derive import layout
 from fracjoint.derive.gl import GL_BLOCK, block_memory_reals
 from fracjoint.derive.methods import footprint_operators
@@ -38,8 +39,6 @@ _NON_OPS = {ca.OP_INPUT, ca.OP_OUTPUT, ca.OP_CONST}
 
 def default_generated_dir() -> Path:
     """The ``generated/`` folder of this installation (the repository's in a checkout)."""
-    import fracjoint.generated
-
     return Path(fracjoint.generated.__file__).parent
 
 

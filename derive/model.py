@@ -25,6 +25,7 @@ from .chain import Inertial, SerialChain
 from .errors import InputError
 from .layout import Structure, plant_params
 from .tomlfile import check_keys, number, number_list, read_toml
+from .urdf import load_chain
 
 DEFAULT_MODEL = "two_link_paper"
 
@@ -190,8 +191,6 @@ def _name(source: str, top: dict) -> str:
 
 
 def _spatial_from_dict(data: dict, source: str, base: Path) -> SpatialModel:
-    from .urdf import load_chain
-
     top = check_keys(source, "", data, {"name", "urdf", "base", "tip", "gravity", "actuators"})
     name = _name(source, top)
     for key in ("urdf", "base", "tip"):

@@ -29,6 +29,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import casadi as ca
 import mpmath
 import numpy as np
 
@@ -284,8 +285,6 @@ def oustaloup_coefficients(alpha, band: tuple[float, float], order: int, h: floa
     differentiator: every zero but one cancels a pole, whose residue is then zero), which
     lets a tuner reach the integer law continuously.
     """
-    import casadi as ca
-
     wb, wh = float(band[0]), float(band[1])
     M = 2 * order + 1
     ratio = wh / wb

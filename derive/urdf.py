@@ -13,6 +13,7 @@ the body of the nearest moving joint above it, or dropped if none is (the base i
 
 from __future__ import annotations
 
+import importlib.metadata
 import math
 from pathlib import Path
 from xml.etree import ElementTree
@@ -32,7 +33,6 @@ _INERTIA = ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")
 def example_robot_urdf(relative: str) -> Path | None:
     """A URDF of the ``example-robot-data`` package (``panda_description/urdf/panda.urdf``),
     or None when the package (``pip install example-robot-data``) or the file is missing."""
-    import importlib.metadata
 
     try:
         files = importlib.metadata.files("example-robot-data") or ()

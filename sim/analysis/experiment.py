@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fracjoint.derive import layout
+from fracjoint.derive.dynamics import derive_plant, rk4_step
 from fracjoint.derive.errors import InputError
 
 EXCITATIONS = ("chirp", "prbs", "multisine")
@@ -101,8 +102,6 @@ def initial_state(model) -> np.ndarray:
 
 def simulate_log(model, u: np.ndarray, dt: float, x0: np.ndarray) -> np.ndarray:
     """States at every row (rows of ``u``), the voltage of row k held over [t_k, t_k+1)."""
-    from fracjoint.derive.dynamics import derive_plant, rk4_step
-
     step = rk4_step(derive_plant(model.structure).ode)
     run = step.mapaccum(u.shape[0] - 1)
     zeros = np.zeros(model.n)

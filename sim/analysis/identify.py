@@ -27,9 +27,11 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+import casadi as ca
 import numpy as np
 
 from fracjoint.derive import layout
+from fracjoint.derive.dynamics import derive_plant, rk4_step
 from fracjoint.derive.errors import InputError
 from fracjoint.derive.model import ACTUATOR_KEYS, LINK_KEYS
 
@@ -185,10 +187,6 @@ class _Problem:
     """The multiple-shooting NLP over [z, X of every log], and what is evaluated at w."""
 
     def __init__(self, model, logs: list[Log], params: list[Param]):
-        import casadi as ca
-
-        from fracjoint.derive.dynamics import derive_plant, rk4_step
-
         self.ca, self.model, self.logs, self.params = ca, model, logs, params
         n, plant = model.n, derive_plant(model.structure)
         self.nx, self.nz = layout.state(n).size, len(params)

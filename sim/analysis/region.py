@@ -169,9 +169,9 @@ def _boundaries(structure, x: Axis, y: Axis, corners) -> dict[int, tuple]:
 
 
 def _plot(path: Path, x: Axis, y: Axis, Z, curves, operating) -> None:
-    import matplotlib
+    import matplotlib  # deferred: matplotlib, only for the figures
 
-    matplotlib.use("Agg")
+    matplotlib.use("Agg")  # before pyplot: no display
     import matplotlib.pyplot as plt
     from matplotlib.colors import ListedColormap
 

@@ -11,6 +11,7 @@ from ..core.scenario import load_scenario
 
 
 def _cmd_embed(args: argparse.Namespace) -> int:
+    # deferred: these load CasADi (fracjoint --help stays fast)
     from ..studies.embed import check_samples, dumps, embed, summary
 
     check_target(args.target)
@@ -23,6 +24,7 @@ def _cmd_embed(args: argparse.Namespace) -> int:
 
 
 def add_embed(sub: argparse._SubParsersAction, scenario_options) -> object:
+    # deferred: these load CasADi (fracjoint --help stays fast)
     from ..studies.embed import DEFAULT_SAMPLES, MIN_SAMPLES
 
     p = sub.add_parser("embed", description="Cross-compile the scenario's controller step (the "

@@ -24,6 +24,7 @@ def _pairs(texts: list[str], flag: str) -> dict[str, float]:
 
 
 def _cmd_experiment(args: argparse.Namespace) -> int:
+    # deferred: these load CasADi (fracjoint --help stays fast)
     from fracjoint.derive.model import load_model
 
     from ..analysis.experiment import DEFAULT_NOISE, Experiment, run_experiment
@@ -40,6 +41,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
 
 
 def add_experiment(sub: argparse._SubParsersAction, scenario_options) -> Callable:
+    # deferred: these load CasADi (fracjoint --help stays fast)
     from ..analysis.experiment import DEFAULT_NOISE, EXCITATIONS
 
     p = sub.add_parser("experiment", description="Simulate an open-loop voltage excitation of "
@@ -66,6 +68,7 @@ def add_experiment(sub: argparse._SubParsersAction, scenario_options) -> Callabl
 
 
 def _cmd_identify(args: argparse.Namespace) -> int:
+    # deferred: these load CasADi (fracjoint --help stays fast)
     from fracjoint.derive.model import load_model, model_from_dict
 
     from ..analysis.identify import FREE_ACTUATOR, identify, parse_params, with_values
@@ -87,6 +90,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     logs = [read_log(path, model.n) for path in args.data]
     result = identify(model, logs, free)
     if args.out:
+        # deferred: these load CasADi (fracjoint --help stays fast)
         from ..studies.identify import write_outputs
 
         write_outputs(result, Path(args.out))

@@ -10,10 +10,14 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import os
 import re
 import sys
 from collections.abc import Callable, Sequence
+from dataclasses import asdict, replace
+from importlib import metadata
+from pathlib import Path
 
 # Nothing heavy is imported here: each command's parser is built, and its modules (CasADi,
 # SciPy, matplotlib, ...) imported, only when that command runs, so that `--help`,
@@ -65,6 +69,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _cmd_derive(args: argparse.Namespace) -> int:
+    # deferred: these load CasADi (fracjoint --help stays fast)
     from fracjoint.derive.errors import InputError
     from fracjoint.derive.model import load_model
 
@@ -78,6 +83,7 @@ def _cmd_derive(args: argparse.Namespace) -> int:
     if model.structure.kind == "spatial":
         raise InputError("command line", "--at", f"a state q1,...,q{model.n}: the symbolic terms "
                          "of a spatial model are not printed, only their values at a state")
+    # deferred: these load CasADi (fracjoint --help stays fast)
     from fracjoint.derive.render import render
 
     style = "latex" if args.latex else "text"
@@ -88,8 +94,7 @@ def _cmd_derive(args: argparse.Namespace) -> int:
 
 
 def _derive_at(model, args: argparse.Namespace) -> int:
-    import json
-
+    # deferred: these load CasADi (fracjoint --help stays fast)
     import numpy as np
 
     from fracjoint.derive.dynamics import link_terms
@@ -135,10 +140,7 @@ def _add_derive(sub: argparse._SubParsersAction, scenario_options) -> Handler:
 
 
 def _cmd_operator(args: argparse.Namespace) -> int:
-    import json
-    from dataclasses import replace
-    from pathlib import Path
-
+    # deferred: these load CasADi (fracjoint --help stays fast)
     from fracjoint.derive.methods import METHODS
     from fracjoint.derive.operators import OperatorSpec
 
@@ -166,6 +168,7 @@ def _cmd_operator(args: argparse.Namespace) -> int:
 
 
 def _add_operator(sub: argparse._SubParsersAction, scenario_options) -> Handler:
+    # deferred: these load CasADi (fracjoint --help stays fast)
     from fracjoint.derive.methods import METHODS
     from fracjoint.derive.operators import OperatorSpec
     from fracjoint.derive.rational import DISCRETIZATIONS
@@ -199,9 +202,7 @@ def _add_operator(sub: argparse._SubParsersAction, scenario_options) -> Handler:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    import json
-    from pathlib import Path
-
+    # deferred: these load CasADi (fracjoint --help stays fast)
     from ..core.scenario import load_scenario
     from ..core.simulate import simulate
     from .syntax import parse_sweep
@@ -217,9 +218,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace, scenario, grid: list) -> int:
-    import json
-    from pathlib import Path
-
+    # deferred: these load CasADi (fracjoint --help stays fast)
     from ..core.batch import run_metrics
     from ..core.io import write_csv, write_json
 
@@ -245,6 +244,7 @@ def _scenario_options(p: argparse.ArgumentParser, backend: bool = True) -> None:
                    help="override one scenario key by its dotted path (repeatable), e.g. "
                    "controller.kind=integer")
     if backend:
+        # deferred: these load CasADi (fracjoint --help stays fast)
         from ..core.simulate import BACKENDS, DEFAULT_BACKEND
 
         p.add_argument("--backend", choices=list(BACKENDS), default=DEFAULT_BACKEND,
@@ -274,9 +274,7 @@ def _add_simulate(sub: argparse._SubParsersAction, scenario_options) -> Handler:
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
-    import json
-    from pathlib import Path
-
+    # deferred: these load CasADi (fracjoint --help stays fast)
     from ..core.scenario import load_scenario
 
     scenario = load_scenario(args.scenario, args.set)  # before matplotlib loads
@@ -306,8 +304,7 @@ def _add_reproduce(sub: argparse._SubParsersAction, scenario_options) -> Handler
 
 
 def _cmd_generate(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
+    # deferred: these load CasADi (fracjoint --help stays fast)
     from fracjoint.codegen import generate as gen
     from fracjoint.derive.errors import InputError
     from fracjoint.derive.model import load_model
@@ -339,6 +336,7 @@ def _versions(v: dict) -> str:
 
 
 def _add_generate(sub: argparse._SubParsersAction, scenario_options) -> Handler:
+    # deferred: these load CasADi (fracjoint --help stays fast)
     from fracjoint.codegen.generate import PRECISIONS
 
     p = sub.add_parser("generate",
@@ -356,10 +354,7 @@ def _add_generate(sub: argparse._SubParsersAction, scenario_options) -> Handler:
 
 
 def _cmd_build(args: argparse.Namespace) -> int:
-    import json
-    from dataclasses import asdict
-    from pathlib import Path
-
+    # deferred: these load CasADi (fracjoint --help stays fast)
     from fracjoint.codegen.build import build
     from fracjoint.codegen.generate import default_generated_dir
     from fracjoint.derive.errors import InputError
@@ -401,8 +396,7 @@ def _add_build(sub: argparse._SubParsersAction, scenario_options) -> Handler:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    import json
-
+    # deferred: these load CasADi (fracjoint --help stays fast)
     from ..studies.bench import bench, table
 
     report = bench()
@@ -421,7 +415,6 @@ def _add_bench(sub: argparse._SubParsersAction, scenario_options) -> Handler:
 
 
 def _version() -> str:
-    from importlib import metadata
 
     try:
         return metadata.version("fracjoint")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
@@ -40,6 +41,7 @@ def _margin_row(name: str, m: dict) -> str:
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
+    # deferred: these load CasADi (fracjoint --help stays fast)
     from ..analysis.stability import check
 
     scenario = load_scenario(args.scenario, args.set)
@@ -84,6 +86,7 @@ def _cmd_check(args: argparse.Namespace) -> int:
 
 
 def _cmd_agreement(args: argparse.Namespace) -> int:
+    # deferred: these load CasADi (fracjoint --help stays fast)
     from ..analysis.agreement import agreement, agreement_table
 
     rows = agreement(load_scenario(args.scenario, args.set), args.factors)
@@ -94,8 +97,7 @@ def _cmd_agreement(args: argparse.Namespace) -> int:
 
 
 def _cmd_region(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
+    # deferred: these load CasADi (fracjoint --help stays fast)
     from ..analysis.region import region
     from .syntax import parse_axis
 
@@ -111,6 +113,7 @@ def _cmd_region(args: argparse.Namespace) -> int:
 
 
 def _cmd_sensitivity(args: argparse.Namespace) -> int:
+    # deferred: these load CasADi (fracjoint --help stays fast)
     from ..analysis.sensitivity import sensitivity, sensitivity_table
 
     scenario = load_scenario(args.scenario, args.set)

@@ -29,8 +29,12 @@ from typing import Any
 from fracjoint.derive.errors import EnvironmentFailure, InputError
 
 from .cluster import cluster_workers, connect, run_on_cluster, scheduler_address
+from .compiled import process_library
+from .resources import check_resources
+from .runs import loop_for, run_result, structure_key
+from .runs import run_metrics as run_one_metrics
 from .scenario import Scenario
-from .simulate import DEFAULT_BACKEND, SimResult
+from .simulate import BACKENDS, DEFAULT_BACKEND, SimResult
 
 MAX_CHUNK = 64  # items per task at most (a lost chunk costs at most this much work again)
 CLUSTER_CHUNKS = 4  # chunks per cluster worker (a round trip to a scheduler costs)
@@ -85,7 +89,7 @@ class _Progress:
     def __init__(self, total: int, unit: str, enabled: bool):
         self.bar = None
         if enabled and sys.stderr.isatty():
-            from tqdm import tqdm
+            from tqdm import tqdm  # deferred: a heavy import, for a terminal only
 
             self.bar = tqdm(total=total, unit=unit, leave=False, file=sys.stderr, smoothing=0.1)
 
@@ -215,36 +219,24 @@ def _terminate(pool: ProcessPoolExecutor) -> None:
 
 
 def _simulate_chunk(backend: str, scenarios: list[Scenario]) -> list[SimResult]:
-    from .runs import run_result
-
     return [run_result(sc, backend) for sc in scenarios]
 
 
 def _metrics_chunk(backend: str, scenarios: list[Scenario]) -> list[dict]:
-    from .runs import run_metrics
-
-    return [run_metrics(sc, backend) for sc in scenarios]
+    return [run_one_metrics(sc, backend) for sc in scenarios]
 
 
 def _prepare(scenarios: Sequence[Scenario], backend: str) -> Callable[[], None]:
     """Warm this process's caches with the first scenario (forked workers inherit them)."""
     def warm() -> None:
-        from .runs import loop_for
-
         loop_for(scenarios[0])
         if backend == "compiled":
-            from .compiled import process_library
-
             process_library(scenarios[0].model.structure)
 
     return warm
 
 
 def _check(scenarios: Sequence[Scenario], backend: str) -> None:
-    from .resources import check_resources
-    from .runs import structure_key
-    from .simulate import BACKENDS
-
     if backend not in BACKENDS:
         raise InputError(None, "backend", "one of " + ", ".join(BACKENDS), backend)
     seen = set()

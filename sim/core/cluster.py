@@ -10,6 +10,7 @@ chunks with it and the scheduler runs them again on the others.
 
 from __future__ import annotations
 
+import logging
 import os
 import re
 import uuid
@@ -45,7 +46,6 @@ def connect(address: str, source: str = "--scheduler", timeout: float | None = N
         raise InputError(source, address, "a Dask scheduler address tcp://HOST:PORT")
     distributed = require("distributed", "dask")
     timeout = CONNECT_TIMEOUT if timeout is None else timeout
-    import logging
 
     quiet = [logging.getLogger(name) for name in ("distributed", "distributed.client",
                                                   "distributed.comm", "tornado")]

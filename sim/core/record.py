@@ -133,6 +133,6 @@ def progress_bar(total: int, enabled: bool):
     """A tqdm bar on a terminal, shown only once a run has lasted a second."""
     if not enabled or not sys.stderr.isatty():
         return None
-    from tqdm import tqdm
+    from tqdm import tqdm  # deferred: a heavy import, for a terminal only
 
     return tqdm(total=total, delay=1.0, unit="step", leave=False, file=sys.stderr)

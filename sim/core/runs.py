@@ -33,6 +33,7 @@ from .closed_loop import (
     reference_chunks,
     whole_reference,
 )
+from .compiled import run_compiled_metrics
 from .resources import REFERENCE_BYTES
 from .scenario import Scenario
 from .simulate import BACKENDS, SimResult, result_from_trace
@@ -138,7 +139,5 @@ def run_metrics(scenario: Scenario, backend: str) -> dict:
     one C call and records nothing."""
     if backend != "compiled":
         return run_result(scenario, backend).metrics
-    from .compiled import run_compiled_metrics
-
     trace = run_compiled_metrics(loop_for(scenario))
     return result_from_trace(scenario, backend, trace).metrics

@@ -9,6 +9,7 @@ file, the dotted key and what was expected.
 from __future__ import annotations
 
 import copy
+import difflib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from functools import lru_cache
@@ -212,7 +213,6 @@ def set_key(table: dict, key: str, value: Any, source: str = "--set") -> None:
 
 def key_hint(key: str) -> str:
     """A hint for an unknown key: the close matches, else the keys of its section."""
-    import difflib
 
     close = difflib.get_close_matches(key, KEYS, n=3, cutoff=0.6)
     if close:

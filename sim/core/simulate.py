@@ -24,6 +24,7 @@ from fracjoint.derive.dynamics import derive_plant
 from fracjoint.derive.errors import InputError
 
 from .closed_loop import ClosedLoop, Trace, build_closed_loop
+from .compiled import run_compiled
 from .io import write_atomic, write_json
 from .record import Recording, Stats, progress_bar, recorded_rows, recorded_samples
 from .resources import CHUNK, free_disk, record_every
@@ -213,14 +214,8 @@ def _packed(step: ca.Function, streamed: list[slice]) -> tuple[ca.Function, np.n
     return f, rest
 
 
-def _run_compiled(loop: ClosedLoop, progress: bool = True) -> Trace:
-    from .compiled import run_compiled
-
-    return run_compiled(loop, progress)
-
-
 BACKENDS: dict[str, Callable[[ClosedLoop, bool], Trace]] = {"casadi": run_casadi,
-                                                             "compiled": _run_compiled}
+                                                             "compiled": run_compiled}
 DEFAULT_BACKEND = "casadi"
 
 

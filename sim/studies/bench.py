@@ -21,9 +21,15 @@ example-robot-data or the ``[urdf]`` extra is missing).
 
 from __future__ import annotations
 
+import json
 import math
 import multiprocessing
+import os
+import resource
 import shutil
+import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -32,10 +38,21 @@ from pathlib import Path
 import numpy as np
 import sympy as sp
 
+from fracjoint.codegen.build import build, cache_dir
+from fracjoint.codegen.generate import default_generated_dir, generate, render
 from fracjoint.derive import layout
+from fracjoint.derive.errors import EnvironmentFailure, require
 from fracjoint.derive.gl import GLStream
+from fracjoint.derive.model import load_model
 from fracjoint.derive.operators import GLOperator
+from fracjoint.derive.render import symbolic_dynamics
+from fracjoint.derive.tomlfile import read_toml
+from fracjoint.derive.urdf import example_robot_urdf
 
+from ..analysis.montecarlo import Study, evaluate_chunk, parse_distributions
+from ..analysis.region import Axis, region
+from ..analysis.stability import check
+from ..core.batch import map_chunks, run_metrics
 from ..core.closed_loop import ClosedLoop, build_closed_loop
 from ..core.scenario import load_scenario
 from ..core.simulate import BACKENDS
@@ -88,8 +105,6 @@ class NumpyLoop:
     """The closed loop in plain NumPy (one joint vector per array, no CasADi)."""
 
     def __init__(self, loop: ClosedLoop):
-        from fracjoint.derive.render import symbolic_dynamics
-
         self.loop, n = loop, loop.n
         eqs = symbolic_dynamics(n)
         q, dq = sp.symbols(f"q1:{n + 1}"), sp.symbols(f"dq1:{n + 1}")
@@ -168,12 +183,6 @@ def batch_figures(runs: int = BATCH_RUNS, samples: int = STUDY_SAMPLES) -> dict:
     recorded: on a machine shared with other jobs the wall-time figures say more about them
     than about the batch.
     """
-    import os
-    import resource
-
-    from ..analysis.montecarlo import Study, evaluate_chunk, parse_distributions
-    from ..core.batch import map_chunks, run_metrics
-
     def cpu() -> float:
         own = resource.getrusage(resource.RUSAGE_SELF)
         kids = resource.getrusage(resource.RUSAGE_CHILDREN)  # workers, once reaped
@@ -236,10 +245,6 @@ def urdf_figures(example: Path = PANDA_EXAMPLE, repeats: int = 7) -> dict:
     ``stability check`` time at the circle's start pose, in fresh processes (the first with
     the build cache as found, then warm). ``{"skipped": why}`` when something is missing.
     """
-    from fracjoint.derive.errors import EnvironmentFailure, require
-    from fracjoint.derive.tomlfile import read_toml
-    from fracjoint.derive.urdf import example_robot_urdf
-
     urdf = example_robot_urdf(PANDA_URDF)
     if urdf is None:
         return {"skipped": "example-robot-data is not installed (pip install example-robot-data)"}
@@ -258,13 +263,6 @@ def urdf_figures(example: Path = PANDA_EXAMPLE, repeats: int = 7) -> dict:
 
 
 def _urdf_run(folder: Path, repeats: int) -> dict:
-    import json
-    import os
-
-    from fracjoint.codegen.build import build, cache_dir
-    from fracjoint.codegen.generate import generate
-    from fracjoint.derive.model import load_model
-
     start = time.perf_counter()
     model = load_model(folder / "panda.toml")
     files = generate(model, folder / "generated")
@@ -304,8 +302,6 @@ def _urdf_run(folder: Path, repeats: int) -> dict:
 
 def _timed_check(scenario_file: str) -> tuple[float, dict]:
     """Seconds to load a scenario and check its stability, and the report."""
-    from ..analysis.stability import check
-
     start = time.perf_counter()
     report = check(load_scenario(scenario_file))
     return time.perf_counter() - start, report
@@ -354,9 +350,6 @@ def urdf_table(u: dict) -> list[str]:
 def cli_startup(runs: int = 5) -> float:
     """Median wall time of ``fracjoint --help`` in a fresh process (what every command costs
     before it does anything), seconds."""
-    import statistics
-    import subprocess
-    import sys
 
     times = []
     for _ in range(runs):
@@ -369,10 +362,6 @@ def cli_startup(runs: int = 5) -> float:
 
 def bench(numpy_steps: int = 1000) -> dict:
     """Run every figure; returns the JSON report of ``fracjoint bench --json``."""
-    from fracjoint.codegen.build import build
-    from fracjoint.codegen.generate import default_generated_dir, render
-    from fracjoint.derive.model import load_model
-
     report: dict = {"cli_help_s": cli_startup(), "compiled_steps_per_s": {},
                     "casadi_steps_per_s": {}, "numpy_steps_per_s": {}}
     start = time.perf_counter()
@@ -387,8 +376,6 @@ def bench(numpy_steps: int = 1000) -> dict:
         report["compiled_steps_per_s"][method] = _steps_per_s(loop, "compiled", 7)
         report["casadi_steps_per_s"][method] = _steps_per_s(loop, "casadi", 1)
         report["numpy_steps_per_s"][method] = numpy_steps / NumpyLoop(loop).run(numpy_steps)
-    from ..analysis.region import Axis, region
-
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
         region(load_scenario(), Axis(("controller.Kp",), np.linspace(0.02, 0.6, 100)),

@@ -19,6 +19,7 @@ import casadi as ca
 import numpy as np
 
 from fracjoint.codegen import embed as emb
+from fracjoint.codegen import emulate
 from fracjoint.codegen.generate import default_generated_dir
 from fracjoint.derive import layout
 from fracjoint.derive.dynamics import derive_plant, rk4_step
@@ -119,8 +120,6 @@ def check_samples(samples: int, scenario: Scenario) -> int:
 def embed(scenario: Scenario, target: str, precision: str, out: Path,
           samples: int = DEFAULT_SAMPLES) -> dict:
     """Build, emulate, compare and close the loop; writes embed.json and tape.npz to ``out``."""
-    from fracjoint.codegen import emulate
-
     tgt, precision = emb.check_target(target), emb.check_precision(precision)
     samples = check_samples(samples, scenario)
     out = Path(out)

@@ -141,9 +141,9 @@ def evaluate(case: OperatorCase) -> OperatorResult:
 
 def write_outputs(case: OperatorCase, res: OperatorResult, out: Path) -> dict:
     """CSV and PNG files of one case in ``out``; returns the JSON report."""
-    import matplotlib
+    import matplotlib  # deferred: matplotlib, only for the figures
 
-    matplotlib.use("Agg")
+    matplotlib.use("Agg")  # before pyplot: no display
     import matplotlib.pyplot as plt
 
     a = case.alpha
