@@ -175,13 +175,33 @@ def joint_reference(model, trajectory: Trajectory, t, elbow: int = 1, q_rest=Non
     if isinstance(trajectory, Circle):
         return circle_reference(model, trajectory, t, elbow, q_rest, seed)
     t = np.atleast_1d(np.asarray(t, dtype=float))
-    ts = ca.SX.sym("t")
-    q = trajectory.angles(ts)
-    qd = ca.jacobian(q, ts)
-    tip = derive_plant(model.structure).fk(q, model.params())
-    fun = ca.Function("ref", [ts], [q, qd, ca.jacobian(qd, ts), tip])
-    q, qd, qdd, x = (np.asarray(v).T for v in fun(t[None, :]))
+    q, qd, qdd, x = (np.asarray(v).T for v in _path_function(trajectory, model.structure)(
+        t[None, :], model.params()))
     return JointReference(t=t, x=x, q=q, qd=qd, qdd=qdd)
+
+
+@lru_cache(maxsize=16)
+def _path_function(path: JointPath, structure: Structure) -> ca.Function:
+    """``(t, p) -> (q, q', q'', tip)`` of a joint path (built once: analyses call it often)."""
+    ts, p = ca.SX.sym("t"), ca.SX.sym("p", plant_params(structure).size)
+    q = path.angles(ts)
+    qd = ca.jacobian(q, ts)
+    tip = derive_plant(structure).fk(q, p)
+    return ca.Function("ref", [ts, p], [q, qd, ca.jacobian(qd, ts), tip])
+
+
+@lru_cache(maxsize=16)
+def _circle_functions(circle: Circle, l1: float | None = None, l2: float | None = None,
+                      elbow: int = 1) -> tuple[ca.Function, ca.Function | None]:
+    """``t -> x_d`` of a circle and, with link lengths, ``t -> (q, q', q'')`` of two planar
+    links by the analytic inverse kinematics (built once: analyses call them often)."""
+    ts = ca.SX.sym("t")
+    xd = circle.point(ts)
+    if l1 is None:
+        return ca.Function("x", [ts], [xd]), None
+    q = ik_two_link(xd, l1, l2, elbow)
+    qd = ca.jacobian(q, ts)
+    return ca.Function("x", [ts], [xd]), ca.Function("ref", [ts], [q, qd, ca.jacobian(qd, ts)])
 
 
 def circle_reference(model, circle: Circle, t, elbow: int = 1, q_rest=None,
@@ -197,19 +217,20 @@ def circle_reference(model, circle: Circle, t, elbow: int = 1, q_rest=None,
         raise InputError(None, "trajectory.center", f"{s.task_dim} coordinates for the "
                          f"{s.kind} model '{model.name}'", list(circle.center))
     t = np.atleast_1d(np.asarray(t, dtype=float))
-    ts = ca.MX.sym("t")
-    xd = circle.point(ts)
-    points = np.asarray(ca.Function("x", [ts], [xd])(t[None, :])).T
+    two_link = s == Structure("planar", 2)
+    lengths = (float(model.l[0]), float(model.l[1]), elbow) if two_link else ()
+    point, ref = _circle_functions(circle, *lengths)
+    points = np.asarray(point(t[None, :])).T
     check_reachable(model, points)
-    if s == Structure("planar", 2):
-        q = ik_two_link(xd, model.l[0], model.l[1], elbow)
-        fun = ca.Function("ref", [ts], [q, ca.jacobian(q, ts), ca.jacobian(ca.jacobian(q, ts), ts)])
-        q, qd, qdd = (np.asarray(v).T for v in fun(t[None, :]))
+    if ref is not None:
+        q, qd, qdd = (np.asarray(v).T for v in ref(t[None, :]))
     else:
+        ts = ca.MX.sym("t")
+        xd = circle.point(ts)
         q, qd, qdd, seed = _numerical_reference(model, xd, ts, t, points,
                                                 rest_posture(model, q_rest), seed)
     return JointReference(t=t, x=points, q=np.unwrap(q, axis=0), qd=qd, qdd=qdd,
-                          seed=seed if s != Structure("planar", 2) else None)
+                          seed=None if two_link else seed)
 
 
 def _numerical_reference(model, xd, ts, t, points, q_rest, seed):

@@ -172,7 +172,7 @@ def test_tune_writes_scenarios_that_reproduce_its_metrics(tmp_path, capsys):
     entry = report["controllers"]["integer"]
     assert set(entry) >= {"gains", "certificate", "simulation", "worst_e_max", "scenario_file"}
     assert set(entry["certificate"]) >= {"certified", "stable", "points", "min_disk",
-                                         "min_delay_s", "min_mimo_margin", "worst_point"}
+                                         "min_delay_s", "worst_point"}
     assert set(report["floors"]) == {"disk", "delay_s", "gain", "phase_deg"}
     assert report["analysis"] == {"digital": True, "delay_steps": 1, "dt": 1e-3}
     assert (out / "report.md").is_file() and (out / "tune.json").is_file()
@@ -205,5 +205,10 @@ def test_front_writes_each_floor_and_stops_above_what_certifies(tmp_path):
     assert all(r["min_disk"] >= r["floor"] for r in rows if r["certified"])
     saved = json.loads((out / "front.json").read_text())
     assert saved["controllers"]["integer"] == rows and (out / "front.png").is_file()
+    # the max-min design from the highest certified point: at least as robust, certified
+    top = saved["max_disk"]["integer"]
+    assert top["certified"] and top["floor"] >= rows[0]["floor"]
+    assert top["min_disk"] >= rows[0]["min_disk"] and top["min_disk"] >= top["floor"]
+    assert load_scenario(out / top["scenario_file"]).controller.kind == "integer"
     tuned = load_scenario(out / rows[0]["scenario_file"])
     assert tuned.controller.kind == "integer"

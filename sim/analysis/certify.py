@@ -1,21 +1,20 @@
 """A stability-and-margin certificate over an uncertainty set that does not trust the optimiser.
 
 The set (a :class:`~.uncertainty.Box` of scenario keys times frozen poses along the
-trajectory) is covered by a dense grid. Every grid point is classified by the MIMO argument
-principle of the continuous loop (:func:`~.stability.mimo_zeros`) and of the coupled loop as
-analysed (digital by default, :mod:`.margins`), and its coupled margins are held against the
-floors. Between neighbouring grid points the parameters move along a path: a straight
-segment along each range (θ is affine in the keys that scale plant or controller
-parameters), and the trajectory itself from pose to pose round the closed circle. Two
-*zero-exclusion* tests run along it. Δ(jω; θ(t)) ≠ 0 for the continuous loop: a zero of Δ
-can only cross the imaginary axis where Δ(jω) vanishes, so if at every frequency |Δ| at the
-ends exceeds what its rate of change along the segment (forward-mode AD, with a safety
-factor) can consume in half a segment, no stability boundary lies in between. And the same
-argument for the floors' slack of the loop as analysed (:func:`~.margins.floor_slack`,
-rates by forward differences): positive along the path means every floor holds and the
-digital loop keeps its zero count. Segments that fail a test are halved (the midpoint
-checked exactly) down to a fixed depth; what is still unresolved counts against the
-certificate.
+trajectory) is covered by a dense grid. At every grid point the coupled loop as analysed
+(the digital loop as it runs by default, else the continuous one; :mod:`.margins`) is
+classified by the argument principle, and its coupled margins are held against the floors.
+Between neighbouring grid points the parameters move along a path: a straight segment along
+each range, and the trajectory itself from pose to pose round the closed circle. Along it a
+*zero-exclusion* test runs on the floors' slack (:func:`~.margins.floor_slack`): a
+frequency function that is positive exactly where no perturbation the floors allow brings
+the loop to its boundary. If at every frequency the slack at both ends exceeds what its rate
+of change along the segment (forward differences, with a safety factor) can consume in half
+a segment, it stays positive in between: every floor holds, and the zero count cannot change
+(a disk of any radius holds the factor 1, so the loop itself is covered). Where the ends
+meet no floor the same test runs without floors, for stability alone. Segments that fail
+are halved (the midpoint checked exactly) down to a fixed depth; what is still unresolved
+counts against the certificate.
 
 What this proves, and what not: it certifies the *frozen-pose linearisation* over the set
 (on the principal sheet), with sampled frequencies and sampled rates; it is no proof for the
@@ -28,120 +27,18 @@ import math
 import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cached_property
 
-import casadi as ca
 import numpy as np
-
-from fracjoint.derive import layout
-from fracjoint.derive.layout import Structure
-from fracjoint.derive.stability import loop_functions
 
 from ..core.scenario import Scenario
 from .margins import Floors, combine, coupled_loop, coupled_margins, floor_slack, worst
-from .stability import (
-    LinearLoop,
-    boundary_distance,
-    frequency_grid,
-    linear_loop,
-    mimo_zeros,
-    voltage_gain_indices,
-)
 from .uncertainty import Box, trajectory_poses
 
 MIN_POINTS = 2000
 SAFETY = 2.0  # the end-point rates of change are trusted up to this factor
 DEPTH = 6  # a segment is halved at most this often (1/64 of a grid step)
 SLACK_POINTS = 600  # frequencies of the floors' zero exclusion, from 1e-4 rad/s
-
-
-@lru_cache(maxsize=4)
-def _delta_rate(structure: Structure, points: int) -> ca.Function:
-    """``(w, theta, dtheta) -> (Δ re, im, dΔ/dt re, im)`` along θ + t dθ, mapped over ω."""
-    delta = loop_functions(structure)["delta"]
-    w, th, d = ca.SX.sym("w"), ca.SX.sym("theta", delta.size1_in(1)), \
-        ca.SX.sym("dtheta", delta.size1_in(1))
-    re, im = delta(w, th)
-    out = ca.vertcat(re, im)
-    rate = ca.jtimes(out, th, d)
-    f = ca.Function("delta_rate", [w, th, d], [re, im, rate[0], rate[1]])
-    return f.map(points)
-
-
-def _response(structure: Structure, w: np.ndarray, theta: np.ndarray, dtheta: np.ndarray
-              ) -> tuple[np.ndarray, np.ndarray]:
-    """Δ(jω) and its rate along dθ at the frequencies ``w``."""
-    re, im, dre, dim = _delta_rate(structure, w.size)(w[None, :], theta, dtheta)
-    return (np.asarray(re).ravel() + 1j * np.asarray(im).ravel(),
-            np.asarray(dre).ravel() + 1j * np.asarray(dim).ravel())
-
-
-def _stable(structure: Structure, theta: np.ndarray) -> bool:
-    return mimo_zeros(LinearLoop(structure, theta)).stable
-
-
-@dataclass(frozen=True)
-class Chord:
-    """θ(s) = a + s (b - a): the exact path along a range (θ is affine in the scenario keys
-    that scale plant or controller parameters)."""
-
-    a: np.ndarray
-    b: np.ndarray
-
-    def at(self, s: float) -> tuple[np.ndarray, np.ndarray]:
-        """(θ(s), dθ/ds)."""
-        return self.a + s * (self.b - self.a), self.b - self.a
-
-
-@dataclass(frozen=True)
-class Arc:
-    """θ along the trajectory from time t0 to t1 at one point of the set (the frozen pose
-    moves with the reference, not along a chord)."""
-
-    scenario: Scenario
-    t0: float
-    t1: float
-
-    def at(self, s: float) -> tuple[np.ndarray, np.ndarray]:
-        """(θ(s), dθ/ds) from one evaluation of the reference at t0 + s (t1 - t0)."""
-        sc = self.scenario
-        ref = sc.reference([self.t0 + s * (self.t1 - self.t0)])
-        lay = layout.loop_params(sc.model.structure)
-        rate = np.zeros(lay.size)
-        rate[lay.slice("q")] = ref.qd[0] * (self.t1 - self.t0)
-        return linear_loop(sc, ref.q[0]).theta, rate
-
-
-def _clear(structure: Structure, a, b, da, db, w: np.ndarray) -> bool:
-    """Zero exclusion between two ends with values a, b and path rates da, db."""
-    va, ra = _response(structure, w, a, da)
-    vb, rb = _response(structure, w, b, db)
-    rate = SAFETY * np.maximum.reduce([np.abs(ra), np.abs(rb), np.abs(vb - va)])
-    return bool(np.all(np.abs(va) > 0.5 * rate) and np.all(np.abs(vb) > 0.5 * rate))
-
-
-def check_path(structure: Structure, path, depth: int = DEPTH) -> tuple[bool, np.ndarray | None]:
-    """(clear, θ of an unstable or unresolved point) along a path between two stable ends."""
-    w = frequency_grid()
-    seen: dict[float, tuple[np.ndarray, np.ndarray]] = {}
-
-    def at(s: float) -> tuple[np.ndarray, np.ndarray]:  # each point of the path once
-        if s not in seen:
-            seen[s] = path.at(s)
-        return seen[s]
-
-    stack = [(0.0, 1.0, 0)]
-    while stack:
-        lo, hi, level = stack.pop()
-        span = hi - lo
-        (a, da), (b, db) = at(lo), at(hi)
-        if _clear(structure, a, b, da * span, db * span, w):
-            continue
-        mid = 0.5 * (lo + hi)
-        if level >= depth or not _stable(structure, at(mid)[0]):
-            return False, at(mid)[0]
-        stack += [(lo, mid, level + 1), (mid, hi, level + 1)]
-    return True, None
 
 
 @dataclass
@@ -154,7 +51,6 @@ class Certificate:
     margins: dict  # the worst coupled margins over the grid (:func:`~.margins.combine`)
     floors: dict
     shortfalls: list[dict]  # floors missed: margin, floor, value, where
-    min_mimo_margin: float | None
     worst_point: dict
     failures: list[dict] = field(default_factory=list)
     margins_grid: np.ndarray | None = None  # (box points, poses) smallest disk margin
@@ -169,7 +65,7 @@ class Certificate:
                 "segments": self.segments, "min_disk": self.margins["disk"],
                 "min_delay_s": self.margins["delay_s"], "margins": self.margins,
                 "floors": self.floors, "shortfalls": self.shortfalls,
-                "min_mimo_margin": self.min_mimo_margin, "worst_point": self.worst_point,
+                "worst_point": self.worst_point,
                 "failures": self.failures[:20]}
 
 
@@ -178,16 +74,19 @@ def grid_size(box: Box, poses: int, points: int = MIN_POINTS) -> int:
     return max(2, math.ceil((points / poses) ** (1 / box.dim)))
 
 
-def _node(args) -> tuple[bool, dict | None]:
-    """A grid point: the continuous MIMO verdict (which the segments extend), and the
-    coupled loop as analysed (stable with its worst margins, or None)."""
-    structure, theta, scenario, pose, digital = args
-    if not _stable(structure, theta):
-        return False, None
+def _slack_grid(loop) -> np.ndarray:
+    """The frequencies of the floors' zero exclusion for a loop."""
+    return np.geomspace(1e-4, loop.w_max, SLACK_POINTS)
+
+
+def _node(args) -> tuple[dict | None, np.ndarray | None]:
+    """A grid point: the worst coupled margins of the loop as analysed and its floors'
+    slack, which the segments from it start with (None, None: unstable)."""
+    scenario, pose, floors, digital = args
     loop = coupled_loop(scenario, pose, digital)
     if loop.unstable_zeros() != 0:
-        return False, None
-    return True, worst(coupled_margins(loop))
+        return None, None
+    return worst(coupled_margins(loop)), floor_slack(loop, floors, _slack_grid(loop))
 
 
 @dataclass(frozen=True)
@@ -202,29 +101,36 @@ class Segment:
     pose: np.ndarray | None = None
     times: tuple[float, float] | None = None
 
+    @cached_property
+    def start(self) -> Scenario:
+        """The scenario at ``a`` (the whole segment's, along the trajectory)."""
+        return self.scenario.updated(self.box.assignments(self.a))
+
     def loop(self, s: float, digital: bool):
         """The coupled loop at ``s`` in [0, 1]."""
         if self.times is None:
             v = tuple(x + s * (y - x) for x, y in zip(self.a, self.b, strict=True))
-            return coupled_loop(self.scenario.updated(self.box.assignments(v)), self.pose,
-                                digital)
-        sc = self.scenario.updated(self.box.assignments(self.a))
+            sc = self.start if s == 0.0 else self.scenario.updated(self.box.assignments(v))
+            return coupled_loop(sc, self.pose, digital)
         t0, t1 = self.times
-        return coupled_loop(sc, sc.reference([t0 + s * (t1 - t0)]).q[0], digital)
+        return coupled_loop(self.start, self.start.reference([t0 + s * (t1 - t0)]).q[0],
+                            digital)
 
 
-def check_floors(segment: Segment, floors: Floors, digital: bool, depth: int = DEPTH
-                 ) -> tuple[bool, float | None]:
-    """(clear, s of a failing point) along a segment whose ends meet the floors.
+def check_floors(segment: Segment, floors: Floors, digital: bool, depth: int = DEPTH,
+                 ends: tuple[np.ndarray, np.ndarray] | None = None
+                 ) -> tuple[bool, float | None, bool]:
+    """(clear, s of a failing point, unstable there) along a segment whose ends are stable
+    and meet the floors (with ``Floors()``: stability alone); ``ends``: the slack at both
+    ends, where it is known.
 
-    The zero-exclusion argument of :func:`check_path` applied to the floors' slack
-    (:func:`~.margins.floor_slack`) of the loop as analysed: at every frequency the slack at
-    both ends must exceed what its rate along the segment (forward differences, safety
-    factor 2) can consume in half of it; where it cannot decide, the segment is halved and
-    its midpoint checked exactly (stable, every floor met).
+    At every frequency the slack at both ends must exceed what its rate along the segment
+    (forward differences, safety factor 2) can consume in half of it; where it cannot
+    decide, the segment is halved and its midpoint checked exactly (stable, every floor
+    met).
     """
-    w = np.geomspace(1e-4, segment.loop(0.0, digital).w_max, SLACK_POINTS)
-    seen: dict[float, np.ndarray] = {}
+    w = _slack_grid(segment.loop(0.0, digital))
+    seen: dict[float, np.ndarray] = {} if ends is None else {0.0: ends[0], 1.0: ends[1]}
 
     def slack(s: float) -> np.ndarray:
         if s not in seen:
@@ -244,20 +150,18 @@ def check_floors(segment: Segment, floors: Floors, digital: bool, depth: int = D
             continue
         mid = 0.5 * (lo + hi)
         loop = segment.loop(mid, digital)
-        if level >= depth or loop.unstable_zeros() != 0 or \
-                floors.shortfalls(coupled_margins(loop)):
-            return False, mid
+        if loop.unstable_zeros() != 0:
+            return False, mid, True
+        if level >= depth or floors.shortfalls(coupled_margins(loop)):
+            return False, mid, False
         stack += [(lo, mid, level + 1), (mid, hi, level + 1)]
-    return True, None
+    return True, None, False
 
 
-def _edge(args) -> tuple[bool, list | None, bool]:
-    """(Δ clear, θ where not, floors clear): the floors only where both ends meet them."""
-    structure, path, segment, floors, digital, ends_meet = args
-    ok, where = check_path(structure, path)
-    if not ok:
-        return False, where.tolist(), False
-    return True, None, (not ends_meet) or check_floors(segment, floors, digital)[0]
+def _edge(args) -> tuple[bool, float | None, bool]:
+    """:func:`check_floors` of one segment."""
+    segment, floors, digital, ends = args
+    return check_floors(segment, floors, digital, ends=ends)
 
 
 def certify(scenario: Scenario, box: Box, poses: int, points: int = MIN_POINTS,
@@ -270,49 +174,48 @@ def certify(scenario: Scenario, box: Box, poses: int, points: int = MIN_POINTS,
     per = grid_size(box, poses, points)
     values = box.grid(per)
     q = trajectory_poses(scenario, poses)
-    structure = scenario.model.structure
     at = [scenario.updated(box.assignments(v)) for v in values]
-    thetas = np.array([[linear_loop(sc, pose).theta for pose in q] for sc in at])  # (G, P, θ)
-    shape = thetas.shape[:2]
-    flat = thetas.reshape(-1, thetas.shape[-1])
+    shape = (len(values), len(q))
     workers = max(1, workers or os.cpu_count() or 1)
-    tasks = [(structure, flat[g * shape[1] + p], at[g], q[p], digital)
-             for g in range(shape[0]) for p in range(shape[1])]
     with ProcessPoolExecutor(max_workers=workers) as pool:
-        nodes = list(_mapped(pool, _node, tasks, progress, "grid points"))
-        stable = np.array([s for s, _ in nodes]).reshape(shape)
-        edges = _neighbours(shape, per, box.dim)
-        checks = []
-        if stable.all():
-            period = scenario.trajectory.period
-            tasks = []
-            for i, j in edges:
-                gi, pi, gj = i // shape[1], i % shape[1], j // shape[1]
-                if gi == gj:  # along the trajectory, from pose to pose
-                    times = (pi * period / shape[1], (pi + 1) * period / shape[1])
-                    path = Arc(at[gi], *times)
-                    segment = Segment(scenario, box, values[gi], values[gi], q[pi], times)
-                else:  # along a range, at one pose
-                    path = Chord(flat[i], flat[j])
-                    segment = Segment(scenario, box, values[gi], values[gj], q[pi])
-                meet = not (floors.misses(nodes[i][1]) or floors.misses(nodes[j][1]))
-                tasks.append((structure, path, segment, floors, digital, meet))
-            checks = list(_mapped(pool, _edge, tasks, progress, "segments"))
+        done = list(_mapped(pool, _node, [(sc, pose, floors, digital) for sc in at
+                                          for pose in q], progress, "grid points"))
+        nodes = [low for low, _ in done]
+        stable = np.array([low is not None for low in nodes]).reshape(shape)
+        edges = _neighbours(shape, per, box.dim) if stable.all() else []
+        period = scenario.trajectory.period
+        tasks = []
+        for i, j in edges:
+            gi, pi, gj = i // shape[1], i % shape[1], j // shape[1]
+            if gi == gj:  # along the trajectory, from pose to pose
+                times = (pi * period / shape[1], (pi + 1) * period / shape[1])
+                segment = Segment(scenario, box, values[gi], values[gi], q[pi], times)
+            else:  # along a range, at one pose
+                segment = Segment(scenario, box, values[gi], values[gj], q[pi])
+            meet = not (floors.misses(nodes[i]) or floors.misses(nodes[j]))
+            tasks.append((segment, floors, digital, (done[i][1], done[j][1])) if meet
+                         else (segment, Floors(), digital, None))
+        checks = list(_mapped(pool, _edge, tasks, progress, "segments"))
     failures = [{"kind": "point", "box": box.labelled(values[g]), "pose": q[p].tolist()}
                 for g, p in zip(*np.nonzero(~stable), strict=True)]
-    failures += [{"kind": "segment", "between": [int(i), int(j)], "theta_at": where}
-                 for (i, j), (ok, where, _) in zip(edges, checks, strict=False) if not ok]
-    floor_segments = [[int(i), int(j)] for (i, j), (ok, _, clear) in zip(edges, checks,
-                                                                          strict=False)
-                      if ok and not clear]
-    lows = [low for _, low in nodes if low is not None]
-    disk = np.array([np.nan if low is None else low["disk"] for _, low in nodes]).reshape(shape)
+    floor_segments = []
+    for (i, j), (_, used, _, _), (ok, where, unstable) in zip(edges, tasks, checks,
+                                                              strict=True):
+        if ok:
+            continue
+        if unstable or used == Floors():  # unstable, or stability alone unresolved
+            failures.append({"kind": "segment", "between": [int(i), int(j)], "at": where,
+                             "unstable": unstable})
+        else:
+            floor_segments.append([int(i), int(j)])
+    lows = [low for low in nodes if low is not None]
+    disk = np.array([np.nan if low is None else low["disk"] for low in nodes]).reshape(shape)
     finite = np.where(np.isfinite(disk), disk, np.inf)
     g, p = np.unravel_index(int(np.argmin(finite)), shape)
-    worst_low = nodes[g * shape[1] + p][1]
-    worst_point = {"box": box.labelled(values[g]), "pose": q[p].tolist(), "margins": worst_low}
+    worst_point = {"box": box.labelled(values[g]), "pose": q[p].tolist(),
+                   "margins": nodes[g * shape[1] + p]}
     shortfalls = []
-    for k, (_, low) in enumerate(nodes):  # the worst miss of each floor, and where
+    for k, low in enumerate(nodes):  # the worst miss of each floor, and where
         for miss in ([] if low is None else floors.misses(low)):
             kept = next((s for s in shortfalls if s["margin"] == miss["margin"]), None)
             lower_is_worse = miss["margin"] != "gain_lower"
@@ -324,24 +227,10 @@ def certify(scenario: Scenario, box: Box, poses: int, points: int = MIN_POINTS,
     if floor_segments:
         shortfalls.append({"margin": "between grid points", "floor": None, "value": None,
                            "segments": floor_segments[:20], "count": len(floor_segments)})
-    mimo = _mimo_margin(structure, thetas, finite)
     return Certificate(stable=bool(stable.all() and not failures), points=int(stable.size),
                        segments=len(checks), margins=combine(lows),
-                       floors=floors.to_json(), shortfalls=shortfalls, min_mimo_margin=mimo,
+                       floors=floors.to_json(), shortfalls=shortfalls,
                        worst_point=worst_point, failures=failures, margins_grid=disk)
-
-
-def _mimo_margin(structure: Structure, thetas: np.ndarray, pm: np.ndarray, count: int = 4
-                 ) -> float | None:
-    """The smallest common relative change of every Kp and Ki that reaches the boundary,
-    over the ``count`` grid points with the lowest phase margins (it is costly everywhere)."""
-    flat, pm = thetas.reshape(-1, thetas.shape[-1]), pm.ravel()
-    out = []
-    for i in np.argsort(pm)[:count]:
-        d = boundary_distance(LinearLoop(structure, flat[i]), voltage_gain_indices(structure))
-        if d is not None:
-            out.append(abs(d))
-    return min(out) if out else None
 
 
 def _neighbours(shape: tuple[int, int], per: int, dim: int) -> list[tuple[int, int]]:

@@ -109,22 +109,22 @@ class CoupledLoop:
         """ω from 0 to the end of the contour, log-spaced above W_LO."""
         return np.concatenate([[0.0], np.geomspace(W_LO, self.w_max, points)])
 
+    def _modal_weights(self, s: np.ndarray) -> np.ndarray:
+        """r (N, 5n) with (sI - A)⁻¹B = V diag(r) V⁻¹B in the plant's modes A = V Λ V⁻¹;
+        digital z^-d (zI - A_d)⁻¹B_d with A_d = V e^{Λ dt} V⁻¹, B_d = V diag((e^{λ dt} -
+        1)/λ) V⁻¹B."""
+        lam = self.poles
+        if not self.digital:
+            return 1 / (s[:, None] - lam[None, :])
+        z = np.exp(s * self.dt)
+        hold = np.where(np.abs(lam * self.dt) < 1e-12, self.dt,
+                        np.expm1(lam * self.dt) / np.where(lam == 0, 1, lam))
+        return hold[None, :] / (z[:, None] - np.exp(lam * self.dt)[None, :]) \
+            * z[:, None] ** -self.delay_steps
+
     def _resolvent(self, s: np.ndarray) -> np.ndarray:
-        """(sI - A)⁻¹B, digital z^-d (zI - A_d)⁻¹B_d: (N, 5n, n), in the plant's modes
-        A = V Λ V⁻¹ where V is well conditioned (A_d = V e^{Λ dt} V⁻¹, B_d = V diag((e^{λ dt}
-        - 1)/λ) V⁻¹B), else by solving at each frequency."""
-        if self.modes is not None:
-            V, W = self.modes
-            lam = self.poles
-            if self.digital:
-                z = np.exp(s * self.dt)
-                hold = np.where(np.abs(lam * self.dt) < 1e-12, self.dt,
-                                np.expm1(lam * self.dt) / np.where(lam == 0, 1, lam))
-                r = hold[None, :] / (z[:, None] - np.exp(lam * self.dt)[None, :]) \
-                    * z[:, None] ** -self.delay_steps
-            else:
-                r = 1 / (s[:, None] - lam[None, :])
-            return (V[None] * r[:, None, :]) @ W
+        """(sI - A)⁻¹B, digital z^-d (zI - A_d)⁻¹B_d: (N, 5n, n), by solving at each
+        frequency (where the plant's modes are ill conditioned)."""
         eye = np.eye(self.A.shape[0])
         if self.digital:
             z = np.exp(s * self.dt)
@@ -132,26 +132,27 @@ class CoupledLoop:
                 * z[:, None, None] ** -self.delay_steps
         return np.linalg.solve(s[:, None, None] * eye - self.A, self.B)
 
-    def _parts(self, w: np.ndarray):
-        s = SIGMA + 1j * np.asarray(w, float)
-        resolvent = self._resolvent(s)
-        if self.digital:
-            deriv = None if self.accel_tau is None else (
-                np.expm1(s * self.dt) / (self.accel_tau * (np.expm1(s * self.dt)
-                                                           + 1 - math.exp(-self.dt
-                                                                          / self.accel_tau))))
-        else:
-            deriv = None if self.accel_tau is None else s / (self.accel_tau * s + 1)
-        return s, resolvent, deriv
-
     def matrix(self, w: np.ndarray) -> np.ndarray:
-        """L at s = σ + jω for each ω: shape (N, n, n)."""
-        s, resolvent, deriv = self._parts(w)
-        rows = self.M0[None] + self.G1(s)[:, None, None] * self.M1[None]
+        """L at s = σ + jω for each ω: shape (N, n, n). In the plant's modes the controller's
+        n rows meet V first, so each frequency costs n x 5n, not 5n x 5n."""
+        s = SIGMA + 1j * np.asarray(w, float)
+        if self.accel_tau is None:
+            deriv = None
+        elif self.digital:
+            e = np.expm1(s * self.dt)
+            deriv = e / (self.accel_tau * (e + 1 - math.exp(-self.dt / self.accel_tau)))
+        else:
+            deriv = s / (self.accel_tau * s + 1)
+        V, W = self.modes if self.modes is not None else (None, None)
+        M0, M1, M2 = (self.M0, self.M1, self.M2) if V is None else \
+            (self.M0 @ V, self.M1 @ V, self.M2 @ V)
+        rows = M0[None] + self.G1(s)[:, None, None] * M1[None]
         if deriv is not None:
-            rows = rows + deriv[:, None, None] * self.M2[None]
+            rows = rows + deriv[:, None, None] * M2[None]
+        rest = rows @ self._resolvent(s) if V is None else \
+            (rows * self._modal_weights(s)[:, None, :]) @ W
         C = self.Kp[None, :] + self.Ki[None, :] * self.G2(s)[:, None]
-        return -(C[:, :, None] * rows) @ resolvent
+        return -C[:, :, None] * rest
 
     def open_loop(self, w: np.ndarray) -> np.ndarray:
         """det(sI - A)/(s + 1)^{5n}, digital det(I - A_d/z): the plant's poles, → 1 at ∞."""

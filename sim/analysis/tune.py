@@ -30,7 +30,7 @@ import math
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import casadi as ca
 import numpy as np
@@ -295,7 +295,7 @@ def _loop_reports(shared: tuple[bool, bool], items: list) -> list[dict | None]:
 
 def build_problem(base: Scenario, kind: str, free: tuple[str, ...], box: Box,
                   poses: np.ndarray, floors: Floors, digital: bool = True,
-                  objective_points: int = 3, stability_points: int = 5,
+                  objective_points: int = 3, stability_points: int = 3,
                   power: int = POWER) -> Problem:
     """Sample the box (corners, and evenly along each range) and compile the objective."""
     base = base.updated({"controller.kind": kind})
@@ -329,23 +329,37 @@ class Solution:
     seconds: float
 
 
-def coupled_check(problem: Problem, z: np.ndarray) -> Check:
-    """Stability and margins of the coupled loop at every stability point and pose."""
-    lows, slacks, stable = [], [], True
-    for low in problem.reports(z):
-        if low is None:
-            stable = False
-            slacks.append(-math.inf)
+def coupled_check(problem: Problem, z: np.ndarray, first: list[int] | None = None) -> Check:
+    """Stability and margins of the coupled loop at every stability point and pose.
+
+    ``first``: loops (indices into the (point, pose) pairs) to check before the others; if
+    one of them is unstable or misses a floor, the check stops there and its ``slacks``
+    cover those loops only (a trial step is rejected without analysing every loop).
+    """
+    pairs = [(i, j) for i in range(len(problem.stability_points))
+             for j in range(len(problem.poses))]
+    first = [int(k) for k in first or []]
+    rest = [k for k in range(len(pairs)) if k not in set(first)]
+    lows, slacks, stable = [], {}, True
+    for part in (first, rest):
+        if not part:
             continue
-        lows.append(low)
-        slacks.append(problem.floors.slack(low))
-    return Check(stable, combine(lows), slacks)
+        for k, low in zip(part, problem.reports(z, [pairs[k] for k in part]), strict=True):
+            if low is None:
+                stable = False
+                slacks[k] = -math.inf
+                continue
+            lows.append(low)
+            slacks[k] = problem.floors.slack(low)
+        if not stable or problem.floors.misses(combine(lows)):
+            break
+    return Check(stable, combine(lows), [slacks[k] for k in sorted(slacks)])
 
 
 TRUST = {"gain": 0.7, "order": 0.15}  # a round moves log-gains and orders at most this far
 
 
-def solve(problem: Problem, z0: np.ndarray, start: str = "", max_iter: int = 20,
+def solve(problem: Problem, z0: np.ndarray, start: str = "", max_iter: int = 12,
           rounds: int = 6) -> Solution:
     """IPOPT from z0 in trust-region rounds.
 
@@ -383,9 +397,10 @@ def solve(problem: Problem, z0: np.ndarray, start: str = "", max_iter: int = 20,
             ubg.append(np.inf)
         solver = ca.nlpsol("tune", "ipopt", {"x": x, "f": tau, "g": ca.vertcat(*g)}, {
             "ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": max_iter,
-            "ipopt.hessian_approximation": "limited-memory", "ipopt.tol": 1e-6,
+            "ipopt.hessian_approximation": "limited-memory", "ipopt.tol": 1e-5,
             "ipopt.acceptable_tol": 1e-4, "ipopt.sb": "yes"})
         step, accepted = radius, None
+        weakest = list(np.argsort(check.slacks)[:len(problem.poses)])  # checked first
         for _ in range(3):  # IPOPT in the trust region, then backtrack towards z if needed
             rlo, rhi = np.maximum(lo, z - step), np.minimum(hi, z + step)
             try:
@@ -403,7 +418,7 @@ def solve(problem: Problem, z0: np.ndarray, start: str = "", max_iter: int = 20,
                 t_value = problem.worst(trial)
                 if t_value >= value:
                     continue
-                t_check = coupled_check(problem, trial)
+                t_check = coupled_check(problem, trial, weakest)
                 if problem.meets(t_check):
                     accepted = (trial, t_value, t_check)
                     break
@@ -470,18 +485,77 @@ def _linearised_slacks(problem: Problem, z: np.ndarray, check: Check, active: fl
              for j in range(len(problem.poses))]
     active = [pair for pair, slack in zip(pairs, check.slacks, strict=True)
               if slack < active]
-    if not active:
-        return []
-    base = [problem.floors.slack(low) for low in problem.reports(z, active, zeros=False)]
-    grads = np.zeros((len(active), z.size))
+    return _linearised(problem, z, active, [problem.floors.slack])[0]
+
+
+def _linearised(problem: Problem, z: np.ndarray, pairs: list[tuple[int, int]],
+                measures: list[Callable[[dict], float]]) -> list[list[tuple[float, np.ndarray]]]:
+    """Per measure of a loop's worst margins: (value, d value/dz) at each loop of ``pairs``
+    where it is finite, by forward differences (backwards at an upper bound)."""
+    if not pairs:
+        return [[] for _ in measures]
+    base = [[m(low) for low in problem.reports(z, pairs, zeros=False)] for m in measures]
+    grads = np.zeros((len(measures), len(pairs), z.size))
     hi = problem.design.bounds()[1]
     for k in range(z.size):
         dz = np.zeros(z.size)
-        dz[k] = FD_STEP if z[k] + FD_STEP <= hi[k] else -FD_STEP  # backwards at a bound
-        moved = [problem.floors.slack(low)
-                 for low in problem.reports(z + dz, active, zeros=False)]
-        grads[:, k] = (np.array(moved) - np.array(base)) / dz[k]
-    return [(b, grads[m]) for m, b in enumerate(base) if math.isfinite(b)]
+        dz[k] = FD_STEP if z[k] + FD_STEP <= hi[k] else -FD_STEP
+        moved = problem.reports(z + dz, pairs, zeros=False)
+        for i, m in enumerate(measures):
+            grads[i, :, k] = (np.array([m(low) for low in moved]) - np.array(base[i])) / dz[k]
+    return [[(b, grads[i, p]) for p, b in enumerate(values) if math.isfinite(b)]
+            for i, values in enumerate(base)]
+
+
+def max_disk(problem: Problem, z: np.ndarray, rounds: int = 12) -> Solution:
+    """The max–min design: from a z that meets the problem's floors (its disk floor aside),
+    raise the smallest coupled disk margin over the loops as far as it goes, keeping every
+    other floor (IPOPT on the margins linearised in a trust region, like :func:`restore`;
+    each step checked exactly)."""
+    t0 = time.perf_counter()
+    design, others = problem.design, replace(problem.floors, disk=None)
+    lo, hi = design.bounds()
+    radius = np.array([TRUST["gain"] if j is not None else TRUST["order"]
+                       for _, j in design.entries()])
+    pairs = [(i, j) for i in range(len(problem.stability_points))
+             for j in range(len(problem.poses))]
+
+    def ok(lows: list[dict | None]) -> bool:
+        return all(low is not None for low in lows) and not others.misses(combine(lows))
+
+    lows = problem.reports(z)
+    status = "the start is unstable or misses a floor" if not ok(lows) else "no gain"
+    for _ in range(rounds if ok(lows) else 0):
+        smallest = min(low["disk"] for low in lows)
+        near = [pairs[k] for k, low in enumerate(lows) if low["disk"] < smallest + 0.1]
+        held = [pairs[k] for k, low in enumerate(lows) if others.slack(low) < ACTIVE]
+        disks = _linearised(problem, z, near, [lambda low: low["disk"]])[0]
+        kept = _linearised(problem, z, held, [others.slack])[0]
+        x = ca.MX.sym("x", design.size + 1)
+        zz, t = x[:-1], x[-1]
+        g = [d + ca.dot(ca.DM(grad), zz - z) - t for d, grad in disks] + \
+            [v + ca.dot(ca.DM(grad), zz - z) for v, grad in kept]
+        solver = ca.nlpsol("max_disk", "ipopt", {"x": x, "f": -t, "g": ca.vertcat(*g)}, {
+            "ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": 50,
+            "ipopt.sb": "yes"})
+        accepted = None
+        for step in (radius, radius / 4):
+            sol = solver(x0=np.r_[z, smallest], lbx=np.r_[np.maximum(lo, z - step), -np.inf],
+                         ubx=np.r_[np.minimum(hi, z + step), np.inf], lbg=0.0, ubg=np.inf)
+            candidate = np.clip(np.asarray(sol["x"]).ravel()[:-1], lo, hi)
+            for alpha in (1.0, 0.5, 0.25):
+                trial = z + alpha * (candidate - z)
+                t_lows = problem.reports(trial)
+                if ok(t_lows) and min(low["disk"] for low in t_lows) > smallest + 1e-4:
+                    accepted = (trial, t_lows)
+                    break
+            if accepted is not None:
+                break
+        if accepted is None:
+            break
+        (z, lows), status = accepted, "raised"
+    return Solution(z=z, worst_J=problem.worst(z), check=coupled_check(problem, z),
+                    status=status, start="max-min", seconds=time.perf_counter() - t0)
 
 
 def starts(problem: Problem, seed: int, count: int, extra: dict[str, np.ndarray],

@@ -65,8 +65,10 @@ def _cmd_tune(args: argparse.Namespace) -> int:
         else:
             for kind, rows in report["controllers"].items():
                 done = [r for r in rows if r["certified"]]
-                print(f"{kind}: {len(done)} of {len(rows)} floors certified; largest "
-                      f"certified worst-case disk margin {report['max_disk'][kind]}")
+                top = report["max_disk"].get(kind)
+                print(f"{kind}: {len(done)} of {len(rows)} floors certified"
+                      + (f"; max-min design certified at disk >= {top['floor']:g}"
+                         if top and top["certified"] else "; no max-min design certified"))
             print(f"wrote front.json, front.png and a scenario per point to {out} in "
                   f"{report['wall_s']:.0f} s")
         return 0

@@ -24,7 +24,7 @@ import numpy as np
 
 from fracjoint.derive.errors import InputError
 
-from ..analysis.certify import certify
+from ..analysis.certify import MIN_POINTS, certify
 from ..analysis.margins import Floors, coupled_loop, coupled_margins
 from ..analysis.region import _classify
 from ..analysis.stability import linear_loop
@@ -35,13 +35,14 @@ from ..analysis.tune import (
     build_problem,
     coupled_check,
     feasible,
+    max_disk,
     solve,
     tune,
 )
 from ..analysis.uncertainty import Box
 from ..core.batch import run_batch
 from ..core.io import save_figure, toml_text, write_json, write_text
-from ..core.scenario import Scenario
+from ..core.scenario import Scenario, load_scenario
 
 KINDS = ("fractional", "integer")
 # The optimiser asks this much more of every floor than the certificate (a semi-infinite
@@ -102,7 +103,7 @@ def grid_search(problem: Problem, budget: int) -> dict:
 
 def robust_design(scenario: Scenario, box: Box, poses: np.ndarray, floors: Floors,
                   out: Path, kinds: tuple[str, ...] = KINDS, free: tuple[str, ...] = (),
-                  seed: int = 0, random_starts: int = 1, points: int = 2000,
+                  seed: int = 0, random_starts: int = 1, points: int = MIN_POINTS,
                   progress: Callable[[str], None] | None = None, digital: bool = True,
                   figures: bool = True) -> dict:
     """Tune, verify and certify each controller; write the scenarios, figures, report and
@@ -205,15 +206,15 @@ FRONT = (0.1, 0.2, 0.3, 0.4, 0.5)  # disk-margin floors of the front; it goes on
 
 def front(scenario: Scenario, box: Box, poses: np.ndarray, floors: Floors, out: Path,
           kinds: tuple[str, ...] = KINDS, free: tuple[str, ...] = (), seed: int = 0,
-          random_starts: int = 1, points: int = 2000,
+          random_starts: int = 1, points: int = MIN_POINTS,
           progress: Callable[[str], None] | None = None, digital: bool = True,
           series: tuple[float, ...] = FRONT, step: float = 0.1) -> dict:
     """Both controllers tuned and certified at a series of disk-margin floors (the other
     floors as given), continued upwards by ``step`` until a floor certifies for neither.
 
     Writes each point's tune to ``out/disk_F`` and ``front.json``, ``front.png`` to ``out``.
-    ``max_disk`` is the largest worst-case disk margin certified along the front per
-    controller (the certificates' own minimum, which may exceed its floor).
+    Then, per controller, the max–min design (:func:`max_min_design`) from its highest
+    certified point: ``max_disk``.
     """
     say = progress or (lambda text: None)
     start = time.perf_counter()
@@ -238,18 +239,62 @@ def front(scenario: Scenario, box: Box, poses: np.ndarray, floors: Floors, out: 
         if k == len(levels) - 1 and certified_here and level + step < 2:
             levels.append(level + step)
         k += 1
-        done = k == len(levels)
-        result = {"floors": levels[:k], "complete": done, "analysis": report["analysis"],
+        result = {"floors": levels[:k], "complete": False, "analysis": report["analysis"],
                   "other_floors": {key: value for key, value in floors.to_json().items()
                                    if key != "disk"},
-                  "controllers": rows, "max_disk": {
-                      kind: max((r["min_disk"] for r in rows[kind] if r["certified"]),
-                                default=None) for kind in kinds}}
-        result["answer"] = front_answer(result)
-        result["wall_s"] = time.perf_counter() - start
-        _front_figure(result, out)
-        write_json(out / "front.json", result)  # after every floor: a stopped front keeps it
+                  "controllers": rows, "max_disk": {}}
+        _save_front(result, out, start)  # after every floor: a stopped front keeps it
+    for kind in kinds:
+        best = max((r for r in rows[kind] if r["certified"]), key=lambda r: r["floor"],
+                   default=None)
+        if best is not None:
+            say(f"front: {kind}, the max-min design")
+            tuned = load_scenario(out / best["scenario_file"])
+            result["max_disk"][kind] = max_min_design(tuned, box, poses, floors, kind, out,
+                                                      free, points, digital)
+    result["complete"] = True
+    _save_front(result, out, start)
     return result
+
+
+def _save_front(result: dict, out: Path, start: float) -> None:
+    result["answer"] = front_answer(result)
+    result["wall_s"] = time.perf_counter() - start
+    _front_figure(result, out)
+    write_json(out / "front.json", result)
+
+
+def max_min_design(start: Scenario, box: Box, poses: np.ndarray, floors: Floors, kind: str,
+                   out: Path, free: tuple[str, ...] = (), points: int = MIN_POINTS,
+                   digital: bool = True) -> dict:
+    """The controller with the largest worst-case disk margin it can certify, the other
+    floors kept: :func:`~..analysis.tune.max_disk` from ``start``, certified with a disk
+    floor at, or else 5, 10 or 20% below, the smallest margin its grid finds (``floor``: the
+    first that also holds between grid points; ``min_disk``: the grid's minimum). Writes
+    ``max_disk_KIND.toml``."""
+    others = replace(floors, disk=None)
+    problem = build_problem(start, kind, free or FREE_KEYS, box, poses,
+                            others.raised(HEADROOM[0]), digital)
+    sol = max_disk(problem, problem.design.encode(start))
+    tuned = problem.scenario(sol.z)
+    cert = certify(tuned, box, len(poses), points, others, digital)
+    floor = None
+    if cert.certified and cert.margins["disk"] is not None:  # then down from the grid's min
+        for fraction in (1.0, 0.95, 0.9, 0.8):  # until the floor holds between grid points
+            level = math.floor(100 * fraction * cert.margins["disk"]) / 100
+            trial = certify(tuned, box, len(poses), points, replace(floors, disk=level),
+                            digital)
+            if trial.certified:
+                floor, cert = level, trial
+                break
+    rows = simulate_set(tuned, box, box.samples(9))
+    name = f"max_disk_{kind}.toml"
+    write_text(out / name, _scenario_text(tuned, kind, box, cert.certified))
+    return {"certified": floor is not None, "floor": floor, "min_disk": cert.margins["disk"],
+            "min_delay_s": cert.margins["delay_s"], "worst_e_max": worst_e_max(rows),
+            "worst_e_rms": max(r["e_rms"] for r in rows), "gains": gains(tuned),
+            "optimiser": {"status": sol.status, "seconds": sol.seconds},
+            "scenario_file": name}
 
 
 def front_text(front_report: dict) -> str:
@@ -258,21 +303,26 @@ def front_text(front_report: dict) -> str:
     lines = ["| disk floor | controller | certified | worst e_max [rad] | worst e_rms [rad] | "
              "min disk | min delay margin [ms] | λ1, λ2 |",
              "|---:|---|---|---:|---:|---:|---:|---|"]
+    def row(label: str, kind: str, r: dict) -> str:
+        delay = "-" if r["min_delay_s"] is None else _fmt(1e3 * r["min_delay_s"])
+        orders = f"{r['gains']['lambda1']:.3g}, {r['gains']['lambda2']:.3g}"
+        return (f"| {label} | {kind} | {'yes' if r['certified'] else 'NO'} | "
+                f"{_fmt(r['worst_e_max'])} | {_fmt(r['worst_e_rms'])} | "
+                f"{_fmt(r['min_disk'])} | {delay} | {orders} |")
+
     for k, level in enumerate(front_report["floors"]):
-        for kind, rows in front_report["controllers"].items():
-            r = rows[k]
-            delay = "-" if r["min_delay_s"] is None else _fmt(1e3 * r["min_delay_s"])
-            orders = f"{r['gains']['lambda1']:.3g}, {r['gains']['lambda2']:.3g}"
-            lines.append(f"| {level:g} | {kind} | {'yes' if r['certified'] else 'NO'} | "
-                         f"{_fmt(r['worst_e_max'])} | {_fmt(r['worst_e_rms'])} | "
-                         f"{_fmt(r['min_disk'])} | {delay} | {orders} |")
+        lines += [row(f"{level:g}", kind, rows[k])
+                  for kind, rows in front_report["controllers"].items()]
+    lines += [row(f"max–min (≥ {_fmt(r['floor'])})", kind, r)
+              for kind, r in front_report["max_disk"].items()]
     floors = _floors_text(other)
     loop = (f"the digital loop (dt = {an['dt']:g} s, {an['delay_steps']} sample(s) of delay)"
             if an["digital"] else "the continuous loop")
     lines += ["", f"Each point is tuned, then certified on the grid and between its points, for "
-              f"{loop}, with {floors or 'no other floor'}; largest certified worst-case disk "
-              "margin: "
-              + ", ".join(f"{k} {_fmt(v)}" for k, v in front_report["max_disk"].items()) + ".",
+              f"{loop}, with {floors or 'no other floor'}. The max–min rows raise each "
+              "controller's smallest disk margin over the set as far as it goes from its "
+              "highest certified point, the other floors kept, and certify the floor in "
+              "brackets.",
               "", "**Does fractional order help, at the margins an engineer requires?**", ""]
     lines += [f"- {line}" for line in front_report["answer"]]
     if not front_report["complete"]:
@@ -298,6 +348,13 @@ def front_answer(front_report: dict) -> list[str]:
                      + (f"fractional {100 * gain:.1f}% lower" if gain >= 0.01 else
                         "no measurable help (within 1%)" if gain > -0.01 else
                         f"fractional {100 * -gain:.1f}% higher"))
+    top = front_report["max_disk"]
+    if all(top.get(k, {}).get("certified") for k in ("fractional", "integer")):
+        f, i = top["fractional"]["floor"], top["integer"]["floor"]
+        lines.append(f"largest certified worst-case disk margin (max–min): fractional ≥ {f:g}, "
+                     f"integer ≥ {i:g}: " + ("fractional reaches further" if f > i else
+                                             "the same" if f == i else
+                                             "integer reaches further"))
     return lines
 
 
@@ -313,6 +370,10 @@ def _front_figure(front_report: dict, out: Path) -> None:
         if rows:
             ax.plot([r["floor"] for r in rows], [r["worst_e_max"] for r in rows], style,
                     label=f"tuned {kind}")
+        top = front_report["max_disk"].get(kind)
+        if top and top["certified"]:
+            ax.plot([top["floor"]], [top["worst_e_max"]], style[:2] + "*", markersize=12,
+                    label=f"{kind}, max–min design")
     ax.set(xlabel="floor on the coupled disk margin [-]", ylabel="worst e_max over the set "
            "[rad]", title="The margin front (certified points)")
     ax.legend(fontsize=8)
