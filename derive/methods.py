@@ -33,7 +33,7 @@ from .operators import (
     SampledOperator,
     SOEOperator,
 )
-from .rational import DISCRETIZATIONS, rational_approx
+from .rational import APPROXIMATIONS, DISCRETIZATIONS, rational_approx
 from .soe import fit_tail
 from .tomlfile import is_finite, is_positive
 
@@ -228,7 +228,7 @@ _RATIONAL_KEYS = ("band", "order", "discretization")
 register(GLFull("gl", fixed_memory_alternative="gl-soe", fmu_weights=True))
 register(GLShort("gl-short", keys=("memory",), fmu_weights=True))
 register(GLSOE("gl-soe", keys=("tolerance", "horizon")))
-for _name in ("oustaloup", "oustaloup-refined", "matsuda"):
+for _name in APPROXIMATIONS:  # the rational approximations of :mod:`.rational`
     register(Rational(_name, keys=_RATIONAL_KEYS, below_one=True))
 
 #: The built-in methods (:data:`METHODS` holds any registered later too).

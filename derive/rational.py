@@ -33,7 +33,6 @@ import casadi as ca
 import mpmath
 import numpy as np
 
-METHODS = ("oustaloup", "oustaloup-refined", "matsuda")
 DISCRETIZATIONS = ("tustin", "zoh")
 _B, _D = 10.0, 9.0  # Xue's refined-filter constants
 
@@ -189,14 +188,9 @@ def rational_approx(method: str, alpha: float, band: tuple[float, float], order:
     wb, wh = float(band[0]), float(band[1])
     if not (0 < wb < wh) or not 0 < abs(alpha) < 1 or order < 1:
         raise ValueError("need 0 < wb < wh, 0 < |alpha| < 1 and order >= 1")
-    if method == "oustaloup":
-        zeros, poles, gain = _oustaloup(alpha, wb, wh, order)
-    elif method == "oustaloup-refined":
-        zeros, poles, gain = _refined(alpha, wb, wh, order)
-    elif method == "matsuda":
-        zeros, poles, gain = _matsuda(alpha, wb, wh, order)
-    else:
+    if method not in APPROXIMATIONS:
         raise ValueError(f"method must be one of {METHODS}")
+    zeros, poles, gain = APPROXIMATIONS[method](alpha, wb, wh, order)
     if np.any(np.abs(np.imag(poles)) > 0) or np.any(np.real(poles) >= 0):
         raise ValueError(f"{method} gave a filter that is not stable with real poles")
     return RationalApprox(method, float(alpha), (wb, wh), int(order), np.real(zeros),
@@ -246,6 +240,11 @@ def _matsuda(alpha, wb, wh, N):
         gain = _trim(num)[0] / _trim(den)[0]
         as_array = lambda roots: np.array([complex(r) for r in roots])  # noqa: E731
         return as_array(zeros), as_array(poles), float(gain)
+
+
+#: The approximations by method name: (alpha, wb, wh, N) -> (zeros, poles, gain).
+APPROXIMATIONS = {"oustaloup": _oustaloup, "oustaloup-refined": _refined, "matsuda": _matsuda}
+METHODS = tuple(APPROXIMATIONS)
 
 
 def _polymul(a, b):
