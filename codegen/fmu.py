@@ -168,8 +168,20 @@ class Spec:
 
 
 def variables(kind: str, loop: LoopData) -> Spec:
-    """The variables of the ``kind`` FMU of ``loop`` (start values from it), with the C
-    constants that place them in the wrapper's array."""
+    """The variables of an FMU and the C constants that place them in the wrapper's array.
+
+    Parameters
+    ----------
+    kind : str
+        ``"plant"``, ``"controller"`` or ``"closed-loop"``.
+    loop : LoopData
+        The loop; the start values come from it.
+
+    Returns
+    -------
+    Spec
+        The variables (a value reference is a position) and the C constants and tables.
+    """
     if kind not in KINDS:
         raise InputError(None, "kind", f"one of {', '.join(KINDS)}", kind)
     model, n, sc = loop.model, loop.model.n, loop
@@ -500,7 +512,24 @@ def build_description(identifier: str, units: tuple[str, ...]) -> str:
 # ------------------------------------------------------------------------------ export
 
 def export_fmu(kind: str, loop: LoopData, out: Path, fmi: int = 2) -> Path:
-    """Write the ``kind`` FMU (FMI ``fmi``.0) of ``loop`` to ``out`` (a deterministic zip)."""
+    """Write an FMU (a deterministic zip).
+
+    Parameters
+    ----------
+    kind : str
+        ``"plant"``, ``"controller"`` or ``"closed-loop"``.
+    loop : LoopData
+        What it holds.
+    out : Path
+        The ``.fmu`` file.
+    fmi : int
+        The FMI version, 2 or 3.
+
+    Returns
+    -------
+    Path
+        ``out``.
+    """
     require("fmpy", "fmu")
     if fmi not in FMI_VERSIONS:
         raise InputError(None, "fmi", " or ".join(map(str, FMI_VERSIONS)), fmi)

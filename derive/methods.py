@@ -47,22 +47,53 @@ _C_MEMORY: dict[str, Callable[[int, int, int], int]] = {}
 
 
 def register_c_kind(name: str, memory_reals: Callable[[int, int, int], int]) -> int:
-    """Add a C operator kind; ``memory_reals(rows, terms, channels)`` is what
-    ``fj_operator_memory_size`` gives for it. Returns its code."""
+    """Add a C operator kind (the harness's C needs its case too).
+
+    Parameters
+    ----------
+    name : str
+        The kind, as records and ``FJ_<NAME>`` name it.
+    memory_reals : callable
+        ``(rows, terms, channels) -> int``: what ``fj_operator_memory_size`` gives for it.
+
+    Returns
+    -------
+    int
+        Its code in the C enum (the next free one).
+    """
     C_KINDS.setdefault(name, len(C_KINDS))
     _C_MEMORY[name] = memory_reals
     return C_KINDS[name]
 
 
 def unregister_c_kind(name: str) -> None:
-    """Remove the last registered C kind (a test's toy; the codes of the others stay)."""
+    """Remove the last registered C kind (a test's toy; the codes of the others stay).
+
+    Parameters
+    ----------
+    name : str
+        The kind.
+    """
     if name != list(C_KINDS)[-1]:
         raise ValueError(f"only the last C kind can be removed, not {name}")
     del C_KINDS[name], _C_MEMORY[name]
 
 
 def c_memory_reals(record: CRecord, channels: int) -> int:
-    """``fj_operator_memory_size`` of a C record on ``channels`` signals."""
+    """``fj_operator_memory_size`` of a C record.
+
+    Parameters
+    ----------
+    record : CRecord
+        The operator as the harness reads it.
+    channels : int
+        Signals it runs on (joints).
+
+    Returns
+    -------
+    int
+        Reals of memory.
+    """
     return _C_MEMORY[record.kind](record.rows, record.terms, channels)
 
 
@@ -207,14 +238,31 @@ METHODS: dict[str, Method] = {}
 
 
 def register(method: Method) -> Method:
-    """Add (or replace) a method; every user of the registry sees it from now on."""
+    """Add (or replace) a method; every user of the registry sees it from now on.
+
+    Parameters
+    ----------
+    method : Method
+        The method, under its ``name``.
+
+    Returns
+    -------
+    Method
+        The same method.
+    """
     METHODS[method.name] = method
     _method_rule()
     return method
 
 
 def unregister(name: str) -> None:
-    """Remove a registered method (a test's toy)."""
+    """Remove a registered method (a test's toy).
+
+    Parameters
+    ----------
+    name : str
+        Its name.
+    """
     del METHODS[name]
     _method_rule()
 
@@ -236,30 +284,79 @@ OPERATOR_METHODS = tuple(METHODS)
 
 
 def method(name: str) -> Method:
-    """The registered method ``name``."""
+    """The registered method of a name.
+
+    Parameters
+    ----------
+    name : str
+        An ``operator.method``.
+
+    Returns
+    -------
+    Method
+        Its declaration (a ``ValueError`` for an unknown name).
+    """
     if name not in METHODS:
         raise ValueError(f"method must be one of {tuple(METHODS)}")
     return METHODS[name]
 
 
 def make_operator(alpha: float, h: float, spec: OperatorSpec, horizon: int) -> SampledOperator:
-    """The sampled D^α of ``spec`` for step ``h`` over a run of ``horizon`` samples.
+    """The sampled D^α of a scenario's ``[operator]`` settings.
 
-    ``gl-soe`` is fitted over ``spec.horizon`` seconds when given, else over the run.
+    Parameters
+    ----------
+    alpha : float
+        The order α (the controller's integrals have α = -λ).
+    h : float
+        The sample step (s).
+    spec : OperatorSpec
+        The method and its settings.
+    horizon : int
+        Samples in the run (full memory spans them; gl-soe is fitted over them unless
+        ``spec.horizon`` says otherwise).
+
+    Returns
+    -------
+    SampledOperator
+        The operator, its CasADi step and its C record.
     """
     return method(spec.method).build(alpha, h, spec, horizon)
 
 
 def operator_fields(op: SampledOperator) -> CRecord:
-    """(kind, rows, terms, coefficients) of an operator as the C harness reads them."""
+    """An operator as the C harness reads it.
+
+    Parameters
+    ----------
+    op : SampledOperator
+        The operator.
+
+    Returns
+    -------
+    CRecord
+        (kind, rows, terms, coefficients) of its ``fj_operator``.
+    """
     return op.c_record()
 
 
 def footprint_operators(h: float = 1e-3, alpha: float = -0.5
                         ) -> dict[str, SampledOperator]:
-    """The operators of the manifest's embedded footprint, by label, grouped by C kind (in
-    :data:`C_KINDS` order) and within a kind in registry order; the integer controller's
-    integrator is listed after the methods of its kind."""
+    """The operators of the manifest's embedded footprint.
+
+    Parameters
+    ----------
+    h : float
+        The sample step (s).
+    alpha : float
+        The order.
+
+    Returns
+    -------
+    dict of str to SampledOperator
+        By label, grouped by C kind (in :data:`C_KINDS` order) and within a kind in registry
+        order; the integer controller's integrator after the methods of its kind.
+    """
     ops = {label: make_operator(alpha, h, spec, 2) for m in METHODS.values()
            for label, spec in m.footprints()}
     ops["integrator"] = FilterOperator.integrator(h)

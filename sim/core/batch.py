@@ -250,7 +250,26 @@ def _check(scenarios: Sequence[Scenario], backend: str) -> None:
 def run_batch(scenarios: Sequence[Scenario], backend: str = DEFAULT_BACKEND,
               workers: int | None = None, progress: bool = True,
               scheduler: str | None = None) -> list[SimResult]:
-    """Simulate every (validated) scenario with its recording; results in order."""
+    """Simulate every (validated) scenario with its recording; results in order.
+
+    Parameters
+    ----------
+    scenarios : sequence of Scenario
+        The runs.
+    backend : str
+        ``"casadi"`` or ``"compiled"``.
+    workers : int, optional
+        Local processes (default: all cores).
+    progress : bool
+        A progress bar on a terminal.
+    scheduler : str, optional
+        A Dask scheduler address (default ``$FRACJOINT_SCHEDULER``; none: local processes).
+
+    Returns
+    -------
+    list of SimResult
+        One per scenario, in order.
+    """
     _check(scenarios, backend)
     return map_chunks(_simulate_chunk, backend, scenarios, scheduler=scheduler, workers=workers,
                       progress=progress, prepare=_prepare(scenarios, backend))

@@ -198,7 +198,18 @@ def hold_voltage(loop: ClosedLoop) -> np.ndarray:
 
 
 def controller_parameters(scenario: Scenario) -> np.ndarray:
-    """The controller parameter vector k of a scenario: gains, limits, estimated actuator."""
+    """The controller parameter vector k of a scenario: gains, limits, estimated actuator.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Its controller settings and the true actuator the estimates are factors on.
+
+    Returns
+    -------
+    numpy.ndarray
+        k in the layout of :func:`fracjoint.derive.layout.controller_params`.
+    """
     model, ctrl = scenario.model, scenario.controller
     est = ctrl.estimates
     gains = {"Kp": ctrl.Kp, "Ki": ctrl.Ki, "K1": ctrl.K1, "v_max": ctrl.v_max,
@@ -236,6 +247,16 @@ def build_closed_loop(scenario: Scenario) -> ClosedLoop:
     """Assemble reference, initial state, parameters and the step Function of a scenario.
 
     A run too large for this machine is refused first (:func:`.resources.check_resources`).
+
+    Parameters
+    ----------
+    scenario : Scenario
+        What to run.
+
+    Returns
+    -------
+    ClosedLoop
+        Everything a backend needs to run it.
     """
     check_resources(scenario)
     model, ctrl = scenario.model, scenario.controller

@@ -225,7 +225,21 @@ def key_hint(key: str) -> str:
 
 
 def load_scenario(path: str | Path | None = None, overrides: Iterable[str] = ()) -> Scenario:
-    """Load a scenario file (default: the packaged paper scenario) with ``--set`` overrides."""
+    """Load a scenario file, merged over the packaged paper scenario, and validate it.
+
+    Parameters
+    ----------
+    path : str or Path, optional
+        The scenario TOML (default: the packaged paper scenario).
+    overrides : iterable of str
+        ``dotted.key=value`` assignments applied after the file (the value is TOML, else a
+        bare string), as ``--set`` gives them.
+
+    Returns
+    -------
+    Scenario
+        The validated scenario; an :class:`InputError` names the file and key otherwise.
+    """
     path = Path(path) if path is not None else PAPER_SCENARIO
     user = read_toml(path)
     source = str(path)
@@ -239,7 +253,22 @@ def load_scenario(path: str | Path | None = None, overrides: Iterable[str] = ())
 
 
 def scenario_from_table(table: dict, source: str, base: Path | None = None) -> Scenario:
-    """Validate a full (merged) scenario table."""
+    """Validate a full (merged) scenario table.
+
+    Parameters
+    ----------
+    table : dict
+        Every section and key (the defaults merged in).
+    source : str
+        What errors name as the file.
+    base : Path, optional
+        The folder relative model paths are resolved against.
+
+    Returns
+    -------
+    Scenario
+        The validated scenario.
+    """
     _check_structure(table, source)
     for section, rules in RULES.items():
         node = _node(table, section)

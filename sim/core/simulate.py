@@ -225,6 +225,20 @@ def simulate(scenario: Scenario, backend: str = DEFAULT_BACKEND, progress: bool 
 
     Raises :class:`InputError` before anything is built when the run needs more memory or
     disk than there is (:func:`~fracjoint.sim.core.resources.check_resources`).
+
+    Parameters
+    ----------
+    scenario : Scenario
+        What to run.
+    backend : str
+        ``"casadi"`` (the CasADi step) or ``"compiled"`` (the generated C through ctypes).
+    progress : bool
+        A progress bar on a terminal.
+
+    Returns
+    -------
+    SimResult
+        The recorded signals and the metrics.
     """
     if backend not in BACKENDS:
         raise InputError(None, "backend", "one of " + ", ".join(BACKENDS), backend)

@@ -20,7 +20,18 @@ from ..core.scenario import Scenario
 
 
 def loop_data(scenario: Scenario) -> fmu.LoopData:
-    """The closed loop of ``scenario`` as the FMU export reads it."""
+    """The closed loop of a scenario as the FMU export reads it.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The plant, controller, operators and task.
+
+    Returns
+    -------
+    LoopData
+        The plain description :mod:`fracjoint.codegen.fmu` exports.
+    """
     loop = build_closed_loop(scenario)
     integer = scenario.controller.kind == "integer"
     outer, inner = (operator_fields(op) for op in loop.operators)
@@ -36,11 +47,40 @@ def loop_data(scenario: Scenario) -> fmu.LoopData:
 
 
 def variables(kind: str, scenario: Scenario) -> fmu.Spec:
-    """The variables of the ``kind`` FMU of ``scenario``, as the export lists them
-    (:func:`fracjoint.codegen.fmu.variables`)."""
+    """The variables of an FMU of a scenario, as the export lists them.
+
+    Parameters
+    ----------
+    kind : str
+        ``"plant"``, ``"controller"`` or ``"closed-loop"``.
+    scenario : Scenario
+        Where the start values come from.
+
+    Returns
+    -------
+    Spec
+        The variables and the C constants (:func:`fracjoint.codegen.fmu.variables`).
+    """
     return fmu.variables(kind, loop_data(scenario))
 
 
 def export_fmu(kind: str, scenario: Scenario, out: Path, fmi: int = 2) -> Path:
-    """Write the ``kind`` FMU (FMI ``fmi``.0) of ``scenario`` to ``out``."""
+    """Write an FMU of a scenario.
+
+    Parameters
+    ----------
+    kind : str
+        ``"plant"``, ``"controller"`` or ``"closed-loop"``.
+    scenario : Scenario
+        What it holds.
+    out : Path
+        The ``.fmu`` file.
+    fmi : int
+        The FMI version, 2 or 3.
+
+    Returns
+    -------
+    Path
+        ``out``.
+    """
     return fmu.export_fmu(kind, loop_data(scenario), out, fmi)
