@@ -65,22 +65,22 @@ def variables(kind: str, scenario: Scenario) -> fmu.Spec:
 
 
 def export_fmu(kind: str, scenario: Scenario, out: Path, fmi: int = 2) -> Path:
-    """Write an FMU of a scenario.
+    """Write an FMU of a scenario (:func:`fracjoint.codegen.fmu.export_fmu` of its loop).
 
     Parameters
     ----------
     kind : str
-        ``"plant"``, ``"controller"`` or ``"closed-loop"``.
+        What of the loop the FMU holds (one of :data:`fracjoint.codegen.fmu.KINDS`).
     scenario : Scenario
-        What it holds.
+        The loop's scenario.
     out : Path
-        The ``.fmu`` file.
+        Where the archive goes (a name ending in ``.fmu``).
     fmi : int
-        The FMI version, 2 or 3.
+        2 for FMI 2.0, 3 for FMI 3.0.
 
     Returns
     -------
     Path
-        ``out``.
+        The archive written.
     """
     return fmu.export_fmu(kind, loop_data(scenario), out, fmi)
