@@ -299,30 +299,36 @@ def coupled_margins(loop: CoupledLoop) -> dict:
     rounds of :data:`REFINE` points per bracket; the disk minimum likewise."""
     w = np.geomspace(MARGIN_W_LO, loop.w_max, MARGIN_POINTS)
     curves = _curves(loop.loops(w), loop.n)
-    # brackets: (curve, what, lo, hi); what = "disk", "phase" or "real"
-    brackets = []
+    brackets = []  # (curve, what, lo, hi); what = "disk", "phase" or "real"
     for c, mu in enumerate(curves):
         k = int(np.argmin(np.min(disk_of(mu), axis=1)))
-        brackets.append([c, "disk", w[max(k - 1, 0)], w[min(k + 1, w.size - 1)]])
+        brackets.append((c, "disk", w[max(k - 1, 0)], w[min(k + 1, w.size - 1)]))
         for what, (count, _) in COUNTS.items():
             cnt = count(mu)
-            brackets += [[c, what, w[i], w[i + 1]] for i in np.flatnonzero(cnt[:-1] != cnt[1:])]
+            brackets += [(c, what, w[i], w[i + 1]) for i in np.flatnonzero(cnt[:-1] != cnt[1:])]
+    lo = np.array([b[2] for b in brackets])
+    hi = np.array([b[3] for b in brackets])
+    groups: dict[tuple[int, str], list[int]] = {}  # brackets of one curve and kind together
+    for i, (c, what, _, _) in enumerate(brackets):
+        groups.setdefault((c, what), []).append(i)
+    t = np.linspace(0.0, 1.0, REFINE + 2)
     for _ in range(ROUNDS):
-        grids = [np.linspace(lo, hi, REFINE + 2) for _, _, lo, hi in brackets]
-        values = _curves(loop.loops(np.concatenate(grids)), loop.n)
-        start = 0
-        for b, g in zip(brackets, grids, strict=True):
-            mu = values[b[0]][start:start + g.size]
-            start += g.size
-            if b[1] == "disk":
-                k = int(np.argmin(np.min(disk_of(mu), axis=1)))
-                b[2], b[3] = g[max(k - 1, 0)], g[min(k + 1, g.size - 1)]
+        grid = lo[:, None] + (hi - lo)[:, None] * t[None, :]
+        values = _curves(loop.loops(grid.ravel()), loop.n)
+        for (c, what), idx in groups.items():
+            mu = values[c].reshape(len(brackets), t.size, -1)[idx]
+            g, rows = grid[idx], np.arange(len(idx))
+            if what == "disk":
+                k = np.argmin(np.min(disk_of(mu), axis=-1), axis=1)
+                lo[idx], hi[idx] = g[rows, np.maximum(k - 1, 0)], g[rows, np.minimum(k + 1,
+                                                                                    t.size - 1)]
             else:
-                cnt = COUNTS[b[1]][0](mu)
-                change = np.flatnonzero(cnt[:-1] != cnt[1:])
-                if change.size:
-                    b[2], b[3] = g[change[0]], g[change[0] + 1]
-    centres = np.array([0.5 * (lo + hi) for _, _, lo, hi in brackets])
+                cnt = COUNTS[what][0](mu)
+                change = cnt[:, :-1] != cnt[:, 1:]
+                first, found = np.argmax(change, axis=1), change.any(axis=1)
+                lo[idx] = np.where(found, g[rows, first], lo[idx])
+                hi[idx] = np.where(found, g[rows, first + 1], hi[idx])
+    centres = 0.5 * (lo + hi)
     at = _curves(loop.loops(centres), loop.n)
     rows = [{"disk": math.inf, "disk_rad_s": None, "phases": [], "delays": [], "gains": []}
             for _ in curves]
