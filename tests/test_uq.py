@@ -151,10 +151,13 @@ def _run(args, tmp_path, capsys, code=0):
 @pytest.mark.needs_cc
 def test_sobol_command_writes_its_schema(tmp_path, capsys):
     pytest.importorskip("SALib")
-    out, report = _run(["--sobol", "4"], tmp_path, capsys)
+    # accel_tau is read by the filtered θ'' only (the scenario's is exact): no effect
+    out, report = _run(["--sobol", "4", "--uniform", "controller.accel_tau=0.005:0.02"],
+                       tmp_path, capsys)
     assert report == json.loads((out / "sobol.json").read_text())
-    assert report["samples"] == 4 * (2 + 2)
-    keys = ["controller.estimates.Jm+controller.estimates.Bm", "model.scale.m"]
+    assert report["samples"] == 4 * (3 + 2)
+    keys = ["controller.estimates.Jm+controller.estimates.Bm", "controller.accel_tau",
+            "model.scale.m"]
     assert set(report["outputs"]) | set(report["skipped"]) == set(uq.CONTINUOUS)
     assert {"e_max", "e_rms", "i_max", "u_max", "disk_margin"} <= set(report["outputs"])
     for indices in report["outputs"].values():
@@ -163,6 +166,8 @@ def test_sobol_command_writes_its_schema(tmp_path, capsys):
             assert set(v) == {"S1", "S1_ci95", "ST", "ST_ci95"}
             assert v["S1_ci95"][0] <= v["S1"] <= v["S1_ci95"][1]
             assert v["ST_ci95"][0] <= v["ST"] <= v["ST_ci95"][1]
+        ignored = indices["controller.accel_tau"]
+        assert ignored["ST"] == 0 and ignored["ST_ci95"][0] <= 0 <= ignored["ST_ci95"][1]
     assert (out / "sobol.png").stat().st_size > 1000
 
 
