@@ -115,40 +115,42 @@ def stability_section(out: Path) -> str:
             "simulation):\n\n" + agree)
 
 
-FRONT = ["--points", "500", "--poses", "8"]  # per tune of the front (defaults: 2000, 16)
+FRONT = ["--points", "500", "--poses", "8"]  # per tune of the front (defaults: 1000, 16)
 
 
 def robust_section(out: Path) -> str:
-    """``fracjoint tune --front`` on the paper scenario (an hour or so); the scenario's own
-    floor's point is the detailed study. With FRACJOINT_README_REUSE=1 an existing
-    ``OUT/tune/front.json`` is used as it is."""
-    target = out / "tune"
-    if not (os.environ.get("FRACJOINT_README_REUSE") and (target / "front.json").is_file()):
+    """The margin front (``fracjoint tune --front`` with :data:`FRONT`, an hour or so) and,
+    in detail, ``fracjoint tune`` at the scenario's defaults. With FRACJOINT_README_REUSE=1
+    existing ``OUT/tune/front.json`` and ``OUT/tune_default/tune.json`` are used as they
+    are."""
+    target, default = out / "tune", out / "tune_default"
+    reuse = os.environ.get("FRACJOINT_README_REUSE")
+    if not (reuse and (target / "front.json").is_file()):
         _run(["fracjoint", "tune", "--front", *FRONT, "--out", str(target)],
              stdout=subprocess.DEVNULL)
-    from fracjoint.sim.core.scenario import load_scenario
+    if not (reuse and (default / "tune.json").is_file()):
+        _run(["fracjoint", "tune", "--out", str(default)], stdout=subprocess.DEVNULL)
     from fracjoint.sim.studies.robust import front_text, report_text
 
     front = json.loads((target / "front.json").read_text())
-    level = load_scenario().value("robust.disk_margin")
-    point = target / f"disk_{level:g}"
-    report = json.loads((point / "tune.json").read_text())
+    report = json.loads((default / "tune.json").read_text())
     figures = ROOT / "docs" / "figures" / "tune"
     figures.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(target / "front.png", figures / "front.png")
     for name in report["figures"]:
-        shutil.copyfile(point / name, figures / name)
+        shutil.copyfile(default / name, figures / name)
     body = report_text(report).split("## Figures")[0].replace("# Robust design\n\n", "")
     body = body.replace("## What is checked", "#### What is checked")
     images = "\n".join(f"![{Path(f).stem}](docs/figures/tune/{f})" for f in report["figures"])
     points = next(iter(report["controllers"].values()))["certificate"]["points"]
     return (f"`fracjoint tune --front {' '.join(FRONT)} --out out/tune` on the paper "
-            f"scenario (default set and settings otherwise; certificate grids of {points} "
-            f"points and the segments between them; {front['wall_s'] / 60:.0f} min on this "
-            "project's 2-core machine):\n\n"
+            f"scenario (default set and settings otherwise; {front['wall_s'] / 60:.0f} min on "
+            "this project's 2-core machine, shared with other jobs):\n\n"
             + front_text(front) + "\n![front](docs/figures/tune/front.png)\n\n"
-            f"#### At the default floor (disk ≥ {level:g}), in detail\n\n"
-            f"{report['wall_s'] / 60:.1f} min of the front:\n\n"
+            "#### At the default floors, in detail\n\n"
+            f"`fracjoint tune --out out/tune` (every default: certificate grids of {points} "
+            f"points and the segments between them; {report['wall_s'] / 60:.1f} min on this "
+            "project's 2-core machine, shared with other jobs):\n\n"
             + body.strip() + "\n\n" + images + "\n")
 
 
@@ -208,18 +210,13 @@ def _shown(args: list[str]) -> str:
 
 
 def _tuned(out: Path) -> Path:
-    """The tuned fractional design: the robust section's at the default floor, else one
+    """The tuned fractional design: the robust section's at the default floors, else one
     tuned here."""
-    from fracjoint.sim.core.scenario import load_scenario
-
-    level = load_scenario().value("robust.disk_margin")
-    for path in (out / "tune" / f"disk_{level:g}" / "tuned_fractional.toml",
-                 out / "tune" / "tuned_fractional.toml"):
-        if path.is_file():
-            return path
-    _run(["fracjoint", "tune", "--controller", "fractional", "--out", str(out / "tune")],
-         check=True, stdout=subprocess.DEVNULL)
-    return out / "tune" / "tuned_fractional.toml"
+    path = out / "tune_default" / "tuned_fractional.toml"
+    if not path.is_file():
+        _run(["fracjoint", "tune", "--controller", "fractional", "--out", str(path.parent)],
+             check=True, stdout=subprocess.DEVNULL)
+    return path
 
 
 def uq_section(out: Path) -> str:

@@ -35,7 +35,7 @@ from ..core.scenario import Scenario
 from .margins import Floors, combine, coupled_loop, coupled_margins, floor_slack, worst
 from .uncertainty import Box, trajectory_poses
 
-MIN_POINTS = 2000
+MIN_POINTS = 1000  # grid points of set x poses (the segments between them are checked too)
 SAFETY = 2.0  # the end-point rates of change are trusted up to this factor
 DEPTH = 6  # a segment is halved at most this often (1/64 of a grid step)
 SLACK_POINTS = 600  # frequencies of the floors' zero exclusion, from 1e-4 rad/s

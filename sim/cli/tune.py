@@ -9,6 +9,7 @@ from pathlib import Path
 
 from fracjoint.derive.errors import InputError
 
+from ..analysis.certify import MIN_POINTS
 from ..analysis.tune import FREE_KEYS, parse_free
 from ..analysis.uncertainty import make_box, trajectory_poses
 from ..core.scenario import load_scenario
@@ -148,7 +149,7 @@ def add_tune(sub: argparse._SubParsersAction, scenario_options) -> object:
                    "front.png and a tune folder per floor")
     p.add_argument("--starts", type=int, default=1, metavar="N",
                    help="random starts besides the scenario's gains (default %(default)s)")
-    p.add_argument("--points", type=int, default=2000, metavar="N",
+    p.add_argument("--points", type=int, default=MIN_POINTS, metavar="N",
                    help="certificate grid points over set x poses (default %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random starts")
     p.add_argument("--out", default="out/tune", metavar="DIR",
