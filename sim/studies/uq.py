@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -31,13 +31,15 @@ Say = Callable[[str], None]
 
 
 class _Batches:
-    """Evaluates batches of points on the batch layer, counting the runs."""
+    """Evaluates batches of points on the batch layer, counting the runs. Before the first
+    batch one point is evaluated here, so that forked local workers start with its caches
+    (the loop, the library, the plant's Jacobians)."""
 
     def __init__(self, points: uq.Points, scheduler: str | None, workers: int | None,
                  progress: bool):
         self.points, self.scheduler, self.workers, self.progress = \
             points, scheduler, workers, progress
-        self.runs = 0
+        self.runs, self.warm = 0, False
 
     def validate(self, zs: np.ndarray) -> None:
         map_chunks(_validate_points, self.points, [tuple(z) for z in zs],
@@ -47,8 +49,12 @@ class _Batches:
         self.runs += len(zs)
         return map_chunks(uq.evaluate_points, self.points, [tuple(z) for z in zs],
                           scheduler=self.scheduler, workers=self.workers,
-                          progress=self.progress, unit="run",
-                          prepare=lambda: uq.evaluate_points(self.points, [tuple(zs[0])]))
+                          progress=self.progress, unit="run", prepare=self._prepare)
+
+    def _prepare(self) -> None:
+        if not self.warm:
+            uq.evaluate_points(self.points, [(0.0,) * len(self.points.distributions)])
+            self.warm = True
 
 
 def _validate_points(points: uq.Points, zs: list) -> list[None]:
@@ -56,10 +62,6 @@ def _validate_points(points: uq.Points, zs: list) -> list[None]:
     for z in zs:
         points.scenario_at(z)
     return [None] * len(zs)
-
-
-def _labels(dists: Sequence[Distribution]) -> list[str]:
-    return [d.label for d in dists]
 
 
 # --- Sobol indices ---------------------------------------------------------------------------
@@ -78,7 +80,7 @@ def sobol_study(scenario: Scenario, dists: tuple[Distribution, ...], base: int, 
     batches.validate(z)
     say(f"evaluating {len(z)} points ({base} x ({len(dists)} + 2), Saltelli's design)")
     rows = batches(z)
-    names = _labels(dists)
+    names = [d.label for d in dists]
     outputs, skipped = {}, {}
     for key in SOBOL_OUTPUTS:
         y = np.array([r[key] for r in rows], float)
