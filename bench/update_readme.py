@@ -1,12 +1,14 @@
-"""Refresh the generated sections of README.md from the commands that produce them.
+"""Refresh the generated sections of the README and the manual from the commands that
+produce them.
 
     python bench/update_readme.py [--out DIR] [--only NAME ...]
     python bench/update_readme.py --check
 
 Each section sits between ``<!-- BEGIN generated:NAME -->`` and ``<!-- END generated:NAME -->``
-and is replaced by what its command writes; nothing in the README is typed by hand.
-``--check`` recomputes the deterministic sections (those that hold no timings) and exits 1
-when the README differs, naming them; CI runs it.
+in README.md or a page of docs/, and is replaced by what its command writes (figure links
+relative to the page); nothing in a section is typed by hand. ``--check`` recomputes the
+deterministic sections (those that hold no timings) and exits 1 when a page differs, naming
+them; CI runs it.
 """
 
 from __future__ import annotations
@@ -429,6 +431,17 @@ def _pattern(name: str) -> re.Pattern:
     return re.compile(f"({re.escape(begin)})(.*?)({re.escape(end)})", re.S)
 
 
+def pages() -> list[Path]:
+    """The files that hold generated sections: the README and the manual's pages."""
+    return [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+
+
+def placed(body: str, page: Path) -> str:
+    """A section's body for ``page``: its figure links relative to the page's folder."""
+    figures = os.path.relpath(ROOT / "docs" / "figures", page.parent)
+    return body.replace("](docs/figures/", f"]({figures}/")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default=str(ROOT / "out" / "readme"), help="scratch folder")
@@ -436,34 +449,36 @@ def main() -> int:
     parser.add_argument("--check", action="store_true",
                         help="compare the deterministic sections; exit 1 when stale")
     args = parser.parse_args()
-    readme = ROOT / "README.md"
-    text = readme.read_text()
+    texts = {page: page.read_text() for page in pages()}
     names = DETERMINISTIC if args.check else (args.only or list(SECTIONS))
     stale = []
     for name in names:
         pattern = _pattern(name)
-        found = pattern.search(text)
-        if not found:
-            print(f"README.md has no section {name}", file=sys.stderr)
+        page = next((pg for pg, text in texts.items() if pattern.search(text)), None)
+        if page is None:
+            print(f"no page holds the section {name}", file=sys.stderr)
             return 1
         missing = panda_ready() if name in NEEDS_PANDA_URDF else None
         if missing:
-            print(f"README.md: section {name} skipped: {missing}", file=sys.stderr)
+            print(f"{page.name}: section {name} skipped: {missing}", file=sys.stderr)
             continue
-        body = SECTIONS[name](Path(args.out))
+        body = placed(SECTIONS[name](Path(args.out)), page)
         if args.check:
-            if found.group(2) != body:
-                stale.append(name)
+            if pattern.search(texts[page]).group(2) != body:
+                stale.append(f"{name} ({page.relative_to(ROOT)})")
             continue
-        text = pattern.sub(lambda m, body=body: m.group(1) + body + m.group(3), text)
+        texts[page] = pattern.sub(lambda m, body=body: m.group(1) + body + m.group(3),
+                                  texts[page])
     if args.check:
         if stale:
-            print("README.md is stale in: " + ", ".join(stale) + "; run "
-                  "python bench/update_readme.py --only " + " ".join(stale), file=sys.stderr)
+            print("stale generated sections: " + ", ".join(stale) + "; run "
+                  "python bench/update_readme.py --only NAME ...", file=sys.stderr)
             return 1
-        print("README.md: generated sections up to date")
+        print("generated sections up to date")
         return 0
-    readme.write_text(text)
+    for page, text in texts.items():
+        if page.read_text() != text:
+            page.write_text(text)
     return 0
 
 

@@ -79,3 +79,14 @@ def test_a_missing_extra_names_its_install_command():
 
     with pytest.raises(EnvironmentFailure, match=r"pip install 'fracjoint\[demo\]'"):
         require("fracjoint_no_such_module", "demo")
+
+
+def test_the_readme_is_short_and_the_manual_lists_every_page():
+    """The README stays an entry (≤ 250 lines); every page of docs/ is in the site's nav and
+    linked from the README, so none is orphaned."""
+    readme = (ROOT / "README.md").read_text()
+    assert len(readme.splitlines()) <= 250
+    nav = (ROOT / "mkdocs.yml").read_text()
+    for page in sorted((ROOT / "docs").glob("*.md")):
+        assert f" {page.name}" in nav, page.name
+        assert page.name == "index.md" or f"docs/{page.name}" in readme, page.name
