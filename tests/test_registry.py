@@ -1,5 +1,6 @@
 """The operator registry: a method declared in this file alone is picked up by the scenario
-validation, the resource check, simulate (both backends), the manifest and the C ABI."""
+validation, the resource check, simulate (both backends), the manifest, the C ABI and the
+exports."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
+from fracjoint.codegen import fmu
 from fracjoint.codegen.abi import OPERATOR_KINDS, c_declarations
 from fracjoint.codegen.generate import generate
 from fracjoint.derive.errors import InputError
@@ -27,6 +29,8 @@ from fracjoint.derive.operators import CRecord, GLOperator, OperatorSpec
 from fracjoint.sim.core import resources
 from fracjoint.sim.core.scenario import load_scenario
 from fracjoint.sim.core.simulate import simulate
+from fracjoint.sim.studies.embed import controller_data
+from fracjoint.sim.studies.fmu import loop_data
 
 SHORT = ["simulation.T=0.5"]
 
@@ -107,3 +111,13 @@ def test_manifest_and_c_abi_take_the_toy(toy, tmp_path):
     assert entry == {"states": 3, "memory": 2 * 3 * 8, "coefficients": 4 * 8}
     assert operator_fields(op).kind == "gl"
     assert "toy_ring" not in OPERATOR_KINDS
+
+
+def test_exports_take_the_toy(toy):
+    """The FMU's coefficient tables and the embedded step's constants hold its C record."""
+    sc = load_scenario(overrides=[*SHORT, 'operator.method="toy-window"', "operator.order=5"])
+    spec = fmu.variables("controller", loop_data(sc))
+    assert spec.constants["FJ_FMU_GL"] == 0  # its weights are fixed at export
+    assert spec.constants["FJ_FMU_KIND1"] == "FJ_GL" and spec.constants["FJ_FMU_NC1"] == 6
+    ctl = controller_data(sc)
+    assert ctl.method == "toy-window" and ctl.outer.kind == "gl" and ctl.outer.rows == 5
