@@ -36,6 +36,7 @@ WALK = {
     ("stability", "sensitivity"): [],
     ("stability", "agreement"): [],
     ("tune",): [],
+    ("certify",): ["--rigorous"],
     ("embed",): ["--target", "cortex-m4f"],
     ("export", "fmu"): [],
     ("montecarlo",): ["--samples", "3"],

@@ -39,6 +39,8 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "stability": (".stability", "add_stability", "stability check, region and sensitivity "
                   "analysis"),
     "tune": (".tune", "add_tune", "robust design of the fractional and integer controller"),
+    "certify": (".certify", "add_certify", "prove stability of the linearised loop in ball "
+                "arithmetic (--rigorous)"),
     "embed": (".embed", "add_embed", "cross-compile the controller step for a microcontroller "
               "and measure it in an emulator"),
     "export": (".export", "add_export", "export the plant, controller or closed loop as an "

@@ -1,0 +1,372 @@
+"""A proof of stability of the frozen-pose linearisation, in complex ball arithmetic.
+
+The continuous loop's characteristic function, cleared of divisions, is the generalised
+polynomial Δ(s) Π P_j(s) = Σ_k c_k(θ) s^(e_k), e_k = a_k + b_k λ1 + c_k λ2
+(:func:`fracjoint.derive.stability.delta_coefficients`; the motor polynomials P_j have their
+zeros in the open left half-plane). Its coefficients are evaluated with python-flint's
+``arb`` balls by walking the CasADi algorithm (:mod:`.balls`) over a *parameter cell*: a
+sub-box of the uncertainty box (θ affine in its keys) times an arc of the trajectory (the
+pose q(t) from the two-link inverse kinematics' own CasADi expression). For each parameter
+cell the frequency axis ω ∈ [0, ∞] is covered by
+
+- a low tail [0, ω_lo]: |Δ - c_0| <= Σ_(k>0) |c_k| ω_lo^(e_k) < |c_0| (c_0 real);
+- a high tail [ω_hi, ∞): |Δ / (c_L (jω)^(e_L)) - 1| <= Σ_(k≠L) |c_k/c_L| ω_hi^(e_k - e_L) < 1;
+- frequency cells [a, b] in between, each with a ball enclosure of Δ(jω) over the whole
+  cell that lies in an open half-plane through 0 (subdivided until it does).
+
+Then Δ has no zero on the axis for any parameter of the cell, the argument's increment over
+each frequency cell is fixed within the half-plane, and the winding is the sum: the number of
+zeros in Re s >= 0 on the principal sheet is Z = e_L/2 - Δarg/π, a ball that must hold one
+integer, the same for the whole cell (Δ ≠ 0 throughout). Parameter cells whose frequency
+cells do not resolve are halved. Every cell goes to ``certificate.json``, which
+:mod:`fracjoint.prove.check` re-verifies from the file alone.
+
+Proved: the continuous frozen-pose linearisation, for every parameter of the box and every
+pose on the path (or at one pose), every ω. Not proved: the time-varying nonlinear loop, the
+digital loop, the margin floors (see the README section).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from fracjoint.derive import layout
+from fracjoint.derive.errors import InputError, require
+from fracjoint.derive.kinematics import Circle, _circle_functions
+from fracjoint.derive.stability import delta_coefficients
+
+from ..core.scenario import Scenario
+from .balls import evaluate, program
+from .stability import linear_loop
+from .uncertainty import Box
+
+FORMAT = "fracjoint-rigorous-1"
+PREC = 80  # bits of the balls
+PAD = 2.0**-24  # relative padding of the stored enclosures (the checker recomputes its own)
+PER_DECADE = 4  # first frequency cells per decade
+OMEGA_DEPTH = 40  # a frequency cell is halved at most this often
+CELL_DEPTH = 16  # a parameter cell is halved at most this often
+ARCS = 8  # first arcs of the trajectory
+
+
+@dataclass
+class Outcome:
+    """The prover's verdict and the cells of its certificate."""
+
+    proved: bool
+    cells: list[dict]
+    groups: int  # parameter cells proved
+    failure: dict | None = None
+
+
+class Prover:
+    """The data of a certificate (programs, θ, ranges, path) and its cell tests.
+
+    The cell coordinates x are the box's ranges (scenario units), then the time on the path.
+    One program maps (x, θ_0, directions, lo, hi) to the coefficients c_k and λ1, λ2, with
+    θ = θ_0 + Σ_r (x_r - lo_r)/(hi_r - lo_r) d_r and the pose q(t) of the inverse
+    kinematics; a second gives its Jacobian in x. Over a cell the coefficients are the
+    centred form F(mid) + J(cell) (x - mid), intersected with F(cell).
+    """
+
+    def __init__(self, scenario: Scenario, box: Box | None, path: bool = True,
+                 pose: np.ndarray | None = None):
+        self.flint = require("flint", "prove")
+        self.flint.ctx.prec = PREC
+        self.arb, self.acb = self.flint.arb, self.flint.acb
+        structure = scenario.model.structure
+        coefficients, exponents = delta_coefficients(structure)
+        self.exponents = [list(e) for e in exponents]
+        lay = layout.loop_params(structure)
+        offsets = dict(zip((blk.name for blk in lay.blocks),
+                           np.cumsum([0, *(blk.size for blk in lay.blocks)]).tolist(),
+                           strict=False))
+        ranges = box.ranges if box else ()
+        base = scenario.updated(box.assignments([r.lo for r in ranges])) if box else scenario
+        start = scenario.reference([0.0]).q[0] if pose is None else np.asarray(pose, float)
+        self.theta = linear_loop(base, start).theta
+        self.ranges = []
+        for i, r in enumerate(ranges):
+            corner = [rr.lo for rr in ranges]
+            corner[i] = r.hi
+            theta_hi = linear_loop(scenario.updated(box.assignments(corner)), start).theta
+            self.ranges.append({"label": r.label, "lo": r.lo, "hi": r.hi,
+                                "direction": (theta_hi - self.theta).tolist()})
+        if box:
+            self._check_affine(scenario, box, start)
+        self.span = [[r["lo"], r["hi"]] for r in self.ranges]
+        if path:
+            self.span.append([0.0, float(scenario.trajectory.period)])
+        size, m, nr = lay.size, len(self.span), len(self.ranges)
+        x, theta0 = ca.SX.sym("x", m), ca.SX.sym("theta0", size)
+        dirs, lo, hi = ca.SX.sym("directions", size * nr), ca.SX.sym("lo", nr), \
+            ca.SX.sym("hi", nr)
+        theta = theta0
+        for r in range(nr):
+            theta = theta + (x[r] - lo[r]) / (hi[r] - lo[r]) * dirs[r * size:(r + 1) * size]
+        if path:
+            q = _reference(scenario)(x[m - 1])
+            theta = ca.vertcat(theta[:offsets["q"]], q, theta[offsets["q"] + structure.n:])
+        out = ca.vertcat(coefficients(theta), theta[offsets["lambda1"]],
+                         theta[offsets["lambda2"]])
+        inputs = [x, theta0, dirs, lo, hi]
+        self.values = program(ca.Function("values", inputs, [out], {"cse": True}))
+        self.slopes = program(ca.Function("slopes", inputs, [ca.densify(ca.jacobian(out, x))],
+                                          {"cse": True}))
+        self.data = [[self.arb(v) for v in self.theta],
+                     [self.arb(v) for r in self.ranges for v in r["direction"]],
+                     [self.arb(r["lo"]) for r in self.ranges],
+                     [self.arb(r["hi"]) for r in self.ranges]]
+
+    def _check_affine(self, scenario: Scenario, box: Box, pose: np.ndarray) -> None:
+        """θ must be affine in the box's keys: the centre equals the affine map's value."""
+        mid = [(r.lo + r.hi) / 2 for r in box.ranges]
+        theta = linear_loop(scenario.updated(box.assignments(mid)), pose).theta
+        guess = self.theta + sum(0.5 * np.asarray(r["direction"]) for r in self.ranges)
+        if np.max(np.abs(theta - guess) / (1e-300 + np.abs(theta) + np.abs(guess))) > 1e-12:
+            raise InputError("--box", box.ranges[0].label, "ranges in which the linearised "
+                             "loop's parameters are affine (a proof needs that map)")
+
+    def header(self) -> dict:
+        """Everything but the cells: what the checker needs to re-evaluate them."""
+        return {"format": FORMAT, "precision": PREC, "values": self.values,
+                "slopes": self.slopes, "exponents": self.exponents,
+                "theta": self.theta.tolist(), "ranges": self.ranges, "domain": self.span}
+
+    # -- balls -------------------------------------------------------------------------
+
+    def _interval(self, lo: float, hi: float):
+        return self.arb(lo).union(self.arb(hi))
+
+    def terms(self, cell: list[list[float]]) -> Terms:
+        """The cell's coefficients at its midpoint and over it, their slopes in x over it,
+        and the exponents (the orders must not vary over the cell)."""
+        arb = self.arb
+        box = [self._interval(lo, hi) for lo, hi in cell]
+        mid = [(lo + hi) / 2 for lo, hi in cell]
+        point = evaluate(self.values, [[arb(v) for v in mid], *self.data], arb)[0]
+        naive = evaluate(self.values, [box, *self.data], arb)[0]
+        slope = evaluate(self.slopes, [box, *self.data], arb)[0]
+        n = len(point)
+        rows = [slope[i * n:(i + 1) * n] for i in range(len(cell))]
+        over = []
+        for k, (p, whole) in enumerate(zip(point, naive, strict=True)):
+            centred = p + sum((row[k] * (x - m) for row, x, m in zip(rows, box, mid,
+                                                                     strict=True)), arb(0))
+            over.append(centred.intersection(whole) if centred.overlaps(whole) else centred)
+        if any(not row[k].is_zero() for row in rows for k in (n - 2, n - 1)):
+            raise InputError("--box", "controller.lambda1", "fixed orders (a box over λ1 or "
+                             "λ2 is not supported by the proof)")
+        lam = point[-2:]
+        e = [a + b * lam[0] + cc * lam[1] for a, b, cc in self.exponents]
+        spin = [self.acb(ek / 2).exp_pi_i() for ek in e]
+        return Terms(point[:-2], over[:-2], [row[:-2] for row in rows], e, spin, box, mid)
+
+    def value(self, t: Terms, lo: float, hi: float):
+        """Δ Π P_j at the cell's midpoint for ω = lo = hi; else over [lo, hi] x the cell in
+        the mean-value form Δ(m, x_m) + (ω - m) ∂_ω Δ + Σ_i (x_i - x_m,i) ∂_i Δ."""
+        arb, acb = self.arb, self.acb
+        if lo == hi:
+            w = arb(lo)
+            return sum((ck * sk * w ** ek for ck, sk, ek in zip(t.mid, t.spin, t.e,
+                                                                strict=True)), acb(0))
+        m = math.sqrt(lo * hi)
+        w = self._interval(lo, hi)
+        powers = [w ** ek for ek in t.e]
+        d_w = sum((ck * sk * ek * pk / w for ck, sk, ek, pk in zip(t.over, t.spin, t.e, powers,
+                                                                    strict=True)), acb(0))
+        total = self.value(t, m, m) + (w - m) * d_w
+        for row, x, xm in zip(t.slopes, t.box, t.x_mid, strict=True):
+            d_x = sum((jk * sk * pk for jk, sk, pk in zip(row, t.spin, powers, strict=True)),
+                      acb(0))
+            total += (x - xm) * d_x
+        return total
+
+    def widening(self, t: Terms, lo: float, hi: float) -> list[float]:
+        """Each coordinate's share of the enclosure's size over [lo, hi] (where to split)."""
+        w = self._interval(lo, hi)
+        powers = [w ** ek for ek in t.e]
+        return [float(abs(sum((jk * sk * pk for jk, sk, pk in zip(row, t.spin, powers,
+                                                                   strict=True)), self.acb(0))
+                          ).mid()) * float((x - xm).mid() + (x - xm).rad())
+                for row, x, xm in zip(t.slopes, t.box, t.x_mid, strict=True)]
+
+
+@dataclass
+class Terms:
+    """One parameter cell's data: coefficients at the midpoint and over the cell, their
+    slopes in each coordinate over the cell, exponents and j^e, the cell as balls."""
+
+    mid: list
+    over: list
+    slopes: list
+    e: list
+    spin: list
+    box: list
+    x_mid: list
+
+
+def _reference(scenario: Scenario) -> ca.Function:
+    """t -> q(t) of the two-link analytic inverse kinematics (SX)."""
+    model, traj = scenario.model, scenario.trajectory
+    if model.structure != layout.Structure("planar", 2) or not isinstance(traj, Circle):
+        raise InputError(scenario.source, "trajectory", "a circle for two planar links (the "
+                         "path needs an inverse kinematics in closed form; use --pose)")
+    ref = _circle_functions(traj, float(model.l[0]), float(model.l[1]), scenario.elbow)[1]
+    t = ca.SX.sym("t")
+    return ca.Function("q", [t], [ref(t)[0]])
+
+
+def down(x) -> float:
+    """A float <= every point of the ball x."""
+    lo = x.lower()
+    return math.nextafter(float(lo.mid()) - float(lo.rad()) * (1 + 2**-50), -math.inf)
+
+
+def up(x) -> float:
+    """A float >= every point of the ball x."""
+    hi = x.upper()
+    return math.nextafter(float(hi.mid()) + float(hi.rad()) * (1 + 2**-50), math.inf)
+
+
+def rectangle(z) -> list[list[float]]:
+    """An acb ball as [[re lo, re hi], [im lo, im hi]], outward, padded (:data:`PAD`)."""
+    out = []
+    for part in (z.real, z.imag):
+        lo, hi = down(part), up(part)
+        pad = PAD * max(abs(lo), abs(hi))
+        out.append([lo - pad, hi + pad])
+    return out
+
+
+def _arg_in(arb, z):
+    """arg z for a ball known to lie in Re > 0: clipped to [-π/2, π/2]."""
+    half = arb.pi() / 2
+    return z.arg().intersection(arb(0).union(half).union(-half))
+
+
+def prove_cell(pr: Prover, cell: list[list[float]]) -> tuple[list[dict], int | None, dict | None]:
+    """Frequency cells of one parameter cell, its zero count, or the first cell that fails
+    (with ``split``: the coordinate whose width matters most there)."""
+    arb, acb = pr.arb, pr.acb
+    t = pr.terms(cell)
+    c, e = t.over, t.e
+    zero = pr.exponents.index([0, 0, 0]) if [0, 0, 0] in pr.exponents else None
+    if zero is None or c[zero].contains(0):
+        return [], None, {"box": cell, "omega": [0.0, 0.0], "why": "Δ(0) may vanish"}
+    lead = max(range(len(e)), key=lambda k: float(e[k].mid()))
+    if not all(k == lead or (e[lead] - e[k]) > 0 for k in range(len(e))):
+        return [], None, {"box": cell, "omega": [None, None], "why": "no single leading term"}
+    w_lo = next((10.0**-k for k in range(1, 16) if _low(pr, c, e, zero, 10.0**-k)[0]), None)
+    w_hi = next((10.0**k for k in range(1, 16) if _high(pr, c, e, lead, 10.0**k)[0]), None)
+    if w_lo is None or w_hi is None:
+        return [], None, {"box": cell, "omega": [0.0 if w_lo is None else None] * 2,
+                          "why": "tail bound fails"}
+    _, radius = _low(pr, c, e, zero, w_lo)
+    out = [{"box": cell, "kind": "low", "omega": [0.0, w_lo],
+            "enclosure": rectangle(acb(c[zero]) + acb(arb(0, up(radius)), arb(0, up(radius))))}]
+    # Δ ≠ 0 over the whole cell, so its winding is the same at every point of it: sum the
+    # increments at the cell's midpoint, where the balls are tight.
+    values = {w_lo: pr.value(t, w_lo, w_lo)}
+    winding = _arg_in(arb, values[w_lo] * (1 if c[zero] > 0 else -1))
+    edges = np.geomspace(w_lo, w_hi, round(PER_DECADE * math.log10(w_hi / w_lo)) + 1)
+    edges[0], edges[-1] = w_lo, w_hi
+    stack = [(float(a), float(b), 0) for a, b in itertools.pairwise(edges)][::-1]
+    while stack:
+        a, b, depth = stack.pop()
+        enclosure = pr.value(t, a, b)
+        va = values[a]
+        r = acb(float(va.real.mid()), -float(va.imag.mid()))
+        if (enclosure * r).real > 0:
+            vb = values.setdefault(b, pr.value(t, b, b))
+            winding += _arg_in(arb, vb * r) - _arg_in(arb, va * r)
+            out.append({"box": cell, "kind": "mid", "omega": [a, b],
+                        "enclosure": rectangle(enclosure)})
+            continue
+        mid = math.sqrt(a * b)
+        share = pr.widening(t, a, b)
+        if depth >= OMEGA_DEPTH or not a < mid < b or \
+                (share and max(share) > abs(va).mid() and b / a < 1 + 1e-3):
+            return out, None, {"box": cell, "omega": [a, b], "why": "Δ may vanish",
+                               "split": max(range(len(share)), key=share.__getitem__)
+                               if share else None}
+        values[mid] = pr.value(t, mid, mid)
+        stack += [(mid, b, depth + 1), (a, mid, depth + 1)]
+    _, radius = _high(pr, c, e, lead, w_hi)
+    out.append({"box": cell, "kind": "high", "omega": [w_hi, None],
+                "enclosure": rectangle(acb(1 + arb(0, up(radius)), arb(0, up(radius))))})
+    winding -= _arg_in(arb, values[w_hi] / (t.mid[lead] * t.spin[lead]))
+    zeros = (e[lead] / 2 - winding / arb.pi()).unique_fmpz()
+    if zeros is None:
+        return out, None, {"box": cell, "omega": [0.0, None], "why": "winding undetermined"}
+    return out, int(zeros), None
+
+
+def _low(pr: Prover, c: list, e: list, zero: int, w: float) -> tuple[bool, Any]:
+    """|Δ - c_0| <= R < |c_0| on [0, w] (every other exponent positive, w < 1)."""
+    radius = pr.arb(0)
+    for k, (ck, ek) in enumerate(zip(c, e, strict=True)):
+        if k != zero:
+            if not ek > 0:
+                return False, radius
+            radius += abs(ck) * pr.arb(w) ** ek
+    return bool(abs(c[zero]) - radius > 0), radius
+
+
+def _high(pr: Prover, c: list, e: list, lead: int, w: float) -> tuple[bool, Any]:
+    """|Δ / (c_L (jω)^(e_L)) - 1| <= R < 1 on [w, ∞) (w > 1)."""
+    radius = pr.arb(0)
+    for k, (ck, ek) in enumerate(zip(c, e, strict=True)):
+        if k != lead:
+            radius += abs(ck / c[lead]) * pr.arb(w) ** (ek - e[lead])
+    return bool(1 - radius > 0), radius
+
+
+def prove(pr: Prover, depth_limit: int = CELL_DEPTH) -> Outcome:
+    """Cover the domain by parameter cells, halving each one that does not resolve (at most
+    ``depth_limit`` times)."""
+    first = [list(s) for s in pr.span]
+    todo: list[tuple[list[list[float]], int]] = []
+    if len(pr.span) > len(pr.ranges):
+        t0, t1 = first[-1]
+        arcs = np.linspace(t0, t1, ARCS + 1)
+        todo = [([*first[:-1], [float(a), float(b)]], 0)
+                for a, b in itertools.pairwise(arcs)][::-1]  # popped from the path's start
+    else:
+        todo = [(first, 0)]
+    cells: list[dict] = []
+    groups = 0
+    while todo:
+        cell, depth = todo.pop()
+        found, z, failure = prove_cell(pr, cell)
+        if failure is None and z == 0:
+            cells += found
+            groups += 1
+            continue
+        if failure is None:  # resolved, but unstable: no halving makes it stable
+            return Outcome(False, cells, groups,
+                           {"box": cell, "omega": [0.0, None], "why": f"{z} zeros in Re s >= 0"})
+        if depth >= depth_limit or not cell:
+            failure.pop("split", None)
+            return Outcome(False, cells, groups, failure)
+        i = failure.pop("split", None)
+        if i is None:  # not a frequency cell: halve the relatively widest coordinate
+            i = max(range(len(cell)), key=lambda k: (cell[k][1] - cell[k][0])
+                    / (pr.span[k][1] - pr.span[k][0]))
+        lo, hi = cell[i]
+        mid = (lo + hi) / 2
+        for part in ([mid, hi], [lo, mid]):
+            todo.append(([*cell[:i], part, *cell[i + 1:]], depth + 1))
+    return Outcome(True, cells, groups)
+
+
+def certificate(pr: Prover, outcome: Outcome, claim: dict) -> dict:
+    """The file :mod:`fracjoint.prove.check` reads: the header, the claim and the cells."""
+    return {**pr.header(), "claim": claim, "proved": outcome.proved,
+            "failure": outcome.failure, "cells": outcome.cells}

@@ -1,0 +1,92 @@
+"""`fracjoint certify --rigorous`: a proof of stability in ball arithmetic, with its file."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from fracjoint.derive.errors import InputError
+
+from ..analysis.uncertainty import make_box
+from ..core.scenario import load_scenario
+
+NOT_PROVED = ("the coupled margin floors (disk, delay): not covered by the rigorous "
+              "certificate yet", "the digital loop: not covered by the rigorous certificate "
+              "yet")
+
+
+def _cmd_certify(args: argparse.Namespace) -> int:
+    if not args.rigorous:
+        raise InputError("--rigorous", "--rigorous", "--rigorous (the sampled certificate "
+                         "runs inside fracjoint tune)")
+    scenario = load_scenario(args.scenario, args.set)
+    box = make_box(args.box, "--box", scenario) if args.box else None
+    pose = None
+    if args.pose is not None:
+        try:
+            pose = np.array([float(v) for v in args.pose.split(",")])
+        except ValueError:
+            raise InputError("--pose", "--pose", "q1,q2,... in rad", args.pose) from None
+        if pose.size != scenario.model.n:
+            raise InputError("--pose", "--pose", f"{scenario.model.n} angles", args.pose)
+    from ..analysis import rigorous  # python-flint and the prover, after the checks
+
+    start = time.perf_counter()
+    prover = rigorous.Prover(scenario, box, path=pose is None, pose=pose)
+    outcome = rigorous.prove(prover)
+    seconds = time.perf_counter() - start
+    floors = [f for f, v in (("disk", args.disk_margin), ("delay_s", args.delay_margin)) if v]
+    claim = {"statement": "the continuous frozen-pose linearisation has no zero of Δ in "
+             "Re s >= 0 (principal sheet) for every parameter of the domain and every ω",
+             "scenario": str(scenario.source), "box": box.to_json() if box else [],
+             "pose": "the whole trajectory" if pose is None else pose.tolist()}
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "certificate.json"
+    path.write_text(json.dumps(rigorous.certificate(prover, outcome, claim)))
+    summary = {"proved": outcome.proved and not floors, "stable": outcome.proved,
+               "parameter_cells": outcome.groups, "cells": len(outcome.cells),
+               "seconds": round(seconds, 2), "failure": outcome.failure,
+               "floors_not_proved": floors, "not_proved": list(NOT_PROVED),
+               "certificate": str(path)}
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        verdict = "proved stable" if outcome.proved else "NOT proved"
+        print(f"{verdict}: {outcome.groups} parameter cells, {len(outcome.cells)} cells, "
+              f"{seconds:.1f} s; {path}")
+        if outcome.failure:
+            f = outcome.failure
+            print(f"failing cell: box {f['box']}, omega {f['omega']}: {f['why']}")
+        for text in floors:
+            print(f"floor {text}: not proved (stability only)", file=sys.stderr)
+    return 0 if summary["proved"] else 1
+
+
+def add_certify(sub: argparse._SubParsersAction, scenario_options) -> object:
+    p = sub.add_parser("certify", help="prove stability of the linearised loop in ball "
+                       "arithmetic",
+                       description="Prove, in complex ball arithmetic (python-flint, the "
+                       "[prove] extra), that the continuous frozen-pose linearisation has no "
+                       "zero in Re s >= 0 for every point of the box and every pose on the "
+                       "trajectory (or at --pose), every frequency. Writes "
+                       "DIR/certificate.json, which `python -m fracjoint.prove.check` "
+                       "re-verifies. Exit 1 when something asked for is not proved.")
+    scenario_options(p, backend=False)
+    p.add_argument("--box", action="append", metavar="KEY=LO:HI",
+                   help="a range of the parameter box (repeatable; join keys with +)")
+    p.add_argument("--pose", metavar="Q1,...", help="one frozen pose instead of the path")
+    p.add_argument("--disk-margin", type=float, metavar="A",
+                   help="disk-margin floor (not proved rigorously yet: reported as such)")
+    p.add_argument("--delay-margin", type=float, metavar="S",
+                   help="delay-margin floor (not proved rigorously yet: reported as such)")
+    p.add_argument("--rigorous", action="store_true", help="the ball-arithmetic proof")
+    p.add_argument("--out", default="out/certify", metavar="DIR",
+                   help="output folder (default %(default)s)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    return _cmd_certify

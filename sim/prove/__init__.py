@@ -1,0 +1,1 @@
+"""An independent checker of rigorous certificates (``python -m fracjoint.prove.check``)."""
