@@ -169,19 +169,24 @@ class Prover:
         return Terms(point[:-2], over[:-2], [row[:-2] for row in rows], e, spin, box, mid)
 
     def value(self, t: Terms, lo: float, hi: float):
-        """Δ Π P_j at the cell's midpoint for ω = lo = hi; else over [lo, hi] x the cell in
-        the mean-value form Δ(m, x_m) + (ω - m) ∂_ω Δ + Σ_i (x_i - x_m,i) ∂_i Δ."""
+        """Δ Π P_j at the cell's midpoint for ω = lo = hi; else over [lo, hi] x the cell:
+        Taylor in ω at the midpoint x_m to second order (remainder over [lo, hi]) plus the
+        mean-value term of x, Δ(m) + Δ'(m) d + Δ''(W) d²/2 + Σ_i (x_i - x_m,i) ∂_i Δ(W, X),
+        d = ω - m, m = √(lo hi)."""
         arb, acb = self.arb, self.acb
         if lo == hi:
             w = arb(lo)
             return sum((ck * sk * w ** ek for ck, sk, ek in zip(t.mid, t.spin, t.e,
                                                                 strict=True)), acb(0))
         m = math.sqrt(lo * hi)
-        w = self._interval(lo, hi)
+        w, mm = self._interval(lo, hi), arb(m)
+        d = w - m
+        slope = sum((ck * sk * ek * mm ** (ek - 1) for ck, sk, ek in zip(t.mid, t.spin, t.e,
+                                                                         strict=True)), acb(0))
         powers = [w ** ek for ek in t.e]
-        d_w = sum((ck * sk * ek * pk / w for ck, sk, ek, pk in zip(t.over, t.spin, t.e, powers,
-                                                                    strict=True)), acb(0))
-        total = self.value(t, m, m) + (w - m) * d_w
+        bend = sum((ck * sk * ek * (ek - 1) * pk / (w * w)
+                    for ck, sk, ek, pk in zip(t.mid, t.spin, t.e, powers, strict=True)), acb(0))
+        total = self.value(t, m, m) + d * slope + d * d / 2 * bend
         for row, x, xm in zip(t.slopes, t.box, t.x_mid, strict=True):
             d_x = sum((jk * sk * pk for jk, sk, pk in zip(row, t.spin, powers, strict=True)),
                       acb(0))

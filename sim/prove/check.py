@@ -111,16 +111,19 @@ def up(x) -> float:
 
 
 def value(t: dict, lo: float, hi: float):
-    """Δ Π P_j at the midpoint (lo = hi), or over [lo, hi] x the cell in the mean-value form
-    about (√(lo hi), the cell's midpoint)."""
-    spin, e = t["spin"], t["e"]
+    """Δ Π P_j at the midpoint (lo = hi), or over [lo, hi] x the cell: second-order Taylor
+    in ω about √(lo hi) at the midpoint, plus the mean-value term of the parameters."""
+    c, spin, e = t["mid"], t["spin"], t["e"]
     if lo == hi:
-        return sum((c * s * arb(lo) ** x for c, s, x in zip(t["mid"], spin, e, strict=True)),
+        return sum((ck * s * arb(lo) ** x for ck, s, x in zip(c, spin, e, strict=True)),
                    acb(0))
     m, w = math.sqrt(lo * hi), span(lo, hi)
-    p = [w ** x for x in e]
-    total = value(t, m, m) + (w - m) * sum(
-        (c * s * x * q / w for c, s, x, q in zip(t["over"], spin, e, p, strict=True)), acb(0))
+    d, p = w - m, [w ** x for x in e]
+    slope = sum((ck * s * x * arb(m) ** (x - 1) for ck, s, x in zip(c, spin, e, strict=True)),
+                acb(0))
+    bend = sum((ck * s * x * (x - 1) * q / (w * w) for ck, s, x, q in zip(c, spin, e, p,
+                                                                         strict=True)), acb(0))
+    total = value(t, m, m) + d * slope + d * d / 2 * bend
     for row, x, xm in zip(t["rows"], t["box"], t["x_mid"], strict=True):
         total += (x - xm) * sum((j * s * q for j, s, q in zip(row, spin, p, strict=True)),
                                 acb(0))
