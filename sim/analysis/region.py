@@ -116,7 +116,7 @@ def region(scenario: Scenario, x: Axis, y: Axis, out: Path, workers: int | None 
     """
     shared = set(x.keys) & set(y.keys)
     if shared:
-        raise InputError("--y", sorted(shared)[0], "a key that is not on the x axis as well")
+        raise InputError("y", sorted(shared)[0], "a key that is not on the x axis as well")
     structure = scenario.model.structure
     corners = _corners(scenario, x, y)  # validates both axes before anything is written
     if digital:

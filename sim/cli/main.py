@@ -473,11 +473,19 @@ def _quiet_stdout() -> None:
 
 
 def _flagged(exc, args: argparse.Namespace):
-    """A library error naming one of the command's arguments (and no file), as naming its
-    flag: the library speaks of ``kind``, the command line of ``--kind``."""
-    if exc.source is None and exc.key in vars(args):
-        return type(exc)("--" + exc.key.replace("_", "-"), exc.key, exc.expected, exc.got)
+    """A library error naming one of the command's arguments, as naming its flag: the
+    library speaks of the ``y`` axis holding a key, or of ``kind`` (no file), the command
+    line of ``--y`` and ``--kind``."""
+    names = vars(args)
+    if exc.source in names:  # the argument the offending value came in
+        return type(exc)(_flag(exc.source), exc.key, exc.expected, exc.got)
+    if exc.source is None and exc.key in names:
+        return type(exc)(_flag(exc.key), exc.key, exc.expected, exc.got)
     return exc
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -105,7 +105,7 @@ class _Progress:
 def map_chunks(task: Task, shared: Any, items: Sequence, *, scheduler: str | None = None,
                workers: int | None = None, chunk: int | None = None, progress: bool = True,
                unit: str = "run", on_chunk: Callable[[list[int], list], None] | None = None,
-               prepare: Callable[[], None] | None = None, source: str = "--scheduler"
+               prepare: Callable[[], None] | None = None, source: str = "scheduler"
                ) -> list:
     """``task(shared, chunk)`` over ``items`` in chunks; results in the order of ``items``.
 

@@ -24,19 +24,20 @@ CONNECT_TIMEOUT = 10.0  # seconds to wait for a scheduler
 _ADDRESS = re.compile(r"^(?:(?:tcp|tls|inproc|ws|wss)://\S+|[\w.\-\[\]:]+:\d+)$")
 
 
-def scheduler_address(flag: str | None, source: str = "--scheduler"
+def scheduler_address(given: str | None, source: str = "scheduler"
                       ) -> tuple[str | None, str]:
-    """(address, where it came from): the flag, else ``$FRACJOINT_SCHEDULER``, else None.
+    """(address, where it came from): the one given (the ``scheduler`` argument), else
+    ``$FRACJOINT_SCHEDULER``, else None.
 
-    An empty ``flag`` means local processes whatever the environment says.
+    An empty ``given`` means local processes whatever the environment says.
     """
-    if flag is not None:
-        return (flag or None), source
+    if given is not None:
+        return (given or None), source
     env = os.environ.get(ENV, "").strip()
     return (env, ENV) if env else (None, source)
 
 
-def connect(address: str, source: str = "--scheduler", timeout: float | None = None):
+def connect(address: str, source: str = "scheduler", timeout: float | None = None):
     """A ``distributed.Client`` of the scheduler at ``address``.
 
     Raises :class:`EnvironmentFailure` without the ``[dask]`` extra and
