@@ -98,7 +98,7 @@ def _finished(path: Path, study: Study, samples: int) -> dict[int, dict]:
                              "another study a new --out folder)",
                              "a different " + key.replace("_", " "))
     if cols["index"].size and int(cols["index"].max()) >= samples:
-        raise InputError("--samples", str(samples), f"at least {int(cols['index'].max()) + 1} "
+        raise InputError("samples", str(samples), f"at least {int(cols['index'].max()) + 1} "
                          f"samples ({path} already holds that many)")
     names = list(cols)
     return {int(i): {n: _item(cols[n][r]) for n in names}
@@ -182,7 +182,7 @@ def _slug(label: str) -> str:
 def plot_study(cols: dict[str, np.ndarray], study: Study, out: Path) -> list[str]:
     """``histograms.png`` and one scatter per sampled key (e_max, or the phase margin for a
     linear-only study, against the key); returns the file names."""
-    import matplotlib
+    import matplotlib  # deferred: matplotlib loads in a second
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
