@@ -8,11 +8,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).parents[1]
 PACKAGES = ("derive", "codegen", "sim")
-# Being edited by others now (issue 24's Monte Carlo and sensitivity study, the robust
-# design): their function-level imports get their comments there, and leave this list.
-PENDING = {"sim/analysis/montecarlo.py", "sim/analysis/uq.py", "sim/cli/montecarlo.py",
-           "sim/cli/tune.py", "sim/studies/montecarlo.py", "sim/studies/robust.py",
-           "sim/studies/uq.py"}
+# Being edited by others now (the robust design): their function-level imports get their
+# comments there, and leave this list.
+PENDING = {"sim/cli/tune.py", "sim/studies/robust.py"}
 
 
 def _deferred_groups(path: Path) -> list[tuple[int, bool]]:

@@ -27,7 +27,8 @@ from scipy.stats import beta
 
 from fracjoint.derive.errors import InputError
 
-from ..core.runs import run_metrics, start_pose
+from ..core.compiled import process_library
+from ..core.runs import loop_for, run_metrics, start_pose
 from ..core.scenario import KEYS, Scenario
 from .stability import LinearLoop, evaluators, frequency_grid, linear_loop, mapped, winding
 
@@ -167,9 +168,6 @@ def warm(study: Study) -> None:
     _, _, sc = study.sample(0)
     evaluators(sc.model.structure)
     if not study.linear_only:
-        from ..core.compiled import process_library
-        from ..core.runs import loop_for
-
         loop_for(sc)
         process_library(sc.model.structure)
 

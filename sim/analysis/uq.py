@@ -33,7 +33,9 @@ from scipy.special import ndtri
 
 from fracjoint.derive.errors import InputError, require
 
+from ..core.runs import run_metrics, run_result, start_pose
 from ..core.scenario import Scenario
+from .margins import coupled_loop, coupled_margins, worst
 from .montecarlo import Distribution, assignments
 
 # output: (what it is, unit); margins are the worst over the loop-at-a-time and all-at-once
@@ -135,8 +137,6 @@ def evaluate(sc: Scenario, outputs: Sequence[str]) -> dict[str, float]:
     infinite."""
     row: dict[str, float] = {}
     if any(k in SIMULATED for k in outputs):
-        from ..core.runs import run_metrics, run_result
-
         if "i_max" in outputs:  # read from the recording
             r = run_result(full_recording(sc), "compiled")
             m = r.metrics | {"i_max": float(np.max(np.abs(r.signals["i"])))}
@@ -144,9 +144,6 @@ def evaluate(sc: Scenario, outputs: Sequence[str]) -> dict[str, float]:
             m = run_metrics(sc, "compiled")
         row |= {k: float(m[k]) for k in SIMULATED if k in m}
     if any(k in MARGINS for k in outputs):
-        from ..core.runs import start_pose
-        from .margins import coupled_loop, coupled_margins, worst
-
         loop = coupled_loop(sc, start_pose(sc), digital=True)
         unstable = loop.unstable_zeros() != 0
         low = {} if unstable else worst(coupled_margins(loop))

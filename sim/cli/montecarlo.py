@@ -71,7 +71,7 @@ def _cmd_montecarlo(args: argparse.Namespace) -> int:
     study.sample(0)  # the first sample's scenario: keys and values checked before anything
     if mode != "plain":
         return _cmd_uq(mode, args, study)
-    from ..studies.montecarlo import run_study, summary_table
+    from ..studies.montecarlo import run_study, summary_table  # deferred: matplotlib, SciPy
 
     require("pyarrow", "dask")  # samples.parquet
     summary = run_study(study, args.samples, Path(args.out), args.resume, args.scheduler,
@@ -88,7 +88,7 @@ def _cmd_montecarlo(args: argparse.Namespace) -> int:
 
 def _cmd_uq(mode: str, args: argparse.Namespace, study) -> int:
     """--sobol, --rare and --epsilon/--delta (SALib only for --sobol)."""
-    from ..analysis import uq
+    from ..analysis import uq  # deferred (as every command's modules): CasADi, SciPy
     from ..studies import uq as studies
 
     run = {"scheduler": args.scheduler, "workers": args.workers, "say": _say()}

@@ -185,7 +185,7 @@ def plot_study(cols: dict[str, np.ndarray], study: Study, out: Path) -> list[str
     import matplotlib  # deferred: matplotlib loads in a second
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # deferred, after the backend is chosen
 
     stable = np.asarray(cols["mimo_stable"], bool)
     pm = np.asarray(cols["min_phase_margin_deg"], float)

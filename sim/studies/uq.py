@@ -106,10 +106,10 @@ def sobol_study(scenario: Scenario, dists: tuple[Distribution, ...], base: int, 
 
 def plot_sobol(report: dict, path: Path) -> None:
     """One panel per output: S1 and ST of each key, with their 95% intervals."""
-    import matplotlib
+    import matplotlib  # deferred: matplotlib loads in a second
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # deferred, after the backend is chosen
 
     outputs = report["outputs"]
     names = [d["keys"] for d in report["distributions"]]
