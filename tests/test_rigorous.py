@@ -153,6 +153,21 @@ def test_a_boundary_inside_the_path_is_refused_naming_the_cell(tmp_path):
     assert checker.check(cert)  # the file of a refused proof does not check either
 
 
+def test_a_disk_margin_floor_is_proved_below_the_margin_and_refused_above(tmp_path, capsys):
+    # the sampled coupled disk margin at this pose is 0.10 (channel 1) and 0.105 all at once
+    assert main(["certify", "--rigorous", "--pose", POSE, "--disk-margin", "0.05",
+                 "--out", str(tmp_path / "low")]) == 0
+    path = tmp_path / "low" / "certificate.json"
+    assert checker.main([str(path)]) == 0
+    cert = json.loads(path.read_text())
+    cert["disk"] = 0.3  # a claimed floor the cells do not bear
+    assert any("disk-margin" in e for e in checker.check(cert))
+    capsys.readouterr()
+    assert main(["certify", "--rigorous", "--pose", POSE, "--disk-margin", "0.3",
+                 "--out", str(tmp_path / "high")]) == 1
+    assert "failing cell" in capsys.readouterr().out
+
+
 def test_without_python_flint_rigorous_exits_3_with_the_install_command(monkeypatch, capsys,
                                                                         tmp_path):
     monkeypatch.setitem(sys.modules, "flint", None)

@@ -76,7 +76,7 @@ class Prover:
     """
 
     def __init__(self, scenario: Scenario, box: Box | None, path: bool = True,
-                 pose: np.ndarray | None = None):
+                 pose: np.ndarray | None = None, disk: float | None = None):
         self.flint = require("flint", "prove")
         self.flint.ctx.prec = PREC
         self.arb, self.acb = self.flint.arb, self.flint.acb
@@ -119,10 +119,23 @@ class Prover:
         self.values = program(ca.Function("values", inputs, [out], {"cse": True}))
         self.slopes = program(ca.Function("slopes", inputs, [ca.densify(ca.jacobian(out, x))],
                                           {"cse": True}))
-        self.data = [[self.arb(v) for v in self.theta],
-                     [self.arb(v) for r in self.ranges for v in r["direction"]],
-                     [self.arb(r["lo"]) for r in self.ranges],
-                     [self.arb(r["hi"]) for r in self.ranges]]
+        n, k = structure.n, offsets["k"]
+        self.disk, self.gains = disk, {"Kp": list(range(k, k + n)),
+                                       "Ki": list(range(k + n, k + 2 * n))}
+        self.variants, self.checks = disk_checks(self.gains, disk)
+        self.data = [self._data(v) for v in self.variants]
+
+    def _data(self, variant: list) -> list:
+        """The programs' parameter inputs with a variant's θ entries scaled (the voltage
+        gains of channels opened, f = 0, or negated, f = -1)."""
+        theta, dirs = self.theta.copy(), [np.asarray(r["direction"]) for r in self.ranges]
+        for index, factor in variant:
+            theta[index] *= factor
+            for d in dirs:
+                d[index] *= factor
+        return [[self.arb(v) for v in theta], [self.arb(v) for d in dirs for v in d],
+                [self.arb(r["lo"]) for r in self.ranges],
+                [self.arb(r["hi"]) for r in self.ranges]]
 
     def _check_affine(self, scenario: Scenario, box: Box, pose: np.ndarray) -> None:
         """θ must be affine in the box's keys: the centre equals the affine map's value."""
@@ -137,22 +150,23 @@ class Prover:
         """Everything but the cells: what the checker needs to re-evaluate them."""
         return {"format": FORMAT, "precision": PREC, "values": self.values,
                 "slopes": self.slopes, "exponents": self.exponents,
-                "theta": self.theta.tolist(), "ranges": self.ranges, "domain": self.span}
+                "theta": self.theta.tolist(), "ranges": self.ranges, "domain": self.span,
+                "disk": self.disk, "gains": self.gains}
 
     # -- balls -------------------------------------------------------------------------
 
     def _interval(self, lo: float, hi: float):
         return self.arb(lo).union(self.arb(hi))
 
-    def terms(self, cell: list[list[float]]) -> Terms:
+    def terms(self, cell: list[list[float]], variant: int = 0) -> Terms:
         """The cell's coefficients at its midpoint and over it, their slopes in x over it,
-        and the exponents (the orders must not vary over the cell)."""
-        arb = self.arb
+        and the exponents (the orders must not vary over the cell), of Δ or a variant."""
+        arb, data = self.arb, self.data[variant]
         box = [self._interval(lo, hi) for lo, hi in cell]
         mid = [(lo + hi) / 2 for lo, hi in cell]
-        point = evaluate(self.values, [[arb(v) for v in mid], *self.data], arb)[0]
-        naive = evaluate(self.values, [box, *self.data], arb)[0]
-        slope = evaluate(self.slopes, [box, *self.data], arb)[0]
+        point = evaluate(self.values, [[arb(v) for v in mid], *data], arb)[0]
+        naive = evaluate(self.values, [box, *data], arb)[0]
+        slope = evaluate(self.slopes, [box, *data], arb)[0]
         n = len(point)
         rows = [slope[i * n:(i + 1) * n] for i in range(len(cell))]
         over = []
@@ -217,6 +231,50 @@ class Terms:
     x_mid: list
 
 
+def disk_checks(gains: dict, alpha: float | None) -> tuple[list, list]:
+    """Variants of θ and the disk-margin tests on them.
+
+    With u_j = f v_j (f in the disk of gains (2 + αδ)/(2 - αδ), |δ| <= 1), Δ is affine in
+    f for one channel: Δ_f = Δ_0 + f (Δ - Δ_0), and (2 - αδ) Δ_f = 2Δ + αδ(Δ - 2Δ_0) is
+    zero-free on the disk iff 2|Δ| > α|Δ - 2Δ_0| (exact). For all channels at once and two
+    joints Δ_f is quadratic in f, (2 - αδ)² Δ_f = 4Δ + 4αδ H + α²δ² Δ_-1 with
+    H = (Δ + Δ_-1)/2 - 2Δ_0, and 4|Δ| > 4α|H| + α²|Δ_-1| suffices (conservative).
+    A test is [[κ_0, combination], [κ_1, combination], ...] meaning
+    κ_0 |F_0| - Σ κ_i |F_i| > 0, a combination [[weight, variant], ...]."""
+    if not alpha:
+        return [[]], []
+    kp, ki = gains["Kp"], gains["Ki"]
+    n = len(kp)
+    variants: list[list] = [[]]
+    checks: list[dict] = []
+    for j in range(n):
+        variants.append([[kp[j], 0.0], [ki[j], 0.0]])
+        checks.append({"name": f"disk margin {alpha} of channel {j + 1}",
+                       "terms": [[2.0, [[1.0, 0]]], [alpha, [[1.0, 0], [-2.0, j + 1]]]]})
+    if n == 2:
+        variants += [[[i, 0.0] for i in kp + ki], [[i, -1.0] for i in kp + ki]]
+        opened, negated = n + 1, n + 2
+        checks.append({"name": f"disk margin {alpha} of all channels at once",
+                       "terms": [[4.0, [[1.0, 0]]],
+                                 [4 * alpha, [[0.5, 0], [0.5, negated], [-2.0, opened]]],
+                                 [alpha * alpha, [[1.0, negated]]]]})
+    return variants, checks
+
+
+def combine(terms: list[Terms], combination: list) -> Terms:
+    """A linear combination of variants' terms (the same exponents and cell)."""
+    first = terms[combination[0][1]]
+
+    def mix(field: str, k: int | None = None):
+        parts = [(w, getattr(terms[v], field) if k is None else getattr(terms[v], field)[k])
+                 for w, v in combination]
+        return [sum((w * p[i] for w, p in parts), 0 * parts[0][1][i])
+                for i in range(len(parts[0][1]))]
+
+    return Terms(mix("mid"), mix("over"), [mix("slopes", i) for i in range(len(first.slopes))],
+                 first.e, first.spin, first.box, first.x_mid)
+
+
 def _reference(scenario: Scenario) -> ca.Function:
     """t -> q(t) of the two-link analytic inverse kinematics (SX)."""
     model, traj = scenario.model, scenario.trajectory
@@ -273,6 +331,13 @@ def prove_cell(pr: Prover, cell: list[list[float]]) -> tuple[list[dict], int | N
     if w_lo is None or w_hi is None:
         return [], None, {"box": cell, "omega": [0.0 if w_lo is None else None] * 2,
                           "why": "tail bound fails"}
+    variants = [t] + [pr.terms(cell, v) for v in range(1, len(pr.variants))]
+    tests = [[(kappa, combine(variants, mix)) for kappa, mix in check["terms"]]
+             for check in pr.checks]
+    for test, check in zip(tests, pr.checks, strict=True):
+        if not (_tail_margin(pr, test, zero, lead, w_lo, w_hi) > 0):
+            return [], None, {"box": cell, "omega": [0.0, None], "why": f"{check['name']}: "
+                              "the tails' bounds fail"}
     _, radius = _low(pr, c, e, zero, w_lo)
     out = [{"box": cell, "kind": "low", "omega": [0.0, w_lo],
             "enclosure": rectangle(acb(c[zero]) + acb(arb(0, up(radius)), arb(0, up(radius))))}]
@@ -288,7 +353,7 @@ def prove_cell(pr: Prover, cell: list[list[float]]) -> tuple[list[dict], int | N
         enclosure = pr.value(t, a, b)
         va = values[a]
         r = acb(float(va.real.mid()), -float(va.imag.mid()))
-        if (enclosure * r).real > 0:
+        if (enclosure * r).real > 0 and all(_margin(pr, test, a, b) > 0 for test in tests):
             vb = values.setdefault(b, pr.value(t, b, b))
             winding += _arg_in(arb, vb * r) - _arg_in(arb, va * r)
             out.append({"box": cell, "kind": "mid", "omega": [a, b],
@@ -311,6 +376,33 @@ def prove_cell(pr: Prover, cell: list[list[float]]) -> tuple[list[dict], int | N
     if zeros is None:
         return out, None, {"box": cell, "omega": [0.0, None], "why": "winding undetermined"}
     return out, int(zeros), None
+
+
+def _margin(pr: Prover, test: list, a: float, b: float):
+    """κ_0 |F_0| - Σ κ_i |F_i| over [a, b] x the cell (positive: the floor holds there)."""
+    (k0, f0), *rest = test
+    total = k0 * abs(pr.value(f0, a, b))
+    for kappa, f in rest:
+        total -= kappa * abs(pr.value(f, a, b))
+    return total
+
+
+def _tail_margin(pr: Prover, test: list, zero: int, lead: int, w_lo: float, w_hi: float):
+    """The same test on [0, w_lo] and on [w_hi, ∞) (there over |c_L| ω^(e_L)), from the
+    coefficients: |F| within |g_0| ± Σ_(k>0) |g_k| w_lo^(e_k), and likewise at the top."""
+    arb = pr.arb
+    worst = None
+    for w, end in ((w_lo, zero), (w_hi, lead)):
+        total = arb(0)
+        for i, (kappa, f) in enumerate(test):
+            c, e = f.over, f.e
+            scale = abs(test[0][1].over[lead]) if end == lead else arb(1)
+            spread = sum((abs(c[k]) * arb(w) ** (e[k] - (e[lead] if end == lead else 0))
+                          for k in range(len(c)) if k != end), arb(0)) / scale
+            size = abs(c[end]) / scale
+            total += kappa * (size - spread) if i == 0 else -kappa * (size + spread)
+        worst = total if worst is None else worst.min(total)
+    return worst
 
 
 def _low(pr: Prover, c: list, e: list, zero: int, w: float) -> tuple[bool, Any]:

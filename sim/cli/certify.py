@@ -15,9 +15,9 @@ from fracjoint.derive.errors import InputError
 from ..analysis.uncertainty import make_box
 from ..core.scenario import load_scenario
 
-NOT_PROVED = ("the coupled margin floors (disk, delay): not covered by the rigorous "
-              "certificate yet", "the digital loop: not covered by the rigorous certificate "
-              "yet")
+NOT_PROVED = ("the delay-margin floor: not covered by the rigorous certificate yet",
+              "the digital loop: not covered by the rigorous certificate yet",
+              "the time-varying nonlinear loop: outside any linear certificate")
 
 
 def _cmd_certify(args: argparse.Namespace) -> int:
@@ -37,14 +37,21 @@ def _cmd_certify(args: argparse.Namespace) -> int:
     from ..analysis import rigorous  # python-flint and the prover, after the checks
 
     start = time.perf_counter()
-    prover = rigorous.Prover(scenario, box, path=pose is None, pose=pose)
+    if args.disk_margin is not None and not 0 < args.disk_margin < 2:
+        raise InputError("--disk-margin", "--disk-margin", "a disk margin in (0, 2)",
+                         args.disk_margin)
+    prover = rigorous.Prover(scenario, box, path=pose is None, pose=pose,
+                             disk=args.disk_margin)
     outcome = rigorous.prove(prover)
     seconds = time.perf_counter() - start
-    floors = [f for f, v in (("disk", args.disk_margin), ("delay_s", args.delay_margin)) if v]
+    floors = ["delay_s"] if args.delay_margin else []
+    if args.disk_margin and scenario.model.n != 2:
+        floors.append("disk (all channels at once: two joints only)")
     claim = {"statement": "the continuous frozen-pose linearisation has no zero of Δ in "
              "Re s >= 0 (principal sheet) for every parameter of the domain and every ω",
              "scenario": str(scenario.source), "box": box.to_json() if box else [],
-             "pose": "the whole trajectory" if pose is None else pose.tolist()}
+             "pose": "the whole trajectory" if pose is None else pose.tolist(),
+             "floors": [check["name"] for check in prover.checks]}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "certificate.json"
@@ -57,7 +64,8 @@ def _cmd_certify(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
-        verdict = "proved stable" if outcome.proved else "NOT proved"
+        verdict = "NOT proved" if not outcome.proved else "proved stable" + (
+            f", disk margin >= {args.disk_margin}" if args.disk_margin else "")
         print(f"{verdict}: {outcome.groups} parameter cells, {len(outcome.cells)} cells, "
               f"{seconds:.1f} s; {path}")
         if outcome.failure:
@@ -82,7 +90,7 @@ def add_certify(sub: argparse._SubParsersAction, scenario_options) -> object:
                    help="a range of the parameter box (repeatable; join keys with +)")
     p.add_argument("--pose", metavar="Q1,...", help="one frozen pose instead of the path")
     p.add_argument("--disk-margin", type=float, metavar="A",
-                   help="disk-margin floor (not proved rigorously yet: reported as such)")
+                   help="symmetric disk-margin floor, each channel and all at once")
     p.add_argument("--delay-margin", type=float, metavar="S",
                    help="delay-margin floor (not proved rigorously yet: reported as such)")
     p.add_argument("--rigorous", action="store_true", help="the ball-arithmetic proof")

@@ -79,17 +79,26 @@ class Model:
 
     def __init__(self, cert: dict):
         self.c = cert
-        ranges = cert["ranges"]
-        self.data = [[arb(v) for v in cert["theta"]],
-                     [arb(v) for r in ranges for v in r["direction"]],
-                     [arb(r["lo"]) for r in ranges], [arb(r["hi"]) for r in ranges]]
+        self.variants, self.tests = disk_tests(cert["gains"], cert["disk"])
+        self.data = []
+        for variant in self.variants:
+            theta = list(cert["theta"])
+            dirs = [list(r["direction"]) for r in cert["ranges"]]
+            for i, f in variant:
+                theta[i] *= f
+                for d in dirs:
+                    d[i] *= f
+            self.data.append([[arb(v) for v in theta], [arb(v) for d in dirs for v in d],
+                              [arb(r["lo"]) for r in cert["ranges"]],
+                              [arb(r["hi"]) for r in cert["ranges"]]])
 
-    def terms(self, box: list) -> dict:
+    def terms(self, box: list, variant: int = 0) -> dict:
         """Coefficients at the midpoint and over the cell, slopes, exponents, j^e."""
         balls, mid = [span(lo, hi) for lo, hi in box], [(lo + hi) / 2 for lo, hi in box]
-        point = run(self.c["values"], [[arb(v) for v in mid], *self.data])[0]
-        naive = run(self.c["values"], [balls, *self.data])[0]
-        slope = run(self.c["slopes"], [balls, *self.data])[0]
+        data = self.data[variant]
+        point = run(self.c["values"], [[arb(v) for v in mid], *data])[0]
+        naive = run(self.c["values"], [balls, *data])[0]
+        slope = run(self.c["slopes"], [balls, *data])[0]
         n = len(point)
         rows = [slope[i * n:(i + 1) * n] for i in range(len(box))]
         over = []
@@ -103,6 +112,53 @@ class Model:
         e = [a + b * point[-2] + cc * point[-1] for a, b, cc in self.c["exponents"]]
         return {"mid": point[:-2], "over": over[:-2], "rows": [r[:-2] for r in rows], "e": e,
                 "spin": [acb(ek / 2).exp_pi_i() for ek in e], "box": balls, "x_mid": mid}
+
+
+def disk_tests(gains: dict, alpha: float | None) -> tuple[list, list]:
+    """θ variants (gains scaled: a channel open, all open, all negated) and the disk-margin
+    tests κ_0 |F_0| > Σ κ_i |F_i|, each F a combination [(weight, variant)]: channel j,
+    2|Δ| > α|Δ - 2Δ_0j| (exact); all at once, two joints, 4|Δ| > 4α|H| + α²|Δ_-1|,
+    H = (Δ + Δ_-1)/2 - 2Δ_0 (sufficient)."""
+    if not alpha:
+        return [[]], []
+    kp, ki = gains["Kp"], gains["Ki"]
+    variants = [[]] + [[[kp[j], 0.0], [ki[j], 0.0]] for j in range(len(kp))]
+    tests = [[(2.0, [(1.0, 0)]), (alpha, [(1.0, 0), (-2.0, j + 1)])] for j in range(len(kp))]
+    if len(kp) == 2:
+        variants += [[[i, 0.0] for i in kp + ki], [[i, -1.0] for i in kp + ki]]
+        tests.append([(4.0, [(1.0, 0)]), (4 * alpha, [(0.5, 0), (0.5, 4), (-2.0, 3)]),
+                      (alpha * alpha, [(1.0, 4)])])
+    return variants, tests
+
+
+def mix(terms: list[dict], combination: list) -> dict:
+    """A linear combination of variants' terms."""
+    out = dict(terms[combination[0][1]])
+    for key in ("mid", "over"):
+        out[key] = [sum(w * terms[v][key][k] for w, v in combination)
+                    for k in range(len(out[key]))]
+    out["rows"] = [[sum(w * terms[v]["rows"][i][k] for w, v in combination)
+                    for k in range(len(row))] for i, row in enumerate(out["rows"])]
+    return out
+
+
+def margin(test: list, a: float, b: float):
+    """κ_0 |F_0| - Σ κ_i |F_i| over [a, b] x the cell."""
+    return sum((k * abs(value(f, a, b)) * (1 if i == 0 else -1)
+                for i, (k, f) in enumerate(test)), arb(0))
+
+
+def tail_margin(test: list, zero: int, lead: int, w: float, end: int):
+    """The same test below w (end = zero) or above it over |c_L| ω^e_L (end = lead)."""
+    scale = abs(test[0][1]["over"][lead]) if end == lead else arb(1)
+    total = arb(0)
+    for i, (kappa, f) in enumerate(test):
+        c, e = f["over"], f["e"]
+        spread = sum((abs(c[k]) * arb(w) ** (e[k] - (e[lead] if end == lead else 0))
+                      for k in range(len(c)) if k != end), arb(0)) / scale
+        total += kappa * (abs(c[end]) / scale + (-spread if i == 0 else spread)) * \
+            (1 if i == 0 else -1)
+    return total
 
 
 def up(x) -> float:
@@ -160,6 +216,11 @@ def check_group(model: Model, box: list, cells: list) -> str | None:
         return f"the stored enclosure of ω in [0, {w_lo}] is too small"
     if not inside(acb(1 + r_hi, r_hi), cells[-1]["enclosure"]):
         return f"the stored enclosure of ω >= {w_hi} is too small"
+    variants = [t] + [model.terms(box, v) for v in range(1, len(model.variants))]
+    tests = [[(k, mix(variants, m)) for k, m in test] for test in model.tests]
+    if not all(tail_margin(x, zero, lead, w_lo, zero) > 0 and
+               tail_margin(x, zero, lead, w_hi, lead) > 0 for x in tests):
+        return "a disk-margin test fails in a tail"
     point = {}
 
     def at(w):
@@ -174,6 +235,8 @@ def check_group(model: Model, box: list, cells: list) -> str | None:
         r = acb(float(at(a).real.mid()), -float(at(a).imag.mid()))
         if not (enclosure * r).real > 0:
             return f"the enclosure of ω in [{a}, {b}] is in no half-plane"
+        if not all(margin(x, a, b) > 0 for x in tests):
+            return f"a disk-margin test fails for ω in [{a}, {b}]"
         winding += half(at(b) * r) - half(at(a) * r)
     winding -= half(at(w_hi) / (t["mid"][lead] * t["spin"][lead]))
     zeros = (e[lead] / 2 - winding / arb.pi()).unique_fmpz()
@@ -227,8 +290,8 @@ def main(argv: list[str] | None = None) -> int:
     for text in errors:
         print(text, file=sys.stderr)
     if not errors:
-        print(f"certificate holds: {len({json.dumps(c['box']) for c in cert['cells']})} "
-              f"parameter cells, {len(cert['cells'])} cells")
+        print(f"certificate holds: disk margin floor {cert['disk']}, {len(cert['cells'])} cells "
+              f"in {len({json.dumps(c['box']) for c in cert['cells']})} parameter cells")
     return 0 if not errors else 1
 
 
