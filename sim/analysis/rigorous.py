@@ -467,3 +467,18 @@ def certificate(pr: Prover, outcome: Outcome, claim: dict) -> dict:
     """The file :mod:`fracjoint.prove.check` reads: the header, the claim and the cells."""
     return {**pr.header(), "claim": claim, "proved": outcome.proved,
             "failure": outcome.failure, "cells": outcome.cells}
+
+
+def certify(scenario: Scenario, box: Box | None, pose: np.ndarray | None = None,
+            disk: float | None = None) -> tuple[Outcome, dict]:
+    """Prove the continuous frozen-pose linearisation over ``box`` x the whole trajectory
+    (or at ``pose``), with the disk-margin floor ``disk``: the outcome and the contents of
+    ``certificate.json``."""
+    prover = Prover(scenario, box, path=pose is None, pose=pose, disk=disk)
+    outcome = prove(prover)
+    claim = {"statement": "the continuous frozen-pose linearisation has no zero of Δ in "
+             "Re s >= 0 (principal sheet) for every parameter of the domain and every ω",
+             "scenario": str(scenario.source), "box": box.to_json() if box else [],
+             "pose": "the whole trajectory" if pose is None else np.asarray(pose).tolist(),
+             "floors": [check["name"] for check in prover.checks]}
+    return outcome, certificate(prover, outcome, claim)

@@ -34,28 +34,21 @@ def _cmd_certify(args: argparse.Namespace) -> int:
             raise InputError("--pose", "--pose", "q1,q2,... in rad", args.pose) from None
         if pose.size != scenario.model.n:
             raise InputError("--pose", "--pose", f"{scenario.model.n} angles", args.pose)
-    from ..analysis import rigorous  # python-flint and the prover, after the checks
-
-    start = time.perf_counter()
     if args.disk_margin is not None and not 0 < args.disk_margin < 2:
         raise InputError("--disk-margin", "--disk-margin", "a disk margin in (0, 2)",
                          args.disk_margin)
-    prover = rigorous.Prover(scenario, box, path=pose is None, pose=pose,
-                             disk=args.disk_margin)
-    outcome = rigorous.prove(prover)
+    from ..analysis import rigorous  # python-flint and the prover, after the checks
+
+    start = time.perf_counter()
+    outcome, cert = rigorous.certify(scenario, box, pose=pose, disk=args.disk_margin)
     seconds = time.perf_counter() - start
     floors = ["delay_s"] if args.delay_margin else []
     if args.disk_margin and scenario.model.n != 2:
         floors.append("disk (all channels at once: two joints only)")
-    claim = {"statement": "the continuous frozen-pose linearisation has no zero of Δ in "
-             "Re s >= 0 (principal sheet) for every parameter of the domain and every ω",
-             "scenario": str(scenario.source), "box": box.to_json() if box else [],
-             "pose": "the whole trajectory" if pose is None else pose.tolist(),
-             "floors": [check["name"] for check in prover.checks]}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "certificate.json"
-    path.write_text(json.dumps(rigorous.certificate(prover, outcome, claim)))
+    path.write_text(json.dumps(cert))
     summary = {"proved": outcome.proved and not floors, "stable": outcome.proved,
                "parameter_cells": outcome.groups, "cells": len(outcome.cells),
                "seconds": round(seconds, 2), "failure": outcome.failure,

@@ -290,8 +290,9 @@ def main(argv: list[str] | None = None) -> int:
     for text in errors:
         print(text, file=sys.stderr)
     if not errors:
-        print(f"certificate holds: disk margin floor {cert['disk']}, {len(cert['cells'])} cells "
-              f"in {len({json.dumps(c['box']) for c in cert['cells']})} parameter cells")
+        print(f"certificate holds: disk-margin floor {cert['disk'] or 'none'}, "
+              f"{len(cert['cells'])} cells in {len({json.dumps(c['box']) for c in cert['cells']})}"
+              " parameter cells")
     return 0 if not errors else 1
 
 
