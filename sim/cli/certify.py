@@ -22,8 +22,8 @@ NOT_PROVED = ("the delay-margin floor: not covered by the rigorous certificate y
 
 def _cmd_certify(args: argparse.Namespace) -> int:
     if not args.rigorous:
-        raise InputError("--rigorous", "--rigorous", "--rigorous (the sampled certificate "
-                         "runs inside fracjoint tune)")
+        raise InputError(None, "--rigorous", "the flag: certify runs the rigorous proof only "
+                         "(the sampled certificate runs inside fracjoint tune)")
     scenario = load_scenario(args.scenario, args.set)
     box = make_box(args.box, "--box", scenario) if args.box else None
     pose = None
@@ -35,7 +35,7 @@ def _cmd_certify(args: argparse.Namespace) -> int:
         if pose.size != scenario.model.n:
             raise InputError("--pose", "--pose", f"{scenario.model.n} angles", args.pose)
     if args.disk_margin is not None and not 0 < args.disk_margin < 2:
-        raise InputError("--disk-margin", "--disk-margin", "a disk margin in (0, 2)",
+        raise InputError(None, "--disk-margin", "a disk margin in (0, 2)",
                          args.disk_margin)
     from ..analysis import rigorous  # python-flint and the prover, after the checks
 
