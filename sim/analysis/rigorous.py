@@ -12,7 +12,8 @@ cell the frequency axis ω ∈ [0, ∞] is covered by
 - a low tail [0, ω_lo]: |Δ - c_0| <= Σ_(k>0) |c_k| ω_lo^(e_k) < |c_0| (c_0 real);
 - a high tail [ω_hi, ∞): |Δ / (c_L (jω)^(e_L)) - 1| <= Σ_(k≠L) |c_k/c_L| ω_hi^(e_k - e_L) < 1;
 - frequency cells [a, b] in between, each with a ball enclosure of Δ(jω) over the whole
-  cell that lies in an open half-plane through 0 (subdivided until it does).
+  cell (second-order Taylor in ω, mean-value term in the parameters) that lies in an open
+  half-plane through 0 (subdivided until it does).
 
 Then Δ has no zero on the axis for any parameter of the cell, the argument's increment over
 each frequency cell is fixed within the half-plane, and the winding is the sum: the number of
@@ -22,8 +23,9 @@ cells do not resolve are halved. Every cell goes to ``certificate.json``, which
 :mod:`fracjoint.prove.check` re-verifies from the file alone.
 
 Proved: the continuous frozen-pose linearisation, for every parameter of the box and every
-pose on the path (or at one pose), every ω. Not proved: the time-varying nonlinear loop, the
-digital loop, the margin floors (see the README section).
+pose on the path (or at one pose), every ω; with a disk-margin floor, the perturbed
+determinants too (:func:`disk_checks`). Not proved: the time-varying nonlinear loop, the
+digital loop, the delay-margin floor (see the README section).
 """
 
 from __future__ import annotations
