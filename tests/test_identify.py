@@ -166,3 +166,8 @@ def test_log_round_trip_and_outputs(tmp_path, good_log, truth):
     scenario = load_scenario(out / "uncertainty.toml")
     assert scenario.model.K == identified.K
     assert make_box(scenario.value("robust.box"), "test", scenario).dim == 2
+    report = (out / "report.md").read_text()  # every free parameter, every figure
+    assert all(f"| actuators.{k}[{j}] |" in report for k in ("K", "km") for j in (0, 1))
+    assert all(f"]({f})" in report and (out / f).stat().st_size > 5000
+               for f in ("fit.png", "residuals.png", "intervals.png"))
+

@@ -10,7 +10,7 @@ ROOT = Path(__file__).parents[1]
 PACKAGES = ("derive", "codegen", "sim")
 # Being edited by others now (the robust design): their function-level imports get their
 # comments there, and leave this list.
-PENDING = {"sim/cli/tune.py", "sim/studies/robust.py"}
+PENDING: set[str] = set()
 
 
 def _deferred_groups(path: Path) -> list[tuple[int, bool]]:

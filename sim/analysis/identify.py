@@ -108,6 +108,8 @@ class Identification:
     wall_s: float
     start: np.ndarray  # the model's values
     status: str  # IPOPT's return status
+    traces: list[dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]]  # per log: column ->
+    # (t, measured, fitted), the fitted signal from the estimates (the report's figures)
 
     @property
     def identifiable(self) -> bool:
@@ -168,7 +170,7 @@ def identify(model, logs: list[Log], params: list[Param]) -> Identification:
     sd, corr, null, _ = _uncertainty(fisher, len(params), [p.name for p in params])
     return Identification(with_values(model, params, estimate), params, estimate, sd, corr,
                           sigma, problem.fit(w), null, iters, time.perf_counter() - start,
-                          problem.p_free0, problem.status)
+                          problem.p_free0, problem.status, problem.traces(w))
 
 
 def _noise_guess(y: np.ndarray) -> float:
@@ -278,6 +280,13 @@ class _Problem:
         for log, rows, X in zip(self.logs, self.rows, self._split(w), strict=True):
             for c, r in rows:
                 yield log, c, log.measured[c] - X[r]
+
+    def traces(self, w: np.ndarray) -> list[dict]:
+        """Per log: column -> (t, measured, fitted)."""
+        out = [{} for _ in self.logs]
+        for log, c, e in self._residuals(w):
+            out[self.logs.index(log)][c] = (log.t, log.measured[c], log.measured[c] - e)
+        return out
 
     def noise(self, w: np.ndarray) -> dict[str, float]:
         """Each column's noise SD from its residuals (degrees of freedom shared by size)."""

@@ -105,7 +105,8 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         for text in report["warnings"]:
             print(f"warning: {text}")
         print(f"{result.iterations} IPOPT iterations, {result.wall_s:.1f} s"
-              + (f"; wrote identified.toml, identify.json, uncertainty.toml to {args.out}"
+              + (f"; wrote identified.toml, identify.json, uncertainty.toml, report.md and "
+                 f"figures to {args.out}"
                  if args.out else ""))
     return 0
 
@@ -122,7 +123,7 @@ def add_identify(sub: argparse._SubParsersAction, scenario_options) -> Callable:
                    "K[1], links.m[0], ... (default: Jm,Bm,K,km,R,L,kb of every joint)")
     p.add_argument("--fixed", action="append", default=[], metavar="KEY=V",
                    help="set a value and keep it fixed (repeatable), e.g. L=0.025 or km[0]=10")
-    p.add_argument("--out", metavar="DIR", help="write identified.toml, identify.json and "
-                   "uncertainty.toml here")
+    p.add_argument("--out", metavar="DIR", help="write identified.toml, identify.json, "
+                   "uncertainty.toml, report.md and its figures here")
     p.add_argument("--json", action="store_true", help="print identify.json's object")
     return _cmd_identify

@@ -10,6 +10,7 @@ from pathlib import Path
 from fracjoint.derive.errors import InputError
 
 from ..analysis.certify import MIN_POINTS
+from ..analysis.margins import Floors
 from ..analysis.tune import FREE_KEYS, parse_free
 from ..analysis.uncertainty import make_box, trajectory_poses
 from ..core.scenario import load_scenario
@@ -25,8 +26,6 @@ FLOORS = (("disk", "disk_margin", "--disk-margin"), ("delay_s", "delay_margin", 
 
 def _floors(args: argparse.Namespace, scenario):
     """The margin floors: each flag, else the scenario's robust table."""
-    from ..analysis.margins import Floors
-
     values = {}
     for field, key, flag in FLOORS:
         given = getattr(args, key)
@@ -103,7 +102,7 @@ def _progress():
     """Stage messages on a terminal (a status line with elapsed time), else nothing."""
     if not sys.stderr.isatty():
         return None
-    from tqdm import tqdm
+    from tqdm import tqdm  # deferred: only a terminal shows a bar
 
     bar = tqdm(total=0, bar_format="{desc} [{elapsed}]", file=sys.stderr, leave=False)
 

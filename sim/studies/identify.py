@@ -1,4 +1,5 @@
-"""The outputs of ``fracjoint identify``: identified.toml, identify.json, uncertainty.toml."""
+"""The outputs of ``fracjoint identify``: identified.toml, identify.json, uncertainty.toml,
+report.md and its figures."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import numpy as np
 from fracjoint.derive.model import ACTUATOR_KEYS, LINK_KEYS
 
 from ..analysis.identify import Identification
-from ..core.io import toml_text, write_json, write_text
+from ..core.io import save_figure, toml_text, write_json, write_text
 
 #: The box of uncertainty.toml is the k-sigma interval of log p (k = 3: 99.7% each).
 K_SIGMA = 3.0
@@ -44,8 +45,11 @@ def uncertainty_table(result: Identification, model_file: str) -> tuple[dict, li
     return table | ({"robust": {"box": box}} if box else {}), flags
 
 
+FIGURES = ("fit.png", "residuals.png", "intervals.png")
+
+
 def write_outputs(result: Identification, out: Path) -> None:
-    """Write the three files to ``out``."""
+    """Write the files and figures to ``out``."""
     write_text(out / "identified.toml", toml_text(
         model_table(result.model), f"identified by fracjoint identify from {result.model.source}"))
     write_json(out / "identify.json", result.to_json())
@@ -56,3 +60,69 @@ def write_outputs(result: Identification, out: Path) -> None:
         "controller's estimate over the truth, R, L, kb as a factor on the plant.\n"
         "Monte Carlo over the same: fracjoint montecarlo --scenario uncertainty.toml "
         + " ".join(flags))))
+    _figures(result, out)
+    write_text(out / "report.md", report_text(result))
+
+
+def report_text(result: Identification) -> str:
+    """report.md: the estimates with their intervals, the noise and fit per signal, the
+    warnings, the figures."""
+    data = result.to_json()
+    lines = ["# Identification", "", f"From {result.model.source}: {len(result.params)} free "
+             f"parameters, {result.iterations} IPOPT iterations, {result.wall_s:.1f} s.", "",
+             "| parameter | model file | estimate | std | 95% interval |",
+             "|---|---:|---:|---:|---|"]
+    for (name, v), start in zip(data["parameters"].items(), result.start, strict=True):
+        lo, hi = v["ci95"]
+        ci = f"[{lo:.5g}, {hi:.5g}]" if lo is not None else "not identifiable"
+        std = "-" if v["std"] is None else f"{v['std']:.3g}"
+        lines.append(f"| {name} | {start:.5g} | {v['estimate']:.5g} | {std} | {ci} |")
+    lines += ["", "| signal | noise SD (estimated) | RMS residual | R² |", "|---|---:|---:|---:|"]
+    lines += [f"| {c} | {data['noise'][c]:.3g} | {f['rms']:.3g} | {f['r2']:.6f} |"
+              for c, f in data["fit"].items()]
+    lines += ["", "Intervals: estimate × exp(±1.96 SD of log p), SDs from the Gauss–Newton "
+              "Fisher information at the optimum (the initial states estimated alongside)."]
+    if data["warnings"]:
+        lines += ["", "**Warnings**", ""] + [f"- {w}" for w in data["warnings"]]
+    lines += ["", "## Figures", ""] + [f"![{Path(f).stem}]({f})" for f in FIGURES]
+    return "\n".join(lines) + "\n"
+
+
+def _figures(result: Identification, out: Path) -> None:
+    import matplotlib  # deferred, as pyplot below: matplotlib loads in a second
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # after the backend is chosen
+
+    columns = list(result.traces[0])
+    for name, residual in (("fit.png", False), ("residuals.png", True)):
+        fig, axes = plt.subplots(len(columns), 1, figsize=(7.0, 1.6 * len(columns) + 0.6),
+                                 sharex=True, squeeze=False)
+        for ax, c in zip(axes[:, 0], columns, strict=True):
+            for k, trace in enumerate(result.traces):
+                t, y, fit = trace[c]
+                if residual:
+                    ax.plot(t, y - fit, lw=0.6, color=f"C{k}")
+                else:
+                    ax.plot(t, y, lw=0.6, color="0.6", label="measured" if k == 0 else None)
+                    ax.plot(t, fit, lw=1.0, color=f"C{k}", label="fitted" if k == 0 else None)
+            ax.set_ylabel(c, fontsize=8)
+        axes[-1, 0].set_xlabel("t [s]")
+        axes[0, 0].set_title("residuals (measured - fitted)" if residual
+                             else "measured and fitted")
+        if not residual:
+            axes[0, 0].legend(fontsize=7, loc="upper right")
+        save_figure(out / name, fig)
+    fig, ax = plt.subplots(figsize=(7.0, 0.3 * len(result.params) + 1.2))
+    ratio, ci = result.estimate / result.start, result.ci95() / result.start[:, None]
+    ok = np.isfinite(ci).all(axis=1)
+    y = np.arange(len(result.params))
+    ax.errorbar(ratio[ok], y[ok], xerr=np.abs(ci[ok].T - ratio[ok]), fmt="o", ms=3,
+                capsize=2, label="estimate, 95% interval")
+    ax.plot(ratio[~ok], y[~ok], "x", color="C3", label="not identifiable")
+    ax.axvline(1.0, color="0.6", lw=0.8)
+    ax.set(yticks=y, xscale="log", xlabel="value / model file's value")
+    ax.set_yticklabels([p.name for p in result.params], fontsize=7)
+    ax.invert_yaxis()
+    ax.legend(fontsize=7)
+    save_figure(out / "intervals.png", fig)

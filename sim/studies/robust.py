@@ -359,10 +359,10 @@ def front_answer(front_report: dict) -> list[str]:
 
 
 def _front_figure(front_report: dict, out: Path) -> None:
-    import matplotlib
+    import matplotlib  # deferred, as pyplot below: matplotlib loads in a second
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # after the backend is chosen
 
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     for kind, style in (("fractional", "C0o-"), ("integer", "C3s-")):
@@ -414,10 +414,10 @@ def _scenario_text(tuned: Scenario, kind: str, box: Box, certified: bool) -> str
 
 def _figures(report: dict, margin_grids: dict[str, np.ndarray], scenario: Scenario,
              chosen: dict[str, Scenario], box: Box, out: Path) -> list[str]:
-    import matplotlib
+    import matplotlib  # deferred, as pyplot below: matplotlib loads in a second
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # after the backend is chosen
 
     r0 = box.ranges[0]
     names = []
@@ -465,7 +465,7 @@ def _on_first_range(point: dict, box: Box) -> bool:
 def _gain_map(tuned: Scenario, kind: str, paper: Scenario, report: dict, box: Box, out: Path,
               size: int = 36) -> str:
     """MIMO stability over the weakest joint's (Kp, Ki) at the certificate's worst point."""
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # deferred: matplotlib loads in a second
     from matplotlib.colors import ListedColormap
 
     cert = report["controllers"][kind]["certificate"]
