@@ -118,20 +118,21 @@ def stability_section(out: Path) -> str:
 
 
 FRONT = ["--points", "500", "--poses", "8"]  # per tune of the front (defaults: 1000, 16)
+DETAIL = ["--points", "2000"]  # the default floors' study: a denser certificate than default
 
 
 def robust_section(out: Path) -> str:
     """The margin front (``fracjoint tune --front`` with :data:`FRONT`, an hour or so) and,
-    in detail, ``fracjoint tune`` at the scenario's defaults. With FRACJOINT_README_REUSE=1
-    existing ``OUT/tune/front.json`` and ``OUT/tune_default/tune.json`` are used as they
-    are."""
+    in detail, ``fracjoint tune`` at the scenario's floors (:data:`DETAIL`). With
+    FRACJOINT_README_REUSE=1 existing ``OUT/tune/front.json`` and ``OUT/tune_default/tune.json``
+    are used as they are."""
     target, default = out / "tune", out / "tune_default"
     reuse = os.environ.get("FRACJOINT_README_REUSE")
     if not (reuse and (target / "front.json").is_file()):
         _run(["fracjoint", "tune", "--front", *FRONT, "--out", str(target)],
              stdout=subprocess.DEVNULL)
     if not (reuse and (default / "tune.json").is_file()):
-        _run(["fracjoint", "tune", "--out", str(default)], stdout=subprocess.DEVNULL)
+        _run(["fracjoint", "tune", *DETAIL, "--out", str(default)], stdout=subprocess.DEVNULL)
     from fracjoint.sim.studies.robust import front_text, report_text
 
     front = json.loads((target / "front.json").read_text())
@@ -150,9 +151,10 @@ def robust_section(out: Path) -> str:
             "this project's 2-core machine, shared with other jobs):\n\n"
             + front_text(front) + "\n![front](docs/figures/tune/front.png)\n\n"
             "#### At the default floors, in detail\n\n"
-            f"`fracjoint tune --out out/tune` (every default: certificate grids of {points} "
-            f"points and the segments between them; {report['wall_s'] / 60:.1f} min on this "
-            "project's 2-core machine, shared with other jobs):\n\n"
+            f"`fracjoint tune {' '.join(DETAIL)} --out out/tune` (every other setting the "
+            f"scenario's: certificate grids of {points} points and the segments between them; "
+            f"{report['wall_s'] / 60:.1f} min on this project's 2-core machine, shared with "
+            "other jobs):\n\n"
             + body.strip() + "\n\n" + images + "\n")
 
 

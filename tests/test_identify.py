@@ -171,3 +171,25 @@ def test_log_round_trip_and_outputs(tmp_path, good_log, truth):
     assert all(f"]({f})" in report and (out / f).stat().st_size > 5000
                for f in ("fit.png", "residuals.png", "intervals.png"))
 
+
+
+def test_profile_likelihood_agrees_with_the_fisher_interval(model):
+    """Joint 1's K and Jm free, the rest of the model right, a noisy log: at each end of K's
+    Fisher 95% interval the profile likelihood (Jm and the initial state refitted, the noise
+    SDs estimated: -2 log L = Σ n_c log SSE_c) has risen by chi-square(1) 3.84 within 30%,
+    so the profile interval's half-widths are the Fisher ones within about 14%."""
+    from fracjoint.sim.analysis.identify import with_values
+
+    both = parse_params(model, ["K[0]", "Jm[0]"])
+    truth = with_values(model, both, [1250.0, 0.026])
+    log = as_log(run_experiment(Experiment(T=0.5, noise=NOISE, seed=3), truth))
+    full = identify(model, [log], both)
+
+    def m2ll(result):
+        return sum(y.size * np.log(np.sum((y - fit) ** 2))
+                   for trace in result.traces for _, y, fit in trace.values())
+
+    jm = parse_params(model, ["Jm[0]"])
+    for end in full.ci95()[0]:
+        rise = m2ll(identify(with_values(model, both[:1], [end]), [log], jm)) - m2ll(full)
+        assert 0.7 * 3.84 < rise < 1.3 * 3.84, (end, rise)

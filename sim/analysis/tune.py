@@ -38,8 +38,8 @@ import numpy as np
 from fracjoint.codegen.build import compile_functions
 from fracjoint.derive import layout
 from fracjoint.derive.controller import build_controller
-from fracjoint.derive.errors import InputError
 from fracjoint.derive.layout import Structure
+from fracjoint.derive.methods import method as operator_method
 from fracjoint.derive.operators import FilterOperator, OperatorSpec
 from fracjoint.derive.rational import METHODS, oustaloup_coefficients, rational_approx
 
@@ -126,19 +126,6 @@ class Design:
         pieces = [ca.vertcat(*parts[b.name]) if b.name in GAINS else blocks[b.name]
                   for b in k.blocks]
         return ca.vertcat(*pieces), lam["lambda1"], lam["lambda2"]
-
-
-def parse_free(text: str | None, source: str = "--free") -> tuple[str, ...]:
-    """``Kp,Ki,K1,lambda1,lambda2`` (default all), with or without ``controller.``."""
-    if text is None:
-        return FREE_KEYS
-    keys = tuple(k.strip().removeprefix("controller.") for k in text.split(",") if k.strip())
-    for key in keys:
-        if key not in FREE_KEYS:
-            raise InputError(source, key, "a gain or an order: one of " + ", ".join(FREE_KEYS))
-    if not keys:
-        raise InputError(source, "free", "at least one of " + ", ".join(FREE_KEYS))
-    return keys
 
 
 def _operator_template(scenario: Scenario, kind: str) -> tuple[FilterOperator, OperatorSpec]:
@@ -299,7 +286,7 @@ def build_problem(base: Scenario, kind: str, free: tuple[str, ...], box: Box,
                   power: int = POWER) -> Problem:
     """Sample the box (corners, and evenly along each range) and compile the objective."""
     base = base.updated({"controller.kind": kind})
-    order_max = ORDER_BOUNDS[1] if base.operator.method.startswith("gl") else 0.99
+    order_max = 0.99 if operator_method(base.operator.method).below_one else ORDER_BOUNDS[1]
     design = Design(kind, base.model.structure, free, order_max)
     objective = Objective(design, base, power)
     samples_at = box.samples(objective_points)

@@ -11,12 +11,25 @@ from fracjoint.derive.errors import InputError
 
 from ..analysis.certify import MIN_POINTS
 from ..analysis.margins import Floors
-from ..analysis.tune import FREE_KEYS, parse_free
+from ..analysis.tune import FREE_KEYS
 from ..analysis.uncertainty import make_box, trajectory_poses
 from ..core.scenario import load_scenario
 
 CONTROLLERS = {"fractional": ("fractional",), "integer": ("integer",),
                "both": ("fractional", "integer")}
+
+
+def parse_free(text: str | None, source: str = "--free") -> tuple[str, ...]:
+    """``Kp,Ki,K1,lambda1,lambda2`` (default all), with or without ``controller.``."""
+    if text is None:
+        return FREE_KEYS
+    keys = tuple(k.strip().removeprefix("controller.") for k in text.split(",") if k.strip())
+    for key in keys:
+        if key not in FREE_KEYS:
+            raise InputError(source, key, "a gain or an order: one of " + ", ".join(FREE_KEYS))
+    if not keys:
+        raise InputError(source, "free", "at least one of " + ", ".join(FREE_KEYS))
+    return keys
 
 
 FLOORS = (("disk", "disk_margin", "--disk-margin"), ("delay_s", "delay_margin", "--delay-margin"),
