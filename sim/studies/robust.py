@@ -250,8 +250,8 @@ def front(scenario: Scenario, box: Box, poses: np.ndarray, floors: Floors, out: 
         if best is not None:
             say(f"front: {kind}, the max-min design")
             tuned = load_scenario(out / best["scenario_file"])
-            result["max_disk"][kind] = max_min_design(tuned, box, poses, floors, kind, out,
-                                                      free, points, digital)
+            result["max_disk"][kind] = {"start_floor": best["floor"], **max_min_design(
+                tuned, box, poses, floors, kind, out, free, points, digital)}
     result["complete"] = True
     _save_front(result, out, start)
     return result
@@ -313,16 +313,16 @@ def front_text(front_report: dict) -> str:
     for k, level in enumerate(front_report["floors"]):
         lines += [row(f"{level:g}", kind, rows[k])
                   for kind, rows in front_report["controllers"].items()]
-    lines += [row(f"max–min (≥ {_fmt(r['floor'])})", kind, r)
+    lines += [row(f"max–min (≥ {_fmt(r['floor'])}, from {r['start_floor']:g})", kind, r)
               for kind, r in front_report["max_disk"].items()]
     floors = _floors_text(other)
     loop = (f"the digital loop (dt = {an['dt']:g} s, {an['delay_steps']} sample(s) of delay)"
             if an["digital"] else "the continuous loop")
     lines += ["", f"Each point is tuned, then certified on the grid and between its points, for "
               f"{loop}, with {floors or 'no other floor'}. The max–min rows raise each "
-              "controller's smallest disk margin over the set as far as it goes from its "
-              "highest certified point, the other floors kept, and certify the floor in "
-              "brackets.",
+              "controller's smallest disk margin over the set as far as it goes from the "
+              "front's certified design at the floor given, the other floors kept, and "
+              "certify the floor in brackets.",
               "", "**Does fractional order help, at the margins an engineer requires?**", ""]
     lines += [f"- {line}" for line in front_report["answer"]]
     if not front_report["complete"]:
