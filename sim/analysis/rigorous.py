@@ -25,7 +25,7 @@ cells do not resolve are halved. Every cell goes to ``certificate.json``, which
 Proved: the continuous frozen-pose linearisation, for every parameter of the box and every
 pose on the path (or at one pose), every ω; with a disk-margin floor, the perturbed
 determinants too (:func:`disk_checks`). Not proved: the time-varying nonlinear loop, the
-digital loop, the delay-margin floor (see the README section).
+digital loop, the delay-margin floor (see the robust-design guide, docs/robust.md).
 """
 
 from __future__ import annotations
