@@ -124,11 +124,18 @@ def _children(pid: int) -> list[int]:
     return [int(p) for p in text.split()]
 
 
+def _as_from_a_shell() -> None:
+    """In the child: Ctrl-C's default action, as a shell starts a command (a test runner's
+    worker may ignore SIGINT, and an ignored signal stays ignored across exec)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _interrupt(args: list[str], cwd: Path) -> tuple[subprocess.CompletedProcess, float, list]:
     """Start ``fracjoint ARGS``, wait until its worker processes run, send SIGINT to it
     alone (not to its workers), and time how long it takes to end."""
     proc = subprocess.Popen([sys.executable, "-m", "fracjoint.sim.cli", *args], cwd=cwd,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_as_from_a_shell)
     deadline = time.monotonic() + 120
     while not _children(proc.pid) and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)
