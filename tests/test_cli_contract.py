@@ -125,9 +125,10 @@ def _children(pid: int) -> list[int]:
 
 
 def _as_from_a_shell() -> None:
-    """In the child: Ctrl-C's default action, as a shell starts a command (a test runner's
-    worker may ignore SIGINT, and an ignored signal stays ignored across exec)."""
+    """In the child: Ctrl-C's default action, unblocked, as a shell starts a command (a test
+    runner's worker may ignore or block SIGINT, and both are inherited across exec)."""
     signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
 
 def _interrupt(args: list[str], cwd: Path) -> tuple[subprocess.CompletedProcess, float, list]:
