@@ -92,6 +92,11 @@ class Design:
               for _, j in self.entries()]
         return np.array(lo), np.array(hi)
 
+    def radius(self) -> np.ndarray:
+        """How far one trust-region round may move each entry of z (:data:`TRUST`)."""
+        return np.array([TRUST["gain"] if j is not None else TRUST["order"]
+                         for _, j in self.entries()])
+
     def encode(self, scenario: Scenario) -> np.ndarray:
         """z of a scenario's controller settings (clipped into the bounds)."""
         c = scenario.controller
@@ -361,8 +366,7 @@ def solve(problem: Problem, z0: np.ndarray, start: str = "", max_iter: int = 12,
     t0 = time.perf_counter()
     design = problem.design
     lo, hi = design.bounds()
-    radius = np.array([TRUST["gain"] if j is not None else TRUST["order"]
-                       for _, j in design.entries()])
+    radius = design.radius()
     z = np.clip(np.asarray(z0, float), lo, hi)
     check = coupled_check(problem, z)
     if check.stable and not problem.meets(check):
@@ -427,38 +431,49 @@ def restore(problem: Problem, z: np.ndarray, check: Check, radius: np.ndarray,
     """Phase one: from a stable z that misses a floor, raise the smallest slack over the
     loops (IPOPT on the slacks linearised in a trust region, every step checked exactly)
     until every floor is met, or no round gains."""
-    design = problem.design
-    lo, hi = design.bounds()
     for _ in range(rounds):
         if problem.meets(check):
             break
-        x = ca.MX.sym("x", design.size + 1)
-        zz, t = x[:-1], x[-1]
         low = min(check.slacks)
         terms = _linearised_slacks(problem, z, check, active=low + 0.25)  # the worst loops
         if not terms:
             break
-        g = ca.vertcat(*[slack + ca.dot(ca.DM(grad), zz - z) - t for slack, grad in terms])
-        solver = ca.nlpsol("restore", "ipopt", {"x": x, "f": -t, "g": g}, {
-            "ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": 50,
-            "ipopt.sb": "yes"})
-        accepted = None
-        for step in (radius, radius / 4):
-            sol = solver(x0=np.r_[z, low], lbx=np.r_[np.maximum(lo, z - step), -np.inf],
-                         ubx=np.r_[np.minimum(hi, z + step), np.inf], lbg=0.0, ubg=np.inf)
-            candidate = np.clip(np.asarray(sol["x"]).ravel()[:-1], lo, hi)
-            for alpha in (1.0, 0.5, 0.25):
-                trial = z + alpha * (candidate - z)
-                t_check = coupled_check(problem, trial)
-                if t_check.stable and min(t_check.slacks) > low + 1e-4:
-                    accepted = (trial, t_check)
-                    break
-            if accepted is not None:
-                break
+
+        def better(trial: np.ndarray, low: float = low):
+            t_check = coupled_check(problem, trial)
+            return t_check if t_check.stable and min(t_check.slacks) > low + 1e-4 else None
+
+        accepted = _raise_round(problem, z, terms, [], low, radius, "restore", better)
         if accepted is None:
             break
         z, check = accepted
     return z, check
+
+
+def _raise_round(problem: Problem, z: np.ndarray, raised: list, held: list, start: float,
+                 radius: np.ndarray, name: str, accept: Callable):
+    """One round of :func:`restore` and :func:`max_disk`: IPOPT maximises t subject to every
+    ``raised`` term (value, gradient at z) ≥ t and every ``held`` term ≥ 0, linearised, in
+    the trust region ``radius`` (then a quarter of it); the first step 1, 1/2, 1/4 of the way
+    to its result for which ``accept(trial)`` is not None is kept: (trial, that value), or
+    None."""
+    lo, hi = problem.design.bounds()
+    x = ca.MX.sym("x", problem.design.size + 1)
+    zz, t = x[:-1], x[-1]
+    g = [v + ca.dot(ca.DM(grad), zz - z) - t for v, grad in raised] + \
+        [v + ca.dot(ca.DM(grad), zz - z) for v, grad in held]
+    solver = ca.nlpsol(name, "ipopt", {"x": x, "f": -t, "g": ca.vertcat(*g)}, {
+        "ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": 50, "ipopt.sb": "yes"})
+    for step in (radius, radius / 4):
+        sol = solver(x0=np.r_[z, start], lbx=np.r_[np.maximum(lo, z - step), -np.inf],
+                     ubx=np.r_[np.minimum(hi, z + step), np.inf], lbg=0.0, ubg=np.inf)
+        candidate = np.clip(np.asarray(sol["x"]).ravel()[:-1], lo, hi)
+        for alpha in (1.0, 0.5, 0.25):
+            trial = z + alpha * (candidate - z)
+            result = accept(trial)
+            if result is not None:
+                return trial, result
+    return None
 
 
 ACTIVE = 0.5  # loops whose slack is below this are linearised each round
@@ -500,10 +515,8 @@ def max_disk(problem: Problem, z: np.ndarray, rounds: int = 12) -> Solution:
     other floor (IPOPT on the margins linearised in a trust region, like :func:`restore`;
     each step checked exactly)."""
     t0 = time.perf_counter()
-    design, others = problem.design, replace(problem.floors, disk=None)
-    lo, hi = design.bounds()
-    radius = np.array([TRUST["gain"] if j is not None else TRUST["order"]
-                       for _, j in design.entries()])
+    others = replace(problem.floors, disk=None)
+    radius = problem.design.radius()
     pairs = [(i, j) for i in range(len(problem.stability_points))
              for j in range(len(problem.poses))]
 
@@ -518,26 +531,13 @@ def max_disk(problem: Problem, z: np.ndarray, rounds: int = 12) -> Solution:
         held = [pairs[k] for k, low in enumerate(lows) if others.slack(low) < ACTIVE]
         disks = _linearised(problem, z, near, [lambda low: low["disk"]])[0]
         kept = _linearised(problem, z, held, [others.slack])[0]
-        x = ca.MX.sym("x", design.size + 1)
-        zz, t = x[:-1], x[-1]
-        g = [d + ca.dot(ca.DM(grad), zz - z) - t for d, grad in disks] + \
-            [v + ca.dot(ca.DM(grad), zz - z) for v, grad in kept]
-        solver = ca.nlpsol("max_disk", "ipopt", {"x": x, "f": -t, "g": ca.vertcat(*g)}, {
-            "ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": 50,
-            "ipopt.sb": "yes"})
-        accepted = None
-        for step in (radius, radius / 4):
-            sol = solver(x0=np.r_[z, smallest], lbx=np.r_[np.maximum(lo, z - step), -np.inf],
-                         ubx=np.r_[np.minimum(hi, z + step), np.inf], lbg=0.0, ubg=np.inf)
-            candidate = np.clip(np.asarray(sol["x"]).ravel()[:-1], lo, hi)
-            for alpha in (1.0, 0.5, 0.25):
-                trial = z + alpha * (candidate - z)
-                t_lows = problem.reports(trial)
-                if ok(t_lows) and min(low["disk"] for low in t_lows) > smallest + 1e-4:
-                    accepted = (trial, t_lows)
-                    break
-            if accepted is not None:
-                break
+
+        def better(trial: np.ndarray, smallest: float = smallest):
+            t_lows = problem.reports(trial)
+            return t_lows if ok(t_lows) and min(low["disk"] for low in t_lows) \
+                > smallest + 1e-4 else None
+
+        accepted = _raise_round(problem, z, disks, kept, smallest, radius, "max_disk", better)
         if accepted is None:
             break
         (z, lows), status = accepted, "raised"
