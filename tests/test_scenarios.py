@@ -5,8 +5,11 @@ import json
 import numpy as np
 import pytest
 
+from fracjoint.derive import layout
+from fracjoint.derive.errors import InputError
 from fracjoint.sim.cli import main
 from fracjoint.sim.cli.syntax import parse_sweep
+from fracjoint.sim.core.closed_loop import controller_parameters
 from fracjoint.sim.core.scenario import load_scenario
 
 # (id, scenario text, key named in the message, words of the expectation)
@@ -116,7 +119,16 @@ def test_model_scale_changes_the_simulated_plant():
     assert np.allclose(scaled.model.m, 2.0 * np.asarray(base.model.m))
     assert scaled.model.Jm == base.model.Jm
     # the controller's estimates are factors on the plant that is simulated
-    assert scaled.controller.estimates == base.controller.estimates
+    for key, factor in base.controller.estimates.items():
+        assert np.array_equal(scaled.controller.estimates[key], factor)
+
+
+def test_estimates_per_joint_set_the_controllers_values_joint_by_joint():
+    sc = load_scenario(overrides=["controller.estimates.K=[0.5, 2.0]"])
+    k = layout.controller_params(sc.model.n).split(controller_parameters(sc))
+    assert np.allclose(k["K_hat"], [0.5 * sc.model.K[0], 2.0 * sc.model.K[1]])
+    with pytest.raises(InputError, match=r"controller\.estimates\.K.*list of 2"):
+        load_scenario(overrides=["controller.estimates.K=[0.5, 2.0, 1.0]"])
 
 
 def test_bare_string_override():

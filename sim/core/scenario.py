@@ -85,7 +85,8 @@ RULES: dict[str, dict[str, tuple]] = {
         "accel": _choice("exact", "filtered"),
         "accel_tau": (_pos, "a finite positive time constant (s)"),
     },
-    "controller.estimates": {k: (_pos, "a finite positive factor on the true value")
+    "controller.estimates": {k: (_gain, "a finite positive factor on the true value, or a "
+                                  "list of them, one per joint")
                              for k in ("Jm", "Bm", "K", "km")},
     "operator": KEY_RULES,  # the registry's: the methods declare them
     "simulation": {"T": (_pos, "a finite positive horizon (s)"),
@@ -132,7 +133,7 @@ class ControllerConfig:
     v_max: np.ndarray
     accel: str
     accel_tau: float
-    estimates: dict[str, float]
+    estimates: dict[str, np.ndarray]
 
     @property
     def orders(self) -> tuple[float, float]:
@@ -311,7 +312,8 @@ def scenario_from_table(table: dict, source: str, base: Path | None = None) -> S
     controller = ControllerConfig(
         kind=ctrl["kind"], lambda1=float(ctrl["lambda1"]), lambda2=float(ctrl["lambda2"]),
         accel=ctrl["accel"], accel_tau=float(ctrl["accel_tau"]),
-        estimates={k: float(v) for k, v in ctrl["estimates"].items()}, **per_joint)
+        estimates={k: _joint_values(source, f"controller.estimates.{k}", v, n)
+                   for k, v in ctrl["estimates"].items()}, **per_joint)
     return Scenario(model=model, trajectory=trajectory, elbow=table["trajectory"]["elbow"],
                     rest=rest, controller=controller,
                     operator=spec, T=float(sim["T"]), dt=float(sim["dt"]),
