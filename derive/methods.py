@@ -16,6 +16,10 @@ The C harness's operator kinds (``FJ_GL``, ``FJ_FILTER``, ...) are registered he
 (:func:`register_c_kind`), with their memory per signal. :func:`register` adds a method; the
 scenario's validation, the resource check, the closed loop, both backends, the manifest,
 the C ABI and the exports find it in :data:`METHODS`.
+
+A caller that needs a particular method for a purpose names its role
+(:data:`DEFAULT_METHOD`, :data:`FULL_MEMORY`, :data:`SHORT_MEMORY`, :data:`FIXED_MEMORY`,
+:data:`REFERENCE_RATIONAL`), not the method.
 """
 
 from __future__ import annotations
@@ -33,11 +37,33 @@ from .operators import (
     SampledOperator,
     SOEOperator,
 )
-from .rational import APPROXIMATIONS, DISCRETIZATIONS, rational_approx
+from .rational import (
+    DISCRETIZATIONS,
+    FilterDesign,
+    RationalApprox,
+    approximate,
+    matsuda,
+    oustaloup,
+    oustaloup_refined,
+)
 from .soe import fit_tail
 from .tomlfile import is_finite, is_positive
 
 SOE_WINDOW = 8  # exact weights w_0 .. w_7 of gl-soe
+
+# ---- roles ----------------------------------------------------------------------------
+
+#: The method of an ``[operator]`` table without ``method`` (``OperatorSpec``'s default).
+DEFAULT_METHOD = OperatorSpec.method
+#: Grünwald–Letnikov over the whole run: the reference, whose memory grows with the run.
+FULL_MEMORY = "gl"
+#: Grünwald–Letnikov over the last ``memory`` seconds (a fixed window).
+SHORT_MEMORY = "gl-short"
+#: Grünwald–Letnikov's full memory in fixed memory (a sum of exponentials for the tail).
+FIXED_MEMORY = "gl-soe"
+#: The classic rational filter (Oustaloup's); :func:`.rational.oustaloup_coefficients` gives
+#: its coefficients as CasADi expressions of the order.
+REFERENCE_RATIONAL = "oustaloup"
 
 # ---- C kinds --------------------------------------------------------------------------
 
@@ -213,15 +239,21 @@ class GLSOE(Method):
                      for h in self.horizons)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class Rational(Method):
     """A rational approximation over ``band`` (:mod:`.rational`), Tustin or ZOH."""
+
+    design: FilterDesign  # its zeros, poles and gain
+
+    def approx(self, alpha: float, band: tuple[float, float], order: int) -> RationalApprox:
+        """The continuous filter of s^α over ``band`` with parameter N = ``order``."""
+        return approximate(self.name, self.design, alpha, band, order)
 
     def build(self, alpha, h, spec, samples):
         if spec.discretization not in DISCRETIZATIONS:
             raise ValueError(f"discretization must be one of {DISCRETIZATIONS}")
-        return FilterOperator.rational(rational_approx(self.name, alpha, spec.band,
-                                                       spec.order), h, spec.discretization)
+        return FilterOperator.rational(self.approx(alpha, spec.band, spec.order), h,
+                                       spec.discretization)
 
     def admits(self, alpha):
         return abs(alpha) < 1, "< 1"
@@ -273,14 +305,17 @@ def _method_rule() -> None:
 
 
 _RATIONAL_KEYS = ("band", "order", "discretization")
-register(GLFull("gl", fixed_memory_alternative="gl-soe", fmu_weights=True))
-register(GLShort("gl-short", keys=("memory",), fmu_weights=True))
-register(GLSOE("gl-soe", keys=("tolerance", "horizon")))
-for _name in APPROXIMATIONS:  # the rational approximations of :mod:`.rational`
-    register(Rational(_name, keys=_RATIONAL_KEYS, below_one=True))
+register(GLFull(FULL_MEMORY, fixed_memory_alternative=FIXED_MEMORY, fmu_weights=True))
+register(GLShort(SHORT_MEMORY, keys=("memory",), fmu_weights=True))
+register(GLSOE(FIXED_MEMORY, keys=("tolerance", "horizon")))
+for _name, _design in ((REFERENCE_RATIONAL, oustaloup), ("oustaloup-refined", oustaloup_refined),
+                       ("matsuda", matsuda)):  # the approximations of :mod:`.rational`
+    register(Rational(_name, keys=_RATIONAL_KEYS, below_one=True, design=_design))
 
 #: The built-in methods (:data:`METHODS` holds any registered later too).
 OPERATOR_METHODS = tuple(METHODS)
+#: The built-in rational approximations.
+RATIONAL_METHODS = tuple(m.name for m in METHODS.values() if isinstance(m, Rational))
 
 
 def method(name: str) -> Method:
@@ -299,6 +334,34 @@ def method(name: str) -> Method:
     if name not in METHODS:
         raise ValueError(f"method must be one of {tuple(METHODS)}")
     return METHODS[name]
+
+
+def rational_approx(name: str, alpha: float, band: tuple[float, float], order: int
+                    ) -> RationalApprox:
+    """A registered rational approximation of s^α.
+
+    Parameters
+    ----------
+    name : str
+        Its ``operator.method``.
+    alpha : float
+        The order (0 < |α| < 1).
+    band : tuple of float
+        (ωb, ωh), the band it approximates s^α over (rad/s).
+    order : int
+        N: 2N+1 pole/zero pairs (Matsuda: degree 2N+1).
+
+    Returns
+    -------
+    RationalApprox
+        The continuous filter (a ``ValueError`` for bad arguments or a name that is not a
+        rational method).
+    """
+    approx = METHODS.get(name)
+    if not isinstance(approx, Rational):
+        rational = tuple(m.name for m in METHODS.values() if isinstance(m, Rational))
+        raise ValueError(f"method must be one of {rational}")
+    return approx.approx(alpha, band, order)
 
 
 def make_operator(alpha: float, h: float, spec: OperatorSpec, horizon: int) -> SampledOperator:

@@ -32,7 +32,7 @@ from .soe import ExpSum
 class OperatorSpec:
     """How to approximate D^α (the ``[operator]`` table of a scenario)."""
 
-    method: str = "gl"
+    method: str = "gl"  # the registry's DEFAULT_METHOD
     memory: float = 1.0  # seconds of memory, gl-short
     band: tuple[float, float] = (1e-3, 1e3)  # rad/s, rational methods
     order: int = 5  # N: 2N+1 pole/zero pairs (rational methods)

@@ -27,6 +27,7 @@ too, where λ_i itself would round to within 6e-8 of 1).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import casadi as ca
@@ -182,22 +183,26 @@ class RationalApprox:
         return Modal(np.array(delta, float), np.array(b, float), np.array(c, float), float(d))
 
 
-def rational_approx(method: str, alpha: float, band: tuple[float, float], order: int
-                    ) -> RationalApprox:
-    """Build the named approximation of s^α (|α| < 1, α ≠ 0) with parameter N = ``order``."""
+#: A rational approximation's design: (alpha, wb, wh, N) -> (zeros, poles, gain) of the filter.
+FilterDesign = Callable[[float, float, float, int], tuple[np.ndarray, np.ndarray, float]]
+
+
+def approximate(name: str, design: FilterDesign, alpha: float, band: tuple[float, float],
+                order: int) -> RationalApprox:
+    """The approximation ``design`` of s^α (|α| < 1, α ≠ 0) with parameter N = ``order``,
+    named ``name`` (the registry's method, :mod:`fracjoint.derive.methods`)."""
     wb, wh = float(band[0]), float(band[1])
     if not (0 < wb < wh) or not 0 < abs(alpha) < 1 or order < 1:
         raise ValueError("need 0 < wb < wh, 0 < |alpha| < 1 and order >= 1")
-    if method not in APPROXIMATIONS:
-        raise ValueError(f"method must be one of {METHODS}")
-    zeros, poles, gain = APPROXIMATIONS[method](alpha, wb, wh, order)
+    zeros, poles, gain = design(alpha, wb, wh, order)
     if np.any(np.abs(np.imag(poles)) > 0) or np.any(np.real(poles) >= 0):
-        raise ValueError(f"{method} gave a filter that is not stable with real poles")
-    return RationalApprox(method, float(alpha), (wb, wh), int(order), np.real(zeros),
+        raise ValueError(f"{name} gave a filter that is not stable with real poles")
+    return RationalApprox(name, float(alpha), (wb, wh), int(order), np.real(zeros),
                           np.real(poles), float(gain))
 
 
-def _oustaloup(alpha, wb, wh, N):
+def oustaloup(alpha, wb, wh, N):
+    """Oustaloup's recursive filter (see the module)."""
     k = np.arange(-N, N + 1)
     ratio = wh / wb
     wz = wb * ratio ** ((k + N + (1 - alpha) / 2) / (2 * N + 1))
@@ -205,9 +210,10 @@ def _oustaloup(alpha, wb, wh, N):
     return -wz, -wp, wh**alpha
 
 
-def _refined(alpha, wb, wh, N):
+def oustaloup_refined(alpha, wb, wh, N):
+    """Xue's refined Oustaloup filter (see the module)."""
     if alpha < 0:  # s^alpha = s^(alpha+1) / s: drop the zero at the origin
-        zeros, poles, gain = _refined(alpha + 1, wb, wh, N)
+        zeros, poles, gain = oustaloup_refined(alpha + 1, wb, wh, N)
         origin = np.argmin(np.abs(zeros))
         return np.delete(zeros, origin), poles, gain
     k = np.arange(-N, N + 1)
@@ -219,7 +225,8 @@ def _refined(alpha, wb, wh, N):
     return np.r_[quad_zeros, -wz], np.r_[quad_poles, -wp], gain
 
 
-def _matsuda(alpha, wb, wh, N):
+def matsuda(alpha, wb, wh, N):
+    """Matsuda's continued-fraction interpolation (see the module)."""
     with mpmath.workdps(60):
         m = 4 * N + 2
         pts = [mpmath.mpf(wb) * (mpmath.mpf(wh) / wb) ** (mpmath.mpf(j) / m) for j in range(m + 1)]
@@ -240,11 +247,6 @@ def _matsuda(alpha, wb, wh, N):
         gain = _trim(num)[0] / _trim(den)[0]
         as_array = lambda roots: np.array([complex(r) for r in roots])  # noqa: E731
         return as_array(zeros), as_array(poles), float(gain)
-
-
-#: The approximations by method name: (alpha, wb, wh, N) -> (zeros, poles, gain).
-APPROXIMATIONS = {"oustaloup": _oustaloup, "oustaloup-refined": _refined, "matsuda": _matsuda}
-METHODS = tuple(APPROXIMATIONS)
 
 
 def _polymul(a, b):
@@ -277,9 +279,9 @@ def oustaloup_coefficients(alpha, band: tuple[float, float], order: int, h: floa
     ``FilterOperator``) as CasADi expressions of the order ``alpha`` (SX or MX), so that the
     order can be a decision variable with exact derivatives.
 
-    Same filter and the same arithmetic as
-    ``FilterOperator.rational(rational_approx("oustaloup", ...), h)``: poles -ω_k and zeros
-    -ω'_k of the filter, their partial fractions, each mode discretised by Tustin prewarped
+    Same filter and the same arithmetic as ``FilterOperator.rational`` of :func:`oustaloup`
+    (the registry's ``REFERENCE_RATIONAL``) at step ``h``: poles -ω_k and zeros -ω'_k of
+    the filter, their partial fractions, each mode discretised by Tustin prewarped
     at the band centre. At α = ±1 it is still a filter (the band-limited integrator or
     differentiator: every zero but one cancels a pole, whose residue is then zero), which
     lets a tuner reach the integer law continuously.

@@ -11,9 +11,9 @@ from scipy import signal
 from scipy.special import binom
 
 from fracjoint.derive.gl import BlockConvolution, GLStream, gl_apply, gl_direct, gl_weights
-from fracjoint.derive.methods import OPERATOR_METHODS, make_operator
+from fracjoint.derive.methods import OPERATOR_METHODS, make_operator, rational_approx
+from fracjoint.derive.methods import RATIONAL_METHODS as METHODS
 from fracjoint.derive.operators import OperatorSpec
-from fracjoint.derive.rational import METHODS, rational_approx
 from fracjoint.derive.soe import fit_tail, tail_weights, weight_l1
 from fracjoint.sim.studies.operator_report import exact_relaxation
 

@@ -5,14 +5,10 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from fracjoint.derive.methods import make_operator
+from fracjoint.derive.methods import RATIONAL_METHODS as METHODS
+from fracjoint.derive.methods import make_operator, rational_approx
 from fracjoint.derive.operators import FilterOperator, OperatorSpec
-from fracjoint.derive.rational import (
-    METHODS,
-    oustaloup_coefficients,
-    rational_approx,
-    tustin_step,
-)
+from fracjoint.derive.rational import oustaloup_coefficients, tustin_step
 
 BAND = (1e-3, 1e3)
 

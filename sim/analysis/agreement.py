@@ -10,13 +10,15 @@ from __future__ import annotations
 
 import numpy as np
 
+from fracjoint.derive.methods import REFERENCE_RATIONAL
+
 from ..core.scenario import Scenario
 from ..core.simulate import simulate
 from .margins import worst
 from .stability import check
 
 HOLD = {"trajectory.period": 1e9, "controller.v_max": 1e9, "simulation.q0_offset": 0.01,
-        "simulation.T": 12.0, "operator.method": "oustaloup"}
+        "simulation.T": 12.0, "operator.method": REFERENCE_RATIONAL}
 
 
 def outcome(result) -> str:

@@ -39,9 +39,10 @@ from fracjoint.codegen.build import compile_functions
 from fracjoint.derive import layout
 from fracjoint.derive.controller import build_controller
 from fracjoint.derive.layout import Structure
+from fracjoint.derive.methods import RATIONAL_METHODS, REFERENCE_RATIONAL, rational_approx
 from fracjoint.derive.methods import method as operator_method
 from fracjoint.derive.operators import FilterOperator, OperatorSpec
-from fracjoint.derive.rational import METHODS, oustaloup_coefficients, rational_approx
+from fracjoint.derive.rational import oustaloup_coefficients
 
 from ..core.batch import map_chunks
 from ..core.closed_loop import build_closed_loop, closed_loop_step, hold_voltage
@@ -135,10 +136,10 @@ class Design:
 
 def _operator_template(scenario: Scenario, kind: str) -> tuple[FilterOperator, OperatorSpec]:
     """The finite-state operator the rollout uses: Oustaloup (fractional) or the integrator."""
-    spec = scenario.operator if scenario.operator.method in METHODS else OperatorSpec()
+    spec = scenario.operator if scenario.operator.method in RATIONAL_METHODS else OperatorSpec()
     if kind == "integer":
         return FilterOperator.integrator(scenario.dt), spec
-    return FilterOperator.rational(rational_approx("oustaloup", -0.5, spec.band, spec.order),
+    return FilterOperator.rational(rational_approx(REFERENCE_RATIONAL, -0.5, spec.band, spec.order),
                                    scenario.dt), spec
 
 

@@ -43,6 +43,7 @@ from fracjoint.codegen.generate import default_generated_dir, generate, render
 from fracjoint.derive import layout
 from fracjoint.derive.errors import EnvironmentFailure, require
 from fracjoint.derive.gl import GLStream
+from fracjoint.derive.methods import FIXED_MEMORY, FULL_MEMORY, REFERENCE_RATIONAL, SHORT_MEMORY
 from fracjoint.derive.model import load_model
 from fracjoint.derive.operators import GLOperator
 from fracjoint.derive.render import symbolic_dynamics
@@ -57,8 +58,8 @@ from ..core.closed_loop import ClosedLoop, build_closed_loop
 from ..core.scenario import load_scenario
 from ..core.simulate import BACKENDS
 
-METHODS = ("gl-short", "oustaloup")
-LONG_METHODS = ("gl", "gl-soe", "oustaloup")
+METHODS = (SHORT_MEMORY, REFERENCE_RATIONAL)
+LONG_METHODS = (FULL_MEMORY, FIXED_MEMORY, REFERENCE_RATIONAL)
 LONG_DT, LONG_T = 1e-4, (10.0, 100.0)
 
 
@@ -94,10 +95,9 @@ def long_runs() -> dict:
         slow = {f"{T:g}": _timed(method, T, 1e-3, "casadi", 1) for T in LONG_T}
         out["casadi_dt_1e-3"][method] = {**slow, **_growth(slow)}
     fast = out["casadi_dt_1e-3"]
-    out["casadi_gl_over_oustaloup_dt_1e-3_T_10"] = (fast["gl"]["10"]["wall_s"]
-                                                    / fast["oustaloup"]["10"]["wall_s"])
-    out["casadi_gl_over_oustaloup_dt_1e-3_T_10_cpu"] = (fast["gl"]["10"]["cpu_s"]
-                                                        / fast["oustaloup"]["10"]["cpu_s"])
+    full, rational = fast[FULL_MEMORY]["10"], fast[REFERENCE_RATIONAL]["10"]
+    out["casadi_gl_over_oustaloup_dt_1e-3_T_10"] = full["wall_s"] / rational["wall_s"]
+    out["casadi_gl_over_oustaloup_dt_1e-3_T_10_cpu"] = full["cpu_s"] / rational["cpu_s"]
     return out
 
 
@@ -188,7 +188,7 @@ def batch_figures(runs: int = BATCH_RUNS, samples: int = STUDY_SAMPLES) -> dict:
         kids = resource.getrusage(resource.RUSAGE_CHILDREN)  # workers, once reaped
         return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
-    sc = load_scenario(overrides=['operator.method="oustaloup"'])
+    sc = load_scenario(overrides=[f'operator.method="{REFERENCE_RATIONAL}"'])
     scenarios = [sc.updated({"controller.Ki": float(v)}) for v in np.linspace(0.3, 0.7, runs)]
     run_metrics(scenarios[:2], "compiled", workers=1, progress=False)  # library, kept pieces
     wall, proc = {1: math.inf, 2: math.inf}, {1: math.inf, 2: math.inf}
@@ -215,9 +215,10 @@ def batch_figures(runs: int = BATCH_RUNS, samples: int = STUDY_SAMPLES) -> dict:
 
 def batch_table(b: dict) -> list[str]:
     r, c = b["runs_per_s"], b["runs_per_cpu_s"]
-    return [f"Batches ({b['runs']} compiled runs of the paper scenario with oustaloup, dt = 1e-3, "
-            f"through the batch layer): {r['1']:.0f} runs/s on one worker, {r['2']:.0f} on "
-            f"two local workers, {100 * b['scaling_1_to_2']:.0f}% of linear scaling; per "
+    return [f"Batches ({b['runs']} compiled runs of the paper scenario with "
+            f"{REFERENCE_RATIONAL}, dt = 1e-3, through the batch layer): {r['1']:.0f} runs/s "
+            f"on one worker, {r['2']:.0f} on two local workers, "
+            f"{100 * b['scaling_1_to_2']:.0f}% of linear scaling; per "
             f"processor-second {c['1']:.0f} runs on one worker and {c['2']:.0f} on two "
             f"({100 * b['cpu_efficiency_1_to_2']:.0f}%: what two workers cost beyond one). "
             f"Monte Carlo (linear verdict and compiled run per sample, {b['study_samples']} "
@@ -430,8 +431,8 @@ def long_table(long: dict) -> list[str]:
         rows.append(f"| {m} | {fig(c['10'])} | {fig(c['100'])} | {growth(c)} | {fig(a['10'])} | "
                     f"{fig(b['10'])} | {fig(b['100'])} | {growth(b)} |")
     rows += ["", "The CasADi backend at dt = 1e-4 and T = 100 s (1e6 steps, about two minutes "
-             "per operator) is left out; its growth is shown at dt = 1e-3. CasADi gl over "
-             "oustaloup, run time at dt = 1e-3, T = 10 s: "
+             f"per operator) is left out; its growth is shown at dt = 1e-3. CasADi {FULL_MEMORY} "
+             f"over {REFERENCE_RATIONAL}, run time at dt = 1e-3, T = 10 s: "
              f"{long['casadi_gl_over_oustaloup_dt_1e-3_T_10']:.2f} (processor time "
              f"{long['casadi_gl_over_oustaloup_dt_1e-3_T_10_cpu']:.2f})."]
     return rows
