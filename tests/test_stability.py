@@ -208,11 +208,11 @@ def test_region_cli(tmp_path, capsys):
 
 def test_region_over_a_model_parameter(tmp_path):
     """Model parameters move the pose (nonlinearly): the exact per-point path is taken."""
-    from fracjoint.sim.analysis.region import region
     from fracjoint.sim.cli.syntax import parse_axis
+    from fracjoint.sim.studies.region import region_study
 
-    summary = region(load_scenario(), parse_axis("model.scale.l=1.0:1.2:3", "--x"),
-                     parse_axis("model.scale.K=0.5:2.0:3", "--y"), tmp_path, workers=1)
+    summary = region_study(load_scenario(), parse_axis("model.scale.l=1.0:1.2:3", "--x"),
+                           parse_axis("model.scale.K=0.5:2.0:3", "--y"), tmp_path, workers=1)
     grid = np.genfromtxt(tmp_path / "region.csv", delimiter=",", names=True)
     for row in grid[[0, 4, 8]]:
         single = check(load_scenario(overrides=[f"model.scale.l={float(row['x'])!r}",

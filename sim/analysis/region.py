@@ -1,4 +1,5 @@
-"""`fracjoint stability region`: the stability map over two scenario keys.
+"""The stability map over two scenario keys (`fracjoint stability region`; its files and
+figure: :mod:`fracjoint.sim.studies.region`).
 
 Each axis is ``KEY=LO:HI:N``; ``KEY`` may join several keys with ``+`` to move them together
 (``controller.estimates.Jm+controller.estimates.Bm+controller.estimates.K`` is the shared
@@ -12,14 +13,12 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from fracjoint.derive.errors import InputError
 
 from ..core.batch import map_chunks
-from ..core.io import save_figure, write_csv, write_json
 from ..core.scenario import Scenario
 from .margins import coupled_loop
 from .stability import LinearLoop, frequency_response, linear_loop, refined_response, winding
@@ -106,19 +105,61 @@ def _classify_digital(scenario: Scenario, points: list[dict]) -> list[int]:
             for values in points]
 
 
-def region(scenario: Scenario, x: Axis, y: Axis, out: Path, workers: int | None = None,
-           progress: bool = True, scheduler: str | None = None, digital: bool = False) -> dict:
-    """Classify the grid, find boundary curves, write region.csv, region.png, region.json.
+@dataclass(frozen=True)
+class Region:
+    """The stability map: the grid's verdicts, the boundary curves, the operating point."""
 
-    The grid goes through the batch layer: local processes, or the Dask cluster of
-    ``scheduler`` (default ``$FRACJOINT_SCHEDULER``). With ``digital`` the points are
-    classified as the controller runs (sampled, held, delayed, discretised operator).
+    x: Axis
+    y: Axis
+    counts: np.ndarray  # (len y.grid, len x.grid): closed-loop zeros in Re s >= 0 per point
+    curves: dict[int, tuple[np.ndarray, np.ndarray]]  # joint -> D-decomposition (x, y) curve
+    operating: list[float | None]  # the scenario's values of the first x and y keys
+    digital: bool
+
+    def summary(self) -> dict:
+        """The map in numbers (``region.json``)."""
+        Z = self.counts
+        return {"x": self.x.label, "y": self.y.label, "points": int(Z.size),
+                "digital": self.digital, "stable_fraction": float(np.mean(Z == 0)),
+                "operating_point": self.operating,
+                "boundary_curves": {f"joint {j + 1}": int(np.isfinite(c[0]).sum())
+                                    for j, c in self.curves.items()}}
+
+
+def region(scenario: Scenario, x: Axis, y: Axis, workers: int | None = None,
+           progress: bool = True, scheduler: str | None = None, digital: bool = False
+           ) -> Region:
+    """Classify the grid of two scenario keys and find the boundary curves.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The loop, at every point with the axes' keys set.
+    x : Axis
+        The horizontal axis.
+    y : Axis
+        The vertical axis (none of the x axis's keys).
+    workers : int, optional
+        Local processes (default: cores).
+    progress : bool
+        Show progress on a terminal.
+    scheduler : str, optional
+        A Dask scheduler to classify on (default ``$FRACJOINT_SCHEDULER``, else local
+        processes).
+    digital : bool
+        Classify the loop as the controller runs (sampled, held, delayed, discretised
+        operator) instead of the continuous loop.
+
+    Returns
+    -------
+    Region
+        The verdicts, boundary curves and operating point.
     """
     shared = set(x.keys) & set(y.keys)
     if shared:
         raise InputError("y", sorted(shared)[0], "a key that is not on the x axis as well")
     structure = scenario.model.structure
-    corners = _corners(scenario, x, y)  # validates both axes before anything is written
+    corners = _corners(scenario, x, y)  # validates both axes before the grid is classified
     if digital:
         points = [{**x.assignments(xv), **y.assignments(yv)} for yv in y.grid for xv in x.grid]
         counts = map_chunks(_classify_digital, scenario, points, scheduler=scheduler,
@@ -128,22 +169,10 @@ def region(scenario: Scenario, x: Axis, y: Axis, out: Path, workers: int | None 
         flat = thetas.reshape(-1, thetas.shape[-1])
         counts = map_chunks(_classify_points, structure, list(flat), scheduler=scheduler,
                             workers=workers, progress=progress, unit="point")
-    Z = np.array(counts).reshape(len(y.grid), len(x.grid))
-    curves = _boundaries(structure, x, y, corners)
-    operating = [_number(scenario.value(x.keys[0])), _number(scenario.value(y.keys[0]))]
-    X, Y = np.meshgrid(x.grid, y.grid)
-    write_csv(out / "region.csv", {"x": X.ravel(), "y": Y.ravel(),
-                                   "stable": (Z.ravel() == 0).astype(float),
-                                   "unstable_roots": Z.ravel().astype(float)})
-    summary = {"x": x.label, "y": y.label, "points": int(Z.size), "digital": digital,
-               "stable_fraction": float(np.mean(Z == 0)), "operating_point": operating,
-               "boundary_curves": {f"joint {j + 1}": int(np.isfinite(c[0]).sum())
-                                   for j, c in curves.items()}}
-    for j, (cx, cy) in curves.items():
-        write_csv(out / f"boundary_joint{j + 1}.csv", {"x": cx, "y": cy})
-    _plot(out / "region.png", x, y, Z, curves, operating)
-    write_json(out / "region.json", summary)
-    return summary
+    return Region(x, y, np.array(counts).reshape(len(y.grid), len(x.grid)),
+                  _boundaries(structure, x, y, corners),
+                  [_number(scenario.value(x.keys[0])), _number(scenario.value(y.keys[0]))],
+                  digital)
 
 
 def _number(value: object) -> float | None:
@@ -166,24 +195,3 @@ def _boundaries(structure, x: Axis, y: Axis, corners) -> dict[int, tuple]:
             xs, ys = found
             curves[j] = (x0 + xs * (x1 - x0), y0 + ys * (y1 - y0))
     return curves
-
-
-def _plot(path: Path, x: Axis, y: Axis, Z, curves, operating) -> None:
-    import matplotlib  # deferred: matplotlib, only for the figures
-
-    matplotlib.use("Agg")  # before pyplot: no display
-    import matplotlib.pyplot as plt
-    from matplotlib.colors import ListedColormap
-
-    fig, ax = plt.subplots(figsize=(6.4, 5.0))
-    ax.pcolormesh(x.grid, y.grid, (Z == 0).astype(float), shading="nearest",
-                  cmap=ListedColormap(["#f4c7c3", "#c8e6c9"]), vmin=0, vmax=1)
-    for j, (cx, cy) in curves.items():
-        ax.plot(cx, cy, lw=1.4, label=f"joint {j + 1} decoupled boundary (D-decomposition)")
-    if None not in operating:
-        ax.plot(*operating, "k*", ms=13, label="scenario's operating point")
-    ax.set(xlim=(x.grid[0], x.grid[-1]), ylim=(y.grid[0], y.grid[-1]),
-           xlabel=x.label, ylabel=y.label,
-           title="MIMO stability (green: stable, red: unstable)")
-    ax.legend(fontsize=8, loc="best")
-    save_figure(path, fig)

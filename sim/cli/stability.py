@@ -98,12 +98,12 @@ def _cmd_agreement(args: argparse.Namespace) -> int:
 
 def _cmd_region(args: argparse.Namespace) -> int:
     # deferred: these load CasADi (fracjoint --help stays fast)
-    from ..analysis.region import region
+    from ..studies.region import region_study
     from .syntax import parse_axis
 
     x, y = parse_axis(args.x, "--x"), parse_axis(args.y, "--y")
-    summary = region(load_scenario(args.scenario, args.set), x, y, Path(args.out), args.workers,
-                     scheduler=args.scheduler, digital=args.digital)
+    summary = region_study(load_scenario(args.scenario, args.set), x, y, Path(args.out),
+                           args.workers, scheduler=args.scheduler, digital=args.digital)
     if args.json:
         print(json.dumps(summary))
     else:

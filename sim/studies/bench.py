@@ -51,12 +51,13 @@ from fracjoint.derive.tomlfile import read_toml
 from fracjoint.derive.urdf import example_robot_urdf
 
 from ..analysis.montecarlo import Study, evaluate_chunk, parse_distributions
-from ..analysis.region import Axis, region
+from ..analysis.region import Axis
 from ..analysis.stability import check
 from ..core.batch import map_chunks, run_metrics
 from ..core.closed_loop import ClosedLoop, build_closed_loop
 from ..core.scenario import load_scenario
 from ..core.simulate import BACKENDS
+from .region import region_study
 
 METHODS = (SHORT_MEMORY, REFERENCE_RATIONAL)
 LONG_METHODS = (FULL_MEMORY, FIXED_MEMORY, REFERENCE_RATIONAL)
@@ -379,8 +380,9 @@ def bench(numpy_steps: int = 1000) -> dict:
         report["numpy_steps_per_s"][method] = numpy_steps / NumpyLoop(loop).run(numpy_steps)
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
-        region(load_scenario(), Axis(("controller.Kp",), np.linspace(0.02, 0.6, 100)),
-               Axis(("controller.Ki",), np.linspace(0.05, 2.0, 100)), Path(tmp), progress=False)
+        region_study(load_scenario(), Axis(("controller.Kp",), np.linspace(0.02, 0.6, 100)),
+                     Axis(("controller.Ki",), np.linspace(0.05, 2.0, 100)), Path(tmp),
+                     progress=False)  # timed as before: the map and its files
         report["region_100x100_s"] = time.perf_counter() - start
     report["compiled_over_casadi"] = {m: report["compiled_steps_per_s"][m]
                                       / report["casadi_steps_per_s"][m] for m in METHODS}
