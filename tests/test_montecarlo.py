@@ -15,6 +15,7 @@ from scipy.stats import binomtest
 from fracjoint.sim.analysis import montecarlo as mc
 from fracjoint.sim.analysis.stability import check
 from fracjoint.sim.cli import main
+from fracjoint.sim.cli.syntax import parse_distributions
 from fracjoint.sim.core.scenario import load_scenario
 from fracjoint.sim.core.simulate import simulate
 
@@ -25,7 +26,7 @@ STUDY = ["--uniform", f"{ESTIMATES}=0.2:1.8", "--lognormal", "model.scale.m=1:0.
 
 def _study(linear_only=False, seed=3):
     sc = load_scenario(overrides=["simulation.T=2", 'operator.method="oustaloup"'])
-    dists = mc.parse_distributions({"uniform": [f"{ESTIMATES}=0.2:1.8"],
+    dists = parse_distributions({"uniform": [f"{ESTIMATES}=0.2:1.8"],
                                     "lognormal": ["model.scale.m=1:0.25"]})
     return mc.Study(sc, dists, seed, linear_only)
 
@@ -86,9 +87,9 @@ def test_samples_are_their_own_and_independent_of_chunks():
 def test_uniform_and_lognormal_draws_have_their_distributions():
     from scipy.stats import kstest
 
-    d = mc.parse_distributions({"uniform": ["controller.Kp=0.1:0.3"],
-                                "lognormal": ["controller.Ki=0.5:0.4"],
-                                "normal": ["trajectory.radius=0.2:0.01"]})
+    d = parse_distributions({"uniform": ["controller.Kp=0.1:0.3"],
+                             "lognormal": ["controller.Ki=0.5:0.4"],
+                             "normal": ["trajectory.radius=0.2:0.01"]})
     assert [x.kind for x in d] == ["uniform", "normal", "lognormal"]  # in this order
     x = np.array([mc.draw(d, mc.sample_seed(11, i)) for i in range(4000)])
     assert kstest(x[:, 0], "uniform", args=(0.1, 0.2)).pvalue > 1e-3

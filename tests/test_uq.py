@@ -10,8 +10,9 @@ from scipy.stats import norm
 
 from fracjoint.derive.errors import InputError
 from fracjoint.sim.analysis import uq
-from fracjoint.sim.analysis.montecarlo import Distribution, parse_distributions
+from fracjoint.sim.analysis.montecarlo import Distribution
 from fracjoint.sim.cli import main
+from fracjoint.sim.cli.syntax import parse_distributions
 from fracjoint.sim.core.scenario import load_scenario
 from fracjoint.sim.core.simulate import simulate
 

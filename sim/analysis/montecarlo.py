@@ -1,10 +1,10 @@
 """Monte Carlo robustness: scenario keys drawn from distributions, and what each sample does.
 
-A :class:`Distribution` moves one or more scenario keys together (``+`` joins them):
-``uniform`` on [LO, HI], ``normal`` (MEAN, SD) and ``lognormal`` (MEDIAN, SIGMA: the value is
-MEDIAN·exp(SIGMA·z)). Sample i draws from its own generator, seeded by
-:func:`sample_seed` (the study's seed and i), so a sample is the same whichever worker,
-chunk or order computes it, and a study can be resumed or extended sample by sample.
+A :class:`Distribution` moves one or more scenario keys together: ``uniform`` on [LO, HI],
+``normal`` (MEAN, SD) and ``lognormal`` (MEDIAN, SIGMA: the value is MEDIAN·exp(SIGMA·z)).
+Sample i draws from its own generator, seeded by :func:`sample_seed` (the study's seed and
+i), so a sample is the same whichever worker, chunk or order computes it, and a study can be
+resumed or extended sample by sample.
 
 For each sample (:func:`evaluate`): the linear verdict about the start pose (the MIMO
 argument principle on the refined grid, as ``stability check``, and the smallest phase
@@ -29,7 +29,7 @@ from fracjoint.derive.errors import InputError
 
 from ..core.compiled import process_library
 from ..core.runs import loop_for, run_metrics, start_pose
-from ..core.scenario import KEYS, Scenario
+from ..core.scenario import Scenario
 from .stability import LinearLoop, evaluators, frequency_grid, linear_loop, mapped, winding
 
 KINDS = ("uniform", "normal", "lognormal")
@@ -71,47 +71,6 @@ class Distribution:
         return {"kind": self.kind, "keys": list(self.keys), names[0]: self.a, names[1]: self.b}
 
 
-def parse_distribution(kind: str, text: str) -> Distribution:
-    """``KEY[+KEY...]=A:B`` for ``--uniform``, ``--normal`` or ``--lognormal``."""
-    flag, spec_name = f"--{kind}", SPEC[kind]
-    key, sep, spec = text.partition("=")
-    keys = tuple(k.strip() for k in key.split("+") if k.strip())
-    bad = [k for k in keys if k not in KEYS or k.startswith("robust.")]
-    if not sep or not keys or bad:
-        raise InputError(flag, (bad or [key.strip() or text])[0],
-                         f"KEY={spec_name} with scenario keys (join several with +)")
-    try:
-        a, b = (float(v) for v in spec.split(":"))
-    except ValueError:
-        raise InputError(flag, key, f"{spec_name} with two finite numbers", spec) from None
-    if not (math.isfinite(a) and math.isfinite(b)):
-        raise InputError(flag, key, f"{spec_name} with two finite numbers", spec)
-    if kind == "uniform" and not a < b:
-        raise InputError(flag, key, "LO:HI with LO < HI", spec)
-    if kind == "normal" and not b > 0:
-        raise InputError(flag, key, "MEAN:SD with SD > 0", spec)
-    if kind == "lognormal" and not (a > 0 and b > 0):
-        raise InputError(flag, key, "MEDIAN:SIGMA with MEDIAN > 0 and SIGMA > 0", spec)
-    return Distribution(kind, keys, a, b)
-
-
-def parse_distributions(texts: dict[str, Sequence[str]]) -> tuple[Distribution, ...]:
-    """All distributions, in the order uniform, normal, lognormal (each as given); a key may
-    belong to one distribution only."""
-    dists = tuple(parse_distribution(kind, t) for kind in KINDS for t in texts.get(kind, ()))
-    if not dists:
-        raise InputError("command line", "--uniform/--normal/--lognormal",
-                         "at least one distribution KEY=A:B")
-    seen: dict[str, str] = {}
-    for d in dists:
-        for k in d.keys:
-            if k in seen:
-                raise InputError(f"--{d.kind}", k, f"a key in one distribution only (it is in "
-                                 f"--{seen[k]} too)")
-            seen[k] = d.kind
-    return dists
-
-
 def sample_seed(seed: int, index: int) -> int:
     """The seed of sample ``index`` of a study seeded ``seed`` (64 bits, from SeedSequence)."""
     words = np.random.SeedSequence(seed, spawn_key=(index,)).generate_state(2, np.uint32)
@@ -139,14 +98,13 @@ class Study:
 
     def sample(self, index: int) -> tuple[int, tuple[float, ...], Scenario]:
         """(seed, values, validated scenario) of sample ``index``; a value the scenario
-        rejects is bad input naming the sample, the key and the value."""
+        rejects is bad input naming the sample (``sample I, seed S``), the key and the value."""
         s = sample_seed(self.seed, index)
         values = draw(self.distributions, s)
         try:
             return s, values, self.scenario.updated(assignments(self.distributions, values))
         except InputError as exc:
-            kinds = "/".join(sorted({f"--{d.kind}" for d in self.distributions}))
-            raise InputError(f"{kinds} (sample {index}, seed {s})", exc.key, exc.expected,
+            raise InputError(f"sample {index}, seed {s}", exc.key, exc.expected,
                              exc.got) from None
 
 

@@ -11,6 +11,7 @@ from pathlib import Path
 from fracjoint.derive.errors import InputError, require
 
 from ..core.scenario import load_scenario
+from .syntax import parse_distributions
 
 RARE_SAMPLES = 1000  # --rare: samples per level of the subset simulation (default)
 
@@ -63,11 +64,22 @@ def _cmd_montecarlo(args: argparse.Namespace) -> int:
         raise InputError("--seed", "seed", "a seed >= 0", args.seed)
     mode = _mode(args)
     scenario = load_scenario(args.scenario, args.set)
-    from ..analysis.montecarlo import Study, parse_distributions  # SciPy: after the cheap checks
+    from ..analysis.montecarlo import Study  # SciPy: after the cheap checks
 
     dists = parse_distributions({"uniform": args.uniform, "normal": args.normal,
                                  "lognormal": args.lognormal})
     study = Study(scenario, dists, args.seed, args.linear_only)
+    try:
+        return _run(mode, args, study)
+    except InputError as exc:  # a sample the scenario rejects: say which flags drew it
+        if exc.source is None or not exc.source.startswith("sample "):
+            raise
+        kinds = "/".join(sorted({f"--{d.kind}" for d in dists}))
+        raise InputError(f"{kinds} ({exc.source})", exc.key, exc.expected, exc.got) from None
+
+
+def _run(mode: str, args: argparse.Namespace, study) -> int:
+    """The study of ``mode`` on the built ``study``; its output."""
     study.sample(0)  # the first sample's scenario: keys and values checked before anything
     if mode != "plain":
         return _cmd_uq(mode, args, study)

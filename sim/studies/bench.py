@@ -50,7 +50,7 @@ from fracjoint.derive.render import symbolic_dynamics
 from fracjoint.derive.tomlfile import read_toml
 from fracjoint.derive.urdf import example_robot_urdf
 
-from ..analysis.montecarlo import Study, evaluate_chunk, parse_distributions
+from ..analysis.montecarlo import Distribution, Study, evaluate_chunk
 from ..analysis.region import Axis
 from ..analysis.stability import check
 from ..core.batch import map_chunks, run_metrics
@@ -199,9 +199,9 @@ def batch_figures(runs: int = BATCH_RUNS, samples: int = STUDY_SAMPLES) -> dict:
             run_metrics(scenarios, "compiled", workers=workers, progress=False, scheduler="")
             wall[workers] = min(wall[workers], time.perf_counter() - start)
             proc[workers] = min(proc[workers], cpu() - used)
-    study = Study(sc, parse_distributions({
-        "uniform": ["controller.estimates.Jm+controller.estimates.Bm+controller.estimates.K"
-                    "=0.2:1.8"], "lognormal": ["model.scale.m=1:0.2"]}), seed=0)
+    estimates = tuple(f"controller.estimates.{k}" for k in ("Jm", "Bm", "K"))
+    study = Study(sc, (Distribution("uniform", estimates, 0.2, 1.8),
+                       Distribution("lognormal", ("model.scale.m",), 1.0, 0.2)), seed=0)
     evaluate_chunk(study, [0])
     start = time.perf_counter()
     map_chunks(evaluate_chunk, study, list(range(samples)), progress=False, scheduler="")
