@@ -10,21 +10,35 @@ import re
 import pytest
 
 # The documented API so far: the simulation core's exports, the operator registry, the FMU
-# export. Add a module here once its public functions have the sections.
+# export, the stability region, Monte Carlo, the agreement and the bench. Add a module here
+# once its public functions have the sections (None: its __all__, else every public function
+# defined in it).
 API = {
     "fracjoint.sim.core": None,  # its __all__
     "fracjoint.derive.methods": ("register", "unregister", "register_c_kind",
                                  "unregister_c_kind", "c_memory_reals", "method",
-                                 "make_operator", "operator_fields", "footprint_operators"),
+                                 "rational_approx", "make_operator", "operator_fields",
+                                 "footprint_operators"),
     "fracjoint.sim.studies.fmu": ("loop_data", "variables", "export_fmu"),
     "fracjoint.codegen.fmu": ("variables", "export_fmu"),
+    "fracjoint.sim.analysis.region": (),
+    "fracjoint.sim.analysis.montecarlo": (),
+    "fracjoint.sim.analysis.agreement": (),
+    "fracjoint.sim.studies.region": (),
+    "fracjoint.sim.studies.bench": (),
 }
+
+
+def _own_functions(module) -> list[str]:
+    """The public functions defined in ``module`` (not imported into it)."""
+    return [name for name, obj in vars(module).items() if not name.startswith("_")
+            and inspect.isfunction(obj) and obj.__module__ == module.__name__]
 
 
 def _functions():
     for name, names in API.items():
         module = importlib.import_module(name)
-        for attr in names or module.__all__:
+        for attr in module.__all__ if names is None else names or _own_functions(module):
             obj = getattr(module, attr)
             if inspect.isfunction(obj):
                 yield f"{name}.{attr}", obj

@@ -8,6 +8,8 @@ the error's envelope decays, "unstable" when the run diverges or the envelope gr
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from fracjoint.derive.methods import REFERENCE_RATIONAL
@@ -25,6 +27,16 @@ def outcome(result) -> str:
     """'unstable' when the run diverges or the error's envelope grows, else 'stable'.
 
     The envelope is the largest |e| over the middle and over the last third of the run.
+
+    Parameters
+    ----------
+    result : SimResult
+        A simulation's result (:func:`~fracjoint.sim.core.simulate.simulate`).
+
+    Returns
+    -------
+    str
+        ``"stable"`` or ``"unstable"``.
     """
     if result.diverged:
         return "unstable"
@@ -33,8 +45,23 @@ def outcome(result) -> str:
     return "stable" if e[2 * third:].max() < e[third:2 * third].max() else "unstable"
 
 
-def agreement(scenario: Scenario, factors) -> list[dict]:
-    """For both controllers and each estimate factor on (Jm, Bm, K): prediction and outcome."""
+def agreement(scenario: Scenario, factors: Sequence[float]) -> list[dict]:
+    """For both controllers and each estimate factor on (Jm, Bm, K): prediction and outcome.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The loop; each point sets ``controller.kind`` and the three estimates, and its
+        simulation holds the start pose (:data:`HOLD`).
+    factors : sequence of float
+        The estimate factors.
+
+    Returns
+    -------
+    list of dict
+        One row per controller and factor: the predicted verdict (zeros in Re s >= 0, the
+        coupled loop's smallest phase margin), the simulated outcome and whether they agree.
+    """
     rows = []
     for kind in ("fractional", "integer"):
         for f in factors:
@@ -55,6 +82,18 @@ def agreement(scenario: Scenario, factors) -> list[dict]:
 
 
 def agreement_table(rows: list[dict]) -> str:
+    """The rows of :func:`agreement` as a Markdown table.
+
+    Parameters
+    ----------
+    rows : list of dict
+        What :func:`agreement` returns.
+
+    Returns
+    -------
+    str
+        The table, one line per row.
+    """
     lines = ["| controller | estimate factor | predicted | zeros in Re s >= 0 | min phase margin "
              "[deg] | simulated | agree |", "|---|---:|---|---:|---:|---|---|"]
     for r in rows:

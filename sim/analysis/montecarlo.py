@@ -72,18 +72,58 @@ class Distribution:
 
 
 def sample_seed(seed: int, index: int) -> int:
-    """The seed of sample ``index`` of a study seeded ``seed`` (64 bits, from SeedSequence)."""
+    """The seed of sample ``index`` of a study seeded ``seed`` (64 bits, from SeedSequence).
+
+    Parameters
+    ----------
+    seed : int
+        The study's seed.
+    index : int
+        The sample.
+
+    Returns
+    -------
+    int
+        The sample's own seed.
+    """
     words = np.random.SeedSequence(seed, spawn_key=(index,)).generate_state(2, np.uint32)
     return int(words[0]) | (int(words[1]) << 32)
 
 
 def draw(dists: Sequence[Distribution], seed: int) -> tuple[float, ...]:
-    """One value per distribution, from the sample's own seed."""
+    """One value per distribution, from the sample's own seed.
+
+    Parameters
+    ----------
+    dists : sequence of Distribution
+        The distributions.
+    seed : int
+        The sample's seed (:func:`sample_seed`).
+
+    Returns
+    -------
+    tuple of float
+        The values, in the order of ``dists``.
+    """
     rng = np.random.default_rng(seed)
     return tuple(d.draw(rng) for d in dists)
 
 
 def assignments(dists: Sequence[Distribution], values: Sequence[float]) -> dict[str, float]:
+    """The scenario keys that drawn values set.
+
+    Parameters
+    ----------
+    dists : sequence of Distribution
+        The distributions.
+    values : sequence of float
+        One value per distribution (:func:`draw`).
+
+    Returns
+    -------
+    dict of str to float
+        Every key of every distribution, at its distribution's value.
+    """
     return {k: v for d, v in zip(dists, values, strict=True) for k in d.keys}
 
 
@@ -109,20 +149,52 @@ class Study:
 
 
 def validate_chunk(study: Study, indices: list[int]) -> list[None]:
-    """Batch task: build every sample's scenario (raises on the first bad one)."""
+    """Batch task: build every sample's scenario (raises on the first bad one).
+
+    Parameters
+    ----------
+    study : Study
+        The study.
+    indices : list of int
+        The samples.
+
+    Returns
+    -------
+    list of None
+        One per sample.
+    """
     for i in indices:
         study.sample(i)
     return [None] * len(indices)
 
 
 def evaluate_chunk(study: Study, indices: list[int]) -> list[dict]:
-    """Batch task: one result row per sample index."""
+    """Batch task: one result row per sample index.
+
+    Parameters
+    ----------
+    study : Study
+        The study.
+    indices : list of int
+        The samples.
+
+    Returns
+    -------
+    list of dict
+        The rows of :func:`evaluate`.
+    """
     return [evaluate(study, i) for i in indices]
 
 
 def warm(study: Study) -> None:
     """Build this process's kept pieces (loop, library, Δ functions) for the study's
-    structure, so forked workers start with them."""
+    structure, so forked workers start with them.
+
+    Parameters
+    ----------
+    study : Study
+        The study.
+    """
     _, _, sc = study.sample(0)
     evaluators(sc.model.structure)
     if not study.linear_only:
@@ -131,7 +203,22 @@ def warm(study: Study) -> None:
 
 
 def evaluate(study: Study, index: int) -> dict:
-    """Sample ``index``: its seed and values, the linear verdict and the run's metrics."""
+    """Sample ``index``: its seed and values, the linear verdict and the run's metrics.
+
+    Parameters
+    ----------
+    study : Study
+        The study.
+    index : int
+        The sample.
+
+    Returns
+    -------
+    dict
+        ``index``, ``seed``, one value per distribution label, :func:`linear_verdict`'s
+        columns and (unless the study is linear only) the run's e_max, e_rms, u_max, t_end
+        and diverged.
+    """
     seed, values, sc = study.sample(index)
     row: dict = {"index": index, "seed": seed}
     row |= {d.label: v for d, v in zip(study.distributions, values, strict=True)}
@@ -187,7 +274,18 @@ def _min_phase_margin(loop: LinearLoop, w: np.ndarray, L: np.ndarray) -> float |
 
 
 def linear_verdict(loop: LinearLoop) -> dict:
-    """MIMO verdict (zeros of Δ in Re s >= 0) and the smallest phase margin (NaN: none)."""
+    """MIMO verdict (zeros of Δ in Re s >= 0) and the smallest phase margin (NaN: none).
+
+    Parameters
+    ----------
+    loop : LinearLoop
+        The linearised loop about a pose.
+
+    Returns
+    -------
+    dict
+        ``mimo_stable``, ``unstable_roots`` and ``min_phase_margin_deg``.
+    """
     lam1, lam2 = loop.lambdas
     w = frequency_grid()
     d_re, d_im, l_re, l_im = mapped(loop.structure, "both", w.size)(w[None, :], loop.theta)
@@ -201,7 +299,22 @@ def linear_verdict(loop: LinearLoop) -> dict:
 # --- statistics ---------------------------------------------------------------------------
 
 def clopper_pearson(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
-    """The exact (Clopper–Pearson) interval of a binomial proportion, k successes in n."""
+    """The exact (Clopper–Pearson) interval of a binomial proportion.
+
+    Parameters
+    ----------
+    k : int
+        Successes.
+    n : int
+        Trials (> 0).
+    confidence : float
+        The interval's confidence level.
+
+    Returns
+    -------
+    tuple of float
+        (low, high).
+    """
     if n <= 0 or not 0 <= k <= n:
         raise ValueError("need 0 <= k <= n and n > 0")
     a = (1 - confidence) / 2
@@ -211,12 +324,40 @@ def clopper_pearson(k: int, n: int, confidence: float = 0.95) -> tuple[float, fl
 
 
 def proportion(k: int, n: int) -> dict:
+    """A proportion with its 95% Clopper–Pearson interval.
+
+    Parameters
+    ----------
+    k : int
+        Successes.
+    n : int
+        Trials (> 0).
+
+    Returns
+    -------
+    dict
+        ``estimate`` (k/n), ``ci95`` ([low, high]) and ``count`` (k).
+    """
     lo, hi = clopper_pearson(k, n)
     return {"estimate": k / n, "ci95": [lo, hi], "count": int(k)}
 
 
 def summarize(columns: dict[str, np.ndarray], linear_only: bool) -> dict:
-    """``summary.json``'s statistics from the sample table's columns."""
+    """``summary.json``'s statistics from the sample table's columns.
+
+    Parameters
+    ----------
+    columns : dict of str to ndarray
+        The sample table by column (the rows of :func:`evaluate`).
+    linear_only : bool
+        The study ran no simulations (no divergence, quantiles or agreement).
+
+    Returns
+    -------
+    dict
+        ``samples``, ``p_unstable``, the phase margin's quantiles and, with simulations,
+        ``p_diverged``, the e_max and e_rms quantiles and the agreement of verdict and run.
+    """
     n = int(columns["index"].size)
     unstable = ~np.asarray(columns["mimo_stable"], bool)
     pm = np.asarray(columns["min_phase_margin_deg"], float)

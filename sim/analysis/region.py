@@ -80,7 +80,21 @@ def _classify(args) -> list[int]:
 
 def d_decomposition(delta: Callable[[np.ndarray, float, float], np.ndarray], w: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray] | None:
-    """Boundary (x(ω), y(ω)) of Δ(jω; x, y) = 0 when Δ is linear in (x, y), else None."""
+    """Boundary (x(ω), y(ω)) of Δ(jω; x, y) = 0 when Δ is linear in (x, y) (D-decomposition).
+
+    Parameters
+    ----------
+    delta : callable
+        ``(w, x, y) -> Δ(jω)`` at the frequencies ``w``.
+    w : ndarray
+        The frequencies (rad/s).
+
+    Returns
+    -------
+    tuple of ndarray or None
+        (x(ω), y(ω)) solving A + x B + y C = 0 at each ω (NaN or inf where B and C are
+        parallel), or None when Δ is not linear in (x, y).
+    """
     A = delta(w, 0.0, 0.0)
     B, C = delta(w, 1.0, 0.0) - A, delta(w, 0.0, 1.0) - A
     for px, py in ((0.37, -1.3), (2.1, 0.8)):

@@ -87,7 +87,14 @@ def _growth(runs: dict) -> dict:
 
 
 def long_runs() -> dict:
-    """gl, gl-soe and oustaloup at dt = 1e-4, T = 10 and 100 s; growth ratios."""
+    """The long runs of :data:`LONG_METHODS` at dt = 1e-4, T = 10 and 100 s; growth ratios.
+
+    Returns
+    -------
+    dict
+        Per backend and method, the runs' times and steps/s and the growth from T = 10 to
+        100 s; CasADi's full-memory over rational run time at dt = 1e-3, T = 10 s.
+    """
     out: dict = {"dt": LONG_DT, "compiled": {}, "casadi": {}, "casadi_dt_1e-3": {}}
     for method in LONG_METHODS:
         runs = {f"{T:g}": _timed(method, T, LONG_DT, "compiled", 3) for T in LONG_T}
@@ -183,6 +190,18 @@ def batch_figures(runs: int = BATCH_RUNS, samples: int = STUDY_SAMPLES) -> dict:
     study (estimate factor and payload) in samples/s on all cores. The load average is
     recorded: on a machine shared with other jobs the wall-time figures say more about them
     than about the batch.
+
+    Parameters
+    ----------
+    runs : int
+        Runs in a batch.
+    samples : int
+        Samples of the Monte Carlo study.
+
+    Returns
+    -------
+    dict
+        The runs/s and samples/s figures, the scaling and the load average.
     """
     def cpu() -> float:
         own = resource.getrusage(resource.RUSAGE_SELF)
@@ -215,6 +234,18 @@ def batch_figures(runs: int = BATCH_RUNS, samples: int = STUDY_SAMPLES) -> dict:
 
 
 def batch_table(b: dict) -> list[str]:
+    """The batch figures as Markdown.
+
+    Parameters
+    ----------
+    b : dict
+        What :func:`batch_figures` returns.
+
+    Returns
+    -------
+    list of str
+        The lines.
+    """
     r, c = b["runs_per_s"], b["runs_per_cpu_s"]
     return [f"Batches ({b['runs']} compiled runs of the paper scenario with "
             f"{REFERENCE_RATIONAL}, dt = 1e-3, through the batch layer): {r['1']:.0f} runs/s "
@@ -245,7 +276,19 @@ def urdf_figures(example: Path = PANDA_EXAMPLE, repeats: int = 7) -> dict:
     build time, compiled steps/s on a joint path (the example's rest posture, every joint
     swinging by :data:`URDF_AMPLITUDE`; the C run only, best of ``repeats``) and the
     ``stability check`` time at the circle's start pose, in fresh processes (the first with
-    the build cache as found, then warm). ``{"skipped": why}`` when something is missing.
+    the build cache as found, then warm).
+
+    Parameters
+    ----------
+    example : Path
+        The example's folder (``panda.toml``, ``circle.toml``).
+    repeats : int
+        Repeats of each compiled run (the best counts).
+
+    Returns
+    -------
+    dict
+        The figures and their targets, or ``{"skipped": why}`` when something is missing.
     """
     urdf = example_robot_urdf(PANDA_URDF)
     if urdf is None:
@@ -316,7 +359,18 @@ def _fresh(task, *args):
 
 
 def urdf_table(u: dict) -> list[str]:
-    """The Panda figures as Markdown, each beside its target."""
+    """The Panda figures as Markdown, each beside its target.
+
+    Parameters
+    ----------
+    u : dict
+        What :func:`urdf_figures` returns.
+
+    Returns
+    -------
+    list of str
+        The lines.
+    """
     if "skipped" in u:
         return [f"Your robot (the Panda from its URDF): skipped: {u['skipped']}."]
     t, s = u["targets"], u["stability_check"]
@@ -351,8 +405,18 @@ def urdf_table(u: dict) -> list[str]:
 
 def cli_startup(runs: int = 5) -> float:
     """Median wall time of ``fracjoint --help`` in a fresh process (what every command costs
-    before it does anything), seconds."""
+    before it does anything).
 
+    Parameters
+    ----------
+    runs : int
+        Fresh processes to take the median of.
+
+    Returns
+    -------
+    float
+        Seconds.
+    """
     times = []
     for _ in range(runs):
         start = time.perf_counter()
@@ -363,7 +427,18 @@ def cli_startup(runs: int = 5) -> float:
 
 
 def bench(numpy_steps: int = 1000) -> dict:
-    """Run every figure; returns the JSON report of ``fracjoint bench --json``."""
+    """Run every figure.
+
+    Parameters
+    ----------
+    numpy_steps : int
+        Steps of the plain NumPy loop per operator.
+
+    Returns
+    -------
+    dict
+        The JSON report of ``fracjoint bench --json``.
+    """
     report: dict = {"cli_help_s": cli_startup(), "compiled_steps_per_s": {},
                     "casadi_steps_per_s": {}, "numpy_steps_per_s": {}}
     start = time.perf_counter()
@@ -395,7 +470,18 @@ def bench(numpy_steps: int = 1000) -> dict:
 
 
 def table(report: dict) -> str:
-    """The figures as a Markdown table."""
+    """The figures as Markdown: the backends' table, then the long runs, batches and Panda.
+
+    Parameters
+    ----------
+    report : dict
+        What :func:`bench` returns.
+
+    Returns
+    -------
+    str
+        The Markdown text.
+    """
     rows = ["| operator | compiled [steps/s] | CasADi [steps/s] | NumPy [steps/s] | "
             "compiled / CasADi | compiled / NumPy |", "|---|---:|---:|---:|---:|---:|"]
     for m in METHODS:
@@ -415,7 +501,18 @@ def table(report: dict) -> str:
 
 
 def long_table(long: dict) -> list[str]:
-    """The long runs as Markdown rows (steps/s from wall time, processor time in brackets)."""
+    """The long runs as Markdown rows (steps/s from wall time, processor time in brackets).
+
+    Parameters
+    ----------
+    long : dict
+        What :func:`long_runs` returns.
+
+    Returns
+    -------
+    list of str
+        The lines.
+    """
     def fig(run: dict) -> str:
         return f"{run['steps_per_s']:.3g} ({run['cpu_steps_per_s']:.3g})"
 
