@@ -188,3 +188,21 @@ def test_the_checker_is_small_and_imports_nothing_of_fracjoint():
 def test_a_copy_of_the_file_checks_alone(proved):
     cert = copy.deepcopy(json.loads(proved.read_text()))
     assert checker.check(cert) == []
+
+
+@pytest.mark.slow
+def test_rigorous_proves_the_tuned_design_and_the_checker_accepts_the_file(tmp_path, capsys):
+    out = tmp_path / "t"
+    code = main(["tune", "--controller", "fractional", "--free", "Kp", "--set",
+                 "simulation.T=1.0", "--set", "trajectory.period=1.0", "--set",
+                 "trajectory.radius=0.01", "--box", f"{FACTOR}=0.199:0.201", "--poses", "2",
+                 "--points", "8", "--starts", "0", "--disk-margin", "0", "--delay-margin", "0",
+                 "--rigorous", "--out", str(out), "--json"])
+    entry = json.loads(capsys.readouterr().out)["controllers"]["fractional"]
+    assert code == 0 and entry["certificate"]["certified"]
+    assert entry["rigorous"]["stable"] and entry["rigorous"]["proved"]
+    cert = json.loads((out / "rigorous_fractional" / "certificate.json").read_text())
+    assert cert["claim"]["pose"] == "the whole trajectory"
+    assert checker.main([str(out / "rigorous_fractional" / "certificate.json")]) == 0
+    assert "rigorous certificate:** the continuous frozen-pose loop is proved stable" in (
+        out / "report.md").read_text()

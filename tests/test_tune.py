@@ -3,6 +3,7 @@ certificate against a constructed interior instability, and tuned scenario files
 
 import json
 import math
+import sys
 
 import casadi as ca
 import numpy as np
@@ -150,11 +151,20 @@ def test_certificate_carries_the_floors_between_grid_poses():
     (["--disk-margin", "-0.1"], "robust.disk_margin: expected"),
     (["--poses", "0"], "robust.poses: expected"),
     (["--starts", "-1"], "--starts: expected"),
+    (["--rigorous", "--front"], "--rigorous: expected a single design"),
+    (["--rigorous", "--set", 'trajectory.kind="joint"'], "trajectory: expected a circle"),
 ])
 def test_bad_requests_exit_2_naming_the_key(tmp_path, capsys, args, words):
     assert main(["tune", *args, "--out", str(tmp_path / "t")]) == 2
     err = capsys.readouterr().err
     assert words in err and "Traceback" not in err
+    assert not (tmp_path / "t").exists()
+
+
+def test_rigorous_without_python_flint_exits_3_before_tuning(monkeypatch, tmp_path, capsys):
+    monkeypatch.setitem(sys.modules, "flint", None)
+    assert main(["tune", "--rigorous", "--out", str(tmp_path / "t")]) == 3
+    assert "pip install 'fracjoint[prove]'" in capsys.readouterr().err
     assert not (tmp_path / "t").exists()
 
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -14,10 +13,6 @@ from fracjoint.derive.errors import InputError
 
 from ..analysis.uncertainty import make_box
 from ..core.scenario import load_scenario
-
-NOT_PROVED = ("the delay-margin floor: not covered by the rigorous certificate yet",
-              "the digital loop: not covered by the rigorous certificate yet",
-              "the time-varying nonlinear loop: outside any linear certificate")
 
 
 def _cmd_certify(args: argparse.Namespace) -> int:
@@ -37,34 +32,18 @@ def _cmd_certify(args: argparse.Namespace) -> int:
     if args.disk_margin is not None and not 0 < args.disk_margin < 2:
         raise InputError(None, "--disk-margin", "a disk margin in (0, 2)",
                          args.disk_margin)
-    from ..analysis import rigorous  # python-flint and the prover, after the checks
+    from ..studies import proof  # python-flint and the prover, after the checks
 
-    start = time.perf_counter()
-    outcome, cert = rigorous.certify(scenario, box, pose=pose, disk=args.disk_margin)
-    seconds = time.perf_counter() - start
-    floors = ["delay_s"] if args.delay_margin else []
-    if args.disk_margin and scenario.model.n != 2:
-        floors.append("disk (all channels at once: two joints only)")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / "certificate.json"
-    path.write_text(json.dumps(cert))
-    summary = {"proved": outcome.proved and not floors, "stable": outcome.proved,
-               "parameter_cells": outcome.groups, "cells": len(outcome.cells),
-               "seconds": round(seconds, 2), "failure": outcome.failure,
-               "floors_not_proved": floors, "not_proved": list(NOT_PROVED),
-               "certificate": str(path)}
+    summary = proof.prove_design(scenario, box, Path(args.out), pose=pose,
+                                 disk=args.disk_margin, delay=args.delay_margin)
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
-        verdict = "NOT proved" if not outcome.proved else "proved stable" + (
-            f", disk margin >= {args.disk_margin}" if args.disk_margin else "")
-        print(f"{verdict}: {outcome.groups} parameter cells, {len(outcome.cells)} cells, "
-              f"{seconds:.1f} s; {path}")
-        if outcome.failure:
-            f = outcome.failure
+        print(proof.summary_line(summary, args.disk_margin))
+        if summary["failure"]:
+            f = summary["failure"]
             print(f"failing cell: box {f['box']}, omega {f['omega']}: {f['why']}")
-        for text in floors:
+        for text in summary["floors_not_proved"]:
             print(f"floor {text}: not proved (stability only)", file=sys.stderr)
     return 0 if summary["proved"] else 1
 

@@ -68,7 +68,19 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     floors = _floors(args, scenario)
     out = Path(args.out)
     kinds = CONTROLLERS[args.controller]
-    from ..studies.robust import front, not_certified, robust_design  # after the checks
+    if args.rigorous and args.front:
+        raise InputError("--rigorous", "--rigorous", "a single design: not with --front")
+    from ..studies.robust import (  # after the checks
+        front,
+        not_certified,
+        rigorous_text,
+        robust_design,
+    )
+
+    if args.rigorous:
+        from ..studies.proof import ready
+
+        ready(scenario, box)  # before the tuning rather than after it
 
     if args.front:
         report = front(scenario, box, poses, floors, out, kinds, free, args.seed, args.starts,
@@ -86,8 +98,10 @@ def _cmd_tune(args: argparse.Namespace) -> int:
                   f"{report['wall_s']:.0f} s")
         return 0
     report = robust_design(scenario, box, poses, floors, out, kinds, free, args.seed,
-                           args.starts, args.points, _progress(), digital=not args.continuous)
+                           args.starts, args.points, _progress(), digital=not args.continuous,
+                           rigorous=args.rigorous)
     ok = all(c["certificate"]["certified"] and c["worst_e_max"] != float("inf")
+             and c.get("rigorous", {"stable": not args.rigorous})["stable"]
              for c in report["controllers"].values())
     if args.json:
         print(json.dumps(report))
@@ -95,13 +109,17 @@ def _cmd_tune(args: argparse.Namespace) -> int:
         for kind, c in report["controllers"].items():
             cert = c["certificate"]
             m = cert["margins"]
+            # no margins where the loop is unstable somewhere on the grid
+            disk = "none" if m["disk"] is None else f"{m['disk']:.3g}"
             delay = "none" if m["delay_s"] is None else f"{1e3 * m['delay_s']:.3g} ms"
             print(f"{kind}: worst e_max {c['worst_e_max']:.4g} rad, "
                   f"{'certified' if cert['certified'] else 'NOT certified'} on "
-                  f"{cert['points']} points (min disk margin {m['disk']:.3g}, min delay "
+                  f"{cert['points']} points (min disk margin {disk}, min delay "
                   f"margin {delay}), gains {json.dumps(c['gains'])}")
             if not cert["certified"]:
                 print(f"  why: {not_certified(cert)}")
+            if "rigorous" in c:
+                print(f"  rigorous: {rigorous_text(c['rigorous'])}")
         print(f"wrote {', '.join(c['scenario_file'] for c in report['controllers'].values())}, "
               f"report.md and tune.json to {out} in {report['wall_s']:.0f} s")
     if not ok:
@@ -159,6 +177,10 @@ def add_tune(sub: argparse._SubParsersAction, scenario_options) -> object:
     p.add_argument("--front", action="store_true", help="tune both controllers at disk-margin "
                    "floors 0.1, 0.2, ... upwards while either certifies; writes front.json, "
                    "front.png and a tune folder per floor")
+    p.add_argument("--rigorous", action="store_true", help="also prove each certified design "
+                   "in ball arithmetic (the continuous frozen-pose loop over the set x the "
+                   "whole trajectory, with the disk floor; the [prove] extra), as fracjoint "
+                   "certify --rigorous; exit 1 unless proved")
     p.add_argument("--starts", type=int, default=1, metavar="N",
                    help="random starts besides the scenario's gains (default %(default)s)")
     p.add_argument("--points", type=int, default=MIN_POINTS, metavar="N",

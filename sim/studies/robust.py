@@ -43,6 +43,7 @@ from ..analysis.uncertainty import Box
 from ..core.batch import run_batch
 from ..core.io import save_figure, toml_text, write_json, write_text
 from ..core.scenario import Scenario, load_scenario
+from .proof import prove_design
 
 KINDS = ("fractional", "integer")
 # The optimiser asks this much more of every floor than the certificate (a semi-infinite
@@ -105,11 +106,12 @@ def robust_design(scenario: Scenario, box: Box, poses: np.ndarray, floors: Floor
                   out: Path, kinds: tuple[str, ...] = KINDS, free: tuple[str, ...] = (),
                   seed: int = 0, random_starts: int = 1, points: int = MIN_POINTS,
                   progress: Callable[[str], None] | None = None, digital: bool = True,
-                  figures: bool = True) -> dict:
+                  figures: bool = True, rigorous: bool = False) -> dict:
     """Tune, verify and certify each controller; write the scenarios, figures, report and
     ``tune.json`` to ``out``; return the JSON report. The margins are the coupled loop's,
     of the digital loop as it runs (``simulation.dt``, ``simulation.delay_steps``) unless
-    ``digital`` is False."""
+    ``digital`` is False. ``rigorous`` also proves each certified design in ball arithmetic
+    (:func:`fracjoint.sim.studies.proof.prove_design`, into ``out/rigorous_{kind}``)."""
     say = progress or (lambda text: None)
     start = time.perf_counter()
     at = box.samples(9)  # the corners and 9 values along each range
@@ -192,6 +194,11 @@ def robust_design(scenario: Scenario, box: Box, poses: np.ndarray, floors: Floor
                                 problem.scenario(grid["z"])),
                             "worst_e_max": worst_e_max(grid_rows)}}
         margin_grids[kind] = cert.margins_grid
+        if rigorous and cert.certified:
+            say(f"{kind}: proving the design in ball arithmetic")
+            report["controllers"][kind]["rigorous"] = prove_design(
+                tuned, box, out / f"rigorous_{kind}", disk=floors.disk or None,
+                delay=floors.delay_s or None)
     say("figures and report")
     report["figures"] = _figures(report, margin_grids, scenario, chosen, box, out) \
         if figures else []
@@ -501,6 +508,16 @@ def _gain_map(tuned: Scenario, kind: str, paper: Scenario, report: dict, box: Bo
     return "gain_map.png"
 
 
+def rigorous_text(summary: dict) -> str:
+    """What the ball-arithmetic proof of a design established, and what it leaves out."""
+    proved = "".join(f", {name}" for name in summary["floors_proved"])
+    verdict = (f"the continuous frozen-pose loop is proved stable{proved}, over the set x the "
+               "whole trajectory" if summary["stable"] else f"NOT proved: {summary['failure']}")
+    return (f"{verdict} ({summary['parameter_cells']} parameter cells, {summary['cells']} "
+            f"cells, {summary['seconds']:.0f} s, `{summary['certificate']}`); not covered: "
+            + "; ".join(summary["floors_not_proved"] + summary["not_proved"]) + ".")
+
+
 def report_text(report: dict) -> str:
     """report.md: what was checked, the side-by-side table and the answer."""
     rows = [("paper fractional", report["paper"]["fractional"], None),
@@ -530,6 +547,8 @@ def report_text(report: dict) -> str:
         why = not_certified(v["certificate"])
         if why:
             lines += [f"**{kind} is NOT certified:** {why}", ""]
+        if "rigorous" in v:
+            lines += [f"**{kind}, rigorous certificate:** {rigorous_text(v['rigorous'])}", ""]
     lines += ["## What is checked", "",
               f"- Set: {_ranges(report['box'])}, {len(report['poses'])} frozen poses along the "
               "whole trajectory.",

@@ -1,0 +1,84 @@
+"""The rigorous certificate of a design as files: ``certificate.json`` and its summary.
+
+Shared by ``fracjoint certify --rigorous`` and ``fracjoint tune --rigorous``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from fracjoint.derive.errors import require
+
+from ..analysis.uncertainty import Box
+from ..core.io import write_text
+from ..core.scenario import Scenario
+
+#: What no rigorous certificate covers yet, stated in every summary.
+NOT_PROVED = ("the delay-margin floor: not covered by the rigorous certificate yet",
+              "the digital loop: not covered by the rigorous certificate yet",
+              "the time-varying nonlinear loop: outside any linear certificate")
+
+
+def ready(scenario: Scenario, box: Box | None) -> None:
+    """Fail now, not after a long tune: EnvironmentFailure (exit 3) without the ``[prove]``
+    extra, InputError where the proof cannot be set up (a path without a closed-form
+    inverse kinematics, a box the loop's parameters are not affine in)."""
+    require("flint", "prove")
+    from ..analysis.rigorous import Prover  # python-flint is there now
+
+    Prover(scenario, box)
+
+
+def prove_design(scenario: Scenario, box: Box | None, out: Path, pose: np.ndarray | None = None,
+                 disk: float | None = None, delay: float | None = None) -> dict:
+    """Prove the continuous frozen-pose loop of ``scenario`` over ``box`` x the trajectory
+    (or at ``pose``) and write ``out/certificate.json``.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The design: its gains, orders and plant.
+    box : Box or None
+        The parameter box (None: the scenario's point).
+    out : Path
+        The folder of ``certificate.json``.
+    pose : numpy.ndarray, optional
+        One frozen pose instead of the whole trajectory.
+    disk, delay : float, optional
+        Margin floors asked for; the delay floor is reported as not proved.
+
+    Returns
+    -------
+    dict
+        ``proved`` (everything asked for), ``stable``, the cell counts, ``seconds``, the
+        ``failure`` (the first undecided cell), ``floors_proved`` (when ``stable``),
+        ``floors_not_proved``, ``not_proved`` and
+        the ``certificate`` path.
+    """
+    from ..analysis import rigorous  # python-flint and the prover: the [prove] extra
+
+    start = time.perf_counter()
+    outcome, cert = rigorous.certify(scenario, box, pose=pose, disk=disk)
+    seconds = time.perf_counter() - start
+    floors = ["delay_s"] if delay else []
+    if disk and scenario.model.n != 2:
+        floors.append("disk (all channels at once: two joints only)")
+    path = out / "certificate.json"
+    write_text(path, json.dumps(cert))
+    return {"proved": outcome.proved and not floors, "stable": outcome.proved,
+            "parameter_cells": outcome.groups, "cells": len(outcome.cells),
+            "seconds": round(seconds, 2), "failure": outcome.failure,
+            "floors_proved": cert["claim"]["floors"], "floors_not_proved": floors,
+            "not_proved": list(NOT_PROVED), "certificate": str(path)}
+
+
+def summary_line(summary: dict, disk: float | None) -> str:
+    """One line: the verdict, the cells, the time and the file."""
+    verdict = "NOT proved" if not summary["stable"] else "proved stable" + (
+        f", disk margin >= {disk}" if disk else "")
+    return (f"{verdict}: {summary['parameter_cells']} parameter cells, {summary['cells']} "
+            f"cells, {summary['seconds']:.1f} s; {summary['certificate']}")
