@@ -1,6 +1,7 @@
 """Scenario validation (every rule has a malformed file) and the simulate CLI contract."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,6 +12,8 @@ from fracjoint.sim.cli import main
 from fracjoint.sim.cli.syntax import parse_sweep
 from fracjoint.sim.core.closed_loop import controller_parameters
 from fracjoint.sim.core.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
 
 # (id, scenario text, key named in the message, words of the expectation)
 CASES = [
@@ -129,6 +132,19 @@ def test_estimates_per_joint_set_the_controllers_values_joint_by_joint():
     assert np.allclose(k["K_hat"], [0.5 * sc.model.K[0], 2.0 * sc.model.K[1]])
     with pytest.raises(InputError, match=r"controller\.estimates\.K.*list of 2"):
         load_scenario(overrides=["controller.estimates.K=[0.5, 2.0, 1.0]"])
+
+
+def test_on_plant_keeps_the_controllers_values_on_another_robot(tmp_path):
+    design = load_scenario(overrides=["model.scale.K=0.5", "controller.estimates.Jm=[0.5, 2]"])
+    text = (ROOT / "derive" / "models" / "two_link_paper.toml").read_text()
+    robot = tmp_path / "robot.toml"
+    robot.write_text(text.replace("K     = [1000.0, 1000.0]", "K     = [800.0, 1250.0]"))
+    moved = design.on_plant(robot)
+    assert list(moved.model.K) == [800.0, 1250.0]  # the robot, unscaled
+    hat = [layout.controller_params(2).split(controller_parameters(sc)) for sc in (design, moved)]
+    for key in ("Jm_hat", "Bm_hat", "K_hat", "km_hat", "Kp", "Ki", "K1"):
+        assert np.allclose(hat[1][key], hat[0][key], rtol=1e-14), key
+    assert np.allclose(hat[1]["K_hat"], 0.2 * 0.5 * 1000.0)  # the paper's 0.2 x the scaled K
 
 
 def test_bare_string_override():

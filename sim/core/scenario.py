@@ -171,6 +171,22 @@ class Scenario:
             set_key(table, key, value, self.source)
         return scenario_from_table(table, self.source, self.base)
 
+    def on_plant(self, model_file: str | Path) -> Scenario:
+        """The same controller on another robot: ``model_file`` (unscaled) is the plant, and
+        the controller keeps its gains and its actuator values ĥ, so its estimates become ĥ
+        over the new plant's values (how a design meets the robot it runs on)."""
+        robot = _resolve_model(str(model_file), self.source, self.base)
+        if robot.n != self.model.n:
+            raise InputError(str(model_file), "actuators", f"{self.model.n} joints, as the "
+                             f"design's model", robot.n)
+        estimates = {f"controller.estimates.{p}": (
+            self.controller.estimates[p] * np.asarray(getattr(self.model, p))
+            / np.asarray(getattr(robot, p))).tolist() for p in self.controller.estimates}
+        path = Path(model_file)
+        return self.updated({"model.file": str(path.resolve()) if path.is_file() else str(path),
+                             **{f"model.scale.{k}": 1.0 for k in RULES["model.scale"]},
+                             **estimates})
+
     def reference(self, t, seed: tuple | None = None) -> JointReference:
         """The joint reference at times ``t`` with exact derivatives (and its tip targets),
         continuing from ``seed`` (a previous piece's ``seed``) when given."""
