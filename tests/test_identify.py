@@ -141,6 +141,7 @@ def rename(old, new):
     (drop("u_2"), "u_2"),
     (drop(("q_", "theta_", "i_")), "columns"),
     (rename("i_2", "i_3"), "i_3"),
+    (lambda header, rows: (header, rows[:20]), "t (line 21)"),  # 19 ms < L/R = 25 ms
 ])
 def test_bad_logs_exit_2(tmp_path, good_log, capsys, edit, names):
     path = broken(tmp_path, good_log, edit)

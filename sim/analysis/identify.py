@@ -145,8 +145,22 @@ class Identification:
                 "iterations": self.iterations, "wall_s": self.wall_s}
 
 
+def slowest_time_constant(model) -> float:
+    """The actuators' slowest time constant, electrical L/R or mechanical Jm/Bm over the
+    joints: a log shorter than this cannot show the actuator respond."""
+    return float(max(np.max(np.asarray(model.L) / np.asarray(model.R)),
+                     np.max(np.asarray(model.Jm) / np.asarray(model.Bm))))
+
+
 def identify(model, logs: list[Log], params: list[Param]) -> Identification:
-    """Fit ``params`` of ``model`` to ``logs`` (output error); see the module docstring."""
+    """Fit ``params`` of ``model`` to ``logs`` (output error); see the module docstring.
+    A log shorter than :func:`slowest_time_constant` is refused (InputError on its ``t``)."""
+    tau = slowest_time_constant(model)
+    for log in logs:
+        if log.t[-1] - log.t[0] < tau:
+            raise InputError(log.source, f"t (line {log.t.size + 1})", "a log at least as long "
+                             f"as the actuators' slowest time constant, {tau:.3g} s (L/R or "
+                             "Jm/Bm)", f"{log.t[-1] - log.t[0]:.3g} s")
     start = time.perf_counter()
     problem = _Problem(model, logs, params)
     sigma = {c: _noise_guess(y) for log in logs for c, y in log.measured.items()}

@@ -70,16 +70,11 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     kinds = CONTROLLERS[args.controller]
     if args.rigorous and args.front:
         raise InputError("--rigorous", "--rigorous", "a single design: not with --front")
-    from ..studies.robust import (  # after the checks
-        front,
-        not_certified,
-        rigorous_text,
-        robust_design,
-    )
+    # after the checks: the studies load CasADi and SciPy (fracjoint --help stays fast)
+    from ..studies.proof import ready
+    from ..studies.robust import front, not_certified, rigorous_text, robust_design
 
     if args.rigorous:
-        from ..studies.proof import ready
-
         ready(scenario, box)  # before the tuning rather than after it
 
     if args.front:
