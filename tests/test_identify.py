@@ -49,6 +49,18 @@ def test_noise_free_recovery(model, truth):
     assert result.identifiable and not result.warnings()
 
 
+def test_recovery_from_a_start_far_off(model, truth):
+    """The model file's K, Jm and R a factor 4-6 from the truth (both ways): multiple shooting
+    on the measured states still reaches the truth from this one start."""
+    far = model.replace(K=np.array([5000.0, 200.0]), Jm=np.array([0.1, 0.002]),
+                        R=np.array([4.0, 0.25]))
+    log = as_log(run_experiment(Experiment(T=0.5, noise={}), truth))
+    params = parse_params(far, ACTUATORS)
+    result = identify(far, [log], params)
+    err = np.abs(result.estimate / true_values(truth, params) - 1)
+    assert err.max() < 1e-6, dict(zip([p.name for p in params], err, strict=True))
+
+
 def coverage(model, truth, seeds):
     """Per seed: whether each parameter's 95% interval holds the truth, and its z-score."""
     params = parse_params(model, ACTUATORS)
