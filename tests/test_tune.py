@@ -161,6 +161,30 @@ def test_bad_requests_exit_2_naming_the_key(tmp_path, capsys, args, words):
     assert not (tmp_path / "t").exists()
 
 
+def test_many_ranges_are_sampled_at_a_balanced_two_level_design():
+    sc = load_scenario()
+    small = make_box([*BOX, "model.scale.m=0.5:2"], "test", sc)
+    assert sorted(small.corners()) == [(0.8, 0.5), (0.8, 2.0), (1.2, 0.5), (1.2, 2.0)]
+    keys = ["Jm", "Bm", "K", "km"]
+    texts = [f"controller.estimates.{k}=0.5:1.5" for k in keys] + [
+        f"model.scale.{k}=0.9:1.1" for k in ("R", "L", "kb")]
+    box = make_box(texts, "test", sc)
+    corners = np.array(box.corners())
+    assert corners.shape == (17, 7)  # of 2^7 = 128
+    lo, hi = np.array([r.lo for r in box.ranges]), np.array([r.hi for r in box.ranges])
+    signs = np.where(corners == hi, 1, np.where(corners == lo, -1, 0))
+    assert np.all(signs != 0)  # corners only
+    assert any((s == 1).all() for s in signs) and any((s == -1).all() for s in signs)
+    rest = signs[[not (abs(s.sum()) == 7 and s[0] == -1) for s in signs]]  # all but all-low
+    assert np.all(rest.sum(axis=0) == 0)  # each range at each end equally often
+    for i in range(7):  # every pair of ranges meets its four corners equally often
+        for j in range(i + 1, 7):
+            pairs = {(a, b): 0 for a in (-1, 1) for b in (-1, 1)}
+            for a, b in rest[:, [i, j]]:
+                pairs[(a, b)] += 1
+            assert set(pairs.values()) == {4}
+
+
 def test_rigorous_without_python_flint_exits_3_before_tuning(monkeypatch, tmp_path, capsys):
     monkeypatch.setitem(sys.modules, "flint", None)
     assert main(["tune", "--rigorous", "--out", str(tmp_path / "t")]) == 3

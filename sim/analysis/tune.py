@@ -290,7 +290,8 @@ def build_problem(base: Scenario, kind: str, free: tuple[str, ...], box: Box,
                   poses: np.ndarray, floors: Floors, digital: bool = True,
                   objective_points: int = 3, stability_points: int = 3,
                   power: int = POWER) -> Problem:
-    """Sample the box (corners, and evenly along each range) and compile the objective."""
+    """Sample the box (:meth:`Box.samples`: its corners and evenly along each range) and
+    compile the objective."""
     base = base.updated({"controller.kind": kind})
     order_max = 0.99 if operator_method(base.operator.method).below_one else ORDER_BOUNDS[1]
     design = Design(kind, base.model.structure, free, order_max)

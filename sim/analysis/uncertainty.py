@@ -26,6 +26,28 @@ DEFAULT_BOX = ("controller.estimates.Jm+controller.estimates.Bm+controller.estim
                "=0.2:1.8",)
 
 
+#: Up to this many corners (4 ranges) the box is sampled at all of them.
+MAX_CORNERS = 16
+
+
+def two_level(dim: int) -> np.ndarray:
+    """Rows of ±1, one column per range: all 2^dim corners up to :data:`MAX_CORNERS`, else
+    columns 1..dim of a Sylvester-Hadamard matrix of order m (the smallest power of two above
+    dim, at least 16) and the all-minus row. Every range sits at each end in half the rows and
+    every pair of ranges meets each of its four corners equally often (Plackett and Burman's
+    two-level screening design); all-plus and all-minus are among the rows. 7 ranges: 17
+    corners of 128, 49 ranges: 65 of 2^49."""
+    if 2 ** dim <= MAX_CORNERS:
+        return np.array(list(itertools.product((-1, 1), repeat=dim)), dtype=int)
+    m = MAX_CORNERS
+    while m <= dim:
+        m *= 2
+    h = np.ones((1, 1), dtype=int)
+    while h.shape[0] < m:
+        h = np.block([[h, h], [h, -h]])
+    return np.vstack([h[:, 1:dim + 1], -np.ones((1, dim), dtype=int)])
+
+
 @dataclass(frozen=True)
 class Range:
     """Scenario keys that move together over [lo, hi]."""
@@ -60,7 +82,11 @@ class Box:
         return out
 
     def corners(self) -> list[tuple[float, ...]]:
-        return list(itertools.product(*((r.lo, r.hi) for r in self.ranges)))
+        """Every corner, or for more than :data:`MAX_CORNERS` a balanced two-level design
+        of them (:func:`two_level`): the points the tuner optimises and checks at."""
+        signs = two_level(self.dim)
+        return [tuple(r.hi if sg > 0 else r.lo for r, sg in zip(self.ranges, row, strict=True))
+                for row in signs]
 
     def grid(self, per_range: int) -> list[tuple[float, ...]]:
         """The full product grid with ``per_range`` evenly spaced values on each range."""
@@ -111,7 +137,8 @@ def parse_range(text: str, source: str) -> Range:
 
 
 def make_box(texts: Iterable[str], source: str, scenario: Scenario) -> Box:
-    """A box from ``KEY=LO:HI`` texts, checked by building the scenario at every corner."""
+    """A box from ``KEY=LO:HI`` texts, checked by building the scenario at its corners
+    (:meth:`Box.corners`)."""
     box = Box(tuple(parse_range(t, source) for t in texts))
     if not box.ranges:
         raise InputError(source, "robust.box", "at least one range KEY=LO:HI")
