@@ -13,10 +13,11 @@ come from the wall time of the loop (best of the repeats) and, beside it, from i
 processor time, which a machine shared with other jobs disturbs less. Figures, not
 pass/fail: speed is never asserted in tests.
 
-Last, "your robot": the 7-joint Panda of ``examples/panda`` (example-robot-data's URDF,
+Then "your robot": the 7-joint Panda of ``examples/panda`` (example-robot-data's URDF,
 elastic joints, assumed actuators) through ``generate``, ``build``, the compiled closed loop
 and ``stability check``, each beside the target of issue 14 (skipped, saying why, when
-example-robot-data or the ``[urdf]`` extra is missing).
+example-robot-data or the ``[urdf]`` extra is missing). Last, the identification of the
+two-joint robot's 14 actuator values from a 10 s log at 1 kHz (:func:`identify_figures`).
 """
 
 from __future__ import annotations
@@ -50,11 +51,15 @@ from fracjoint.derive.render import symbolic_dynamics
 from fracjoint.derive.tomlfile import read_toml
 from fracjoint.derive.urdf import example_robot_urdf
 
+from ..analysis.experiment import Experiment, run_experiment
+from ..analysis.identify import FREE_ACTUATOR, identify, parse_params
 from ..analysis.montecarlo import Distribution, Study, evaluate_chunk
 from ..analysis.region import Axis
 from ..analysis.stability import check
 from ..core.batch import map_chunks, run_metrics
 from ..core.closed_loop import ClosedLoop, build_closed_loop
+from ..core.io import write_csv
+from ..core.logs import read_log
 from ..core.scenario import load_scenario
 from ..core.simulate import BACKENDS
 from .region import region_study
@@ -403,6 +408,45 @@ def urdf_table(u: dict) -> list[str]:
             f"{u['load_average']:.1f} during the figures."]
 
 
+#: The identification figure's robot: the paper's model file off by 10-30% per value.
+IDENTIFY_FACTORS = {"Jm": (1.3, 0.8), "Bm": (0.75, 1.25), "K": (0.8, 1.2), "km": (1.15, 0.9),
+                    "R": (1.2, 0.85), "L": (0.8, 1.25), "kb": (1.1, 0.9)}
+IDENTIFY_TARGET_S = 60.0  # issue 21: a two-joint 10 s log at 1 kHz, 14 free values
+
+
+def identify_figures(T: float = 10.0) -> dict:
+    """Identify the 14 actuator values of a two-joint robot from a noisy ``T`` s chirp log at
+    1 kHz (written and read back as CSV), starting from the model file's values.
+
+    Parameters
+    ----------
+    T : float
+        The log's length in seconds.
+
+    Returns
+    -------
+    dict
+        ``wall_s``, ``cpu_s``, ``iterations``, ``free``, ``rows``, the largest relative error
+        of an estimate (``max_error``) and the ``target_s``.
+    """
+    model = load_model()
+    truth = model.replace(**{k: np.asarray(getattr(model, k)) * f
+                             for k, f in IDENTIFY_FACTORS.items()})
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "log.csv"
+        write_csv(path, run_experiment(Experiment(T=T, seed=1), truth))
+        start, cpu = time.perf_counter(), time.process_time()
+        log = read_log(path, model.n)
+        params = parse_params(model, list(FREE_ACTUATOR))
+        result = identify(model, [log], params)
+        wall, cpu = time.perf_counter() - start, time.process_time() - cpu
+    true = np.array([getattr(truth, p.key)[p.joint] for p in params])
+    return {"wall_s": wall, "cpu_s": cpu, "iterations": result.iterations, "free": len(params),
+            "rows": int(log.t.size), "max_error": float(np.max(np.abs(result.estimate / true
+                                                                        - 1))),
+            "target_s": IDENTIFY_TARGET_S, "load_average": os.getloadavg()[0]}
+
+
 def cli_startup(runs: int = 5) -> float:
     """Median wall time of ``fracjoint --help`` in a fresh process (what every command costs
     before it does anything).
@@ -466,6 +510,7 @@ def bench(numpy_steps: int = 1000) -> dict:
     report["long_runs"] = long_runs()
     report["batch"] = batch_figures()
     report["urdf"] = urdf_figures()
+    report["identify"] = identify_figures()
     return report
 
 
@@ -497,6 +542,14 @@ def table(report: dict) -> str:
     rows += ["", *long_table(report["long_runs"])]
     rows += ["", *batch_table(report["batch"])]
     rows += ["", *urdf_table(report["urdf"])]
+    i = report["identify"]
+    rows += ["", f"Identification (`fracjoint identify`): {i['free']} actuator values of the "
+             f"two-joint robot from a {i['rows']}-row chirp log (1 kHz, encoder and current "
+             f"noise), read from CSV and fitted in {i['wall_s']:.1f} s ({i['cpu_s']:.1f} s of "
+             f"processor time, {i['iterations']} IPOPT iterations; target ≤ "
+             f"{i['target_s']:g} s: {i['wall_s'] / i['target_s']:.2f} of it); largest error "
+             f"{100 * i['max_error']:.2g}% of the true value. Load average "
+             f"{i['load_average']:.1f}."]
     return "\n".join(rows) + "\n"
 
 
