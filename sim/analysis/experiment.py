@@ -48,24 +48,26 @@ class Experiment:
 
 
 def check(exp: Experiment, model) -> float:
-    """The amplitude used, after checking the experiment against the model (InputError)."""
+    """The amplitude used, after checking the experiment against the model (InputError
+    naming the field: ``excitation``, ``amplitude``, ``T, dt``, ``noise``, ``measure`` or a
+    signal)."""
     amp = exp.amplitude or 0.1 * min(model.v_max)
     if exp.excitation not in EXCITATIONS:
-        raise InputError("command line", "--excitation", f"one of {', '.join(EXCITATIONS)}",
+        raise InputError("experiment", "excitation", f"one of {', '.join(EXCITATIONS)}",
                          exp.excitation)
     if not 0 < amp <= min(model.v_max):
-        raise InputError("command line", "--amplitude", f"a voltage in (0, {min(model.v_max)}] "
+        raise InputError("experiment", "amplitude", f"a voltage in (0, {min(model.v_max)}] "
                          "(the model's v_max)", exp.amplitude)
     if not (0 < exp.dt <= 0.01 and exp.dt * 10 <= exp.T <= 3600):
-        raise InputError("command line", "--T/--dt", "0 < dt <= 0.01 s and 10 dt <= T <= 3600 s",
+        raise InputError("experiment", "T, dt", "0 < dt <= 0.01 s and 10 dt <= T <= 3600 s",
                          (exp.T, exp.dt))
     for name in [*exp.measure, *exp.noise]:
         if name not in SIGNALS:
-            raise InputError("command line", name, f"a signal among {', '.join(SIGNALS)}")
+            raise InputError("experiment", name, f"a signal among {', '.join(SIGNALS)}")
     if any(not np.isfinite(sd) or sd < 0 for sd in exp.noise.values()):
-        raise InputError("command line", "--noise", "SD >= 0", exp.noise)
+        raise InputError("experiment", "noise", "SD >= 0", exp.noise)
     if not exp.measure:
-        raise InputError("command line", "--measure", "at least one signal")
+        raise InputError("experiment", "measure", "at least one signal")
     return amp
 
 
@@ -115,7 +117,7 @@ def run_experiment(exp: Experiment, model) -> dict[str, np.ndarray]:
     u = voltages(exp, model.n, amp)
     x = simulate_log(model, u, exp.dt, initial_state(model))
     if not np.all(np.isfinite(x)):
-        raise InputError("command line", "--amplitude", "an excitation the open loop survives "
+        raise InputError("experiment", "amplitude", "an excitation the open loop survives "
                          "(the simulation diverged; lower it)", amp)
     rng = np.random.default_rng(exp.seed + 1)
     lay = layout.state(model.n)

@@ -145,7 +145,7 @@ class Prover:
         theta = linear_loop(scenario.updated(box.assignments(mid)), pose).theta
         guess = self.theta + sum(0.5 * np.asarray(r["direction"]) for r in self.ranges)
         if np.max(np.abs(theta - guess) / (1e-300 + np.abs(theta) + np.abs(guess))) > 1e-12:
-            raise InputError("--box", box.ranges[0].label, "ranges in which the linearised "
+            raise InputError("the box", box.ranges[0].label, "ranges in which the linearised "
                              "loop's parameters are affine (a proof needs that map)")
 
     def header(self) -> dict:
@@ -177,7 +177,7 @@ class Prover:
                                                                      strict=True)), arb(0))
             over.append(centred.intersection(whole) if centred.overlaps(whole) else centred)
         if any(not row[k].is_zero() for row in rows for k in (n - 2, n - 1)):
-            raise InputError("--box", "controller.lambda1", "fixed orders (a box over λ1 or "
+            raise InputError("the box", "controller.lambda1", "fixed orders (a box over λ1 or "
                              "λ2 is not supported by the proof)")
         lam = point[-2:]
         e = [a + b * lam[0] + cc * lam[1] for a, b, cc in self.exponents]
@@ -282,7 +282,7 @@ def _reference(scenario: Scenario) -> ca.Function:
     model, traj = scenario.model, scenario.trajectory
     if model.structure != layout.Structure("planar", 2) or not isinstance(traj, Circle):
         raise InputError(scenario.source, "trajectory", "a circle for two planar links (the "
-                         "path needs an inverse kinematics in closed form; use --pose)")
+                         "path needs an inverse kinematics in closed form), or one frozen pose")
     ref = _circle_functions(traj, float(model.l[0]), float(model.l[1]), scenario.elbow)[1]
     t = ca.SX.sym("t")
     return ca.Function("q", [t], [ref(t)[0]])

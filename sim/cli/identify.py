@@ -23,6 +23,10 @@ def _pairs(texts: list[str], flag: str) -> dict[str, float]:
     return out
 
 
+EXPERIMENT_FLAGS = {"excitation": "--excitation", "amplitude": "--amplitude",
+                    "T, dt": "--T/--dt", "noise": "--noise", "measure": "--measure"}
+
+
 def _cmd_experiment(args: argparse.Namespace) -> int:
     # deferred: these load CasADi (fracjoint --help stays fast)
     from fracjoint.derive.model import load_model
@@ -34,7 +38,13 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     exp = Experiment(args.excitation, args.amplitude, args.T, args.dt,
                      tuple(s.strip() for s in args.measure.split(",") if s.strip()),
                      DEFAULT_NOISE | _pairs(args.noise, "--noise"), args.seed)
-    columns = run_experiment(exp, model)
+    try:
+        columns = run_experiment(exp, model)
+    except InputError as exc:  # the experiment's fields are these flags
+        if exc.source != "experiment":
+            raise
+        raise InputError("command line", EXPERIMENT_FLAGS.get(exc.key, exc.key), exc.expected,
+                         exc.got) from None
     write_csv(Path(args.out), columns)
     print(f"wrote {args.out}: {len(columns['t'])} rows, columns {', '.join(columns)}")
     return 0
