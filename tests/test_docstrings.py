@@ -10,7 +10,8 @@ import re
 import pytest
 
 # The documented API so far: the simulation core's exports, the operator registry, the FMU
-# export, the stability region, Monte Carlo, the agreement and the bench. Add a module here
+# export, the stability region, Monte Carlo, the agreement, the bench, the proof's files,
+# identification and experiments. Add a module here
 # once its public functions have the sections (None: its __all__, else every public function
 # defined in it).
 API = {
@@ -26,6 +27,9 @@ API = {
     "fracjoint.sim.analysis.agreement": (),
     "fracjoint.sim.studies.region": (),
     "fracjoint.sim.studies.bench": (),
+    "fracjoint.sim.studies.proof": (),
+    "fracjoint.sim.analysis.identify": (),
+    "fracjoint.sim.analysis.experiment": (),
 }
 
 

@@ -48,9 +48,22 @@ class Experiment:
 
 
 def check(exp: Experiment, model) -> float:
-    """The amplitude used, after checking the experiment against the model (InputError
-    naming the field: ``excitation``, ``amplitude``, ``T, dt``, ``noise``, ``measure`` or a
-    signal)."""
+    """Check an experiment against a model.
+
+    Parameters
+    ----------
+    exp : Experiment
+        The excitation, its length and sampling, the signals measured and their noise.
+    model : Model or SpatialModel
+        The plant (its voltage limits).
+
+    Returns
+    -------
+    float
+        The amplitude used (default 10% of the smallest v_max). A bad field is an InputError
+        naming it: ``excitation``, ``amplitude``, ``T, dt``, ``noise``, ``measure`` or a
+        signal.
+    """
     amp = exp.amplitude or 0.1 * min(model.v_max)
     if exp.excitation not in EXCITATIONS:
         raise InputError("experiment", "excitation", f"one of {', '.join(EXCITATIONS)}",
@@ -72,7 +85,22 @@ def check(exp: Experiment, model) -> float:
 
 
 def voltages(exp: Experiment, n: int, amplitude: float) -> np.ndarray:
-    """The excitation, one row per sample and a column per joint, |u| <= amplitude."""
+    """The excitation voltages.
+
+    Parameters
+    ----------
+    exp : Experiment
+        Its kind, length, sampling and seed.
+    n : int
+        Joints.
+    amplitude : float
+        The peak voltage.
+
+    Returns
+    -------
+    numpy.ndarray
+        One row per sample, a column per joint, |u| <= amplitude.
+    """
     t = np.arange(round(exp.T / exp.dt) + 1) * exp.dt
     rng = np.random.default_rng(exp.seed)
     f0, f1 = BAND_HZ
@@ -94,7 +122,19 @@ def voltages(exp: Experiment, n: int, amplitude: float) -> np.ndarray:
 
 
 def initial_state(model) -> np.ndarray:
-    """At rest in the stable gravity equilibrium (see the module docstring)."""
+    """Where an experiment starts.
+
+    Parameters
+    ----------
+    model : Model or SpatialModel
+        The plant.
+
+    Returns
+    -------
+    numpy.ndarray
+        The state at rest: a planar arm hanging down (the stable gravity equilibrium),
+        a spatial one at q = 0.
+    """
     x0 = np.zeros(layout.state(model.n).size)
     if model.structure.kind == "planar" and model.gravity > 0:
         lay = layout.state(model.n)
@@ -103,7 +143,24 @@ def initial_state(model) -> np.ndarray:
 
 
 def simulate_log(model, u: np.ndarray, dt: float, x0: np.ndarray) -> np.ndarray:
-    """States at every row (rows of ``u``), the voltage of row k held over [t_k, t_k+1)."""
+    """The plant's open-loop response, one RK4 step per row.
+
+    Parameters
+    ----------
+    model : Model or SpatialModel
+        The plant.
+    u : numpy.ndarray
+        Voltages, one row per sample; row k is held over [t_k, t_k+1).
+    dt : float
+        The row period and step.
+    x0 : numpy.ndarray
+        The first row's state.
+
+    Returns
+    -------
+    numpy.ndarray
+        The state at every row.
+    """
     step = rk4_step(derive_plant(model.structure).ode)
     run = step.mapaccum(u.shape[0] - 1)
     zeros = np.zeros(model.n)
@@ -112,7 +169,21 @@ def simulate_log(model, u: np.ndarray, dt: float, x0: np.ndarray) -> np.ndarray:
 
 
 def run_experiment(exp: Experiment, model) -> dict[str, np.ndarray]:
-    """The log's columns (``t``, measured signals with noise, ``u_j``) of ``exp`` on ``model``."""
+    """Simulate an experiment and measure it.
+
+    Parameters
+    ----------
+    exp : Experiment
+        What to excite and measure, with which noise.
+    model : Model or SpatialModel
+        The plant (the "true" robot).
+
+    Returns
+    -------
+    dict
+        The log's columns by ``result.csv`` name: ``t``, the measured signals with noise,
+        ``u_j``.
+    """
     amp = check(exp, model)
     u = voltages(exp, model.n, amp)
     x = simulate_log(model, u, exp.dt, initial_state(model))

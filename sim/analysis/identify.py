@@ -58,8 +58,23 @@ class Param:
 
 
 def parse_params(model, texts: list[str], free: bool = True) -> list[Param]:
-    """``Jm`` (every joint), ``K[1]`` or ``links.m[0]`` as parameters (InputError); ``free``
-    ones must start positive."""
+    """Parameters from their names: ``Jm`` (every joint), ``K[1]`` or ``links.m[0]``.
+
+    Parameters
+    ----------
+    model : Model or SpatialModel
+        The model whose values they are.
+    texts : list of str
+        The names; a bad one is an InputError naming it.
+    free : bool
+        Whether they are to be fitted: a free value must start positive (the fit is in
+        log p).
+
+    Returns
+    -------
+    list of Param
+        Without repeats, in the order named.
+    """
     keys = {("actuators", k) for k in FREE_ACTUATOR}
     if model.structure.kind == "planar":
         keys |= {("links", k) for k in LINK_KEYS}
@@ -85,7 +100,22 @@ def parse_params(model, texts: list[str], free: bool = True) -> list[Param]:
 
 
 def with_values(model, params: list[Param], values) -> object:
-    """``model`` with ``values`` put at ``params``."""
+    """A model with some values replaced.
+
+    Parameters
+    ----------
+    model : Model or SpatialModel
+        The model.
+    params : list of Param
+        Where the values go.
+    values : sequence of float
+        One per parameter.
+
+    Returns
+    -------
+    Model or SpatialModel
+        ``model`` with ``values`` at ``params``.
+    """
     changes: dict[str, list[float]] = {}
     for par, v in zip(params, values, strict=True):
         changes.setdefault(par.key, list(getattr(model, par.key)))[par.joint] = float(v)
@@ -146,15 +176,41 @@ class Identification:
 
 
 def slowest_time_constant(model) -> float:
-    """The actuators' slowest time constant, electrical L/R or mechanical Jm/Bm over the
-    joints: a log shorter than this cannot show the actuator respond."""
+    """The actuators' slowest time constant: a log shorter than this cannot show the
+    actuator respond.
+
+    Parameters
+    ----------
+    model : Model or SpatialModel
+        Its actuator values.
+
+    Returns
+    -------
+    float
+        The largest of L/R (electrical) and Jm/Bm (mechanical) over the joints, in seconds.
+    """
     return float(max(np.max(np.asarray(model.L) / np.asarray(model.R)),
                      np.max(np.asarray(model.Jm) / np.asarray(model.Bm))))
 
 
 def identify(model, logs: list[Log], params: list[Param]) -> Identification:
-    """Fit ``params`` of ``model`` to ``logs`` (output error); see the module docstring.
-    A log shorter than :func:`slowest_time_constant` is refused (InputError on its ``t``)."""
+    """Fit some of a model's values to logs (output error; see the module docstring).
+
+    Parameters
+    ----------
+    model : Model or SpatialModel
+        The starting values, and the values held fixed.
+    logs : list of Log
+        Experiments fitted together; one shorter than :func:`slowest_time_constant` is
+        refused (InputError on its ``t``).
+    params : list of Param
+        The free values (:func:`parse_params`).
+
+    Returns
+    -------
+    Identification
+        Estimates, Fisher standard errors, correlations, noise, fit, warnings.
+    """
     tau = slowest_time_constant(model)
     for log in logs:
         if log.t[-1] - log.t[0] < tau:

@@ -24,9 +24,19 @@ NOT_PROVED = ("the delay-margin floor: not covered by the rigorous certificate y
 
 
 def ready(scenario: Scenario, box: Box | None) -> None:
-    """Fail now, not after a long tune: EnvironmentFailure (exit 3) without the ``[prove]``
-    extra, InputError where the proof cannot be set up (a path without a closed-form
-    inverse kinematics, a box the loop's parameters are not affine in)."""
+    """Fail now, not after a long tune, where a proof cannot run.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The design's scenario (its trajectory).
+    box : Box or None
+        The parameter box.
+
+    Raises EnvironmentFailure (exit 3) without the ``[prove]`` extra, InputError where the
+    proof cannot be set up (a path without a closed-form inverse kinematics, a box the
+    loop's parameters are not affine in).
+    """
     require("flint", "prove")
     from ..analysis.rigorous import Prover  # python-flint is there now
 
@@ -48,8 +58,10 @@ def prove_design(scenario: Scenario, box: Box | None, out: Path, pose: np.ndarra
         The folder of ``certificate.json``.
     pose : numpy.ndarray, optional
         One frozen pose instead of the whole trajectory.
-    disk, delay : float, optional
-        Margin floors asked for; the delay floor is reported as not proved.
+    disk : float, optional
+        A disk-margin floor to prove.
+    delay : float, optional
+        A delay-margin floor asked for: reported as not proved.
 
     Returns
     -------
@@ -77,7 +89,20 @@ def prove_design(scenario: Scenario, box: Box | None, out: Path, pose: np.ndarra
 
 
 def summary_line(summary: dict, disk: float | None) -> str:
-    """One line: the verdict, the cells, the time and the file."""
+    """The summary as one line.
+
+    Parameters
+    ----------
+    summary : dict
+        What :func:`prove_design` returns.
+    disk : float or None
+        The disk floor asked for.
+
+    Returns
+    -------
+    str
+        The verdict, the cells, the time and the file.
+    """
     verdict = "NOT proved" if not summary["stable"] else "proved stable" + (
         f", disk margin >= {disk}" if disk else "")
     return (f"{verdict}: {summary['parameter_cells']} parameter cells, {summary['cells']} "
