@@ -11,7 +11,7 @@ import pytest
 
 # The documented API so far: the simulation core's exports, the operator registry, the FMU
 # export, the stability region, Monte Carlo, the agreement, the bench, the proof's files,
-# identification and experiments. Add a module here
+# identification, experiments and the tuner. Add a module here
 # once its public functions have the sections (None: its __all__, else every public function
 # defined in it).
 API = {
@@ -30,6 +30,7 @@ API = {
     "fracjoint.sim.studies.proof": (),
     "fracjoint.sim.analysis.identify": (),
     "fracjoint.sim.analysis.experiment": (),
+    "fracjoint.sim.analysis.tune": (),
 }
 
 

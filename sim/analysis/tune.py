@@ -290,8 +290,37 @@ def build_problem(base: Scenario, kind: str, free: tuple[str, ...], box: Box,
                   poses: np.ndarray, floors: Floors, digital: bool = True,
                   objective_points: int = 3, stability_points: int = 3,
                   power: int = POWER) -> Problem:
-    """Sample the box (:meth:`Box.samples`: its corners and evenly along each range) and
-    compile the objective."""
+    """A robust-design problem: the box sampled and the objective compiled.
+
+    Parameters
+    ----------
+    base : Scenario
+        The plant, trajectory, operator and starting gains.
+    kind : str
+        ``"fractional"`` or ``"integer"``.
+    free : tuple of str
+        The free gains and orders (:data:`FREE_KEYS`).
+    box : Box
+        The uncertainty set.
+    poses : numpy.ndarray
+        Frozen poses along the trajectory (rows).
+    floors : Floors
+        The margin floors every loop must meet.
+    digital : bool
+        Margins of the digital loop as it runs (else the continuous loop).
+    objective_points : int
+        Values along each range where J is evaluated, besides the corners
+        (:meth:`Box.samples`).
+    stability_points : int
+        The same for the stability and margin constraints.
+    power : int
+        p of the p-mean of the error norm, J's smooth stand-in for e_max.
+
+    Returns
+    -------
+    Problem
+        Ready for :func:`tune`.
+    """
     base = base.updated({"controller.kind": kind})
     order_max = 0.99 if operator_method(base.operator.method).below_one else ORDER_BOUNDS[1]
     design = Design(kind, base.model.structure, free, order_max)
@@ -326,9 +355,21 @@ class Solution:
 def coupled_check(problem: Problem, z: np.ndarray, first: list[int] | None = None) -> Check:
     """Stability and margins of the coupled loop at every stability point and pose.
 
-    ``first``: loops (indices into the (point, pose) pairs) to check before the others; if
-    one of them is unstable or misses a floor, the check stops there and its ``slacks``
-    cover those loops only (a trial step is rejected without analysing every loop).
+    Parameters
+    ----------
+    problem : Problem
+        The loops and floors.
+    z : numpy.ndarray
+        The design (log-gains, orders).
+    first : list of int, optional
+        Loops (indices into the (point, pose) pairs) to check before the others; if one of
+        them is unstable or misses a floor, the check stops there and its ``slacks`` cover
+        those loops only (a trial step is rejected without analysing every loop).
+
+    Returns
+    -------
+    Check
+        All stable?, the worst margins, each loop's slack above the floors.
     """
     pairs = [(i, j) for i in range(len(problem.stability_points))
              for j in range(len(problem.poses))]
@@ -364,6 +405,24 @@ def solve(problem: Problem, z0: np.ndarray, start: str = "", max_iter: int = 12,
     floor, checked exactly (:func:`coupled_check`); otherwise it backtracks towards z and
     then redoes the round with a quarter of the radius. The iterates stay in the feasible
     set the certificate checks afterwards.
+
+    Parameters
+    ----------
+    problem : Problem
+        What to minimise, subject to what.
+    z0 : numpy.ndarray
+        The start.
+    start : str
+        Its name, for the report.
+    max_iter : int
+        IPOPT iterations per round.
+    rounds : int
+        Trust-region rounds.
+
+    Returns
+    -------
+    Solution
+        The last accepted design, its worst J, its check and IPOPT's status.
     """
     t0 = time.perf_counter()
     design = problem.design
@@ -432,7 +491,26 @@ def restore(problem: Problem, z: np.ndarray, check: Check, radius: np.ndarray,
             rounds: int = 12) -> tuple[np.ndarray, Check]:
     """Phase one: from a stable z that misses a floor, raise the smallest slack over the
     loops (IPOPT on the slacks linearised in a trust region, every step checked exactly)
-    until every floor is met, or no round gains."""
+    until every floor is met, or no round gains.
+
+    Parameters
+    ----------
+    problem : Problem
+        The loops and floors.
+    z : numpy.ndarray
+        A stable design.
+    check : Check
+        Its :func:`coupled_check`.
+    radius : numpy.ndarray
+        The trust region's half-widths in z.
+    rounds : int
+        Rounds at most.
+
+    Returns
+    -------
+    tuple
+        The design reached and its check.
+    """
     for _ in range(rounds):
         if problem.meets(check):
             break
@@ -515,7 +593,22 @@ def max_disk(problem: Problem, z: np.ndarray, rounds: int = 12) -> Solution:
     """The max–min design: from a z that meets the problem's floors (its disk floor aside),
     raise the smallest coupled disk margin over the loops as far as it goes, keeping every
     other floor (IPOPT on the margins linearised in a trust region, like :func:`restore`;
-    each step checked exactly)."""
+    each step checked exactly).
+
+    Parameters
+    ----------
+    problem : Problem
+        The loops and floors.
+    z : numpy.ndarray
+        The start.
+    rounds : int
+        Rounds at most.
+
+    Returns
+    -------
+    Solution
+        The most robust design reached.
+    """
     t0 = time.perf_counter()
     others = replace(problem.floors, disk=None)
     radius = problem.design.radius()
@@ -552,7 +645,28 @@ def starts(problem: Problem, seed: int, count: int, extra: dict[str, np.ndarray]
     """The starts: every named one in ``extra`` (the scenario's gains, an integer optimum),
     and the ``count`` best of ``pool`` random points (log-normal gains about the scenario's,
     uniform orders; deterministic for a seed) by worst J that are MIMO-stable at every
-    stability point and pose (IPOPT keeps to the stable set from there)."""
+    stability point and pose (IPOPT keeps to the stable set from there).
+
+    Parameters
+    ----------
+    problem : Problem
+        The design space and the loops.
+    seed : int
+        Seed of the random points.
+    count : int
+        Random starts wanted.
+    extra : dict
+        Named starts, name -> z.
+    pool : int
+        Random points drawn.
+    checks : int
+        Of them, the best by J checked for stability.
+
+    Returns
+    -------
+    list of tuple
+        (name, z) pairs.
+    """
     rng = np.random.default_rng(seed)
     lo, hi = problem.design.bounds()
     center = problem.design.encode(problem.base)
@@ -576,8 +690,27 @@ def starts(problem: Problem, seed: int, count: int, extra: dict[str, np.ndarray]
 def tune(problem: Problem, seed: int = 0, random_starts: int = 1,
          extra: dict[str, np.ndarray] | None = None,
          progress: Callable[[str], None] | None = None) -> list[Solution]:
-    """Multi-start IPOPT; solutions sorted best first (MIMO-stable and within the margin
-    floor before the others, then by worst J)."""
+    """Multi-start IPOPT (:func:`starts`, then :func:`solve` from each).
+
+    Parameters
+    ----------
+    problem : Problem
+        What to solve.
+    seed : int
+        Seed of the random starts.
+    random_starts : int
+        Random starts besides the named ones.
+    extra : dict, optional
+        Named starts, name -> z.
+    progress : callable, optional
+        Called with a line of text per stage.
+
+    Returns
+    -------
+    list of Solution
+        Best first: MIMO-stable and within the margin floors before the others, then by
+        worst J.
+    """
     solutions = []
     for name, z0 in starts(problem, seed, random_starts, extra or {}):
         if progress is not None:
@@ -587,4 +720,18 @@ def tune(problem: Problem, seed: int = 0, random_starts: int = 1,
 
 
 def feasible(problem: Problem, s: Solution) -> bool:
+    """Whether a solution is stable and meets the problem's floors at every loop.
+
+    Parameters
+    ----------
+    problem : Problem
+        The floors.
+    s : Solution
+        A solution.
+
+    Returns
+    -------
+    bool
+        Its check passed.
+    """
     return problem.meets(s.check)
