@@ -70,7 +70,22 @@ class Certificate:
 
 
 def grid_size(box: Box, poses: int, points: int = MIN_POINTS) -> int:
-    """Values per range so that the grid has at least ``points`` points with the poses."""
+    """Values per range so that the grid has at least ``points`` points with the poses.
+
+    Parameters
+    ----------
+    box : Box
+        The uncertainty set; its number of ranges is the grid's dimension.
+    poses : int
+        The frozen poses each box point is taken at.
+    points : int
+        The fewest grid points (box points times poses).
+
+    Returns
+    -------
+    int
+        The values per range, at least 2.
+    """
     return max(2, math.ceil((points / poses) ** (1 / box.dim)))
 
 
@@ -128,6 +143,26 @@ def check_floors(segment: Segment, floors: Floors, digital: bool, depth: int = D
     (forward differences, safety factor 2) can consume in half of it; where it cannot
     decide, the segment is halved and its midpoint checked exactly (stable, every floor
     met).
+
+    Parameters
+    ----------
+    segment : Segment
+        The path between two grid points.
+    floors : Floors
+        The floors to hold along it (``Floors()``: stability alone).
+    digital : bool
+        Analyse the digital loop (else the continuous one).
+    depth : int
+        The most halvings of a segment before it counts as unresolved.
+    ends : tuple of ndarray or None
+        The floors' slack at s = 0 and s = 1 on the segment's frequency grid, reused where
+        known; None: computed.
+
+    Returns
+    -------
+    tuple of (bool, float or None, bool)
+        Whether the segment is clear; where (s in [0, 1]) the failing midpoint lies, None when
+        clear; whether the loop is unstable there.
     """
     w = _slack_grid(segment.loop(0.0, digital))
     seen: dict[float, np.ndarray] = {} if ends is None else {0.0: ends[0], 1.0: ends[1]}
@@ -169,7 +204,32 @@ def certify(scenario: Scenario, box: Box, poses: int, points: int = MIN_POINTS,
             progress=None) -> Certificate:
     """Classify a grid of ≥ ``points`` points of box × poses and the segments between them;
     the coupled margins (digital loop, unless ``digital`` is False) at every grid point
-    against the ``floors``."""
+    against the ``floors``.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The nominal scenario; the box's values and the poses are applied to it.
+    box : Box
+        The uncertainty set.
+    poses : int
+        Frozen poses along one period of the trajectory (:func:`~.uncertainty.trajectory_poses`).
+    points : int
+        The fewest grid points of box × poses (:func:`grid_size`).
+    floors : Floors or None
+        The margin floors to certify; None: stability alone (``Floors()``).
+    digital : bool
+        Analyse the digital loop as it runs (else the continuous one).
+    workers : int or None
+        Worker processes; None: every CPU.
+    progress : callable or None
+        Called as ``progress(done, total, unit)`` as grid points and segments finish.
+
+    Returns
+    -------
+    Certificate
+        The verdict, the worst margins and where, the floors missed and the failures.
+    """
     floors = floors or Floors()
     per = grid_size(box, poses, points)
     values = box.grid(per)

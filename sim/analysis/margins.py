@@ -202,7 +202,18 @@ class CoupledLoop:
 
 
 def eigenvalues(L: np.ndarray) -> np.ndarray:
-    """Eigenvalues of a stack of square matrices (N, n, n); two by two in closed form."""
+    """Eigenvalues of a stack of square matrices (N, n, n); two by two in closed form.
+
+    Parameters
+    ----------
+    L : ndarray
+        A stack of square (complex) matrices, shape (N, n, n).
+
+    Returns
+    -------
+    ndarray
+        Their eigenvalues, shape (N, n), unsorted.
+    """
     if L.shape[1] != 2:
         return np.linalg.eigvals(L)
     half = 0.5 * (L[:, 0, 0] + L[:, 1, 1])
@@ -214,7 +225,25 @@ def coupled_loop(scenario: Scenario, pose: np.ndarray | None = None,
                  digital: bool = False) -> CoupledLoop:
     """The loop of a scenario about ``pose`` (default: the trajectory's start), continuous or
     as the digital controller runs it (sample ``simulation.dt``, ``simulation.delay_steps``,
-    the scenario's operator)."""
+    the scenario's operator).
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The model, the controller and, for the digital loop, ``simulation.dt``,
+        ``simulation.delay_steps`` and the operators' discretisation.
+    pose : ndarray or None
+        The link angles q (rad, length n) held at static equilibrium; None: the reference at
+        t = 0.
+    digital : bool
+        The loop as the digital controller runs it (sampled, zero-order hold, delayed) instead
+        of the continuous loop with G = s^-λ exactly.
+
+    Returns
+    -------
+    CoupledLoop
+        The linearised loop broken at the motor voltages.
+    """
     model, ctrl = scenario.model, scenario.controller
     n, structure = model.n, model.structure
     if pose is None:
@@ -271,7 +300,18 @@ def coupled_loop(scenario: Scenario, pose: np.ndarray | None = None,
 # margins from the loop values μ(ω)
 
 def disk_of(mu: np.ndarray) -> np.ndarray:
-    """|δ| at which f = -1/μ lies on the symmetric disk: 2|1 + μ|/|1 - μ|, along ω."""
+    """|δ| at which f = -1/μ lies on the symmetric disk: 2|1 + μ|/|1 - μ|, along ω.
+
+    Parameters
+    ----------
+    mu : ndarray
+        Loop values μ (any shape).
+
+    Returns
+    -------
+    ndarray
+        2|1 + μ|/|1 - μ| elementwise, inf where that is not finite.
+    """
     with np.errstate(divide="ignore", invalid="ignore"):
         d = 2 * np.abs(1 + mu) / np.abs(1 - mu)
     return np.where(np.isfinite(d), d, np.inf)  # |L| beyond floating point at low ω
@@ -296,7 +336,21 @@ def coupled_margins(loop: CoupledLoop) -> dict:
     """``{"loop": [per joint], "all": {...}}``: disk, gain_upper, gain_lower, phase_deg,
     delay_s (None where no crossing exists), with the frequencies of the disk and phase
     margins. Crossings are bracketed on the grid and refined in :data:`ROUNDS` batched
-    rounds of :data:`REFINE` points per bracket; the disk minimum likewise."""
+    rounds of :data:`REFINE` points per bracket; the disk minimum likewise.
+
+    Parameters
+    ----------
+    loop : CoupledLoop
+        The loop (:func:`coupled_loop`), continuous or digital.
+
+    Returns
+    -------
+    dict
+        ``"loop"``: a list of one dict per joint (with ``"joint"``, numbered from 1), and
+        ``"all"``: one dict, each with ``disk``, ``disk_rad_s``, ``gain_upper``,
+        ``gain_lower``, ``phase_deg`` (degrees), ``delay_s`` (s) and ``crossover_rad_s``
+        (the phase margin's frequency); frequencies in rad/s.
+    """
     w = np.geomspace(MARGIN_W_LO, loop.w_max, MARGIN_POINTS)
     curves = _curves(loop.loops(w), loop.n)
     brackets = []  # (curve, what, lo, hi); what = "disk", "phase" or "real"
@@ -364,13 +418,37 @@ def _summary(row: dict) -> dict:
 
 
 def worst(margins: dict) -> dict:
-    """The smallest of each margin over the loop-at-a-time and all-at-once figures."""
+    """The smallest of each margin over the loop-at-a-time and all-at-once figures.
+
+    Parameters
+    ----------
+    margins : dict
+        A result of :func:`coupled_margins`.
+
+    Returns
+    -------
+    dict
+        ``disk``, ``gain_upper``, ``gain_lower``, ``phase_deg`` and ``delay_s``, the worst
+        of each (:func:`combine`).
+    """
     return combine([*margins["loop"], margins["all"]])
 
 
 def combine(lows: list[dict]) -> dict:
     """The worst of each margin over several results (None: no crossing in any of them):
-    the smallest disk, upper gain, phase and delay margin, the largest lower gain margin."""
+    the smallest disk, upper gain, phase and delay margin, the largest lower gain margin.
+
+    Parameters
+    ----------
+    lows : list of dict
+        Margins with the keys ``disk``, ``gain_upper``, ``gain_lower``, ``phase_deg`` and
+        ``delay_s`` (a number or None each).
+
+    Returns
+    -------
+    dict
+        Those five keys, each the worst value over ``lows`` (None where all are None).
+    """
     out = {}
     for key in ("disk", "gain_upper", "phase_deg", "delay_s"):
         v = [low[key] for low in lows if low[key] is not None]
@@ -441,7 +519,19 @@ class Floors:
 
 
 def scenario_floors(scenario: Scenario) -> Floors:
-    """The floors of a scenario's ``[robust]`` table."""
+    """The floors of a scenario's ``[robust]`` table.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Its ``robust.disk_margin``, ``robust.delay_margin`` (s), ``robust.gain_margin`` and
+        ``robust.phase_margin`` (degrees); an unset key gives no floor.
+
+    Returns
+    -------
+    Floors
+        The floors.
+    """
     return Floors(disk=scenario.value("robust.disk_margin"),
                   delay_s=scenario.value("robust.delay_margin"),
                   gain=scenario.value("robust.gain_margin"),
@@ -451,7 +541,27 @@ def scenario_floors(scenario: Scenario) -> Floors:
 def slowest_rate(scenario: Scenario, pose: np.ndarray | None, floors: Floors,
                  factor: float = 2 ** 0.25, limit: int = 40) -> float | None:
     """The lowest controller rate (Hz), on a grid of ``factor`` steps down from 1/dt, at
-    which the digital loop is stable and keeps the floors (None: not even at 1/dt)."""
+    which the digital loop is stable and keeps the floors (None: not even at 1/dt).
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The scenario; its ``simulation.dt`` gives the fastest rate tried.
+    pose : ndarray or None
+        The pose of the linearisation (as :func:`coupled_loop`).
+    floors : Floors
+        The floors the digital loop must keep at each rate.
+    factor : float
+        The ratio of one sample step to the one before (> 1).
+    limit : int
+        The most rates tried.
+
+    Returns
+    -------
+    float or None
+        The rate (Hz) of the last step before the first that fails (or of the ``limit``-th),
+        None when 1/dt already fails.
+    """
     rate = None
     dt = scenario.dt
     for _ in range(limit):
@@ -481,6 +591,22 @@ def floor_slack(loop: CoupledLoop, floors: Floors, w: np.ndarray) -> np.ndarray:
     Positive at every ω (with a stable loop) means: every floor holds there, and, since a
     disk of any radius contains f = 1, the loop's own zero count cannot change (the
     zero-exclusion function of the certificate's segments).
+
+    Parameters
+    ----------
+    loop : CoupledLoop
+        The loop (:func:`coupled_loop`).
+    floors : Floors
+        The perturbations allowed: the disk, delay, phase and gain floors (unset ones are
+        skipped; the disk term is kept with radius 0).
+    w : ndarray
+        The frequencies ω (rad/s).
+
+    Returns
+    -------
+    ndarray
+        The smallest normalised distance at each ω, shape of ``w`` (inf where no term is
+        finite).
     """
     loops = loop.loops(w)
     curves = [loops["loop"][:, [j]] for j in range(loop.n)] + [loops["all"]]
