@@ -11,9 +11,9 @@ import pytest
 
 # The documented API so far: the simulation core's exports, the operator registry, the FMU
 # export, the stability region, Monte Carlo, the agreement, the bench, the proof's files,
-# identification, experiments, the tuner, the coupled margins and the certificate. Add a
-# module here once its public functions have the sections (None: its __all__, else every
-# public function defined in it).
+# identification, experiments, the tuner, the coupled margins, the certificate, the
+# stability check and the uncertainty sets. Add a module here once its public functions have
+# the sections (None: its __all__, else every public function defined in it).
 API = {
     "fracjoint.sim.core": None,  # its __all__
     "fracjoint.derive.methods": ("register", "unregister", "register_c_kind",
@@ -33,6 +33,8 @@ API = {
     "fracjoint.sim.analysis.tune": (),
     "fracjoint.sim.analysis.margins": (),
     "fracjoint.sim.analysis.certify": (),
+    "fracjoint.sim.analysis.stability": (),
+    "fracjoint.sim.analysis.uncertainty": (),
 }
 
 

@@ -66,7 +66,21 @@ class LinearLoop:
 
 
 def linear_loop(scenario: Scenario, pose: np.ndarray | None = None) -> LinearLoop:
-    """θ for a scenario about ``pose`` (default: the trajectory's start pose)."""
+    """θ for a scenario about ``pose`` (default: the trajectory's start pose).
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The model, the controller's parameters and its orders.
+    pose : ndarray or None
+        The link angles q* (rad, length n) of the operating point; None: the reference at
+        t = 0.
+
+    Returns
+    -------
+    LinearLoop
+        The structure and θ.
+    """
     model, ctrl = scenario.model, scenario.controller
     if pose is None:
         pose = scenario.reference([0.0]).q[0]
@@ -85,7 +99,18 @@ def evaluators(structure: layout.Structure) -> dict[str, ca.Function]:
     """``delta``, ``delta_joint``, ``loop`` and ``both`` (Δ and the loop gains in one pass
     over their shared terms) of a structure, as Functions of (w, θ): compiled C where a
     compiler exists (the CasADi expressions through its code generator, content-hashed in
-    the build cache), else the CasADi virtual machine; made once per process."""
+    the build cache), else the CasADi virtual machine; made once per process.
+
+    Parameters
+    ----------
+    structure : Structure
+        The chain (:class:`fracjoint.derive.layout.Structure`).
+
+    Returns
+    -------
+    dict of str to casadi.Function
+        The four Functions by name, each returning (re, im).
+    """
     with _lock:
         if structure not in _evaluators:
             fs = dict(loop_functions(structure))
@@ -104,7 +129,22 @@ def evaluators(structure: layout.Structure) -> dict[str, ca.Function]:
 
 
 def mapped(structure: layout.Structure, name: str, size: int) -> ca.Function:
-    """:func:`evaluators` ``[name]`` mapped over ``size`` frequencies (kept per size)."""
+    """:func:`evaluators` ``[name]`` mapped over ``size`` frequencies (kept per size).
+
+    Parameters
+    ----------
+    structure : Structure
+        The chain.
+    name : str
+        ``"delta"``, ``"delta_joint"``, ``"loop"`` or ``"both"``.
+    size : int
+        The number of frequencies per call.
+
+    Returns
+    -------
+    casadi.Function
+        The Function of (w as a 1 x size row, θ).
+    """
     evaluators(structure)
     kept = _evaluators[structure]["mapped"]
     f = kept.get((name, size))
@@ -116,7 +156,23 @@ def mapped(structure: layout.Structure, name: str, size: int) -> ca.Function:
 
 
 def frequency_response(loop: LinearLoop, name: str, w: np.ndarray) -> np.ndarray:
-    """Complex values of ``delta`` (shape (N,)) or ``delta_joint``/``loop`` (shape (n, N))."""
+    """Complex values of ``delta`` (shape (N,)) or ``delta_joint``/``loop`` (shape (n, N)).
+
+    Parameters
+    ----------
+    loop : LinearLoop
+        The linearised loop.
+    name : str
+        ``"delta"``, ``"delta_joint"`` or ``"loop"``.
+    w : ndarray
+        The frequencies ω (rad/s), one-dimensional.
+
+    Returns
+    -------
+    ndarray
+        Complex, shape (N,) for ``delta`` (scaled by (1 + ω²)^(-d/2): same zeros and phase),
+        else (n, N).
+    """
     f = mapped(loop.structure, name, w.size)
     re, im = f(w[None, :], loop.theta)
     out = np.asarray(re) + 1j * np.asarray(im)
@@ -136,11 +192,36 @@ class Winding:
 
 
 def frequency_grid(points: int = POINTS) -> np.ndarray:
+    """Log-spaced frequencies from W_MIN to W_MAX.
+
+    Parameters
+    ----------
+    points : int
+        The number of frequencies.
+
+    Returns
+    -------
+    ndarray
+        ω (rad/s), increasing.
+    """
     return np.logspace(math.log10(W_MIN), math.log10(W_MAX), points)
 
 
 def winding(values: np.ndarray, degree: float) -> np.ndarray:
-    """Z = d/2 - Δarg/π from Δ(jω) from W_MIN to W_MAX (frequencies along the last axis)."""
+    """Z = d/2 - Δarg/π from Δ(jω) from W_MIN to W_MAX (frequencies along the last axis).
+
+    Parameters
+    ----------
+    values : ndarray
+        Δ(jω) on an increasing grid from W_MIN to W_MAX, frequencies along the last axis.
+    degree : float
+        d, the degree of Δ's leading term (n (5 + λ1 + λ2) for the MIMO Δ).
+
+    Returns
+    -------
+    ndarray
+        Z (an integer up to numerical error), one per leading index of ``values``.
+    """
     phase = np.unwrap(np.angle(values), axis=-1)
     # beyond the grid the leading term takes over: arg -> degree π/2 (mod 2π)
     tail = np.angle(np.exp(1j * (degree * np.pi / 2 - phase[..., -1])))
@@ -151,6 +232,18 @@ def winding(values: np.ndarray, degree: float) -> np.ndarray:
 
 
 def count(raw: float) -> Winding:
+    """The winding count ``raw`` rounded to a number of zeros.
+
+    Parameters
+    ----------
+    raw : float
+        Z before rounding (:func:`winding`).
+
+    Returns
+    -------
+    Winding
+        The rounded count, with ``raw`` kept.
+    """
     return Winding(unstable_roots=round(float(raw)), raw=float(raw))
 
 
@@ -160,6 +253,20 @@ def refined_response(loop: LinearLoop, name: str, passes: int = 6
 
     Near the stability boundary a zero sits close to the axis and the phase turns by almost
     π within a narrow band; unrefined, the unwrap could take the turn the wrong way.
+
+    Parameters
+    ----------
+    loop : LinearLoop
+        The linearised loop.
+    name : str
+        ``"delta"`` or ``"delta_joint"`` (:func:`frequency_response`).
+    passes : int
+        The most refinement passes.
+
+    Returns
+    -------
+    tuple of ndarray
+        (ω in rad/s, increasing; the values along the last axis).
     """
     w = frequency_grid(WINDING_POINTS)
     values = frequency_response(loop, name, w)
@@ -178,20 +285,55 @@ def refined_response(loop: LinearLoop, name: str, passes: int = 6
 
 
 def mimo_zeros(loop: LinearLoop) -> Winding:
-    """The MIMO Δ's zero count in Re s >= 0, on an adaptively refined grid."""
+    """The MIMO Δ's zero count in Re s >= 0, on an adaptively refined grid.
+
+    Parameters
+    ----------
+    loop : LinearLoop
+        The linearised loop.
+
+    Returns
+    -------
+    Winding
+        The zeros of the MIMO Δ in Re s >= 0.
+    """
     lam1, lam2 = loop.lambdas
     return count(winding(refined_response(loop, "delta")[1], loop.n * (5 + lam1 + lam2)))
 
 
 def argument_principle(loop: LinearLoop) -> tuple[Winding, list[Winding]]:
-    """(MIMO, [per joint]) zero counts in Re s >= 0, on adaptively refined grids."""
+    """(MIMO, [per joint]) zero counts in Re s >= 0, on adaptively refined grids.
+
+    Parameters
+    ----------
+    loop : LinearLoop
+        The linearised loop.
+
+    Returns
+    -------
+    tuple of (Winding, list of Winding)
+        The MIMO count and one count per joint's decoupled Δ_j.
+    """
     lam1, lam2 = loop.lambdas
     joints = winding(refined_response(loop, "delta_joint")[1], 5 + lam1 + lam2)
     return mimo_zeros(loop), [count(z) for z in joints]
 
 
 def margins(loop: LinearLoop) -> list[dict]:
-    """Per joint: crossover frequency and phase margin of the decoupled loop gain."""
+    """Per joint: crossover frequency and phase margin of the decoupled loop gain.
+
+    Parameters
+    ----------
+    loop : LinearLoop
+        The linearised loop.
+
+    Returns
+    -------
+    list of dict
+        One per joint: ``phase_margin_deg`` (degrees, wrapped to [-180, 180)) and
+        ``crossover_rad_s`` at the crossover with the smallest margin (None without a
+        crossover on the grid), and ``crossovers``, their number.
+    """
     from scipy.optimize import brentq  # SciPy loads in a second: only where it is needed
 
     w = frequency_grid()
@@ -221,7 +363,23 @@ def _loop_at(loop: LinearLoop, w: float) -> np.ndarray:
 
 
 def commensurate(lam1: float, lam2: float, max_den: int = 20) -> int | None:
-    """The common denominator m of the orders, if both are p/m with small m."""
+    """The common denominator m of the orders, if both are p/m with small m.
+
+    Parameters
+    ----------
+    lam1 : float
+        The outer order λ1.
+    lam2 : float
+        The inner order λ2.
+    max_den : int
+        The largest denominator tried for each order.
+
+    Returns
+    -------
+    int or None
+        The least common multiple of the two denominators, None when an order is not p/m
+        with m <= ``max_den`` (to 1e-12).
+    """
     fracs = [Fraction(x).limit_denominator(max_den) for x in (lam1, lam2)]
     if any(abs(float(f) - x) > 1e-12 for f, x in zip(fracs, (lam1, lam2), strict=True)):
         return None
@@ -229,7 +387,24 @@ def commensurate(lam1: float, lam2: float, max_den: int = 20) -> int | None:
 
 
 def matignon(loop: LinearLoop, mimo: bool = True, max_degree: int = 200) -> dict | None:
-    """Matignon's condition for commensurate orders, or None when they are not."""
+    """Matignon's condition for commensurate orders, or None when they are not.
+
+    Parameters
+    ----------
+    loop : LinearLoop
+        The linearised loop.
+    mimo : bool
+        Test the MIMO polynomial (else one polynomial per joint's decoupled Δ_j).
+    max_degree : int
+        Polynomials of higher degree in w are skipped.
+
+    Returns
+    -------
+    dict or None
+        ``m`` and ``results``: per polynomial its ``degree`` and either ``skipped`` or ``m``,
+        ``unstable_roots``, ``min_abs_arg_w``, ``bound`` (π/(2m)) and ``stable``; None when
+        the orders are not commensurate (:func:`commensurate`).
+    """
     lam1, lam2 = loop.lambdas
     m = commensurate(lam1, lam2)
     if m is None:
@@ -290,7 +465,22 @@ SCAN = (0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0)  # relative changes tried before b
 
 
 def roots_after_scaling(loop: LinearLoop, indices: list[int], t: float) -> int:
-    """Zeros of the MIMO Δ in Re s >= 0 with θ[indices] scaled by (1 + t)."""
+    """Zeros of the MIMO Δ in Re s >= 0 with θ[indices] scaled by (1 + t).
+
+    Parameters
+    ----------
+    loop : LinearLoop
+        The linearised loop.
+    indices : list of int
+        Positions in θ to scale.
+    t : float
+        The relative change (t = 0.1: 10% more).
+
+    Returns
+    -------
+    int
+        The zero count of the scaled loop's MIMO Δ.
+    """
     th = loop.theta.copy()
     th[indices] *= 1 + t
     return mimo_zeros(LinearLoop(loop.structure, th)).unstable_roots
@@ -301,6 +491,18 @@ def boundary_distance(loop: LinearLoop, indices: list[int]) -> float | None:
 
     Signed (the nearer direction wins); None when no change within -99% .. +1000% does.
     Found by scanning :data:`SCAN` each way and bisecting to 1e-9.
+
+    Parameters
+    ----------
+    loop : LinearLoop
+        The linearised loop.
+    indices : list of int
+        Positions in θ scaled together (:func:`voltage_gain_indices`: the voltage gain).
+
+    Returns
+    -------
+    float or None
+        The relative change t (θ[indices] times 1 + t), or None.
     """
     base = roots_after_scaling(loop, indices, 0.0)
     best = None
@@ -334,6 +536,26 @@ def check(scenario: Scenario, pose: np.ndarray | None = None, digital: bool = Fa
     hold, ``delay_steps``, the scenario's operator), where ``stable`` is the digital verdict
     and ``slowest_rate_hz`` the lowest controller rate that keeps the ``floors``.
     ``decoupled`` holds each joint's loop taken alone (its own inertia, the others frozen).
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The scenario.
+    pose : ndarray or None
+        The operating pose q* (rad, length n); None: the reference at t = 0.
+    digital : bool
+        Judge the digital loop as it runs (else the continuous one).
+    floors : Floors or None
+        The margin floors; None: the scenario's ``[robust]`` table
+        (:func:`~.margins.scenario_floors`).
+
+    Returns
+    -------
+    dict
+        ``stable``, ``unstable_zeros``, ``pose``, ``orders``, ``analysis``, ``mimo``,
+        ``margins`` (None when unstable), ``floors``, ``shortfalls``, ``decoupled``,
+        ``paper_lemma``; with ``digital`` also ``slowest_rate_hz``; ``matignon`` where the
+        orders are commensurate.
     """
     loop = linear_loop(scenario, pose)
     mimo, joints = argument_principle(loop)
@@ -375,7 +597,18 @@ def check(scenario: Scenario, pose: np.ndarray | None = None, digital: bool = Fa
 
 
 def voltage_gain_indices(structure: layout.Structure | int) -> list[int]:
-    """Where Kp and Ki of every joint sit in θ (scaling them together scales C(s))."""
+    """Where Kp and Ki of every joint sit in θ (scaling them together scales C(s)).
+
+    Parameters
+    ----------
+    structure : Structure or int
+        The chain, or its number of links (planar).
+
+    Returns
+    -------
+    list of int
+        The positions in θ: Kp of joints 1..n, then Ki of joints 1..n.
+    """
     s = layout.as_structure(structure)
     start, k = layout.loop_params(s).offset("k"), layout.controller_params(s.n)
     return [start + k.index(name, j) for name in ("Kp", "Ki") for j in range(s.n)]
@@ -386,6 +619,16 @@ def paper_lemma(scenario: Scenario) -> dict:
 
     For K1 > 0, arg(-1/K1) = π, so it reads -π > λπ/2: false for every positive gain and
     order; the printed condition cannot certify any design (docs/design.md).
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Its λ1 and the smallest K1.
+
+    Returns
+    -------
+    dict
+        ``condition``, ``lhs``, ``rhs``, ``satisfied`` and ``note``.
     """
     ctrl = scenario.controller
     lam1 = ctrl.orders[0]

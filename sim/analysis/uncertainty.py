@@ -36,7 +36,18 @@ def two_level(dim: int) -> np.ndarray:
     dim, at least 16) and the all-minus row. Every range sits at each end in half the rows and
     every pair of ranges meets each of its four corners equally often (Plackett and Burman's
     two-level screening design); all-plus and all-minus are among the rows. 7 ranges: 17
-    corners of 128, 49 ranges: 65 of 2^49."""
+    corners of 128, 49 ranges: 65 of 2^49.
+
+    Parameters
+    ----------
+    dim : int
+        The number of ranges.
+
+    Returns
+    -------
+    ndarray
+        Integer rows of ±1, shape (rows, dim).
+    """
     if 2 ** dim <= MAX_CORNERS:
         return np.array(list(itertools.product((-1, 1), repeat=dim)), dtype=int)
     m = MAX_CORNERS
@@ -120,7 +131,25 @@ class Box:
 
 
 def parse_range(text: str, source: str) -> Range:
-    """``KEY[+KEY...]=LO:HI`` with scenario keys and finite LO < HI."""
+    """``KEY[+KEY...]=LO:HI`` with scenario keys and finite LO < HI.
+
+    Parameters
+    ----------
+    text : str
+        ``KEY[+KEY...]=LO:HI``; the keys are scenario keys, not ``robust.*``.
+    source : str
+        Where the text came from, for the error.
+
+    Returns
+    -------
+    Range
+        The keys and bounds.
+
+    Raises
+    ------
+    InputError
+        On an unknown key, a missing ``=`` or bounds that are not finite with LO < HI.
+    """
     key, sep, spec = text.partition("=")
     keys = tuple(k.strip() for k in key.split("+") if k.strip())
     bad = [k for k in keys if k not in KEYS or k.startswith("robust.")]
@@ -138,7 +167,27 @@ def parse_range(text: str, source: str) -> Range:
 
 def make_box(texts: Iterable[str], source: str, scenario: Scenario) -> Box:
     """A box from ``KEY=LO:HI`` texts, checked by building the scenario at its corners
-    (:meth:`Box.corners`)."""
+    (:meth:`Box.corners`).
+
+    Parameters
+    ----------
+    texts : iterable of str
+        One ``KEY[+KEY...]=LO:HI`` range each (:func:`parse_range`).
+    source : str
+        Where the texts came from, for errors.
+    scenario : Scenario
+        The scenario the corners are checked on.
+
+    Returns
+    -------
+    Box
+        The box, one range per text in order.
+
+    Raises
+    ------
+    InputError
+        On a bad range, no ranges, a key in two ranges or a corner the scenario rejects.
+    """
     box = Box(tuple(parse_range(t, source) for t in texts))
     if not box.ranges:
         raise InputError(source, "robust.box", "at least one range KEY=LO:HI")
@@ -151,6 +200,19 @@ def make_box(texts: Iterable[str], source: str, scenario: Scenario) -> Box:
 
 
 def trajectory_poses(scenario: Scenario, count: int) -> np.ndarray:
-    """``count`` frozen poses q_d(t) evenly spaced in time over one period (rows)."""
+    """``count`` frozen poses q_d(t) evenly spaced in time over one period (rows).
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Its reference trajectory and period.
+    count : int
+        The number of poses, at t = k T/count for k = 0 .. count - 1.
+
+    Returns
+    -------
+    ndarray
+        The reference link angles q_d (rad), shape (count, n).
+    """
     t = np.arange(count) * scenario.trajectory.period / count
     return scenario.reference(t).q
