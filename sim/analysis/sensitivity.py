@@ -37,7 +37,20 @@ from .stability import (
 @lru_cache(maxsize=16)
 def crossover_margin(structure: Structure | int, joint: int) -> ca.Function:
     """``(u0, theta) -> [crossover_rad_s, phase_margin_deg]``: Newton on ln|L_j(j e^u)| = 0
-    from u0, then PM = arg(-L_j) in (-180°, 180°]; differentiable through the rootfinder."""
+    from u0, then PM = arg(-L_j) in (-180°, 180°]; differentiable through the rootfinder.
+
+    Parameters
+    ----------
+    structure : Structure or int
+        The chain, or its number of links (planar).
+    joint : int
+        The joint, from 0.
+
+    Returns
+    -------
+    casadi.Function
+        ``(u0, theta) -> margins``: the crossover ω_c (rad/s) and the phase margin (degrees).
+    """
     L = loop_functions(structure)["loop"]
     u, theta = ca.SX.sym("u"), ca.SX.sym("theta", L.size1_in(1))
     re, im = L(ca.exp(u), theta)
@@ -53,7 +66,21 @@ def crossover_margin(structure: Structure | int, joint: int) -> ca.Function:
 
 def margin_functions(structure: Structure | int, joint: int) -> ca.Function:
     """``(u0, theta) -> (margins, jacobian)``: :func:`crossover_margin` and its derivative
-    with respect to every entry of θ."""
+    with respect to every entry of θ.
+
+    Parameters
+    ----------
+    structure : Structure or int
+        The chain, or its number of links (planar).
+    joint : int
+        The joint, from 0.
+
+    Returns
+    -------
+    casadi.Function
+        ``(u0, theta) -> (margins, jacobian)``: [ω_c (rad/s), PM (degrees)] and their 2 x len θ
+        Jacobian.
+    """
     u0, th = ca.MX.sym("u0"), ca.MX.sym("theta", crossover_margin(structure, joint).size1_in(1))
     out = crossover_margin(structure, joint)(u0, th)
     return ca.Function("margins", [u0, th], [out, ca.jacobian(out, th)], ["u0", "theta"],
@@ -61,7 +88,25 @@ def margin_functions(structure: Structure | int, joint: int) -> ca.Function:
 
 
 def sensitivity(scenario: Scenario, pose: np.ndarray | None = None) -> dict:
-    """Margins, their derivatives and the distances to the boundary (JSON report)."""
+    """Margins, their derivatives and the distances to the boundary (JSON report).
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The scenario.
+    pose : ndarray or None
+        The operating pose q* (rad, length n); None: the reference at t = 0.
+
+    Returns
+    -------
+    dict
+        ``stable`` (the MIMO verdict), ``joints`` (per joint ``crossover_rad_s``,
+        ``phase_margin_deg``, ``d_crossover`` and ``d_phase_margin`` by parameter name; only
+        ``crossover_rad_s`` = None without a crossover), ``weakest_joint`` (from 1, None
+        without a crossover), ``ranked`` (the weakest joint's parameters by
+        |θ ∂PM/∂θ|, with their ``boundary_distance``) and ``boundary`` (per parameter whose
+        distance Newton made exact: ``omega_rad_s`` and ``d_distance``).
+    """
     loop = linear_loop(scenario, pose)
     names = layout.loop_params(loop.structure).names()
     joints = []
@@ -105,7 +150,21 @@ def sensitivity(scenario: Scenario, pose: np.ndarray | None = None) -> dict:
 
 
 def boundary_distances(loop: LinearLoop, names: list[str]) -> dict[str, float | None]:
-    """Per parameter: the relative change (signed, nearest) that changes the MIMO verdict."""
+    """Per parameter: the relative change (signed, nearest) that changes the MIMO verdict.
+
+    Parameters
+    ----------
+    loop : LinearLoop
+        The linearised loop.
+    names : list of str
+        The names of θ's entries, in order (:func:`fracjoint.derive.layout.loop_params`).
+
+    Returns
+    -------
+    dict of str to float or None
+        Per name the signed relative change (:func:`~.stability.boundary_distance`); None
+        where the parameter is zero or no change within -99% .. +1000% reaches the boundary.
+    """
     return {name: boundary_distance(loop, [i]) if loop.theta[i] != 0 else None
             for i, name in enumerate(names)}
 
@@ -118,6 +177,22 @@ def boundary_function(structure: Structure | int, i: int, crossing_at_zero: bool
     one equation Re Δ(0) = 0 in t. The implicit-function theorem (CasADi differentiating
     through the rootfinder) gives the derivative of the distance t with respect to every
     parameter.
+
+    Parameters
+    ----------
+    structure : Structure or int
+        The chain, or its number of links (planar).
+    i : int
+        The position of the parameter in θ.
+    crossing_at_zero : bool
+        Solve for a real zero crossing at s = 0 (one unknown, t) instead of a pair crossing
+        at jω (two unknowns, ln ω and t).
+
+    Returns
+    -------
+    casadi.Function
+        ``(z0, theta) -> (t, omega, dt_dtheta)``: z0 the initial guess ([t] or [ln ω, t]);
+        the distance t, ω (rad/s; 0 at s = 0) and the 1 x len θ gradient of t.
     """
     delta = loop_functions(structure)["delta"]
     size = delta.size1_in(1)
@@ -147,7 +222,23 @@ def boundary_function(structure: Structure | int, i: int, crossing_at_zero: bool
 
 
 def refine_boundary(loop: LinearLoop, i: int, t_guess: float) -> dict | None:
-    """Exact boundary distance along θ_i near ``t_guess``, with its gradient."""
+    """Exact boundary distance along θ_i near ``t_guess``, with its gradient.
+
+    Parameters
+    ----------
+    loop : LinearLoop
+        The linearised loop.
+    i : int
+        The position of the parameter in θ.
+    t_guess : float
+        The relative change found by bisection (:func:`boundary_distances`).
+
+    Returns
+    -------
+    dict or None
+        ``t``, ``omega`` (rad/s) and ``gradient`` (ndarray, ∂t/∂θ); None when Newton fails or
+        lands more than 0.1% (relative) from ``t_guess``.
+    """
     th_b = loop.theta.copy()
     th_b[i] *= 1 + t_guess
     th_off = loop.theta.copy()
@@ -170,7 +261,20 @@ def refine_boundary(loop: LinearLoop, i: int, t_guess: float) -> dict | None:
 
 
 def sensitivity_table(report: dict, rows: int = 15) -> str:
-    """The ranked table (weakest joint) as Markdown."""
+    """The ranked table (weakest joint) as Markdown.
+
+    Parameters
+    ----------
+    report : dict
+        A result of :func:`sensitivity`.
+    rows : int
+        The most parameters shown.
+
+    Returns
+    -------
+    str
+        The Markdown, ending in a newline.
+    """
     lines = [f"Joint {report['weakest_joint']} (smallest decoupled phase margin: the joint's "
              "loop taken alone). PM change per relative change of a parameter, θ ∂PM/∂θ; the "
              "relative change of that parameter alone that reaches the MIMO stability "

@@ -40,7 +40,19 @@ WRITE_EVERY_S = 2.0
 
 
 def definition(study: Study) -> dict:
-    """What makes two studies the same (stored with the table, compared on resume)."""
+    """What makes two studies the same (stored with the table, compared on resume).
+
+    Parameters
+    ----------
+    study : Study
+        The study.
+
+    Returns
+    -------
+    dict
+        ``scenario`` (the merged table, as JSON gives it back), ``distributions``, ``seed``,
+        ``linear_only`` and ``backend``.
+    """
     return {"scenario": _plain(study.scenario.table),
             "distributions": [d.to_json() for d in study.distributions],
             "seed": study.seed, "linear_only": study.linear_only, "backend": "compiled"}
@@ -52,6 +64,19 @@ def _plain(obj):
 
 
 def columns(study: Study) -> list[str]:
+    """The table's columns in order: index, seed, the sampled values, the linear verdict's
+    columns and, unless linear only, the run's metrics.
+
+    Parameters
+    ----------
+    study : Study
+        The study.
+
+    Returns
+    -------
+    list of str
+        The column names.
+    """
     return ["index", "seed", *(d.label for d in study.distributions), *LINEAR_COLUMNS,
             *(() if study.linear_only else SIM_COLUMNS)]
 
@@ -66,7 +91,23 @@ def _schema(study: Study):
 
 
 def read_table(path: Path) -> tuple[dict[str, np.ndarray], dict]:
-    """The columns of a study table and its stored definition."""
+    """The columns of a study table and its stored definition.
+
+    Parameters
+    ----------
+    path : Path
+        The ``samples.parquet`` file.
+
+    Returns
+    -------
+    tuple of (dict of str to ndarray, dict)
+        The columns by name and the definition stored in the metadata (:func:`definition`).
+
+    Raises
+    ------
+    InputError
+        When the file is not a table written by ``fracjoint montecarlo``.
+    """
     pq = require("pyarrow.parquet", "dask")
     try:
         table = pq.read_table(path)
@@ -78,7 +119,17 @@ def read_table(path: Path) -> tuple[dict[str, np.ndarray], dict]:
 
 
 def write_table(path: Path, study: Study, rows: dict[int, dict]) -> None:
-    """All finished rows, sorted by index, atomically."""
+    """All finished rows, sorted by index, atomically.
+
+    Parameters
+    ----------
+    path : Path
+        The table's file.
+    study : Study
+        The study (its columns, and its definition for the metadata).
+    rows : dict of int to dict
+        The finished rows by sample index, each holding every column.
+    """
     pa = require("pyarrow", "dask")
     pq = require("pyarrow.parquet", "dask")
     schema = _schema(study)
@@ -112,7 +163,42 @@ def _item(v):
 def run_study(study: Study, samples: int, out: Path, resume: bool = False,
               scheduler: str | None = None, workers: int | None = None, progress: bool = True,
               say: Callable[[str], None] | None = None) -> dict:
-    """Evaluate the missing samples, write the table, ``summary.json`` and the figures."""
+    """Evaluate the missing samples, write the table, ``summary.json`` and the figures.
+
+    Parameters
+    ----------
+    study : Study
+        The study: scenario, distributions, seed, whether linear only.
+    samples : int
+        The number of samples (indices 0 .. samples - 1).
+    out : Path
+        The output folder (``samples.parquet``, ``summary.json``, the figures).
+    resume : bool
+        Continue the study already in ``out`` (else a table there is an error).
+    scheduler : str or None
+        A Dask scheduler address; None: ``$FRACJOINT_SCHEDULER`` if set, else local
+        processes ("": local processes).
+    workers : int or None
+        Local worker processes; None: the batch layer's default.
+    progress : bool
+        Show progress bars.
+    say : callable or None
+        Called with a line of text at each stage; None: quiet.
+
+    Returns
+    -------
+    dict
+        The summary written to ``summary.json``
+        (:func:`~fracjoint.sim.analysis.montecarlo.summarize`, plus ``seed``,
+        ``distributions``, ``linear_only``, ``scenario``, ``computed``, ``resumed``,
+        ``figures`` and ``wall_s``, seconds).
+
+    Raises
+    ------
+    InputError
+        When ``out`` holds a study and ``resume`` is False, or the study there differs or
+        holds more than ``samples`` samples.
+    """
     say = say or (lambda text: None)
     out = Path(out)
     path = out / TABLE
@@ -181,7 +267,22 @@ def _slug(label: str) -> str:
 
 def plot_study(cols: dict[str, np.ndarray], study: Study, out: Path) -> list[str]:
     """``histograms.png`` and one scatter per sampled key (e_max, or the phase margin for a
-    linear-only study, against the key); returns the file names."""
+    linear-only study, against the key); returns the file names.
+
+    Parameters
+    ----------
+    cols : dict of str to ndarray
+        The table's columns (:func:`read_table`).
+    study : Study
+        The study (its distributions, whether linear only).
+    out : Path
+        The folder the figures are written to.
+
+    Returns
+    -------
+    list of str
+        The file names written, ``histograms.png`` first.
+    """
     import matplotlib  # deferred: matplotlib loads in a second
 
     matplotlib.use("Agg")
@@ -236,7 +337,18 @@ def plot_study(cols: dict[str, np.ndarray], study: Study, out: Path) -> list[str
 
 
 def summary_table(summary: dict) -> str:
-    """The summary as a Markdown table (README, terminal)."""
+    """The summary as a Markdown table (README, terminal).
+
+    Parameters
+    ----------
+    summary : dict
+        A result of :func:`run_study` (or of ``summarize``).
+
+    Returns
+    -------
+    str
+        The Markdown, ending in a newline.
+    """
     def pct(p: dict | None) -> str:
         if p is None:
             return "n/a"
