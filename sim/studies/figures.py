@@ -37,7 +37,22 @@ def _mark_divergence(ax, res: SimResult, x, y) -> None:
 
 
 def paper_figures(cases: Sequence[tuple[str, Sequence[SimResult]]], out: Path) -> list[Path]:
-    """Write Figs 2-6; ``cases`` is [(column title, [results compared in it]), ...]."""
+    """Write Figs 2-6; ``cases`` is [(column title, [results compared in it]), ...].
+
+    Parameters
+    ----------
+    cases : sequence of (str, sequence of SimResult)
+        One column each: its title and the runs drawn in it (kinds ``"fractional"`` and
+        ``"integer"``). The task-space figure draws the first scenario's circle (the
+        trajectory must be a :class:`~fracjoint.derive.kinematics.Circle`).
+    out : Path
+        The folder the figures are written to.
+
+    Returns
+    -------
+    list of Path
+        The five files written (:data:`FIGURES`), sorted.
+    """
     n = cases[0][1][0].scenario.model.n
     cols = len(cases)
     written = []

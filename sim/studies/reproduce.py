@@ -28,7 +28,20 @@ UNITS = {"t_end": "s", "e_rms": "rad", "e_max": "rad", "e_final": "rad", "task_m
 
 
 def case_values(factor: float, kind: str) -> dict:
-    """The scenario keys of one case: the controller kind and the estimate factors."""
+    """The scenario keys of one case: the controller kind and the estimate factors.
+
+    Parameters
+    ----------
+    factor : float
+        The estimate factor of Jm, Bm and K (km stays exact).
+    kind : str
+        The controller kind, ``"fractional"`` or ``"integer"``.
+
+    Returns
+    -------
+    dict
+        Scenario keys and values (:meth:`~fracjoint.sim.core.scenario.Scenario.updated`).
+    """
     return {"controller.kind": kind, "controller.estimates.km": 1.0,
             **{f"controller.estimates.{p}": factor for p in ("Jm", "Bm", "K")}}
 
@@ -38,6 +51,28 @@ def reproduce(out: Path, scenario: Scenario, backend: str = DEFAULT_BACKEND,
     """Run the study, write figures, ``metrics.json`` and ``report.md``; return the metrics.
 
     ``label`` names the scenario in the report and the metrics.
+
+    Parameters
+    ----------
+    out : Path
+        The output folder.
+    scenario : Scenario
+        A planar model tracking a circle; each case is applied to it.
+    backend : str
+        The simulation backend, ``"casadi"`` or ``"compiled"``.
+    label : str
+        The scenario's name in the report and the metrics.
+
+    Returns
+    -------
+    dict
+        ``scenario``, ``operator``, ``backend``, ``cases`` (per case its title, factor and
+        each controller kind's metrics) and ``wall_s`` (s), as in ``metrics.json``.
+
+    Raises
+    ------
+    InputError
+        When the model is not planar or the trajectory not a circle.
     """
     if scenario.model.structure.kind != "planar" or not isinstance(scenario.trajectory, Circle):
         raise InputError(scenario.source, "trajectory", "a planar model tracking a circle "
@@ -63,7 +98,21 @@ def reproduce(out: Path, scenario: Scenario, backend: str = DEFAULT_BACKEND,
 
 
 def verdict(frac: SimResult, integer: SimResult) -> tuple[str | None, str]:
-    """Which controller tracks better (None: neither finished) and a sentence saying why."""
+    """Which controller tracks better (None: neither finished) and a sentence saying why.
+
+    Parameters
+    ----------
+    frac : SimResult
+        The fractional controller's run.
+    integer : SimResult
+        The integer controller's run of the same case.
+
+    Returns
+    -------
+    tuple of (str or None, str)
+        ``"fractional"`` or ``"integer"`` (the one that finished where the other diverged,
+        else the lower e_rms), or None when both diverge; and the sentence.
+    """
     mf, mi = frac.metrics, integer.metrics
     if mf["diverged"] and mi["diverged"]:
         return None, "both controllers diverge, so neither tracks"
@@ -84,7 +133,22 @@ def verdict(frac: SimResult, integer: SimResult) -> tuple[str | None, str]:
 
 
 def report(grouped, metrics: dict, figures: list[str]) -> str:
-    """The Markdown report: metrics table, a verdict per case and the figures."""
+    """The Markdown report: metrics table, a verdict per case and the figures.
+
+    Parameters
+    ----------
+    grouped : list of tuple
+        (case title, (fractional run, integer run)) per case, in that order within a case.
+    metrics : dict
+        The metrics (:func:`reproduce`).
+    figures : list of str
+        The figures' file names, linked in the report.
+
+    Returns
+    -------
+    str
+        The Markdown, ending in a newline.
+    """
     lines = ["# Reproduction: fractional against integer order", "",
              f"Scenario `{metrics['scenario']}`, operator `{metrics['operator']}`, backend "
              f"`{metrics['backend']}`; the integer controller has λ1 = λ2 = 1 and the same "
@@ -104,6 +168,18 @@ def report(grouped, metrics: dict, figures: list[str]) -> str:
 
 
 def metrics_table(metrics: dict) -> str:
+    """The metrics as a Markdown table: one row per case and controller, units in the head.
+
+    Parameters
+    ----------
+    metrics : dict
+        The metrics (:func:`reproduce`), with both kinds in every case.
+
+    Returns
+    -------
+    str
+        The Markdown table, without a final newline.
+    """
     head = "| case | controller | " + " | ".join(
         f"{k} [{UNITS[k]}]" if k in UNITS else k for k in TABLE_KEYS) + " |"
     rows = [head, "|---|---|" + "---:|" * len(TABLE_KEYS)]
