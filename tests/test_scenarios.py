@@ -134,12 +134,14 @@ def test_estimates_per_joint_set_the_controllers_values_joint_by_joint():
         load_scenario(overrides=["controller.estimates.K=[0.5, 2.0, 1.0]"])
 
 
-def test_on_plant_keeps_the_controllers_values_on_another_robot(tmp_path):
+def test_on_plant_keeps_the_controllers_values_on_another_robot(tmp_path, monkeypatch):
     design = load_scenario(overrides=["model.scale.K=0.5", "controller.estimates.Jm=[0.5, 2]"])
     text = (ROOT / "derive" / "models" / "two_link_paper.toml").read_text()
     robot = tmp_path / "robot.toml"
     robot.write_text(text.replace("K     = [1000.0, 1000.0]", "K     = [800.0, 1250.0]"))
     moved = design.on_plant(robot)
+    monkeypatch.chdir(tmp_path)
+    assert list(design.on_plant("robot.toml").model.K) == [800.0, 1250.0]  # relative: to cwd
     assert list(moved.model.K) == [800.0, 1250.0]  # the robot, unscaled
     hat = [layout.controller_params(2).split(controller_parameters(sc)) for sc in (design, moved)]
     for key in ("Jm_hat", "Bm_hat", "K_hat", "km_hat", "Kp", "Ki", "K1"):

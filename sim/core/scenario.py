@@ -175,15 +175,16 @@ class Scenario:
         """The same controller on another robot: ``model_file`` (unscaled) is the plant, and
         the controller keeps its gains and its actuator values ĥ, so its estimates become ĥ
         over the new plant's values (how a design meets the robot it runs on)."""
-        robot = _resolve_model(str(model_file), self.source, self.base)
+        path = Path(model_file)
+        name = str(path.resolve()) if path.is_file() else str(path)  # else a packaged name
+        robot = _resolve_model(name, self.source, self.base)
         if robot.n != self.model.n:
             raise InputError(str(model_file), "actuators", f"{self.model.n} joints, as the "
                              f"design's model", robot.n)
         estimates = {f"controller.estimates.{p}": (
             self.controller.estimates[p] * np.asarray(getattr(self.model, p))
             / np.asarray(getattr(robot, p))).tolist() for p in self.controller.estimates}
-        path = Path(model_file)
-        return self.updated({"model.file": str(path.resolve()) if path.is_file() else str(path),
+        return self.updated({"model.file": name,
                              **{f"model.scale.{k}": 1.0 for k in RULES["model.scale"]},
                              **estimates})
 
