@@ -12,9 +12,10 @@ import pytest
 # The documented API so far: the simulation core's exports, the operator registry, the FMU
 # export, the stability region, Monte Carlo, the agreement, the bench, the proof's files,
 # identification, experiments, the tuner, the coupled margins, the certificate, the
-# stability check, the uncertainty sets, the sensitivities, the Monte Carlo study's files
-# and the paper's reproduction and figures. Add a module here once its public functions have
-# the sections (None: its __all__, else every public function defined in it).
+# stability check, the uncertainty sets, the sensitivities, the Monte Carlo study's files,
+# the paper's reproduction and figures, the identification's files and the robust design.
+# Add a module here once its public functions have the sections (None: its __all__, else
+# every public function defined in it).
 API = {
     "fracjoint.sim.core": None,  # its __all__
     "fracjoint.derive.methods": ("register", "unregister", "register_c_kind",
@@ -40,6 +41,8 @@ API = {
     "fracjoint.sim.studies.montecarlo": (),
     "fracjoint.sim.studies.reproduce": (),
     "fracjoint.sim.studies.figures": (),
+    "fracjoint.sim.studies.identify": (),
+    "fracjoint.sim.studies.robust": (),
 }
 
 

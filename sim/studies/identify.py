@@ -20,7 +20,19 @@ ESTIMATED = ("Jm", "Bm", "K", "km")
 
 
 def model_table(model) -> dict:
-    """A model file's table for ``model`` (planar or spatial)."""
+    """A model file's table for ``model`` (planar or spatial).
+
+    Parameters
+    ----------
+    model : Model
+        The model (:class:`fracjoint.derive.model.Model`), e.g. the identified one.
+
+    Returns
+    -------
+    dict
+        ``name``, ``gravity``, ``links`` and ``actuators`` (planar), or ``name``, ``urdf``,
+        ``base``, ``tip``, ``gravity`` and ``actuators`` (spatial): per-joint lists.
+    """
     acts = {k: list(getattr(model, k)) for k in ACTUATOR_KEYS}
     if model.structure.kind == "planar":
         return {"name": model.name, "gravity": model.gravity,
@@ -30,7 +42,22 @@ def model_table(model) -> dict:
 
 
 def uncertainty_table(result: Identification, model_file: str) -> tuple[dict, list[str]]:
-    """A scenario for ``tune`` over the k-sigma box, and ``montecarlo`` lognormal flags."""
+    """A scenario for ``tune`` over the k-sigma box, and ``montecarlo`` lognormal flags.
+
+    Parameters
+    ----------
+    result : Identification
+        The identification: its free parameters and SDs of log p.
+    model_file : str
+        The model file the scenario names (``model.file``).
+
+    Returns
+    -------
+    tuple of (dict, list of str)
+        The scenario table (with ``robust.box``, one ``KEY=LO:HI`` per key with a finite SD
+        among Jm, Bm, K, km, R, L and kb, where any) and the matching ``--lognormal
+        KEY=1:SD`` flags.
+    """
     box, flags = [], []
     for key in dict.fromkeys(p.key for p in result.params):
         sd = max(s for p, s in zip(result.params, result.sd_log, strict=True) if p.key == key)
@@ -49,7 +76,16 @@ FIGURES = ("fit.png", "residuals.png", "intervals.png")
 
 
 def write_outputs(result: Identification, out: Path) -> None:
-    """Write the files and figures to ``out``."""
+    """Write the files and figures to ``out``.
+
+    Parameters
+    ----------
+    result : Identification
+        The identification.
+    out : Path
+        The output folder: ``identified.toml``, ``identify.json``, ``uncertainty.toml``,
+        ``report.md`` and :data:`FIGURES`.
+    """
     write_text(out / "identified.toml", toml_text(
         model_table(result.model), f"identified by fracjoint identify from {result.model.source}"))
     write_json(out / "identify.json", result.to_json())
@@ -66,7 +102,18 @@ def write_outputs(result: Identification, out: Path) -> None:
 
 def report_text(result: Identification) -> str:
     """report.md: the estimates with their intervals, the noise and fit per signal, the
-    warnings, the figures."""
+    warnings, the figures.
+
+    Parameters
+    ----------
+    result : Identification
+        The identification.
+
+    Returns
+    -------
+    str
+        The Markdown, ending in a newline.
+    """
     data = result.to_json()
     lines = ["# Identification", "", f"From {result.model.source}: {len(result.params)} free "
              f"parameters, {result.iterations} IPOPT iterations, {result.wall_s:.1f} s.", "",

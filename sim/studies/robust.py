@@ -54,7 +54,23 @@ METRICS = ("e_max", "e_rms", "u_max", "diverged")
 
 
 def simulate_set(scenario: Scenario, box: Box, points: list[tuple[float, ...]]) -> list[dict]:
-    """Compiled nonlinear runs of ``scenario`` at each point: e_max, e_rms, u_max, diverged."""
+    """Compiled nonlinear runs of ``scenario`` at each point: e_max, e_rms, u_max, diverged.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The scenario (its controller, operator and delay as they are).
+    box : Box
+        The uncertainty set the points belong to.
+    points : list of tuple of float
+        Box points, one value per range.
+
+    Returns
+    -------
+    list of dict
+        Per point, in order: ``point`` (by range label), ``e_max``, ``e_rms`` (rad), ``u_max``
+        (V) and ``diverged``.
+    """
     results = run_batch([scenario.updated(box.assignments(p)) for p in points], "compiled",
                         progress=False)
     return [{"point": box.labelled(p), **{k: r.metrics[k] for k in METRICS}}
@@ -62,10 +78,34 @@ def simulate_set(scenario: Scenario, box: Box, points: list[tuple[float, ...]]) 
 
 
 def worst_e_max(rows: list[dict]) -> float:
+    """The largest e_max over runs, inf when any diverged.
+
+    Parameters
+    ----------
+    rows : list of dict
+        Runs with ``e_max`` and ``diverged`` (:func:`simulate_set`).
+
+    Returns
+    -------
+    float
+        e_max (rad), or inf.
+    """
     return math.inf if any(r["diverged"] for r in rows) else max(r["e_max"] for r in rows)
 
 
 def gains(scenario: Scenario) -> dict:
+    """The controller's gains and orders, as the reports show them.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The scenario.
+
+    Returns
+    -------
+    dict
+        ``Kp``, ``Ki``, ``K1`` (per-joint lists), ``lambda1`` and ``lambda2``.
+    """
     c = scenario.controller
     lam1, lam2 = c.orders
     return {"Kp": c.Kp.tolist(), "Ki": c.Ki.tolist(), "K1": c.K1.tolist(), "lambda1": lam1,
@@ -76,7 +116,23 @@ def grid_search(problem: Problem, budget: int) -> dict:
     """The baseline: a grid over the free parameters with ``budget`` rollouts (each grid
     point costs one per sample point), best feasible point by worst J; gains log-spaced over
     [0.01, 10], orders over [0.3, 1]. Where the budget holds fewer points than a grid of
-    two per parameter (many joints), a Latin hypercube of that many points (seed 0)."""
+    two per parameter (many joints), a Latin hypercube of that many points (seed 0).
+
+    Parameters
+    ----------
+    problem : Problem
+        The robust-design problem (:func:`~fracjoint.sim.analysis.tune.build_problem`): its
+        free parameters, sample points and floors.
+    budget : int
+        The closed-loop rollouts allowed.
+
+    Returns
+    -------
+    dict
+        ``z`` (the decision vector chosen: of the eight points with the lowest finite worst J
+        the first that meets the floors, else the lowest), ``worst_J``, ``points``
+        (evaluated), ``per_axis`` (None for the Latin hypercube) and ``feasible``.
+    """
     design = problem.design
     points = max(1, budget // len(problem.samples))
     lo = np.array([math.log(0.01) if j is not None else 0.3 for _, j in design.entries()])
@@ -111,7 +167,48 @@ def robust_design(scenario: Scenario, box: Box, poses: np.ndarray, floors: Floor
     ``tune.json`` to ``out``; return the JSON report. The margins are the coupled loop's,
     of the digital loop as it runs (``simulation.dt``, ``simulation.delay_steps``) unless
     ``digital`` is False. ``rigorous`` also proves each certified design in ball arithmetic
-    (:func:`fracjoint.sim.studies.proof.prove_design`, into ``out/rigorous_{kind}``)."""
+    (:func:`fracjoint.sim.studies.proof.prove_design`, into ``out/rigorous_{kind}``).
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The nominal scenario: plant, trajectory, operator, the paper's gains and the start.
+    box : Box
+        The uncertainty set.
+    poses : ndarray
+        Frozen poses along the trajectory (rows; :func:`~.uncertainty.trajectory_poses`).
+    floors : Floors
+        The margin floors the certificate must find met.
+    out : Path
+        The output folder.
+    kinds : tuple of str
+        The controllers tuned, of ``"fractional"`` and ``"integer"``.
+    free : tuple of str
+        The free gains and orders; empty: all of
+        :data:`~fracjoint.sim.analysis.tune.FREE_KEYS`.
+    seed : int
+        The seed of the optimiser's random starts.
+    random_starts : int
+        The number of random starts.
+    points : int
+        The fewest grid points of the certificate (box × poses).
+    progress : callable or None
+        Called with a line of text at each stage; None: quiet.
+    digital : bool
+        Margins of the digital loop as it runs (else the continuous loop).
+    figures : bool
+        Write the figures.
+    rigorous : bool
+        Also prove each certified design in ball arithmetic.
+
+    Returns
+    -------
+    dict
+        The report written to ``tune.json``: ``box``, ``poses``, ``floors``, ``analysis``,
+        ``seed``, ``paper`` (the scenario's gains over the set), ``controllers`` (per kind its
+        gains, certificate, simulations, ``worst_e_max``, scenario file, optimiser and grid
+        search), ``figures`` and ``wall_s`` (s).
+    """
     say = progress or (lambda text: None)
     start = time.perf_counter()
     at = box.samples(9)  # the corners and 9 values along each range
@@ -222,6 +319,46 @@ def front(scenario: Scenario, box: Box, poses: np.ndarray, floors: Floors, out: 
     Writes each point's tune to ``out/disk_F`` and ``front.json``, ``front.png`` to ``out``.
     Then, per controller, the max–min design (:func:`max_min_design`) from its highest
     certified point: ``max_disk``.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The nominal scenario (as :func:`robust_design`).
+    box : Box
+        The uncertainty set.
+    poses : ndarray
+        Frozen poses along the trajectory (rows).
+    floors : Floors
+        The other floors, kept at every point; its disk floor only chooses where the figures
+        are written.
+    out : Path
+        The output folder.
+    kinds : tuple of str
+        The controllers tuned.
+    free : tuple of str
+        The free gains and orders; empty: all.
+    seed : int
+        The seed of the optimiser's random starts.
+    random_starts : int
+        The number of random starts.
+    points : int
+        The fewest grid points of each certificate.
+    progress : callable or None
+        Called with a line of text at each stage; None: quiet.
+    digital : bool
+        Margins of the digital loop as it runs (else the continuous loop).
+    series : tuple of float
+        The disk-margin floors tried first, in order.
+    step : float
+        The increase of each further floor (continued while one controller certifies and the
+        floor stays below 2).
+
+    Returns
+    -------
+    dict
+        As written to ``front.json``: ``floors`` (tried), ``complete``, ``analysis``,
+        ``other_floors``, ``controllers`` (per kind one row per floor), ``max_disk`` (per kind
+        with a certified point, :func:`max_min_design`), ``answer`` and ``wall_s`` (s).
     """
     say = progress or (lambda text: None)
     start = time.perf_counter()
@@ -278,7 +415,36 @@ def max_min_design(start: Scenario, box: Box, poses: np.ndarray, floors: Floors,
     floors kept: :func:`~..analysis.tune.max_disk` from ``start``, certified with a disk
     floor at, or else 5, 10 or 20% below, the smallest margin its grid finds (``floor``: the
     first that also holds between grid points; ``min_disk``: the grid's minimum). Writes
-    ``max_disk_KIND.toml``."""
+    ``max_disk_KIND.toml``.
+
+    Parameters
+    ----------
+    start : Scenario
+        The design to start from (the front's highest certified point).
+    box : Box
+        The uncertainty set.
+    poses : ndarray
+        Frozen poses along the trajectory (rows).
+    floors : Floors
+        The floors; all but the disk floor are kept.
+    kind : str
+        ``"fractional"`` or ``"integer"``.
+    out : Path
+        The folder ``max_disk_KIND.toml`` is written to.
+    free : tuple of str
+        The free gains and orders; empty: all.
+    points : int
+        The fewest grid points of the certificate.
+    digital : bool
+        Margins of the digital loop as it runs (else the continuous loop).
+
+    Returns
+    -------
+    dict
+        ``certified``, ``floor`` (None when none certifies), ``min_disk``, ``min_delay_s``
+        (s), ``worst_e_max`` and ``worst_e_rms`` (rad, over the simulated set), ``gains``,
+        ``optimiser`` (``status``, ``seconds``) and ``scenario_file``.
+    """
     others = replace(floors, disk=None)
     problem = build_problem(start, kind, free or FREE_KEYS, box, poses,
                             others.raised(HEADROOM[0]), digital)
@@ -305,7 +471,18 @@ def max_min_design(start: Scenario, box: Box, poses: np.ndarray, floors: Floors,
 
 
 def front_text(front_report: dict) -> str:
-    """The front as a Markdown table, with the answer per floor."""
+    """The front as a Markdown table, with the answer per floor.
+
+    Parameters
+    ----------
+    front_report : dict
+        A result of :func:`front`.
+
+    Returns
+    -------
+    str
+        The Markdown, ending in a newline.
+    """
     an, other = front_report["analysis"], front_report["other_floors"]
     lines = ["| disk floor | controller | certified | worst e_max [rad] | worst e_rms [rad] | "
              "min disk | min delay margin [ms] | λ1, λ2 |",
@@ -339,7 +516,18 @@ def front_text(front_report: dict) -> str:
 
 
 def front_answer(front_report: dict) -> list[str]:
-    """Per floor: does fractional order help where both are certified?"""
+    """Per floor: does fractional order help where both are certified?
+
+    Parameters
+    ----------
+    front_report : dict
+        A front's ``floors``, ``controllers`` and ``max_disk`` (:func:`front`).
+
+    Returns
+    -------
+    list of str
+        One sentence per floor, and one on the max–min designs when both are certified.
+    """
     c = front_report["controllers"]
     if "fractional" not in c or "integer" not in c:
         return ["Only one controller was tuned, so there is no comparison."]
@@ -509,7 +697,18 @@ def _gain_map(tuned: Scenario, kind: str, paper: Scenario, report: dict, box: Bo
 
 
 def rigorous_text(summary: dict) -> str:
-    """What the ball-arithmetic proof of a design established, and what it leaves out."""
+    """What the ball-arithmetic proof of a design established, and what it leaves out.
+
+    Parameters
+    ----------
+    summary : dict
+        A result of :func:`fracjoint.sim.studies.proof.prove_design`.
+
+    Returns
+    -------
+    str
+        One sentence.
+    """
     proved = "".join(f", {name}" for name in summary["floors_proved"])
     verdict = (f"the continuous frozen-pose loop is proved stable{proved}, over the set x the "
                "whole trajectory" if summary["stable"] else f"NOT proved: {summary['failure']}")
@@ -519,7 +718,18 @@ def rigorous_text(summary: dict) -> str:
 
 
 def report_text(report: dict) -> str:
-    """report.md: what was checked, the side-by-side table and the answer."""
+    """report.md: what was checked, the side-by-side table and the answer.
+
+    Parameters
+    ----------
+    report : dict
+        A result of :func:`robust_design`.
+
+    Returns
+    -------
+    str
+        The Markdown, ending in a newline.
+    """
     rows = [("paper fractional", report["paper"]["fractional"], None),
             ("paper integer", report["paper"]["integer"], None)]
     rows += [(f"tuned {k}", v, v["certificate"]) for k, v in report["controllers"].items()]
@@ -598,7 +808,18 @@ def _floors_text(floors: dict) -> str:
 
 
 def not_certified(cert: dict) -> str:
-    """Why a certificate fails, in one sentence ('' when it holds)."""
+    """Why a certificate fails, in one sentence ('' when it holds).
+
+    Parameters
+    ----------
+    cert : dict
+        A certificate's JSON (:meth:`~fracjoint.sim.analysis.certify.Certificate.to_json`).
+
+    Returns
+    -------
+    str
+        The sentence, or ``""`` when the certificate holds.
+    """
     if cert["certified"]:
         return ""
     parts = []
@@ -618,7 +839,18 @@ def not_certified(cert: dict) -> str:
 
 
 def answer(report: dict) -> str:
-    """The plain answer: does fractional order help once both are tuned for the same set?"""
+    """The plain answer: does fractional order help once both are tuned for the same set?
+
+    Parameters
+    ----------
+    report : dict
+        A result of :func:`robust_design`.
+
+    Returns
+    -------
+    str
+        A Markdown paragraph.
+    """
     c = report["controllers"]
     if "fractional" not in c or "integer" not in c:
         return "Only one controller was tuned, so there is no comparison."
