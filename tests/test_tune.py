@@ -17,6 +17,7 @@ from fracjoint.sim.analysis.uncertainty import make_box, trajectory_poses
 from fracjoint.sim.cli import main
 from fracjoint.sim.core.scenario import load_scenario
 from fracjoint.sim.core.simulate import simulate
+from fracjoint.sim.studies.robust import answer
 
 pytestmark = pytest.mark.needs_cc
 SHORT = ["simulation.T=1.0", "trajectory.period=1.0"]
@@ -183,6 +184,19 @@ def test_many_ranges_are_sampled_at_a_balanced_two_level_design():
             for a, b in rest[:, [i, j]]:
                 pairs[(a, b)] += 1
             assert set(pairs.values()) == {4}
+
+
+@pytest.mark.parametrize(("f", "i", "words"), [
+    (0.5, 1.0, "Yes: 50% lower"), (0.97, 1.0, "Only slightly: 3.0% lower"),
+    (1.005, 1.0, "No, not measurably (within 1%)"), (1.05, 1.0, "No: 5.0% higher"),
+    (0.5, math.inf, "Not comparable: the tuned integer diverged"),
+])
+def test_the_answer_says_which_way_the_difference_goes(f, i, words):
+    gains = {"lambda1": 0.5, "lambda2": 0.8}
+    report = {"controllers": {"fractional": {"worst_e_max": f, "gains": gains},
+                              "integer": {"worst_e_max": i, "gains": gains}},
+              "paper": {"fractional": {"worst_e_max": 2.0}, "integer": {"worst_e_max": 3.0}}}
+    assert words in answer(report)
 
 
 def test_rigorous_without_python_flint_exits_3_before_tuning(monkeypatch, tmp_path, capsys):

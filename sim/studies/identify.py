@@ -3,6 +3,7 @@ report.md and its figures."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -60,7 +61,8 @@ def uncertainty_table(result: Identification, model_file: str) -> tuple[dict, li
     """
     box, flags = [], []
     for key in dict.fromkeys(p.key for p in result.params):
-        sd = max(s for p, s in zip(result.params, result.sd_log, strict=True) if p.key == key)
+        sds = [s for p, s in zip(result.params, result.sd_log, strict=True) if p.key == key]
+        sd = max(sds) if np.all(np.isfinite(sds)) else math.nan  # a joint unidentified: no box
         if not np.isfinite(sd) or key not in (*ESTIMATED, "R", "L", "kb"):
             continue
         scenario_key = f"controller.estimates.{key}" if key in ESTIMATED else f"model.scale.{key}"

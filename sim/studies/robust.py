@@ -249,10 +249,12 @@ def robust_design(scenario: Scenario, box: Box, poses: np.ndarray, floors: Floor
         t0 = time.perf_counter()
         rejected = []
         queue, retries = list(scored), list(HEADROOM[1:])
+        ranked_first = None  # the best-ranked candidate, reported when none is certified
         while queue:  # the best candidate the certificate accepts
             worst, rows, sol, tuned = queue.pop(0)
             say(f"{kind}: certifying {points} points of the set")
             cert = certify(tuned, box, len(poses), points, floors, digital)
+            ranked_first = ranked_first or (worst, rows, sol, tuned, cert)
             if cert.certified:
                 break
             rejected.append({"start": "tuned integer (λ1 = λ2 = 1)" if sol is None
@@ -269,7 +271,10 @@ def robust_design(scenario: Scenario, box: Box, poses: np.ndarray, floors: Floor
                 if feasible(problem, again):
                     sc = problem.scenario(again.z)
                     queue.insert(0, (worst_e_max(r := simulate_set(sc, box, at)), r, again, sc))
+        if not cert.certified:
+            worst, rows, sol, tuned, cert = ranked_first
         certify_s = time.perf_counter() - t0
+        problem.floors = floors.raised(HEADROOM[0])  # the baseline meets the floors solved for
         chosen[kind] = tuned
         budget = problem.evaluations["objective"] + problem.evaluations["jacobian"]
         say(f"{kind}: brute-force grid search with the same budget ({budget} rollouts)")
@@ -766,10 +771,10 @@ def report_text(report: dict) -> str:
               "joint with the others closed and all joints at once. Floors: "
               + _floors_text(fl) + ".",
               "- Certificate: at every point of a grid over set × poses the MIMO argument "
-              "principle (continuous and as analysed) and the margins against the floors; "
-              "between neighbouring grid points a zero-exclusion test on the continuous loop's "
-              "Δ(jω) and one on the floors' slack of the loop as analysed (halved where they "
-              "cannot decide). It certifies the frozen-pose linearisation at sampled "
+              "principle and the margins against the floors, of the loop as analysed; between "
+              "neighbouring grid points a zero-exclusion test on the floors' slack of that "
+              "loop (positive: every floor holds and the zero count cannot change; halved "
+              "where it cannot decide). It certifies the frozen-pose linearisation at sampled "
               "frequencies; it is not a proof for the time-varying nonlinear loop.",
               "- Evidence for the nonlinear loop: compiled simulations with the scenario's "
               "operator and delay at the corners of the set and at 9 values along each range.",
@@ -857,19 +862,23 @@ def answer(report: dict) -> str:
     f, i = c["fractional"]["worst_e_max"], c["integer"]["worst_e_max"]
     gf = c["fractional"]["gains"]
     orders = f"λ1 = {gf['lambda1']:.3g}, λ2 = {gf['lambda2']:.3g}"
-    gain = 1 - f / i if i > 0 else 0.0
-    if gain >= 0.10:
+    if not (math.isfinite(f) and math.isfinite(i)):
+        verdict = ("Not comparable: the tuned "
+                   + " and the ".join(k for k, v in (("fractional", f), ("integer", i))
+                                      if not math.isfinite(v)) + " diverged somewhere in the set")
+    elif (gain := 1 - f / i) >= 0.10:
         verdict = f"Yes: {100 * gain:.0f}% lower"
     elif gain >= 0.01:
         verdict = f"Only slightly: {100 * gain:.1f}% lower"
-    else:
+    elif gain > -0.01:
         verdict = "No, not measurably (within 1%)"
+    else:
+        verdict = f"No: {100 * -gain:.1f}% higher"
     return (f"**Does fractional order help once both controllers are tuned for the same set?** "
             f"{verdict}. The tuned fractional controller ({orders}) has a worst-case e_max of "
-            f"{f:.4g} rad against {i:.4g} rad for the tuned integer one. With the paper's "
-            f"gains each controller suited one corner of the set: fractional "
-            f"{report['paper']['fractional']['worst_e_max']:.3g} rad, integer "
-            f"{report['paper']['integer']['worst_e_max']:.3g} rad.")
+            f"{f:.4g} rad against {i:.4g} rad for the tuned integer one. With the scenario's "
+            f"gains: fractional {report['paper']['fractional']['worst_e_max']:.3g} rad, "
+            f"integer {report['paper']['integer']['worst_e_max']:.3g} rad.")
 
 
 def _ranges(box: list[dict]) -> str:
