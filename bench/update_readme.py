@@ -22,6 +22,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+from fracjoint.derive.methods import (
+    FIXED_MEMORY,
+    FULL_MEMORY,
+    RATIONAL_METHODS,
+    REFERENCE_RATIONAL,
+    SHORT_MEMORY,
+)
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -158,10 +166,128 @@ def robust_section(out: Path) -> str:
             + body.strip() + "\n\n" + images + "\n")
 
 
+#: The "true" robot of the identification chain: the paper's model file with each actuator
+#: value off by tens of percent, differently per joint.
+TRUE_FACTORS = {"Jm": (1.3, 0.8), "Bm": (0.75, 1.25), "K": (0.8, 1.2), "km": (1.15, 0.9),
+                "R": (1.2, 0.85), "L": (0.8, 1.25), "kb": (1.1, 0.9)}
+CHAIN_POSES = 64  # the true robot's margins at poses evenly spaced along the circle
+
+
+def _true_robot(path: Path) -> None:
+    from fracjoint.derive.model import load_model, packaged_model_path
+    from fracjoint.sim.core.io import toml_text, write_text
+    from fracjoint.sim.studies.identify import model_table
+
+    table = model_table(load_model(packaged_model_path("two_link_paper")))
+    table["name"] = "true_robot"
+    for key, factors in TRUE_FACTORS.items():
+        table["actuators"][key] = [v * f for v, f in zip(table["actuators"][key], factors,
+                                                          strict=True)]
+    write_text(path, toml_text(table, "the chain's true robot: two_link_paper with the "
+                               "actuator values off by tens of percent"))
+
+
+def _on_true_robot(design: Path, robot: Path) -> dict:
+    """A design on the true robot: its compiled run and its digital loop's coupled margins
+    at :data:`CHAIN_POSES` poses along the circle."""
+    from fracjoint.sim.analysis.margins import coupled_loop, coupled_margins, worst
+    from fracjoint.sim.analysis.uncertainty import trajectory_poses
+    from fracjoint.sim.core.scenario import load_scenario
+    from fracjoint.sim.core.simulate import simulate
+
+    sc = load_scenario(design, ["simulation.delay_steps=1"]).on_plant(robot)
+    run = simulate(sc, "compiled", progress=False).metrics
+    unstable, disks, delays = 0, [], []
+    for pose in trajectory_poses(sc, CHAIN_POSES):
+        loop = coupled_loop(sc, pose, digital=True)
+        if loop.unstable_zeros():
+            unstable += 1
+            continue
+        m = worst(coupled_margins(loop))
+        disks.append(m["disk"])
+        delays.append(m["delay_s"] if m["delay_s"] is not None else float("inf"))
+    return {"e_max": run["e_max"], "e_rms": run["e_rms"], "u_max": run["u_max"],
+            "diverged": run["diverged"], "unstable_poses": unstable,
+            "disk": min(disks) if disks else None, "delay_s": min(delays) if delays else None}
+
+
+def identify_chain_section(out: Path) -> str:
+    """identify -> tune -> the true robot: a log of a robot unlike its model file, the fit,
+    a design tuned over the identified set beside one from the typed-in values and the
+    paper's gains, all three on the true robot. FRACJOINT_README_REUSE=1 keeps finished tunes."""
+    target = out / "chain"
+    target.mkdir(parents=True, exist_ok=True)
+    robot, log = target / "true.toml", target / "log.csv"
+    _true_robot(robot)
+    typed = target / "typed.toml"
+    typed.write_text('[model]\nfile = "two_link_paper.toml"\n\n[controller.estimates]\n'
+                     "Jm = 1.0\nBm = 1.0\nK = 1.0\nkm = 1.0\n")
+    shown = lambda cmd: " ".join(cmd).replace(str(out), "out")  # noqa: E731
+    steps = [["fracjoint", "experiment", "--model", str(robot), "--T", "10", "--seed", "1",
+              "--out", str(log)],
+             ["fracjoint", "identify", "--data", str(log), "--out", str(target / "identify")]]
+    tunes = {"typed": ["fracjoint", "tune", "--scenario", str(typed), "--controller",
+                       "fractional", "--out", str(target / "tune_typed")],
+             "identified": ["fracjoint", "tune", "--scenario",
+                            str(target / "identify" / "uncertainty.toml"), "--controller",
+                            "fractional", "--out", str(target / "tune_identified")]}
+    for cmd in steps:
+        _run(cmd, check=True, stdout=subprocess.DEVNULL)
+    reuse = os.environ.get("FRACJOINT_README_REUSE")
+    running = [subprocess.Popen([sys.executable, "-m", "fracjoint.sim.cli", *cmd[1:]],
+                                stdout=subprocess.DEVNULL)  # side by side: one core each
+               for name, cmd in tunes.items()
+               if not (reuse and (target / f"tune_{name}" / "tune.json").is_file())]
+    for proc in running:
+        proc.wait()
+    fit = json.loads((target / "identify" / "identify.json").read_text())
+    truth = {f"actuators.{k}[{j}]": f for k, fs in TRUE_FACTORS.items()
+             for j, f in enumerate(fs)}
+    from fracjoint.derive.model import load_model, packaged_model_path
+
+    typed_model = load_model(packaged_model_path("two_link_paper"))
+    errors, inside = [], 0
+    for name, v in fit["parameters"].items():
+        key, j = name.removeprefix("actuators.").rstrip("]").split("[")
+        true = getattr(typed_model, key)[int(j)] * truth[name]
+        errors.append(abs(v["estimate"] / true - 1))
+        inside += v["ci95"][0] is not None and v["ci95"][0] <= true <= v["ci95"][1]
+    rows = []
+    designs = [("typed-in values", "F = 0.2:1.8 around the model file's values (the paper's "
+                "±80%)", target / "tune_typed"),
+               ("identified", "the identified 3-sigma box (7 keys)", target / "tune_identified")]
+    for label, box, folder in designs:
+        report = json.loads((folder / "tune.json").read_text())["controllers"]["fractional"]
+        rows.append((f"tuned, {label}", box, "yes" if report["certificate"]["certified"]
+                     else "NO", _on_true_robot(folder / report["scenario_file"], robot)))
+    rows.append(("the paper's gains (estimates 0.2 x the model file)", "-", "-",
+                 _on_true_robot(ROOT / "sim" / "scenarios" / "paper.toml", robot)))
+    table = ["| design | tuned over | certified over it | on the true robot: stable at "
+             f"{CHAIN_POSES} poses | min disk margin | min delay margin [ms] | e_max [rad] | "
+             "e_rms [rad] | peak voltage [V] |", "|---|---|---|---|---:|---:|---:|---:|---:|"]
+    for name, box, cert, r in rows:
+        delay = "-" if r["delay_s"] is None else f"{1e3 * r['delay_s']:.3g}"
+        disk = "-" if r["disk"] is None else f"{r['disk']:.3g}"
+        stable = "yes" if not r["unstable_poses"] else f"NO ({r['unstable_poses']} unstable)"
+        table.append(f"| {name} | {box} | {cert} | {stable} | {disk} | {delay} | "
+                     f"{r['e_max']:.4g} | {r['e_rms']:.4g} | {r['u_max']:.3g} |")
+    factors = ", ".join(f"{k} ×{a:g}/×{b:g}" for k, (a, b) in TRUE_FACTORS.items())
+    return ("A true robot whose actuator values differ from the model file's (joint 1/joint 2: "
+            f"{factors}), a noisy 10 s chirp log of it, the fit, and two tuned fractional "
+            "designs:\n\n```sh\n" + "\n".join(shown(c) for c in [*steps, *tunes.values()])
+            + "\n```\n\n"
+            f"The fit ({len(errors)} actuator values, {fit['iterations']} IPOPT iterations): "
+            f"largest error {100 * max(errors):.2g}% of the true value, the truth inside "
+            f"{inside} of the {len(errors)} 95% intervals. Each design on the true robot "
+            "(its gains and actuator values as tuned; the digital loop, one sample of "
+            "delay; F = `controller.estimates.Jm+controller.estimates.Bm+"
+            "controller.estimates.K`):\n\n" + "\n".join(table) + "\n")
+
+
 MC_STUDY = ["--samples", "2000", "--uniform",
             "controller.estimates.Jm+controller.estimates.Bm+controller.estimates.K=0.2:1.8",
-            "--lognormal", "model.scale.m=1:0.25", "--set", 'operator.method="oustaloup"',
-            "--seed", "1"]
+            "--lognormal", "model.scale.m=1:0.25",
+            "--set", f'operator.method="{REFERENCE_RATIONAL}"', "--seed", "1"]
 
 
 def montecarlo_section(out: Path) -> str:
@@ -200,8 +326,8 @@ UQ_KEYS = ["--uniform", "controller.estimates.Jm=0.6:1.4", "--uniform",
            "--uniform", "controller.estimates.km=0.9:1.1", "--lognormal", "model.scale.Jm=1:0.1",
            "--lognormal", "model.scale.K=1:0.1", "--lognormal", "model.scale.R=1:0.1",
            "--lognormal", "model.scale.L=1:0.1", "--lognormal", "model.scale.kb=1:0.1",
-           "--lognormal", "model.scale.m=1:0.25", "--set", 'operator.method="oustaloup"',
-           "--seed", "1"]
+           "--lognormal", "model.scale.m=1:0.25",
+           "--set", f'operator.method="{REFERENCE_RATIONAL}"', "--seed", "1"]
 UQ_SOBOL = 1024  # Saltelli base samples: 1024 x (10 + 2) runs
 UQ_EVENT, UQ_LEVEL, UQ_CHECK = "disk_margin<0.3", 1000, 10000  # rare event, per level, plain
 UQ_TAIL, UQ_TAIL_LEVEL = "e_max>0.22", 2000  # a failure at about 1e-5: runs and CoV
@@ -280,8 +406,7 @@ def uq_section(out: Path) -> str:
             f"({'passed' if proof['passed'] else 'exit 1'}).\n")
 
 
-EMBED_OPERATORS = ("oustaloup", "oustaloup-refined", "matsuda", "gl-soe", "gl-short", "gl",
-                   "integer")
+EMBED_OPERATORS = (*RATIONAL_METHODS, FIXED_MEMORY, SHORT_MEMORY, FULL_MEMORY, "integer")
 
 
 def _relative(value: float, precision: str) -> str:
@@ -419,7 +544,7 @@ SECTIONS = {"operator-table": operator_table, "reproduce": reproduce_section,
             "montecarlo": montecarlo_section, "uq": uq_section, "embed": embed_section,
             "panda-model": panda_model_section, "panda-derive": panda_derive_section,
             "panda-check": panda_check_section, "panda-bench": panda_bench_section,
-            "fmi-variables": fmi_variables_section}
+            "fmi-variables": fmi_variables_section, "identify-chain": identify_chain_section}
 DETERMINISTIC = ("manifest", "stability-check", "panda-model", "panda-derive",
                  "panda-check", "fmi-variables")  # no timings: --check compares them
 NEEDS_PANDA_URDF = ("panda-derive", "panda-check")  # skipped, saying why, without it
@@ -454,6 +579,7 @@ def main() -> int:
     texts = {page: page.read_text() for page in pages()}
     names = DETERMINISTIC if args.check else (args.only or list(SECTIONS))
     stale = []
+    bodies: dict[Path, list] = {}  # page -> (section pattern, new body)
     for name in names:
         pattern = _pattern(name)
         page = next((pg for pg, text in texts.items() if pattern.search(text)), None)
@@ -469,8 +595,7 @@ def main() -> int:
             if pattern.search(texts[page]).group(2) != body:
                 stale.append(f"{name} ({page.relative_to(ROOT)})")
             continue
-        texts[page] = pattern.sub(lambda m, body=body: m.group(1) + body + m.group(3),
-                                  texts[page])
+        bodies.setdefault(page, []).append((pattern, body))
     if args.check:
         if stale:
             print("stale generated sections: " + ", ".join(stale) + "; run "
@@ -478,8 +603,11 @@ def main() -> int:
             return 1
         print("generated sections up to date")
         return 0
-    for page, text in texts.items():
-        if page.read_text() != text:
+    for page, sections in bodies.items():  # into the page as it is now (edited meanwhile?)
+        text = current = page.read_text()
+        for pattern, body in sections:
+            text = pattern.sub(lambda m, body=body: m.group(1) + body + m.group(3), text)
+        if text != current:
             page.write_text(text)
     return 0
 
