@@ -55,6 +55,88 @@ def test_ishigami_indices_are_within_their_intervals():
     assert lo <= 0.0 <= hi and abs(got["unused"]["ST"]) < 1e-12
 
 
+
+# --- Sobol indices from a polynomial chaos ---------------------------------------------------
+
+def _within(got: dict, reference: dict, slack: float = 0.0) -> None:
+    for name, (s1, st) in reference.items():
+        for key, ref in (("S1", s1), ("ST", st)):
+            lo, hi = got[name][key + "_ci95"]
+            assert lo - slack <= ref <= hi + slack, (name, key, ref, got[name])
+            assert lo <= got[name][key] <= hi
+
+
+def test_pce_recovers_a_chaos_polynomial_exactly():
+    """g = z1 + (z2² − 1) + √2 z1 z3 + √3 u4, z_i standard normal, u4 uniform on [-1, 1], z5
+    unused: uncorrelated terms of variance 1, 2, 2 and 1 (V = 6), so S1 = (1, 2, 0, 1, 0)/6
+    and ST = (3, 2, 2, 1, 0)/6 by hand."""
+    names = ["z1", "z2", "z3", "u4", "z5"]
+    uniform = [False, False, False, True, False]
+    z = uq.pce_design(256, 5, seed=3)
+    u4 = 2 * norm.cdf(z[:, 3]) - 1
+    y = z[:, 0] + z[:, 1] ** 2 - 1 + math.sqrt(2) * z[:, 0] * z[:, 2] + math.sqrt(3) * u4
+    fit = uq.pce_indices(z, {"g": y}, names, seed=3, uniform=uniform, resamples=50)["g"]
+    assert fit["degree"] >= 2 and fit["q2"] == pytest.approx(1.0, abs=1e-12)
+    reference = {"z1": (1 / 6, 3 / 6), "z2": (2 / 6, 2 / 6), "z3": (0.0, 2 / 6),
+                 "u4": (1 / 6, 1 / 6), "z5": (0.0, 0.0)}
+    for name, (s1, st) in reference.items():
+        assert fit["indices"][name]["S1"] == pytest.approx(s1, abs=1e-9)
+        assert fit["indices"][name]["ST"] == pytest.approx(st, abs=1e-9)
+    _within(fit["indices"], reference, slack=1e-9)
+    # the same polynomial read as if u4 were normal is no longer one of the chaos
+    wrong = uq.pce_indices(z, {"g": y}, names, seed=3, resamples=50)["g"]
+    assert wrong["q2"] < 1 - 1e-6
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_pce_ishigami_indices_are_within_their_intervals(seed):
+    """A non-polynomial function: the chaos (Legendre in the uniform inputs) picks its degree
+    by leave-one-out error and the closed-form indices fall in its intervals."""
+    names = ["x1", "x2", "x3"]
+    z = uq.pce_design(384, 3, seed)
+    x = math.pi * (2 * norm.cdf(z) - 1)
+    y = np.sin(x[:, 0]) + A * np.sin(x[:, 1]) ** 2 + B * x[:, 2] ** 4 * np.sin(x[:, 0])
+    fit = uq.pce_indices(z, {"y": y}, names, seed, uniform=[True] * 3, resamples=200)["y"]
+    assert fit["degree"] >= 6 and fit["q2"] > 0.95
+    reference = {k: v for k, v in _ishigami_reference().items() if k in names}
+    _within(fit["indices"], reference)
+    widths = [v[k][1] - v[k][0] for v in fit["indices"].values() for k in ("S1_ci95",
+                                                                           "ST_ci95")]
+    assert max(widths) < 0.08  # an interval that can miss
+
+
+def test_pce_key_without_effect_and_intervals_shrink_with_runs():
+    """g = exp(z1 / 2) + sin z2 + z1 z3 / 2 in Gaussian inputs, z4 unused: orthogonal parts of
+    variance e^½ − e^¼, (1 − e⁻²)/2 and ¼. The closed-form indices are within the intervals,
+    the unused key's total index is 0 within its interval, and the intervals narrow as the
+    runs grow."""
+    v1, v2, v13 = math.exp(0.5) - math.exp(0.25), (1 - math.exp(-2)) / 2, 0.25
+    var = v1 + v2 + v13
+    reference = {"z1": (v1 / var, (v1 + v13) / var), "z2": (v2 / var, v2 / var),
+                 "z3": (0.0, v13 / var), "z4": (0.0, 0.0)}
+    widest = []
+    for n in (128, 512):
+        z = uq.pce_design(n, 4, seed=1)
+        y = np.exp(z[:, 0] / 2) + np.sin(z[:, 1]) + z[:, 0] * z[:, 2] / 2
+        fit = uq.pce_indices(z, {"y": y}, list(reference), seed=1, resamples=200)["y"]
+        assert fit["q2"] > 0.99
+        _within(fit["indices"], reference)
+        lo, hi = fit["indices"]["z4"]["ST_ci95"]
+        assert lo <= 0.0 <= hi and fit["indices"]["z4"]["ST"] < 0.01
+        widest.append(max(v[k][1] - v[k][0] for v in fit["indices"].values()
+                          for k in ("S1_ci95", "ST_ci95")))
+    assert widest[1] < 0.5 * widest[0] and widest[0] < 0.05, widest
+
+
+def test_pce_needs_enough_runs():
+    with pytest.raises(ValueError, match=">= 12"):
+        uq.pce_indices(np.zeros((11, 3)), {"y": np.ones(11)}, ["a", "b", "c"], 0)
+    assert uq.pce_min_runs(3) == 12
+    alpha = uq.total_degree(3, 4)
+    assert len(alpha) == math.comb(7, 4) and alpha.sum(axis=1).max() == 4
+    assert len({tuple(a) for a in alpha}) == len(alpha)
+    assert list(alpha.sum(axis=1)) == sorted(alpha.sum(axis=1))  # a lower degree: a prefix
+
 # --- subset simulation: a linear limit state in Gaussian space ----------------------------
 
 DIMS = 10
@@ -173,6 +255,45 @@ def test_sobol_command_writes_its_schema(tmp_path, capsys):
 
 
 @pytest.mark.needs_cc
+def test_sobol_pce_command_writes_its_schema_without_salib(tmp_path, capsys, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "SALib", None)  # the chaos needs NumPy only
+    out, report = _run(["--sobol", "48", "--sobol-method", "pce", "--uniform",
+                        "controller.accel_tau=0.005:0.02"], tmp_path, capsys)
+    assert report == json.loads((out / "sobol.json").read_text())
+    assert report["samples"] == 48 and report["method"] == "pce" and report["base"] is None
+    assert set(report["outputs"]) | set(report["skipped"]) == set(uq.CONTINUOUS)
+    assert set(report["surrogate"]) == set(report["outputs"])
+    for output, indices in report["outputs"].items():
+        fit = report["surrogate"][output]
+        assert 1 <= fit["degree"] and 3 * fit["terms"] <= 48 and fit["q2"] <= 1
+        assert (fit["q2"] < uq.Q2_FLOOR) == any(w.startswith(output + ":")
+                                                for w in report["warnings"])
+        for v in indices.values():
+            assert set(v) == {"S1", "S1_ci95", "ST", "ST_ci95"}
+            assert v["S1_ci95"][0] <= v["S1"] <= v["S1_ci95"][1]
+            assert v["ST_ci95"][0] <= v["ST"] <= v["ST_ci95"][1]
+        lo, hi = indices["controller.accel_tau"]["ST_ci95"]
+        assert lo <= 0 <= hi and indices["controller.accel_tau"]["ST"] < 0.05
+    assert (out / "sobol.png").stat().st_size > 1000
+    assert len((out / "sobol_points.csv").read_text().splitlines()) == 48 + 1
+
+
+def test_a_poor_chaos_is_flagged():
+    from fracjoint.sim.studies.uq import sobol_text, surrogate_summary
+
+    fits = {"e_max": {"degree": 3, "terms": 286, "q2": 0.999, "indices": {}},
+            "disk_margin": {"degree": 1, "terms": 11, "q2": 0.72, "indices": {}}}
+    surrogate, warnings = surrogate_summary(fits)
+    assert surrogate["disk_margin"] == {"degree": 1, "terms": 11, "q2": 0.72}
+    assert len(warnings) == 1 and warnings[0].startswith("disk_margin: Q2 = 0.720 < 0.9")
+    text = sobol_text({"outputs": {}, "skipped": {}, "method": "pce",
+                       "surrogate": surrogate, "warnings": warnings})
+    assert "Warning: disk_margin" in text and "e_max 3, 286, 0.9990" in text
+
+
+@pytest.mark.needs_cc
 def test_rare_command_writes_its_schema_and_a_scenario_that_fails(tmp_path, capsys):
     out, report = _run(["--rare", "e_max>0.1", "--samples", "40", "--seed", "2"], tmp_path,
                        capsys)
@@ -206,6 +327,9 @@ def test_epsilon_delta_passes_or_fails(tmp_path, capsys):
     (["--sobol", "4", "--rare", "e_max>1"], "--rare"),
     (["--sobol", "4", "--samples", "10"], "--samples"),
     (["--sobol", "4", "--resume"], "--resume"),
+    (["--sobol", "8", "--sobol-method", "pce"], "--sobol"),  # 2 keys: at least 9 runs
+    (["--sobol", "16", "--sobol-method", "sobol"], "--sobol-method"),
+    (["--samples", "5", "--sobol-method", "pce"], "--sobol-method"),
     (["--rare", "e_max"], "--rare"),
     (["--rare", "diverged"], "--rare"),
     (["--rare", "e_max>1", "--linear-only"], "--linear-only"),

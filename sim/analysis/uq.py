@@ -9,6 +9,10 @@ fracjoint study, whose batches go through the batch layer (:mod:`fracjoint.sim.c
 - :func:`sobol_design` / :func:`sobol_indices`: Saltelli's design on a scrambled Sobol
   sequence and the Saltelli–Jansen estimators of the first-order and total indices, with
   bootstrap 95% intervals (SALib, the ``[uq]`` extra).
+- :func:`pce_design` / :func:`pce_indices`: a scrambled Sobol design and, per output, a
+  least-squares polynomial chaos (Hermite in z, Legendre for uniform inputs) of the total
+  degree with the smallest leave-one-out error; the indices from its coefficients (Sudret
+  2008), bootstrap 95% intervals by refitting on resampled runs, and Q² = 1 − LOO error.
 - :func:`subset_simulation`: Au and Beck's subset simulation (conditional probability 0.1
   per level) with conditional sampling in standard-normal space (Papaioannou et al., 2015),
   its coefficient of variation from the chains' correlation, and the most probable failure
@@ -23,13 +27,17 @@ about the start pose; an unstable loop has margins 0.
 
 from __future__ import annotations
 
+import itertools
 import math
 import re
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import ndtri
+import scipy.linalg
+from scipy.special import ndtr, ndtri
+from scipy.stats import qmc
 
 from fracjoint.derive.errors import InputError, require
 
@@ -189,6 +197,205 @@ def sobol_indices(y: np.ndarray, names: Sequence[str], seed: int, resamples: int
         out[name] = {"S1": s1, "S1_ci95": [s1 - c1, s1 + c1], "ST": st,
                      "ST_ci95": [st - ct, st + ct]}
     return out
+
+
+# --- Sobol indices from a polynomial chaos expansion ----------------------------------------
+
+PCE_MAX_DEGREE = 10
+PCE_RATIO = 3  # at least this many runs per term (a bootstrap resample keeps ~63% distinct)
+Q2_FLOOR = 0.9  # below it the surrogate's indices are flagged
+
+
+def pce_min_runs(dims: int) -> int:
+    """The fewest runs :func:`pce_indices` fits (a degree-1 expansion): 3 × (dims + 1)."""
+    return PCE_RATIO * (dims + 1)
+
+
+def pce_design(runs: int, dims: int, seed: int) -> np.ndarray:
+    """The first ``runs`` points of a scrambled Sobol sequence in standard-normal coordinates
+    (mapped through Φ⁻¹); ``runs`` a power of two keeps the sequence balanced.
+
+    Parameters
+    ----------
+    runs : int
+        Number of points.
+    dims : int
+        Number of inputs.
+    seed : int
+        Seed of the scrambling.
+
+    Returns
+    -------
+    numpy.ndarray
+        The points, ``runs × dims``.
+    """
+    with warnings.catch_warnings():  # balance warning for runs not a power of two
+        warnings.simplefilter("ignore", UserWarning)
+        unit = qmc.Sobol(dims, scramble=True, seed=seed).random(runs)
+    return ndtri(np.clip(unit, 1e-12, 1 - 1e-12))
+
+
+def total_degree(dims: int, degree: int) -> np.ndarray:
+    """The multi-indices of total degree ≤ ``degree`` in ``dims`` variables, by degree (so a
+    lower degree's are a prefix), the constant first.
+
+    Parameters
+    ----------
+    dims : int
+        Number of variables.
+    degree : int
+        Largest total degree.
+
+    Returns
+    -------
+    numpy.ndarray
+        One row per term, ``C(dims + degree, degree) × dims``.
+    """
+    rows = [np.zeros(dims, int)]
+    for deg in range(1, degree + 1):  # compositions of deg into dims parts, as bars in stars
+        for bars in itertools.combinations(range(deg + dims - 1), dims - 1):
+            rows.append(np.diff((-1, *bars, deg + dims - 1)) - 1)
+    return np.array(rows).reshape(-1, dims)
+
+
+def chaos_basis(z: np.ndarray, alpha: np.ndarray, uniform: Sequence[bool]) -> np.ndarray:
+    """The orthonormal chaos ψ_α = Π_i ψ_{α_i}(z_i) at the points ``z`` (E[ψ_α ψ_β] = δ_αβ
+    for z standard normal): Hermite He_k(z)/√k! of a normal or lognormal input's z, and
+    √(2k + 1) P_k(u) (Legendre) of a uniform input's u = 2Φ(z) − 1, uniform on [-1, 1].
+
+    Parameters
+    ----------
+    z : numpy.ndarray
+        Points in standard-normal coordinates, ``n × dims``.
+    alpha : numpy.ndarray
+        Multi-indices, ``terms × dims`` (:func:`total_degree`).
+    uniform : sequence of bool
+        Per input, whether its distribution is uniform (the Legendre family).
+
+    Returns
+    -------
+    numpy.ndarray
+        ``n × terms``.
+    """
+    z = np.asarray(z, float)
+    top = int(alpha.max(initial=0))
+    uni = np.asarray(uniform, bool)
+    x = np.where(uni, 2 * ndtr(z) - 1, z)
+    poly = np.empty((top + 1, *z.shape))
+    poly[0] = 1.0
+    if top:
+        poly[1] = x
+    for k in range(1, top):  # Legendre's and Hermite's three-term recurrences
+        poly[k + 1] = np.where(uni, ((2 * k + 1) * x * poly[k] - k * poly[k - 1]) / (k + 1),
+                               x * poly[k] - k * poly[k - 1])
+    k = np.arange(top + 1)[:, None, None]
+    poly *= np.where(uni, np.sqrt(2 * k + 1.0),
+                     1 / np.sqrt([math.factorial(j) for j in range(top + 1)])[:, None, None])
+    out = np.ones((z.shape[0], len(alpha)))
+    for i in range(z.shape[1]):
+        out *= poly[alpha[:, i], :, i].T
+    return out
+
+
+def _shares(coef: np.ndarray, alpha: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """S1 and ST of the expansion (Sudret 2008), ``coef`` terms × outputs."""
+    c2 = coef[1:] ** 2
+    var = np.maximum(c2.sum(axis=0), np.finfo(float).tiny)
+    has = alpha[1:] > 0
+    alone = has & (has.sum(axis=1) == 1)[:, None]
+    return (alone.T @ c2) / var, (has.T @ c2) / var
+
+
+def pce_indices(z: np.ndarray, outputs: dict[str, np.ndarray], names: Sequence[str],
+                seed: int, uniform: Sequence[bool] | None = None, resamples: int = 1000,
+                max_degree: int = PCE_MAX_DEGREE) -> dict[str, dict]:
+    """First-order and total indices of each output from a least-squares polynomial chaos
+    (:func:`chaos_basis`: Hermite in z, Legendre for uniform inputs).
+
+    Each output gets the total degree p (1 to ``max_degree``, with at least 3 runs per term)
+    of smallest leave-one-out error, computed in closed form from the hat matrix's diagonal
+    h: ε_LOO = mean((r_i / (1 − h_i))²) / var(y), Q² = 1 − ε_LOO. The indices are the shares
+    of the coefficients' squares (Sudret 2008); their 95% intervals are estimate ± 1.96
+    bootstrap standard deviations, refitting the chosen degree on ``resamples`` resamples
+    of the runs. The intervals hold the fit's sampling error, not the truncation error: Q²
+    says how much of the variance the expansion misses.
+
+    Parameters
+    ----------
+    z : numpy.ndarray
+        The runs' standard-normal coordinates, ``n × len(names)``.
+    outputs : dict of str to numpy.ndarray
+        Each output's finite values at the runs.
+    names : sequence of str
+        The inputs' names.
+    seed : int
+        Seed of the bootstrap.
+    uniform : sequence of bool, optional
+        Per input, whether it is uniform (default: none is).
+    resamples : int
+        Bootstrap resamples.
+    max_degree : int
+        Largest total degree tried.
+
+    Returns
+    -------
+    dict
+        Per output: ``degree``, ``terms``, ``q2``, and ``indices``, per input
+        ``{"S1", "S1_ci95", "ST", "ST_ci95"}``.
+    """
+    z = np.asarray(z, float)
+    n, dims = z.shape
+    if n < pce_min_runs(dims):
+        raise ValueError(f"{n} runs: a chaos over {dims} inputs needs >= {pce_min_runs(dims)}")
+    ys = {k: np.asarray(v, float) for k, v in outputs.items()}
+    degrees = [p for p in range(1, max_degree + 1)
+               if PCE_RATIO * math.comb(dims + p, p) <= n]
+    alpha = total_degree(dims, degrees[-1])
+    psi = chaos_basis(z, alpha, [False] * dims if uniform is None else uniform)
+    fits = {}
+    for p in degrees:
+        terms = math.comb(dims + p, p)
+        q, r = np.linalg.qr(psi[:, :terms])
+        lever = 1.0 - np.einsum("ij,ij->i", q, q)
+        for key, y in ys.items():
+            coef = scipy.linalg.solve_triangular(r, q.T @ y)
+            loo = np.mean(((y - psi[:, :terms] @ coef) / lever) ** 2) / max(np.var(y), 1e-300)
+            if key not in fits or loo < fits[key][2]:
+                fits[key] = (p, coef, loo)
+    keys, used = list(ys), sorted({fit[0] for fit in fits.values()})
+    groups = [(math.comb(dims + p, p), [j for j, k in enumerate(keys) if fits[k][0] == p])
+              for p in used]
+    width, y_all = groups[-1][0], np.column_stack([ys[k] for k in keys])
+    boot = np.empty((len(keys), resamples, 2, dims))
+    rng = np.random.default_rng(seed)
+    for b in range(resamples):  # the largest degree's Gram holds the lower ones' (prefixes)
+        rows = rng.integers(0, n, n)
+        a = psi[rows, :width]
+        gram, rhs = a.T @ a, a.T @ y_all[rows]
+        for terms, cols in groups:
+            s1, st = _shares(_solve(gram[:terms, :terms], rhs[:terms, cols]), alpha[:terms])
+            boot[cols, b, 0], boot[cols, b, 1] = s1.T, st.T
+    out = {}
+    for j, key in enumerate(keys):
+        p, coef, loo = fits[key]
+        terms = math.comb(dims + p, p)
+        s1, st = (v[:, 0] for v in _shares(coef[:, None], alpha[:terms]))
+        sd = 1.96 * boot[j].std(axis=0, ddof=1)
+        out[key] = {"degree": p, "terms": terms, "q2": float(1 - loo), "indices": {
+            name: {"S1": float(s1[i]), "S1_ci95": [float(s1[i] - sd[0, i]),
+                                                   float(s1[i] + sd[0, i])],
+                   "ST": float(st[i]), "ST_ci95": [float(st[i] - sd[1, i]),
+                                                   float(st[i] + sd[1, i])]}
+            for i, name in enumerate(names)}}
+    return out
+
+
+def _solve(gram: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """The normal equations' solution (least squares where a resample leaves them singular)."""
+    try:
+        return scipy.linalg.cho_solve(scipy.linalg.cho_factor(gram), rhs)
+    except np.linalg.LinAlgError:
+        return np.linalg.lstsq(gram, rhs, rcond=None)[0]
 
 
 # --- subset simulation ---------------------------------------------------------------------

@@ -14,6 +14,8 @@ from ..core.scenario import load_scenario
 from .syntax import parse_distributions
 
 RARE_SAMPLES = 1000  # --rare: samples per level of the subset simulation (default)
+SOBOL_METHODS = ("saltelli", "pce")  # --sobol-method, the default first
+PCE_RATIO = 3  # --sobol-method pce: runs per term of the chaos (analysis.uq.PCE_RATIO)
 
 
 def _say() -> Callable[[str], None] | None:
@@ -42,11 +44,22 @@ def _mode(args: argparse.Namespace) -> str:
                          "--rare EVENT, --epsilon E --delta D)")
     if args.samples is not None and args.samples < 1:
         raise InputError("--samples", "samples", "a number of samples >= 1", args.samples)
-    if mode == "sobol" and (args.sobol < 2 or args.sobol & (args.sobol - 1)):
+    if args.sobol_method is not None and mode != "sobol":
+        raise InputError("command line", "--sobol-method", "--sobol N as well")
+    if args.sobol_method not in (None, *SOBOL_METHODS):
+        raise InputError("--sobol-method", "method", " or ".join(SOBOL_METHODS),
+                         args.sobol_method)
+    if mode == "sobol" and args.sobol_method == "pce":
+        keys = len(args.uniform) + len(args.normal) + len(args.lognormal)
+        if args.sobol < PCE_RATIO * (keys + 1):
+            raise InputError("--sobol", "N", f"at least {PCE_RATIO} x (keys + 1) = "
+                             f"{PCE_RATIO * (keys + 1)} runs with --sobol-method pce",
+                             args.sobol)
+    elif mode == "sobol" and (args.sobol < 2 or args.sobol & (args.sobol - 1)):
         raise InputError("--sobol", "N", "a power of two >= 2 (Saltelli's design)", args.sobol)
     if mode == "sobol" and args.samples is not None:
         raise InputError("command line", "--samples", "no --samples with --sobol (it runs "
-                         "N x (keys + 2) points)")
+                         "N x (keys + 2) points, or N with --sobol-method pce)")
     if mode == "robustness":
         if args.delta is None or not 0 < args.delta < 1:
             raise InputError("--delta", "delta", "a confidence level 0 < delta < 1", args.delta)
@@ -106,9 +119,11 @@ def _cmd_uq(mode: str, args: argparse.Namespace, study) -> int:
     run = {"scheduler": args.scheduler, "workers": args.workers, "say": _say()}
     out = Path(args.out)
     if mode == "sobol":
-        require("SALib", "uq")
+        method = args.sobol_method or "saltelli"
+        if method == "saltelli":
+            require("SALib", "uq")
         report = studies.sobol_study(study.scenario, study.distributions, args.sobol,
-                                     args.seed, out, **run)
+                                     args.seed, out, method, **run)
         text = studies.sobol_text(report) + (f"\nwrote sobol.json and sobol.png to {out} "
                                              f"({report['samples']} runs) in "
                                              f"{report['wall_s']:.1f} s")
@@ -171,7 +186,12 @@ def add_montecarlo(sub: argparse._SubParsersAction, scenario_options) -> Callabl
     p.add_argument("--sobol", type=int, metavar="N", help="Sobol first-order and total "
                    "indices of e_max, e_rms, i_max, u_max and the coupled margins over the "
                    "sampled keys: Saltelli's design of N x (keys + 2) runs (N a power of "
-                   "two), bootstrap 95%% intervals; sobol.json, sobol.png (needs [uq])")
+                   "two; needs [uq]), or with --sobol-method pce a polynomial chaos fitted "
+                   "to N runs; bootstrap 95%% intervals; sobol.json, sobol.png")
+    p.add_argument("--sobol-method", metavar="METHOD", help="the estimator of --sobol: "
+                   "saltelli (default: no model assumption) or pce (a least-squares "
+                   "polynomial chaos of N >= 3 x (keys + 1) runs, its Q2 per output; far "
+                   "fewer runs for smooth outputs)")
     p.add_argument("--rare", metavar="EVENT", help="P(EVENT) by subset simulation, EVENT "
                    "OUTPUT>VALUE or OUTPUT<VALUE (e_max>0.3, disk_margin<0.1): estimate, "
                    "coefficient of variation, runs, the most probable failure point as a "

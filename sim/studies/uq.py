@@ -2,11 +2,11 @@
 estimate and the randomised-robustness statement, with their files.
 
 Each evaluates its points through the batch layer (local processes or a Dask cluster) in
-batches: the whole Saltelli design at once, one batch per step of the subset simulation's
-chains, the plain samples at once. Files are written atomically: ``sobol.json``,
-``sobol.png`` and ``sobol_points.csv`` (every point's values and outputs); ``rare.json`` and
-``design_point.toml`` (a scenario that reproduces the most probable failure found);
-``robustness.json``."""
+batches: the whole Sobol design (Saltelli's or the chaos's) at once, one batch per step of
+the subset simulation's chains, the plain samples at once. Files are written atomically:
+``sobol.json``, ``sobol.png`` and ``sobol_points.csv`` (every point's values and outputs);
+``rare.json`` and ``design_point.toml`` (a scenario that reproduces the most probable failure
+found); ``robustness.json``."""
 
 from __future__ import annotations
 
@@ -24,7 +24,8 @@ from ..core.io import save_figure, toml_text, write_csv, write_json, write_text
 from ..core.scenario import Scenario
 
 SOBOL_OUTPUTS = uq.CONTINUOUS
-RESAMPLES = 1000  # bootstrap resamples of the Sobol intervals
+RESAMPLES = 1000  # bootstrap resamples of Saltelli's intervals
+PCE_RESAMPLES = 200  # of the chaos's: each a refit (±1.96 sd: the sd within about 5%)
 DESIGN_POINT = "design_point.toml"
 
 Say = Callable[[str], None]
@@ -66,22 +67,54 @@ def _validate_points(points: uq.Points, zs: list) -> list[None]:
 
 # --- Sobol indices ---------------------------------------------------------------------------
 
-def sobol_study(scenario: Scenario, dists: tuple[Distribution, ...], base: int, seed: int,
-                out: Path, scheduler: str | None = None, workers: int | None = None,
-                progress: bool = True, say: Say | None = None) -> dict:
+def sobol_study(scenario: Scenario, dists: tuple[Distribution, ...], n: int, seed: int,
+                out: Path, method: str = "saltelli", scheduler: str | None = None,
+                workers: int | None = None, progress: bool = True, say: Say | None = None
+                ) -> dict:
     """First-order and total Sobol indices of every output over the distributions; writes
-    ``sobol.json`` and ``sobol.png``. An output that is not finite at every point (a margin
-    without a crossing) or that does not vary is listed under ``skipped`` with the reason."""
+    ``sobol.json``, ``sobol.png`` and ``sobol_points.csv``.
+
+    ``method`` ``"saltelli"``: Saltelli's design of ``n × (keys + 2)`` runs (``n`` a power
+    of two) and SALib's estimators. ``"pce"``: ``n`` runs of a scrambled Sobol design and a
+    least-squares polynomial chaos per output (:func:`~fracjoint.sim.analysis.uq.pce_indices`),
+    its degree, terms and Q² under ``surrogate``, and a line under ``warnings`` where Q² is
+    below 0.9. An output that is not finite at every point (a margin without a crossing) or
+    that does not vary is listed under ``skipped`` with the reason.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The scenario the distributions vary.
+    dists : tuple of Distribution
+        The sampled keys.
+    n : int
+        Saltelli's base sample, or the runs of the chaos.
+    seed : int
+        Seed of the design and the bootstrap.
+    out : Path
+        Output folder.
+    method : str
+        ``"saltelli"`` or ``"pce"``.
+    scheduler, workers, progress, say
+        The batch layer's options and a progress callback.
+
+    Returns
+    -------
+    dict
+        The report written as ``sobol.json`` (with ``wall_s``).
+    """
     say = say or (lambda text: None)
     start = time.perf_counter()
-    z = uq.sobol_design(base, len(dists), seed)
+    pce = method == "pce"
+    z = uq.pce_design(n, len(dists), seed) if pce else uq.sobol_design(n, len(dists), seed)
     batches = _Batches(uq.Points(scenario, dists, SOBOL_OUTPUTS), scheduler, workers, progress)
     say(f"checking {len(z)} points")
     batches.validate(z)
-    say(f"evaluating {len(z)} points ({base} x ({len(dists)} + 2), Saltelli's design)")
+    say(f"evaluating {len(z)} points " + ("(a scrambled Sobol design)" if pce else
+                                          f"({n} x ({len(dists)} + 2), Saltelli's design)"))
     rows = batches(z)
     names = [d.label for d in dists]
-    outputs, skipped = {}, {}
+    finite, skipped = {}, {}
     for key in SOBOL_OUTPUTS:
         y = np.array([r[key] for r in rows], float)
         bad = int(np.sum(~np.isfinite(y)))
@@ -90,10 +123,18 @@ def sobol_study(scenario: Scenario, dists: tuple[Distribution, ...], base: int, 
         elif np.ptp(y) == 0:
             skipped[key] = "the same at every point"
         else:
-            outputs[key] = uq.sobol_indices(y, names, seed, RESAMPLES)
-    report = {"samples": len(z), "base": base, "seed": seed,
-              "distributions": [d.to_json() for d in dists], "scenario": scenario.source,
-              "outputs": outputs, "skipped": skipped, "wall_s": time.perf_counter() - start}
+            finite[key] = y
+    report = {"samples": len(z), "base": None if pce else n, "seed": seed, "method": method}
+    if pce:
+        say("fitting the polynomial chaos")
+        fits = uq.pce_indices(z, finite, names, seed, [d.kind == "uniform" for d in dists],
+                              PCE_RESAMPLES) if finite else {}
+        outputs = {k: f["indices"] for k, f in fits.items()}
+        report["surrogate"], report["warnings"] = surrogate_summary(fits)
+    else:
+        outputs = {k: uq.sobol_indices(y, names, seed, RESAMPLES) for k, y in finite.items()}
+    report |= {"distributions": [d.to_json() for d in dists], "scenario": scenario.source,
+               "outputs": outputs, "skipped": skipped, "wall_s": time.perf_counter() - start}
     out = Path(out)
     columns = {name: [v[i] for v in map(batches.points.values, z)]
                for i, name in enumerate(names)}
@@ -102,6 +143,29 @@ def sobol_study(scenario: Scenario, dists: tuple[Distribution, ...], base: int, 
     plot_sobol(report, out / "sobol.png")
     write_json(out / "sobol.json", report)
     return report
+
+
+def surrogate_summary(fits: dict[str, dict]) -> tuple[dict, list[str]]:
+    """Each output's chaos (degree, terms, Q²) and a warning for each whose Q² is below
+    :data:`~fracjoint.sim.analysis.uq.Q2_FLOOR`.
+
+    Parameters
+    ----------
+    fits : dict
+        :func:`~fracjoint.sim.analysis.uq.pce_indices`'s result.
+
+    Returns
+    -------
+    tuple of dict and list of str
+        ``{OUTPUT: {"degree", "terms", "q2"}}`` and the warnings.
+    """
+    surrogate = {k: {"degree": f["degree"], "terms": f["terms"], "q2": f["q2"]}
+                 for k, f in fits.items()}
+    warnings = [f"{k}: Q2 = {f['q2']:.3f} < {uq.Q2_FLOOR:g}, the chaos misses "
+                f"{1 - f['q2']:.0%} of the variance, so its indices are unreliable (more "
+                "runs, or Saltelli's estimator)" for k, f in fits.items()
+                if f["q2"] < uq.Q2_FLOOR]
+    return surrogate, warnings
 
 
 def plot_sobol(report: dict, path: Path) -> None:
@@ -134,7 +198,8 @@ def plot_sobol(report: dict, path: Path) -> None:
     for ax in axes.ravel()[len(outputs):]:
         ax.axis("off")
     axes.ravel()[0].legend(fontsize=8)
-    fig.suptitle(f"Sobol indices, {report['samples']} runs (95% bootstrap intervals)",
+    how = "polynomial chaos" if report.get("method") == "pce" else "Saltelli"
+    fig.suptitle(f"Sobol indices, {report['samples']} runs, {how} (95% bootstrap intervals)",
                  fontsize=10)
     fig.tight_layout()
     save_figure(path, fig)
@@ -154,6 +219,12 @@ def sobol_text(report: dict) -> str:
                      f"{v[name][key + '_ci95'][1]:.3f}]" for v in outputs.values()]
             rows.append(f"| `{name}` | " + " | ".join(cells) + " |")
         parts.append("\n".join(rows))
+    if report.get("method") == "pce":
+        parts.append("Polynomial chaos per output (degree, terms, Q² = 1 - leave-one-out "
+                     "error; the intervals leave out the truncation error): " + "; ".join(
+                         f"{k} {f['degree']}, {f['terms']}, {f['q2']:.4f}"
+                         for k, f in report["surrogate"].items()) + ".")
+        parts += [f"Warning: {w}." for w in report["warnings"]]
     parts += [f"{k}: skipped, {why}." for k, why in report["skipped"].items()]
     return "\n\n".join(parts) + "\n"
 
