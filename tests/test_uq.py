@@ -290,7 +290,7 @@ def test_a_poor_chaos_is_flagged():
     assert len(warnings) == 1 and warnings[0].startswith("disk_margin: Q2 = 0.720 < 0.9")
     text = sobol_text({"outputs": {}, "skipped": {}, "method": "pce",
                        "surrogate": surrogate, "warnings": warnings})
-    assert "Warning: disk_margin" in text and "e_max 3, 286, 0.9990" in text
+    assert "Warning: disk_margin" in text and "e_max degree 3, 286 terms, Q² 0.9990" in text
 
 
 @pytest.mark.needs_cc

@@ -220,9 +220,9 @@ def sobol_text(report: dict) -> str:
             rows.append(f"| `{name}` | " + " | ".join(cells) + " |")
         parts.append("\n".join(rows))
     if report.get("method") == "pce":
-        parts.append("Polynomial chaos per output (degree, terms, Q² = 1 - leave-one-out "
-                     "error; the intervals leave out the truncation error): " + "; ".join(
-                         f"{k} {f['degree']}, {f['terms']}, {f['q2']:.4f}"
+        parts.append("Polynomial chaos per output (Q² = 1 − leave-one-out error; the "
+                     "intervals leave out the truncation error): " + "; ".join(
+                         f"{k} degree {f['degree']}, {f['terms']} terms, Q² {f['q2']:.4f}"
                          for k, f in report["surrogate"].items()) + ".")
         parts += [f"Warning: {w}." for w in report["warnings"]]
     parts += [f"{k}: skipped, {why}." for k, why in report["skipped"].items()]
