@@ -252,12 +252,14 @@ def identify_chain_section(out: Path) -> str:
         true = getattr(typed_model, key)[int(j)] * truth[name]
         errors.append(abs(v["estimate"] / true - 1))
         inside += v["ci95"][0] is not None and v["ci95"][0] <= true <= v["ci95"][1]
-    rows = []
+    rows, minutes = [], []
     designs = [("typed-in values", "F = 0.2:1.8 around the model file's values (the paper's "
                 "±80%)", target / "tune_typed"),
                ("identified", "the identified 3-sigma box (7 keys)", target / "tune_identified")]
     for label, box, folder in designs:
-        report = json.loads((folder / "tune.json").read_text())["controllers"]["fractional"]
+        whole = json.loads((folder / "tune.json").read_text())
+        report = whole["controllers"]["fractional"]
+        minutes.append(whole["wall_s"] / 60)
         rows.append((f"tuned, {label}", box, "yes" if report["certificate"]["certified"]
                      else "NO", _on_true_robot(folder / report["scenario_file"], robot)))
     rows.append(("the paper's gains (estimates 0.2 x the model file)", "-", "-",
@@ -272,13 +274,18 @@ def identify_chain_section(out: Path) -> str:
         table.append(f"| {name} | {box} | {cert} | {stable} | {disk} | {delay} | "
                      f"{r['e_max']:.4g} | {r['e_rms']:.4g} | {r['u_max']:.3g} |")
     factors = ", ".join(f"{k} ×{a:g}/×{b:g}" for k, (a, b) in TRUE_FACTORS.items())
-    return ("A true robot whose actuator values differ from the model file's (joint 1/joint 2: "
-            f"{factors}), a noisy 10 s chirp log of it, the fit, and two tuned fractional "
-            "designs:\n\n```sh\n" + "\n".join(shown(c) for c in [*steps, *tunes.values()])
+    return ("A true robot whose actuator values differ from the model file's (`true.toml`; "
+            f"joint 1/joint 2: {factors}), a noisy 10 s chirp log of it, the fit, and two tuned "
+            "fractional designs: one from the typed-in values (`typed.toml`: the model file, "
+            "the controller's estimates 1, the packaged set and floors) and one over the "
+            "identified set (`uncertainty.toml`, written by `identify`):\n\n```sh\n"
+            + "\n".join(shown(c) for c in [*steps, *tunes.values()])
             + "\n```\n\n"
             f"The fit ({len(errors)} actuator values, {fit['iterations']} IPOPT iterations): "
             f"largest error {100 * max(errors):.2g}% of the true value, the truth inside "
-            f"{inside} of the {len(errors)} 95% intervals. Each design on the true robot "
+            f"{inside} of the {len(errors)} 95% intervals. The tunes took {minutes[0]:.0f} "
+            f"and {minutes[1]:.0f} min side by side on this project's 2-core machine (shared "
+            "with other jobs). Each design on the true robot "
             "(its gains and actuator values as tuned; the digital loop, one sample of "
             "delay; F = `controller.estimates.Jm+controller.estimates.Bm+"
             "controller.estimates.K`):\n\n" + "\n".join(table) + "\n")
