@@ -359,3 +359,16 @@ def test_resuming_another_study_gives_advice_that_works(tmp_path, capsys):
                                          str(tmp_path / "a")]), "seed")
     assert "drop --resume" not in line and "new --out" in line
     assert main([*study, "--seed", "1", "--out", str(tmp_path / "b")]) == 0
+
+
+@pytest.mark.parametrize(("given", "seen"), [(None, "1"), ("4", "4")])
+def test_the_command_line_runs_one_blas_thread_unless_told(given, seen):
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    if given:
+        env["OPENBLAS_NUM_THREADS"] = given
+    code = ("import os, sys\nsys.argv = ['fracjoint', '--version']\n"
+            "from fracjoint.sim.cli.main import run\ntry:\n    run()\nexcept SystemExit:\n"
+            "    pass\nprint('numpy' in sys.modules, os.environ['OPENBLAS_NUM_THREADS'])")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         check=True).stdout.split()
+    assert out[-2:] == ["False", seen]  # set before NumPy (and its OpenBLAS) loads
