@@ -335,7 +335,8 @@ UQ_KEYS = ["--uniform", "controller.estimates.Jm=0.6:1.4", "--uniform",
            "--lognormal", "model.scale.L=1:0.1", "--lognormal", "model.scale.kb=1:0.1",
            "--lognormal", "model.scale.m=1:0.25",
            "--set", f'operator.method="{REFERENCE_RATIONAL}"', "--seed", "1"]
-UQ_SOBOL = 1024  # Saltelli base samples: 1024 x (10 + 2) runs
+UQ_SOBOL = 1024  # runs of the polynomial chaos (Saltelli would need 1024 x (10 + 2))
+UQ_SOBOL_METHOD = "pce"
 UQ_EVENT, UQ_LEVEL, UQ_CHECK = "disk_margin<0.3", 1000, 10000  # rare event, per level, plain
 UQ_TAIL, UQ_TAIL_LEVEL = "e_max>0.22", 2000  # a failure at about 1e-5: runs and CoV
 UQ_EPSILON, UQ_DELTA = 0.01, 0.01
@@ -373,7 +374,7 @@ def uq_section(out: Path) -> str:
             raise RuntimeError(proc.stderr)
         return json.loads(proc.stdout)
 
-    sobol = json_of(["--sobol", str(UQ_SOBOL)], "sobol")
+    sobol = json_of(["--sobol", str(UQ_SOBOL), "--sobol-method", UQ_SOBOL_METHOD], "sobol")
     rare = json_of(["--rare", UQ_EVENT, "--samples", str(UQ_LEVEL)], "rare")
     check = json_of(["--event", UQ_EVENT, "--samples", str(UQ_CHECK), "--delta", "0.05"],
                     "check")
@@ -391,7 +392,8 @@ def uq_section(out: Path) -> str:
     point = ", ".join(f"`{k.split('.', 1)[1]}` = {v:.3g}" for k, v in
                       rare["design_point"].items()) if rare["design_point"] else "none"
     shown = _shown([*base[:2], "--scenario", "tuned_fractional.toml", *UQ_KEYS])
-    return (f"`{shown} --sobol {UQ_SOBOL} --out DIR` on the tuned fractional design (the "
+    return (f"`{shown} --sobol {UQ_SOBOL} --sobol-method {UQ_SOBOL_METHOD} --out DIR` on the "
+            "tuned fractional design (the "
             f"robust section's, `tuned_fractional.toml`): {sobol['samples']} runs in "
             f"{sobol['wall_s'] / 60:.1f} min on this project's 2-core machine; the widest "
             f"95% interval is {max(widths):.3f} wide, the median one {np.median(widths):.3f}."
