@@ -291,6 +291,46 @@ def identify_chain_section(out: Path) -> str:
             "controller.estimates.K`):\n\n" + "\n".join(table) + "\n")
 
 
+IDENT_EXCITATIONS = ("chirp", "prbs", "multisine")
+ACTUATOR_ORDER = ("Jm", "Bm", "K", "km", "R", "L", "kb")
+IDENT_MEASURED = ("q,theta,i", "q,theta", "q")
+
+
+def identifiability_section(out: Path) -> str:
+    """Which experiment identifies what: each excitation x measured set, a 2 s log of the
+    chain's true robot, the 14 actuator values free."""
+    target = out / "identifiability"
+    target.mkdir(parents=True, exist_ok=True)
+    robot = target / "true.toml"
+    _true_robot(robot)
+    rows = ["| excitation | measured | identifiable | combinations the data do not see | "
+            "largest relative SD |", "|---|---|---|---|---:|"]
+    for excitation in IDENT_EXCITATIONS:
+        for measured in IDENT_MEASURED:
+            log = target / f"{excitation}_{measured.replace(',', '_')}.csv"
+            _run(["fracjoint", "experiment", "--model", str(robot), "--excitation", excitation,
+                  "--measure", measured, "--T", "2", "--seed", "1", "--out", str(log)],
+                 check=True, stdout=subprocess.DEVNULL)
+            proc = _run(["fracjoint", "identify", "--data", str(log), "--json"], check=True,
+                        capture_output=True, text=True)
+            fit = json.loads(proc.stdout)
+            sds = [v["std"] / v["estimate"] for v in fit["parameters"].values()
+                   if v["std"] is not None]
+            null = fit["nullspace"]
+            keys = sorted({k.split("[")[0].removeprefix("actuators.") for d in null for k in d},
+                          key=lambda k: ACTUATOR_ORDER.index(k))
+            unseen = f"{len(null)}, in {', '.join(keys)}" if null else "-"
+            rows.append(f"| {excitation} | {measured.replace(',', ', ')} | "
+                        f"{'yes' if fit['identifiable'] else 'no'} | {unseen} | "
+                        f"{max(sds):.2g} |")
+    return ("`fracjoint experiment --excitation E --measure M --T 2` on the chain's true "
+            "robot, then `fracjoint identify` with the 14 actuator values free (default noise):"
+            "\n\n" + "\n".join(rows) + "\n\nAn unseen combination is a direction of "
+            "log p the data do not see (the warning names it, weights and joints; its values "
+            "are held at the model file's). The largest relative SD, over the values that "
+            "are identified, compares how informative the excitations are.\n")
+
+
 MC_STUDY = ["--samples", "2000", "--uniform",
             "controller.estimates.Jm+controller.estimates.Bm+controller.estimates.K=0.2:1.8",
             "--lognormal", "model.scale.m=1:0.25",
@@ -553,7 +593,8 @@ SECTIONS = {"operator-table": operator_table, "reproduce": reproduce_section,
             "montecarlo": montecarlo_section, "uq": uq_section, "embed": embed_section,
             "panda-model": panda_model_section, "panda-derive": panda_derive_section,
             "panda-check": panda_check_section, "panda-bench": panda_bench_section,
-            "fmi-variables": fmi_variables_section, "identify-chain": identify_chain_section}
+            "fmi-variables": fmi_variables_section, "identify-chain": identify_chain_section,
+            "identifiability": identifiability_section}
 DETERMINISTIC = ("manifest", "stability-check", "panda-model", "panda-derive",
                  "panda-check", "fmi-variables")  # no timings: --check compares them
 NEEDS_PANDA_URDF = ("panda-derive", "panda-check")  # skipped, saying why, without it
