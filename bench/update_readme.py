@@ -141,7 +141,7 @@ def robust_section(out: Path) -> str:
              stdout=subprocess.DEVNULL)
     if not (reuse and (default / "tune.json").is_file()):
         _run(["fracjoint", "tune", *DETAIL, "--out", str(default)], stdout=subprocess.DEVNULL)
-    from fracjoint.sim.studies.robust import front_text, report_text
+    from fracjoint.sim.studies.tune_report import front_text, report_text
 
     front = json.loads((target / "front.json").read_text())
     report = json.loads((default / "tune.json").read_text())

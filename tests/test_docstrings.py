@@ -43,6 +43,7 @@ API = {
     "fracjoint.sim.studies.figures": (),
     "fracjoint.sim.studies.identify": (),
     "fracjoint.sim.studies.robust": (),
+    "fracjoint.sim.studies.tune_report": (),
 }
 
 

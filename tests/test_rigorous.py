@@ -28,7 +28,16 @@ FACTOR = "controller.estimates.Jm+controller.estimates.Bm+controller.estimates.K
 POSE = "0.4,1.2"
 
 
-def test_the_ball_evaluator_contains_casadi_at_random_points():
+@pytest.fixture
+def double_precision():
+    """Balls at 53 bits: a tighter ball (the prover sets 80) need not hold CasADi's rounded
+    double, so the test must not depend on which test ran before it in the process."""
+    before, flint.ctx.prec = flint.ctx.prec, 53
+    yield
+    flint.ctx.prec = before
+
+
+def test_the_ball_evaluator_contains_casadi_at_random_points(double_precision):
     loop = linear_loop(load_scenario(None))
     arb = flint.arb
     rng = np.random.default_rng(1)

@@ -17,7 +17,7 @@ from fracjoint.sim.analysis.uncertainty import make_box, trajectory_poses
 from fracjoint.sim.cli import main
 from fracjoint.sim.core.scenario import load_scenario
 from fracjoint.sim.core.simulate import simulate
-from fracjoint.sim.studies.robust import answer
+from fracjoint.sim.studies.tune_report import answer
 
 pytestmark = pytest.mark.needs_cc
 SHORT = ["simulation.T=1.0", "trajectory.period=1.0"]

@@ -72,7 +72,8 @@ def _cmd_tune(args: argparse.Namespace) -> int:
         raise InputError("--rigorous", "--rigorous", "a single design: not with --front")
     # after the checks: the studies load CasADi and SciPy (fracjoint --help stays fast)
     from ..studies.proof import ready
-    from ..studies.robust import front, not_certified, rigorous_text, robust_design
+    from ..studies.robust import front, robust_design
+    from ..studies.tune_report import not_certified, rigorous_text
 
     if args.rigorous:
         ready(scenario, box)  # before the tuning rather than after it
