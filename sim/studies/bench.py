@@ -17,7 +17,8 @@ Then "your robot": the 7-joint Panda of ``examples/panda`` (example-robot-data's
 elastic joints, assumed actuators) through ``generate``, ``build``, the compiled closed loop
 and ``stability check``, each beside the target of issue 14 (skipped, saying why, when
 example-robot-data or the ``[urdf]`` extra is missing). Last, the identification of the
-two-joint robot's 14 actuator values from a 10 s log at 1 kHz (:func:`identify_figures`).
+two-joint robot's 14 actuator values from a 10 s log at 1 kHz (:func:`identify_figures`),
+and Sobol indices of ten keys from a polynomial chaos (:func:`sobol_figures`).
 """
 
 from __future__ import annotations
@@ -63,6 +64,7 @@ from ..core.logs import read_log
 from ..core.scenario import load_scenario
 from ..core.simulate import BACKENDS
 from .region import region_study
+from .uq import sobol_study
 
 METHODS = (SHORT_MEMORY, REFERENCE_RATIONAL)
 LONG_METHODS = (FULL_MEMORY, FIXED_MEMORY, REFERENCE_RATIONAL)
@@ -447,6 +449,44 @@ def identify_figures(T: float = 10.0) -> dict:
             "target_s": IDENTIFY_TARGET_S, "load_average": os.getloadavg()[0]}
 
 
+#: The Sobol figure's ten keys about the paper scenario (its gains, estimates 0.2 x true):
+#: (kind, key, a, b) as ``montecarlo --uniform KEY=LO:HI`` / ``--lognormal KEY=MEDIAN:SIGMA``.
+SOBOL_KEYS = (*(("uniform", f"controller.estimates.{k}", 0.15, 0.25) for k in ("Jm", "Bm", "K")),
+              ("uniform", "controller.estimates.km", 0.9, 1.1),
+              *(("lognormal", f"model.scale.{k}", 1.0, 0.1) for k in ("Jm", "K", "R", "L", "kb")),
+              ("lognormal", "model.scale.m", 1.0, 0.25))
+SOBOL_RUNS = 4096
+SOBOL_TARGET = {"width": 0.05, "seconds": 600.0}  # issue 24: every 95% interval, 10 min
+
+
+def sobol_figures(runs: int = SOBOL_RUNS) -> dict:
+    """Sobol indices of :data:`SOBOL_KEYS` from a polynomial chaos on ``runs`` compiled runs
+    of the paper scenario (Oustaloup operator), every output of ``montecarlo --sobol``.
+
+    Parameters
+    ----------
+    runs : int
+        Runs of the chaos's design.
+
+    Returns
+    -------
+    dict
+        ``runs``, ``wall_s``, the ``widest`` and ``median`` 95% interval over every index and
+        output, Q² per output (``q2``), the chaos's ``warnings`` and the ``target``.
+    """
+    scenario = load_scenario(overrides=[f'operator.method="{REFERENCE_RATIONAL}"'])
+    dists = tuple(Distribution(kind, (key,), a, b) for kind, key, a, b in SOBOL_KEYS)
+    with tempfile.TemporaryDirectory() as tmp:
+        report = sobol_study(scenario, dists, runs, 1, Path(tmp), method="pce", progress=False)
+    widths = [hi - lo for output in report["outputs"].values() for index in output.values()
+              for lo, hi in (index["S1_ci95"], index["ST_ci95"])]
+    return {"runs": runs, "wall_s": report["wall_s"], "widest": max(widths),
+            "median": float(np.median(widths)),
+            "q2": {k: v["q2"] for k, v in report["surrogate"].items()},
+            "warnings": report["warnings"], "target": SOBOL_TARGET,
+            "load_average": os.getloadavg()[0]}
+
+
 def cli_startup(runs: int = 5) -> float:
     """Median wall time of ``fracjoint --help`` in a fresh process (what every command costs
     before it does anything).
@@ -511,6 +551,7 @@ def bench(numpy_steps: int = 1000) -> dict:
     report["batch"] = batch_figures()
     report["urdf"] = urdf_figures()
     report["identify"] = identify_figures()
+    report["sobol"] = sobol_figures()
     return report
 
 
@@ -550,6 +591,14 @@ def table(report: dict) -> str:
              f"{i['target_s']:g} s: {i['wall_s'] / i['target_s']:.2f} of it); largest error "
              f"{100 * i['max_error']:.2g}% of the true value. Load average "
              f"{i['load_average']:.1f}."]
+    u = report["sobol"]
+    q2 = ", ".join(f"{k} {v:.3f}" for k, v in u["q2"].items())
+    rows += ["", f"Sobol indices (`montecarlo --sobol {u['runs']} --sobol-method pce`): ten "
+             f"keys about the paper scenario, every output, in {u['wall_s']:.0f} s (target ≤ "
+             f"{u['target']['seconds']:g} s); widest 95% interval {u['widest']:.3f} (target "
+             f"≤ {u['target']['width']:g}), median {u['median']:.4f}; Q² {q2}"
+             + (f"; {len(u['warnings'])} warning(s): Q² below 0.9" if u["warnings"] else "")
+             + f". Load average {u['load_average']:.1f}."]
     return "\n".join(rows) + "\n"
 
 
