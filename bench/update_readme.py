@@ -166,25 +166,20 @@ def robust_section(out: Path) -> str:
             + body.strip() + "\n\n" + images + "\n")
 
 
-#: The "true" robot of the identification chain: the paper's model file with each actuator
-#: value off by tens of percent, differently per joint.
-TRUE_FACTORS = {"Jm": (1.3, 0.8), "Bm": (0.75, 1.25), "K": (0.8, 1.2), "km": (1.15, 0.9),
-                "R": (1.2, 0.85), "L": (0.8, 1.25), "kb": (1.1, 0.9)}
 CHAIN_POSES = 64  # the true robot's margins at poses evenly spaced along the circle
 
 
-def _true_robot(path: Path) -> None:
-    from fracjoint.derive.model import load_model, packaged_model_path
+def _true_robot(path: Path):
+    """Write the bench's true robot (:func:`fracjoint.sim.studies.bench.true_robot`) as a
+    model file; return the model."""
     from fracjoint.sim.core.io import toml_text, write_text
+    from fracjoint.sim.studies.bench import true_robot
     from fracjoint.sim.studies.identify import model_table
 
-    table = model_table(load_model(packaged_model_path("two_link_paper")))
-    table["name"] = "true_robot"
-    for key, factors in TRUE_FACTORS.items():
-        table["actuators"][key] = [v * f for v, f in zip(table["actuators"][key], factors,
-                                                          strict=True)]
-    write_text(path, toml_text(table, "the chain's true robot: two_link_paper with the "
-                               "actuator values off by tens of percent"))
+    robot = true_robot()
+    write_text(path, toml_text(model_table(robot), "the chain's true robot: two_link_paper "
+                               "with the actuator values off by tens of percent"))
+    return robot
 
 
 def _on_true_robot(design: Path, robot: Path) -> dict:
@@ -218,11 +213,10 @@ def identify_chain_section(out: Path) -> str:
     target = out / "chain"
     target.mkdir(parents=True, exist_ok=True)
     robot, log = target / "true.toml", target / "log.csv"
-    _true_robot(robot)
+    truth = _true_robot(robot)
     typed = target / "typed.toml"
     typed.write_text('[model]\nfile = "two_link_paper.toml"\n\n[controller.estimates]\n'
                      "Jm = 1.0\nBm = 1.0\nK = 1.0\nkm = 1.0\n")
-    shown = lambda cmd: " ".join(cmd).replace(str(out), "out")  # noqa: E731
     steps = [["fracjoint", "experiment", "--model", str(robot), "--T", "10", "--seed", "1",
               "--out", str(log)],
              ["fracjoint", "identify", "--data", str(log), "--out", str(target / "identify")]]
@@ -241,15 +235,10 @@ def identify_chain_section(out: Path) -> str:
     for proc in running:
         proc.wait()
     fit = json.loads((target / "identify" / "identify.json").read_text())
-    truth = {f"actuators.{k}[{j}]": f for k, fs in TRUE_FACTORS.items()
-             for j, f in enumerate(fs)}
-    from fracjoint.derive.model import load_model, packaged_model_path
-
-    typed_model = load_model(packaged_model_path("two_link_paper"))
     errors, inside = [], 0
     for name, v in fit["parameters"].items():
         key, j = name.removeprefix("actuators.").rstrip("]").split("[")
-        true = getattr(typed_model, key)[int(j)] * truth[name]
+        true = getattr(truth, key)[int(j)]
         errors.append(abs(v["estimate"] / true - 1))
         inside += v["ci95"][0] is not None and v["ci95"][0] <= true <= v["ci95"][1]
     rows, minutes = [], []
@@ -273,13 +262,15 @@ def identify_chain_section(out: Path) -> str:
         stable = "yes" if not r["unstable_poses"] else f"NO ({r['unstable_poses']} unstable)"
         table.append(f"| {name} | {box} | {cert} | {stable} | {disk} | {delay} | "
                      f"{r['e_max']:.4g} | {r['e_rms']:.4g} | {r['u_max']:.3g} |")
+    from fracjoint.sim.studies.bench import TRUE_FACTORS
+
     factors = ", ".join(f"{k} ×{a:g}/×{b:g}" for k, (a, b) in TRUE_FACTORS.items())
     return ("A true robot whose actuator values differ from the model file's (`true.toml`; "
             f"joint 1/joint 2: {factors}), a noisy 10 s chirp log of it, the fit, and two tuned "
             "fractional designs: one from the typed-in values (`typed.toml`: the model file, "
             "the controller's estimates 1, the packaged set and floors) and one over the "
             "identified set (`uncertainty.toml`, written by `identify`):\n\n```sh\n"
-            + "\n".join(shown(c) for c in [*steps, *tunes.values()])
+            + "\n".join(_shown(c).replace(str(out), "out") for c in [*steps, *tunes.values()])
             + "\n```\n\n"
             f"The fit ({len(errors)} actuator values, {fit['iterations']} IPOPT iterations): "
             f"largest error {100 * max(errors):.2g}% of the true value, the truth inside "
@@ -292,13 +283,14 @@ def identify_chain_section(out: Path) -> str:
 
 
 IDENT_EXCITATIONS = ("chirp", "prbs", "multisine")
-ACTUATOR_ORDER = ("Jm", "Bm", "K", "km", "R", "L", "kb")
 IDENT_MEASURED = ("q,theta,i", "q,theta", "q")
 
 
 def identifiability_section(out: Path) -> str:
     """Which experiment identifies what: each excitation x measured set, a 2 s log of the
     chain's true robot, the 14 actuator values free."""
+    from fracjoint.sim.analysis.identify import FREE_ACTUATOR
+
     target = out / "identifiability"
     target.mkdir(parents=True, exist_ok=True)
     robot = target / "true.toml"
@@ -318,7 +310,7 @@ def identifiability_section(out: Path) -> str:
                    if v["std"] is not None]
             null = fit["nullspace"]
             keys = sorted({k.split("[")[0].removeprefix("actuators.") for d in null for k in d},
-                          key=lambda k: ACTUATOR_ORDER.index(k))
+                          key=FREE_ACTUATOR.index)
             unseen = f"{len(null)}, in {', '.join(keys)}" if null else "-"
             rows.append(f"| {excitation} | {measured.replace(',', ', ')} | "
                         f"{'yes' if fit['identifiable'] else 'no'} | {unseen} | "

@@ -521,17 +521,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_BROKEN_PIPE
 
 
-#: One BLAS thread per process unless the user says otherwise: the linear algebra here is
-#: small (n x 5n loops, least squares of a few thousand rows) and runs in worker pools, where
-#: OpenBLAS's threads only oversubscribe the cores (a Sobol chaos fit took 43 s with them on
-#: a busy 2-core machine, 1 s without; the same on a quiet one). Set before NumPy loads.
-BLAS_THREADS = {"OPENBLAS_NUM_THREADS": "1"}
-
-
 def run() -> None:
     """Console-script entry point."""
-    for key, value in BLAS_THREADS.items():
-        os.environ.setdefault(key, value)
+    # One BLAS thread per process unless the user says otherwise, set before NumPy loads: the
+    # linear algebra here is small (n x 5n loops, least squares of a few thousand rows) and
+    # runs in worker pools, where OpenBLAS's threads only oversubscribe the cores (a Sobol
+    # chaos fit took 43 s with them on a busy 2-core machine, 1 s without).
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     sys.exit(main())
 
 

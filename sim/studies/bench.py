@@ -410,10 +410,24 @@ def urdf_table(u: dict) -> list[str]:
             f"{u['load_average']:.1f} during the figures."]
 
 
-#: The identification figure's robot: the paper's model file off by 10-30% per value.
-IDENTIFY_FACTORS = {"Jm": (1.3, 0.8), "Bm": (0.75, 1.25), "K": (0.8, 1.2), "km": (1.15, 0.9),
-                    "R": (1.2, 0.85), "L": (0.8, 1.25), "kb": (1.1, 0.9)}
+#: The "true" robot of the identification figures (here and in the README's chain): each
+#: actuator value of the paper's model file times a factor, joint 1 and joint 2.
+TRUE_FACTORS = {"Jm": (1.3, 0.8), "Bm": (0.75, 1.25), "K": (0.8, 1.2), "km": (1.15, 0.9),
+                "R": (1.2, 0.85), "L": (0.8, 1.25), "kb": (1.1, 0.9)}
 IDENTIFY_TARGET_S = 60.0  # issue 21: a two-joint 10 s log at 1 kHz, 14 free values
+
+
+def true_robot():
+    """A robot unlike its model file, to identify.
+
+    Returns
+    -------
+    Model
+        The paper's model with every actuator value times :data:`TRUE_FACTORS`.
+    """
+    model = load_model()
+    return model.replace(name="true_robot", **{k: np.asarray(getattr(model, k)) * f
+                                               for k, f in TRUE_FACTORS.items()})
 
 
 def identify_figures(T: float = 10.0) -> dict:
@@ -431,9 +445,7 @@ def identify_figures(T: float = 10.0) -> dict:
         ``wall_s``, ``cpu_s``, ``iterations``, ``free``, ``rows``, the largest relative error
         of an estimate (``max_error``) and the ``target_s``.
     """
-    model = load_model()
-    truth = model.replace(**{k: np.asarray(getattr(model, k)) * f
-                             for k, f in IDENTIFY_FACTORS.items()})
+    model, truth = load_model(), true_robot()
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "log.csv"
         write_csv(path, run_experiment(Experiment(T=T, seed=1), truth))

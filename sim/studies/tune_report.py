@@ -24,7 +24,7 @@ def worst_e_max(rows: list[dict]) -> float:
     Parameters
     ----------
     rows : list of dict
-        Runs with ``e_max`` and ``diverged`` (:func:`simulate_set`).
+        Runs with ``e_max`` and ``diverged`` (:func:`~fracjoint.sim.studies.robust.simulate_set`).
 
     Returns
     -------
@@ -40,7 +40,7 @@ def front_text(front_report: dict) -> str:
     Parameters
     ----------
     front_report : dict
-        A result of :func:`front`.
+        A result of :func:`~fracjoint.sim.studies.robust.front`.
 
     Returns
     -------
@@ -85,7 +85,8 @@ def front_answer(front_report: dict) -> list[str]:
     Parameters
     ----------
     front_report : dict
-        A front's ``floors``, ``controllers`` and ``max_disk`` (:func:`front`).
+        A front's ``floors``, ``controllers`` and ``max_disk``
+        (:func:`~fracjoint.sim.studies.robust.front`).
 
     Returns
     -------
@@ -287,7 +288,7 @@ def report_text(report: dict) -> str:
     Parameters
     ----------
     report : dict
-        A result of :func:`robust_design`.
+        A result of :func:`~fracjoint.sim.studies.robust.robust_design`.
 
     Returns
     -------
@@ -408,7 +409,7 @@ def answer(report: dict) -> str:
     Parameters
     ----------
     report : dict
-        A result of :func:`robust_design`.
+        A result of :func:`~fracjoint.sim.studies.robust.robust_design`.
 
     Returns
     -------
