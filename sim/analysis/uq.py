@@ -97,7 +97,9 @@ def parse_event(text: str, flag: str, continuous: bool = False) -> Event:
         return Event(text)
     m = re.fullmatch(r"([a-z_]+)\s*([<>])\s*(\S+)", text)
     expected = ("OUTPUT>VALUE or OUTPUT<VALUE with OUTPUT one of " + ", ".join(CONTINUOUS)
-                + ("" if continuous else ", or unstable, diverged"))
+                + (" (a run that diverged fails every event; unstable and diverged, without a "
+                   "degree, have no level to simulate)" if continuous else
+                   ", or unstable, diverged"))
     if not m or m.group(1) not in CONTINUOUS:
         raise InputError(flag, "event", expected, text)
     try:

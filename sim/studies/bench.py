@@ -18,7 +18,8 @@ elastic joints, assumed actuators) through ``generate``, ``build``, the compiled
 and ``stability check``, each beside the target of issue 14 (skipped, saying why, when
 example-robot-data or the ``[urdf]`` extra is missing). Last, the identification of the
 two-joint robot's 14 actuator values from a 10 s log at 1 kHz (:func:`identify_figures`),
-and Sobol indices of ten keys from a polynomial chaos (:func:`sobol_figures`).
+Sobol indices of ten keys from a polynomial chaos (:func:`sobol_figures`) and a failure
+probability near 1e-5 by subset simulation (:func:`rare_figures`).
 """
 
 from __future__ import annotations
@@ -57,6 +58,7 @@ from ..analysis.identify import FREE_ACTUATOR, identify, parse_params
 from ..analysis.montecarlo import Distribution, Study, evaluate_chunk
 from ..analysis.region import Axis
 from ..analysis.stability import check
+from ..analysis.uq import Event
 from ..core.batch import map_chunks, run_metrics
 from ..core.closed_loop import ClosedLoop, build_closed_loop
 from ..core.io import write_csv
@@ -64,7 +66,7 @@ from ..core.logs import read_log
 from ..core.scenario import load_scenario
 from ..core.simulate import BACKENDS
 from .region import region_study
-from .uq import sobol_study
+from .uq import rare_study, sobol_study
 
 METHODS = (SHORT_MEMORY, REFERENCE_RATIONAL)
 LONG_METHODS = (FULL_MEMORY, FIXED_MEMORY, REFERENCE_RATIONAL)
@@ -499,6 +501,36 @@ def sobol_figures(runs: int = SOBOL_RUNS) -> dict:
             "load_average": os.getloadavg()[0]}
 
 
+#: The rare event about the same ten keys: the arm loses the circle by more than 11 rad
+#: (about 1.5e-5; its tail is a heavy payload on the paper's gains, which saturate the drive).
+RARE_EVENT, RARE_LEVEL = Event("e_max", True, 11.0), 2000  # subset simulation: per level
+RARE_TARGET = {"runs": 30000, "cov": 0.3}  # issue 24: a P near 1e-5 in so many runs, this CoV
+
+
+def rare_figures(samples: int = RARE_LEVEL) -> dict:
+    """P(:data:`RARE_EVENT`) over :data:`SOBOL_KEYS` by subset simulation (``montecarlo
+    --rare``) on the paper scenario (Oustaloup operator), seed 1.
+
+    Parameters
+    ----------
+    samples : int
+        Points per level.
+
+    Returns
+    -------
+    dict
+        ``event``, ``estimate``, ``cov``, ``runs``, ``wall_s``, the design point's values
+        (``design_point``) and the ``target``.
+    """
+    scenario = load_scenario(overrides=[f'operator.method="{REFERENCE_RATIONAL}"'])
+    dists = tuple(Distribution(kind, (key,), a, b) for kind, key, a, b in SOBOL_KEYS)
+    with tempfile.TemporaryDirectory() as tmp:
+        report = rare_study(scenario, dists, RARE_EVENT, samples, 1, Path(tmp), progress=False)
+    return {k: report[k] for k in ("event", "estimate", "cov", "runs", "wall_s",
+                                   "design_point")} | {
+        "samples": samples, "target": RARE_TARGET, "load_average": os.getloadavg()[0]}
+
+
 def cli_startup(runs: int = 5) -> float:
     """Median wall time of ``fracjoint --help`` in a fresh process (what every command costs
     before it does anything).
@@ -564,6 +596,7 @@ def bench(numpy_steps: int = 1000) -> dict:
     report["urdf"] = urdf_figures()
     report["identify"] = identify_figures()
     report["sobol"] = sobol_figures()
+    report["rare"] = rare_figures()
     return report
 
 
@@ -611,6 +644,14 @@ def table(report: dict) -> str:
              f"≤ {u['target']['width']:g}), median {u['median']:.4f}; Q² {q2}"
              + (f"; {len(u['warnings'])} warning(s): Q² below 0.9" if u["warnings"] else "")
              + f". Load average {u['load_average']:.1f}."]
+    r = report["rare"]
+    mass = r["design_point"].get("model.scale.m") if r["design_point"] else None
+    rows += ["", f"A rare failure (`montecarlo --rare '{r['event']}' --samples {r['samples']}`,"
+             f" the same ten keys): P = {r['estimate']:.3g}, coefficient of variation "
+             f"{r['cov']:.2f} (target ≤ {r['target']['cov']:g}), from {r['runs']} runs "
+             f"(target ≤ {r['target']['runs']}) in {r['wall_s']:.0f} s"
+             + (f"; the most probable failure carries {mass:.2f} x the payload" if mass else "")
+             + f". Load average {r['load_average']:.1f}."]
     return "\n".join(rows) + "\n"
 
 
