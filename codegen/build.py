@@ -35,6 +35,9 @@ PORTABLE = ["-O2"]  # code that leaves this machine (FMU binaries)
 # Builds for this machine (the cache): its vector units too. ISO C keeps floating-point
 # contraction off, so results equal the portable build's bit for bit.
 OPTIMIZE = [*PORTABLE, "-march=native"]
+# Very large generated functions (a 7-joint robot's RK4 step and its Jacobian, 9 MB of C):
+# -O2 took six minutes to compile them here, -O1 one, for code that runs 25% slower.
+QUICK = ["-O1"]
 SANITIZE = ["-O1", "-g", "-fno-omit-frame-pointer", "-fsanitize=address,undefined",
             "-fno-sanitize-recover=all"]
 
@@ -165,14 +168,16 @@ def build(generated: Path, out: Path | None = None, sanitize: bool = False) -> B
     return result
 
 
-def compile_functions(functions: Sequence[ca.Function], name: str) -> Path:
+def compile_functions(functions: Sequence[ca.Function], name: str,
+                      optimize: Sequence[str] = OPTIMIZE) -> Path:
     """One shared library with the C of CasADi ``functions`` (load with ``casadi.external``).
 
-    Generated with CasADi's code generator, compiled with the strict flags, and cached under
-    a content hash of the source, the compiler and the flags, so a second call is free.
+    Generated with CasADi's code generator, compiled with the strict flags and ``optimize``
+    (:data:`QUICK` for very large functions), and cached under a content hash of the source,
+    the compiler and the flags, so a second call is free.
     """
     cc = compiler()
-    flags = [*STRICT, "-Wno-unused-parameter", *OPTIMIZE, "-fPIC", "-shared"]
+    flags = [*STRICT, "-Wno-unused-parameter", *optimize, "-fPIC", "-shared"]
     with tempfile.TemporaryDirectory() as tmp:
         cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
         for f in functions:

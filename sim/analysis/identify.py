@@ -1,35 +1,44 @@
 """Output-error identification of plant parameters from logs, with Fisher intervals.
 
 Free parameters are log-factors on the model's values, p = p_model exp(z). Every log is
-fitted by multiple shooting with a node at every row: the states X_k are unknowns tied by
-one RK4 step of the plant per row (the row's voltage held), and the objective is the sum
-of squared residuals of the measured columns, each divided by its noise variance. IPOPT
-solves it with CasADi's exact first derivatives and the generalised Gauss-Newton Hessian
-(the objective's, without the constraints' curvature). The noise SD of each column is first guessed
-from the data's second differences, then estimated from the residuals; the fit is redone
-(twice at most) while a weight changes by more than a factor 2. No SD is taken below 1e-6
-of its column's spread (exact data).
+fitted by multiple shooting: the states at every row (for long logs, at every
+:data:`SHOOTING_ROWS`-th row and the last: :data:`NODE_BUDGET`) are unknown nodes, each
+row's state follows from its interval's node by RK4 steps of the plant (the row's voltage
+held), the nodes are tied by equality constraints, and the objective is the sum of squared
+residuals of the measured columns at every row, each divided by its noise variance. The
+step and its Jacobian are compiled C (cached per structure, free set and fixed values),
+the intervals run on every core. IPOPT solves it with exact first derivatives and the
+generalised Gauss-Newton Hessian (the residuals' J'J, without the constraints' curvature).
+The noise SD of each column is first guessed from the data's second differences, then
+estimated from the residuals; the fit is redone (twice at most, the same NLP with new
+weights) while a weight changes by more than a factor 2. No SD is taken below 1e-6 of its
+column's spread (exact data).
 
-Uncertainty is the Gauss-Newton Fisher information at the optimum, of z and every log's
-initial state, from single-shooting sensitivities along the fitted trajectory. The
-parameters' covariance is the z block of its inverse (the initial states marginalised);
-intervals are exp(z +- 1.96 sd) (positive, asymmetric in p). Free values are bounded to a
-factor :data:`FACTOR_BOUND` of the model's (what keeps an unidentifiable fit finite).
-A Fisher matrix whose scaled smallest eigenvalue is below :data:`RANK_TOL` of its largest
-is rank deficient: the eigenvectors there are reported as unidentifiable combinations of
-log-parameters. Where the Fisher matrix at the starting values is already rank deficient
-(a structural symmetry, e.g. km, R and L of a joint without a current measurement), the fit
-holds those combinations at the model's values.
+Uncertainty is the Gauss-Newton Fisher information of z at the optimum with every node
+marginalised (one sparse factorisation of the shooting problem's KKT matrix, so an arm whose
+open loop is unstable over the log does not overflow it); intervals are exp(z +- 1.96 sd)
+(positive, asymmetric in p). Free values are bounded to a factor :data:`FACTOR_BOUND` of
+the model's (what keeps an unidentifiable fit finite). A Fisher matrix whose scaled smallest
+eigenvalue is below :data:`RANK_TOL` of its largest is rank deficient: the eigenvectors
+there are reported as unidentifiable combinations of log-parameters. Where the Fisher
+matrix at the starting values is already rank deficient (a structural symmetry, e.g. km, R
+and L of a joint without a current measurement), the fit holds those combinations at the
+model's values (a penalty of weight :data:`HOLD_WEIGHT`).
 """
 
 from __future__ import annotations
 
+import hashlib
+import os
 import time
 from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
+import scipy.sparse
+import scipy.sparse.linalg
 
+from fracjoint.codegen.build import QUICK, compile_functions
 from fracjoint.derive import layout
 from fracjoint.derive.dynamics import derive_plant, rk4_step
 from fracjoint.derive.errors import InputError
@@ -42,6 +51,14 @@ FACTOR_BOUND = 100.0  # a free value stays within this factor of the model's
 SOLVED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 FREE_ACTUATOR = tuple(k for k in ACTUATOR_KEYS if k != "v_max")
 Z95 = 1.959963984540054
+#: Shooting nodes: one at every row while the logs have at most NODE_BUDGET states in all
+#: (the robust form: a measured state is an unknown, its residual linear); beyond, one every
+#: SHOOTING_ROWS rows, so the KKT system stays small (MUMPS' ordering of the Panda's 10 s log
+#: with a node at every row, 350 000 states, ran past 10 minutes). Intervals are less robust
+#: where states go unmeasured: a two-joint fit from q alone diverged with 3 rows per node.
+NODE_BUDGET = 120_000
+SHOOTING_ROWS = 10
+HOLD_WEIGHT = 1e4  # the fit's weight on a held combination (the data's is about 1)
 
 
 @dataclass(frozen=True)
@@ -220,11 +237,8 @@ def identify(model, logs: list[Log], params: list[Param]) -> Identification:
     start = time.perf_counter()
     problem = _Problem(model, logs, params)
     sigma = {c: _noise_guess(y) for log in logs for c, y in log.measured.items()}
-    w0 = np.concatenate([np.zeros(len(params)), *(x.ravel(order="F") for x in problem.x_init)])
-    at_start = np.concatenate([np.zeros(len(params)), *(x.ravel(order="F")
-                                                        for x in problem.x_sim)])
-    problem.pinned = _uncertainty(problem.fisher(at_start, sigma), len(params), [])[3]
-    w, iters = problem.solve(sigma, w0)
+    problem.pinned = _uncertainty(problem.fisher(problem.nodes(problem.x_sim), sigma), [])[3]
+    w, iters = problem.solve(sigma, problem.nodes(problem.x_init))
     for _ in range(2):
         new = problem.noise(w)
         exact = all(new[c] == _noise_floor(y) for log in logs for c, y in log.measured.items())
@@ -237,7 +251,7 @@ def identify(model, logs: list[Log], params: list[Param]) -> Identification:
     z = w[: len(params)]
     estimate = problem.p_free0 * np.exp(z)
     fisher = problem.fisher(w, sigma)
-    sd, corr, null, _ = _uncertainty(fisher, len(params), [p.name for p in params])
+    sd, corr, null, _ = _uncertainty(fisher, [p.name for p in params])
     return Identification(with_values(model, params, estimate), params, estimate, sd, corr,
                           sigma, problem.fit(w), null, iters, time.perf_counter() - start,
                           problem.p_free0, problem.status, problem.traces(w))
@@ -256,73 +270,114 @@ def _noise_floor(y: np.ndarray) -> float:
 
 
 class _Problem:
-    """The multiple-shooting NLP over [z, X of every log], and what is evaluated at w."""
+    """The multiple-shooting NLP over w = [z, the nodes of every log], built once; the noise
+    SDs (weights) and the held combinations are its parameters, so a refit reuses it."""
 
     def __init__(self, model, logs: list[Log], params: list[Param]):
-        self.ca, self.model, self.logs, self.params = ca, model, logs, params
-        n, plant = model.n, derive_plant(model.structure)
+        self.model, self.logs, self.params = model, logs, params
+        n = model.n
         self.nx, self.nz = layout.state(n).size, len(params)
         lay_p, self.lay_x = layout.plant_params(model.structure), layout.state(n)
         idx = [lay_p.index(p.key, p.joint) for p in params]
         self.p_free0 = model.params()[idx]
-        sel = np.zeros((lay_p.size, self.nz))
-        sel[idx, range(self.nz)] = 1.0
-        x, u, z = ca.SX.sym("x", self.nx), ca.SX.sym("u", n), ca.SX.sym("z", self.nz)
-        p = ca.DM(model.params()) * ca.exp(ca.DM(sel) @ z)
-        h = ca.SX.sym("h")
-        xn = rk4_step(plant.ode)(x, u, p, ca.SX.zeros(n), h)
-        self.step = ca.Function("F", [x, u, z, h], [xn])
-        self.sens = ca.Function("dF", [x, u, z, h], [ca.jacobian(xn, x), ca.jacobian(xn, z)])
+        self.step = _compiled_step(model, idx)
         self.rows = [[(c, self.lay_x.index(c.rsplit("_", 1)[0], int(c.rsplit("_", 1)[1]) - 1))
                       for c in log.measured] for log in logs]
+        self.columns = [(li, c, r) for li, rows in enumerate(self.rows) for c, r in rows]
         self.x_sim: list[np.ndarray] = []  # the simulations from the model's values
-        self.x_init = [self._initial_nodes(log) for log in logs]
-        self.pinned = np.zeros((self.nz, 0))  # null directions of z held at 0 in the fit
+        self.x_init = [self._initial_states(li, log) for li, log in enumerate(logs)]
+        states = self.nx * sum(log.t.size for log in logs)
+        self.interval = 1 if states <= NODE_BUDGET else SHOOTING_ROWS
+        self.node_rows = [np.r_[0:log.t.size - 1:self.interval, log.t.size - 1] for log in logs]
+        self._build()
 
-    def _initial_nodes(self, log: Log) -> np.ndarray:
+    def _initial_states(self, li: int, log: Log) -> np.ndarray:
         """A simulation with the model's values from the measured first row (kept in
         ``x_sim``), the measured columns then replaced by the measurements (nx x N)."""
         x0 = np.zeros(self.nx)
-        for c, r in self.rows[self.logs.index(log)]:
+        for c, r in self.rows[li]:
             x0[r] = log.measured[c][0]
         run = self.step.mapaccum(log.t.size - 1)
         xs = np.column_stack([x0, np.array(run(x0, log.u[:-1].T, np.zeros(self.nz), log.dt))])
         if not np.all(np.isfinite(xs)):
             xs = np.tile(x0[:, None], (1, log.t.size))
         self.x_sim.append(xs.copy())
-        for c, r in self.rows[self.logs.index(log)]:
+        for c, r in self.rows[li]:
             xs[r] = log.measured[c]
         return xs
 
-    def _split(self, w):
-        out, at = [], self.nz
-        for log in self.logs:
-            out.append(w[at: at + self.nx * log.t.size].reshape((self.nx, log.t.size), order="F")
-                       if isinstance(w, np.ndarray) else
-                       self.ca.reshape(w[at: at + self.nx * log.t.size], self.nx, log.t.size))
-            at += self.nx * log.t.size
-        return out
+    def nodes(self, states: list[np.ndarray]) -> np.ndarray:
+        """w at z = 0 from every row's states (one nx x N array per log)."""
+        return np.concatenate([np.zeros(self.nz), *(x[:, rows].ravel(order="F")
+                                                    for x, rows in zip(states, self.node_rows,
+                                                                       strict=True))])
+
+    def _shoot(self, log: Log, X, z):
+        """Every row's states from the nodes X (every ``interval``-th row and the last)."""
+        full, rest = divmod(log.t.size - 1, self.interval)
+        U, parts = log.u[:-1].T, [X[:, 0]]
+        if full:
+            run = self.step.mapaccum(self.interval).map(full, "thread", os.cpu_count() or 1)
+            parts.append(run(X[:, :full], U[:, :full * self.interval], z, log.dt))
+        if rest:
+            parts.append(self.step.mapaccum(rest)(X[:, full], U[:, full * self.interval:], z,
+                                                  log.dt))
+        return ca.horzcat(*parts)
+
+    def _build(self) -> None:
+        """The NLP: f = 1/2 sum_c (weight_c sum_rows e^2) + 1/2 |P z|^2, g = the nodes'
+        defects; the generalised Gauss-Newton Hessian J'J of the scaled residuals, without
+        the constraints' curvature (the fit's residuals are small)."""
+        nx, nz = self.nx, self.nz
+        self.size = nz + sum(nx * rows.size for rows in self.node_rows)
+        w = ca.MX.sym("w", self.size)
+        weight = ca.MX.sym("weight", len(self.columns))
+        hold = ca.MX.sym("hold", nz, nz)  # rows: held combinations of z (scaled), else 0
+        z, at, states, g, e = w[:nz], nz, [], [], []
+        for log, rows in zip(self.logs, self.node_rows, strict=True):
+            X = ca.reshape(w[at: at + nx * rows.size], nx, rows.size)
+            at += nx * rows.size
+            states.append(self._shoot(log, X, z))
+            g.append(ca.vec(X[:, 1:] - states[-1][:, rows[1:]]))
+        for k, (li, c, r) in enumerate(self.columns):
+            e.append(ca.sqrt(weight[k]) * (states[li][r, :].T - self.logs[li].measured[c]))
+        e = ca.vertcat(*e)
+        jr = ca.jacobian(e, w)
+        gauss_newton = ca.mtimes(jr.T, jr)
+        held = ca.mtimes(hold.T, hold)
+        lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", ca.vertcat(*g).numel())
+        pz = ca.vertcat(weight, ca.vec(hold))
+        hess = ca.Function("ggn_hessian", [w, pz, lam_f, lam_g],
+                           [lam_f * ca.triu(ca.diagcat(held, ca.MX(self.size - nz,
+                                                                   self.size - nz))
+                                            + gauss_newton)],
+                           ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
+        nlp = {"x": w, "p": pz, "f": 0.5 * (ca.sumsqr(e) + ca.sumsqr(hold @ z)),
+               "g": ca.vertcat(*g)}
+        opts = {"print_time": False, "hess_lag": hess,
+                "ipopt": {"print_level": 0, "sb": "yes", "tol": 1e-10, "max_iter": 100,
+                          "mu_strategy": "adaptive"}}
+        self.solver = ca.nlpsol("identify", "ipopt", nlp, opts)
+        self._residual_jacobian = ca.Function("residual_jacobian", [w, pz], [jr])
+        self._states = ca.Function("states", [w], states)
+        self.pinned = np.zeros((nz, 0))  # null directions of z held at 0 in the fit
+
+    def _parameters(self, sigma: dict[str, float], scale: float) -> np.ndarray:
+        """The NLP's parameters: weights 1/(scale sigma^2), the held combinations."""
+        hold = np.zeros((self.nz, self.nz))
+        if self.pinned.size:
+            basis = self.pinned / np.linalg.norm(self.pinned, axis=0)
+            hold[: basis.shape[1]] = HOLD_WEIGHT * basis.T
+        weights = [1 / (scale * sigma[c] ** 2) for _, c, _ in self.columns]
+        return np.concatenate([weights, hold.ravel(order="F")])
 
     def solve(self, sigma: dict[str, float], w0: np.ndarray) -> tuple[np.ndarray, int]:
-        ca = self.ca
-        size = self.nz + sum(self.nx * log.t.size for log in self.logs)
-        w = ca.MX.sym("w", size)
-        z, f, g = w[: self.nz], 0, []
         total = sum(y.size for log in self.logs for y in log.measured.values())
-        for log, rows, X in zip(self.logs, self.rows, self._split(w), strict=True):
-            m = self.step.map(log.t.size - 1)
-            g.append(ca.vec(X[:, 1:] - m(X[:, :-1], log.u[:-1].T, z, log.dt)))
-            for c, r in rows:
-                f += ca.sumsqr((X[r, :].T - log.measured[c]) / sigma[c]) / (2 * total)
-        if len(self.pinned):  # combinations the data cannot see stay at the model's values
-            g.append(ca.DM(self.pinned.T) @ z)
-        opts = {"print_time": False, "hess_lag": self._hessian(w, sigma, total),
-                "ipopt": {"print_level": 0, "sb": "yes", "tol": 1e-12, "max_iter": 100}}
-        solver = ca.nlpsol("identify", "ipopt", {"x": w, "f": f, "g": ca.vertcat(*g)}, opts)
-        bound = np.full(size, np.inf)
+        bound = np.full(self.size, np.inf)
         bound[: self.nz] = np.log(FACTOR_BOUND)
-        sol = solver(x0=w0, lbg=0, ubg=0, lbx=-bound, ubx=bound)
-        stats = solver.stats()
+        sol = self.solver(x0=w0, p=self._parameters(sigma, total), lbg=0, ubg=0, lbx=-bound,
+                          ubx=bound)
+        stats = self.solver.stats()
         self.status = stats["return_status"]
         w = np.array(sol["x"]).ravel()
         if not np.all(np.isfinite(w)):
@@ -330,26 +385,14 @@ class _Problem:
                              f"{self.status}); check the voltages' columns and units")
         return w, int(stats["iter_count"])
 
-    def _hessian(self, w, sigma: dict[str, float], total: int):
-        """The generalised Gauss-Newton Hessian: the objective's (constant, diagonal), without
-        the constraints' curvature (the fit's residuals are small)."""
-        ca = self.ca
-        diag, at = np.zeros(w.numel()), self.nz
-        for log, rows in zip(self.logs, self.rows, strict=True):
-            for c, r in rows:
-                diag[at + r: at + self.nx * log.t.size: self.nx] = 1 / (sigma[c] ** 2 * total)
-            at += self.nx * log.t.size
-        lam_f = ca.MX.sym("lam_f")
-        lam_g = ca.MX.sym("lam_g", w.numel() - self.nz - self.nx * len(self.logs)
-                          + self.pinned.shape[1])
-        hess = lam_f * ca.DM(ca.Sparsity.diag(w.numel()), diag)
-        return ca.Function("ggn_hessian", [w, ca.MX.sym("p", 0), lam_f, lam_g], [hess],
-                           ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
+    def states(self, w: np.ndarray) -> list[np.ndarray]:
+        """Every row's states, per log, from w."""
+        return [np.array(x) for x in self._states.call([w])]
 
     def _residuals(self, w: np.ndarray):
-        for log, rows, X in zip(self.logs, self.rows, self._split(w), strict=True):
-            for c, r in rows:
-                yield log, c, log.measured[c] - X[r]
+        states = self.states(w)
+        for li, c, r in self.columns:
+            yield self.logs[li], c, self.logs[li].measured[c] - states[li][r]
 
     def traces(self, w: np.ndarray) -> list[dict]:
         """Per log: column -> (t, measured, fitted)."""
@@ -376,33 +419,60 @@ class _Problem:
         return out
 
     def fisher(self, w: np.ndarray, sigma: dict[str, float]) -> np.ndarray:
-        """Gauss-Newton information of [z, x0 of each log] along the fitted trajectories."""
-        nz, nx = self.nz, self.nx
-        size = nz + nx * len(self.logs)
-        info = np.zeros((size, size))
-        z = w[:nz]
-        for li, (log, rows, X) in enumerate(zip(self.logs, self.rows, self._split(w),
-                                                strict=True)):
-            N = log.t.size
-            A, B = self.sens.map(N - 1)(X[:, :-1], log.u[:-1].T, z, log.dt)
-            A = np.array(A).reshape(nx, nx, N - 1, order="F").transpose(2, 0, 1)
-            B = np.array(B).reshape(nx, nz, N - 1, order="F").transpose(2, 0, 1)
-            cols = [*range(nz), *range(nz + li * nx, nz + (li + 1) * nx)]
-            S = np.zeros((N, nx, nz + nx))
-            S[0, :, nz:] = np.eye(nx)
-            for k in range(N - 1):
-                S[k + 1] = A[k] @ S[k]
-                S[k + 1, :, :nz] += B[k]
-            block = sum(S[:, r, :].T @ S[:, r, :] / sigma[c] ** 2 for c, r in rows)
-            info[np.ix_(cols, cols)] += block
-        return info
+        """Gauss-Newton information of z at w, every node marginalised, as a sum of squares
+        R'R: column k of R holds the residuals' change when z_k moves by one and the nodes
+        follow at least squares on the linearised defects (one sparse KKT factorisation; no
+        product of step Jacobians along the log, which an unstable arm makes overflow, and
+        a structural null direction stays null to rounding squared)."""
+        p = self._parameters(sigma, 1.0)
+        jr = _sparse(self._residual_jacobian(w, p))
+        g = _sparse(self.solver.get_function("nlp_jac_g")(w, p)[1])
+        nz = self.nz
+        jz, jx, gz, gx = jr[:, :nz], jr[:, nz:], g[:, :nz], g[:, nz:]
+        kkt = scipy.sparse.bmat([[jx.T @ jx, gx.T], [gx, None]], "csc")
+        rhs = scipy.sparse.vstack([jx.T @ jz, gz]).toarray()
+        follow = -scipy.sparse.linalg.splu(kkt).solve(rhs)[: jx.shape[1]]
+        r = jz.toarray() + jx @ follow
+        return r.T @ r
 
 
-def _uncertainty(info: np.ndarray, nz: int, names: list[str]):
-    """SDs of z (NaN where unidentifiable), their correlation, the null directions by name
-    (``names``) and as the columns of a matrix."""
-    xx = info[nz:, nz:]
-    schur = info[:nz, :nz] - info[:nz, nz:] @ np.linalg.pinv(xx, rcond=1e-14) @ info[nz:, :nz]
+def _sparse(m: ca.DM) -> scipy.sparse.csc_matrix:
+    sp = m.sparsity()
+    return scipy.sparse.csc_matrix((np.array(m.nonzeros()), sp.row(), sp.colind()),
+                                   shape=m.shape)
+
+
+def _compiled_step(model, free: list[int]) -> ca.Function:
+    """One RK4 step of the plant (x, u, z, h) -> x_next with p = p_model exp(z) at ``free``,
+    compiled with its Jacobian. The free values' starting values are an input of the C, the
+    fixed ones constants in it (symbolic, a 7-joint robot's link values would make its 9 MB
+    of C 15 MB and its compile several times longer), so the library is cached per structure,
+    free set and fixed values."""
+    n, plant = model.n, derive_plant(model.structure)
+    nx, nz, values = layout.state(n).size, len(free), model.params()
+    sel = np.zeros((values.size, nz))
+    sel[free, range(nz)] = 1.0
+    fixed = values.copy()
+    fixed[free] = 0.0
+    x, u, z, start, h = (ca.SX.sym(k, m) for k, m in (("x", nx), ("u", n), ("z", nz),
+                                                      ("start", nz), ("h", 1)))
+    p = ca.DM(fixed) + ca.DM(sel) @ (start * ca.exp(z))
+    xn = rk4_step(plant.ode)(x, u, p, ca.SX.zeros(n), h)
+    digest = hashlib.sha1(sel.tobytes() + fixed.tobytes()).hexdigest()[:8]
+    name = f"fj_identify_{model.structure.kind}{n}_{digest}"
+    f = ca.Function(name, [x, u, z, start, h], [xn])
+    jac = f.jacobian()
+    args = jac.sx_in()
+    jac = ca.Function(f"jac_{name}", args, jac.call(args), jac.name_in(), jac.name_out())
+    compiled = ca.external(name, str(compile_functions([f, jac], name, QUICK)))
+    xm, um, zm, hm = (ca.MX.sym(k, m) for k, m in (("x", nx), ("u", n), ("z", nz), ("h", 1)))
+    return ca.Function("step", [xm, um, zm, hm], [compiled(xm, um, zm, values[free], hm)])
+
+
+def _uncertainty(schur: np.ndarray, names: list[str]):
+    """From the information of z: SDs (NaN where unidentifiable), their correlation, the
+    null directions by name (``names``) and as the columns of a matrix."""
+    nz = schur.shape[0]
     d = np.sqrt(np.maximum(np.diag(schur), 1e-300))
     vals, vecs = np.linalg.eigh(schur / np.outer(d, d))
     small = vals < RANK_TOL * vals.max()

@@ -15,9 +15,10 @@ pass/fail: speed is never asserted in tests.
 
 Then "your robot": the 7-joint Panda of ``examples/panda`` (example-robot-data's URDF,
 elastic joints, assumed actuators) through ``generate``, ``build``, the compiled closed loop
-and ``stability check``, each beside the target of issue 14 (skipped, saying why, when
-example-robot-data or the ``[urdf]`` extra is missing). Last, the identification of the
-two-joint robot's 14 actuator values from a 10 s log at 1 kHz (:func:`identify_figures`),
+and ``stability check``, each beside the target of issue 14, and its 49 actuator values
+identified from a 10 s log (skipped, saying why, when example-robot-data or the ``[urdf]``
+extra is missing). Last, the identification of the two-joint robot's 14 actuator values
+from a 10 s log at 1 kHz (:func:`identify_figures`),
 Sobol indices of ten keys from a polynomial chaos (:func:`sobol_figures`) and a failure
 probability near 1e-5 by subset simulation (:func:`rare_figures`).
 """
@@ -351,6 +352,7 @@ def _urdf_run(folder: Path, repeats: int) -> dict:
                               "warm_s": _fresh(_timed_check, scenario)[0],
                               "stable": report["stable"], "pose": report["pose"]}
     out["load_average"] = os.getloadavg()[0]
+    out["identify"] = identify_figures(model, target_s=PANDA_IDENTIFY_TARGET_S)
     return out
 
 
@@ -400,6 +402,10 @@ def urdf_table(u: dict) -> list[str]:
                        ("warm", "warm_s")):
         rows.append(f"| `stability check` at the start pose, {label} | {s[key]:.2f} s | "
                     f"≤ {limit:g} s | {s[key] / limit:.2f} |")
+    i = u["identify"]
+    rows.append(f"| `identify`: {i['free']} actuator values from a {i['rows']}-row chirp log, "
+                f"{'cold' if i['cold'] else 'warm'} | {i['wall_s']:.0f} s | ≤ "
+                f"{i['target_s']:g} s | {i['wall_s'] / i['target_s']:.2f} |")
     ops = ", ".join(f"`{name}` {count}" for name, count in u["operations"].items())
     return [*rows, "", f"Operations (manifest): {ops}. Building the C took {u['build_s']:.2f} "
             f"s. Steps/s from the wall time of the C run (from its processor time in brackets), "
@@ -408,7 +414,12 @@ def urdf_table(u: dict) -> list[str]:
             f"check it) runs in a fresh process, its start and imports not counted; cold: "
             f"that run built the compiled loop functions into the build cache, warm: they were "
             f"there. The loop is "
-            f"{'stable' if s['stable'] else 'UNSTABLE'} at the start pose. Load average "
+            f"{'stable' if s['stable'] else 'UNSTABLE'} at the start pose. The fit (a true "
+            f"Panda 10–30% off the model file, per joint; encoder and current noise): "
+            f"{i['iterations']} IPOPT iterations, largest error {100 * i['max_error']:.2g}% "
+            f"of the true value, the truth inside {i['covered']} of the {i['free']} 95% "
+            f"intervals; cold: the fit compiled its RK4 step and Jacobian (-O1, about a "
+            f"minute), warm: they were in the build cache. Load average "
             f"{u['load_average']:.1f} during the figures."]
 
 
@@ -417,37 +428,52 @@ def urdf_table(u: dict) -> list[str]:
 TRUE_FACTORS = {"Jm": (1.3, 0.8), "Bm": (0.75, 1.25), "K": (0.8, 1.2), "km": (1.15, 0.9),
                 "R": (1.2, 0.85), "L": (0.8, 1.25), "kb": (1.1, 0.9)}
 IDENTIFY_TARGET_S = 60.0  # issue 21: a two-joint 10 s log at 1 kHz, 14 free values
+PANDA_IDENTIFY_TARGET_S = 600.0  # issue 21: the Panda, 10 s, its 49 actuator values
 
 
-def true_robot():
+def true_robot(model=None):
     """A robot unlike its model file, to identify.
-
-    Returns
-    -------
-    Model
-        The paper's model with every actuator value times :data:`TRUE_FACTORS`.
-    """
-    model = load_model()
-    return model.replace(name="true_robot", **{k: np.asarray(getattr(model, k)) * f
-                                               for k, f in TRUE_FACTORS.items()})
-
-
-def identify_figures(T: float = 10.0) -> dict:
-    """Identify the 14 actuator values of a two-joint robot from a noisy ``T`` s chirp log at
-    1 kHz (written and read back as CSV), starting from the model file's values.
 
     Parameters
     ----------
+    model : Model or SpatialModel, optional
+        The model file's robot (default the paper's).
+
+    Returns
+    -------
+    Model or SpatialModel
+        ``model`` with every actuator value times :data:`TRUE_FACTORS` (joint 1's, joint
+        2's, joint 1's again, ... on a longer chain).
+    """
+    model = model or load_model()
+    return model.replace(name="true_robot", **{
+        k: np.asarray(getattr(model, k)) * np.resize(f, model.n) for k, f in TRUE_FACTORS.items()})
+
+
+def identify_figures(model=None, T: float = 10.0, target_s: float = IDENTIFY_TARGET_S) -> dict:
+    """Identify the actuator values of a robot from a noisy ``T`` s chirp log at 1 kHz of
+    :func:`true_robot` (written and read back as CSV), starting from the model file's values.
+
+    Parameters
+    ----------
+    model : Model or SpatialModel, optional
+        The model file's robot (default the paper's two-joint one).
     T : float
         The log's length in seconds.
+    target_s : float
+        The time to compare with.
 
     Returns
     -------
     dict
         ``wall_s``, ``cpu_s``, ``iterations``, ``free``, ``rows``, the largest relative error
-        of an estimate (``max_error``) and the ``target_s``.
+        of an estimate (``max_error``), how many 95% intervals hold the truth (``covered``),
+        whether the fit compiled its step (``cold``) and the ``target_s``.
     """
-    model, truth = load_model(), true_robot()
+    model = model or load_model()
+    truth = true_robot(model)
+    cache = cache_dir() / "functions"
+    before = set(cache.glob("*.so"))
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "log.csv"
         write_csv(path, run_experiment(Experiment(T=T, seed=1), truth))
@@ -457,10 +483,13 @@ def identify_figures(T: float = 10.0) -> dict:
         result = identify(model, [log], params)
         wall, cpu = time.perf_counter() - start, time.process_time() - cpu
     true = np.array([getattr(truth, p.key)[p.joint] for p in params])
+    ci = result.ci95()
     return {"wall_s": wall, "cpu_s": cpu, "iterations": result.iterations, "free": len(params),
             "rows": int(log.t.size), "max_error": float(np.max(np.abs(result.estimate / true
                                                                         - 1))),
-            "target_s": IDENTIFY_TARGET_S, "load_average": os.getloadavg()[0]}
+            "covered": int(np.sum((ci[:, 0] <= true) & (true <= ci[:, 1]))),
+            "cold": bool(set(cache.glob("*.so")) - before), "target_s": target_s,
+            "load_average": os.getloadavg()[0]}
 
 
 #: The Sobol figure's ten keys about the paper scenario (its gains, estimates 0.2 x true):
