@@ -38,6 +38,7 @@ def true_values(truth, params) -> np.ndarray:
     return np.array([getattr(truth, p.key)[p.joint] for p in params])
 
 
+@pytest.mark.needs_cc  # the fit compiles its step
 def test_noise_free_recovery(model, truth):
     """Exact data from the perturbed robot: all 14 actuator values to 1e-6 relative,
     starting from the model file's values."""
@@ -49,6 +50,7 @@ def test_noise_free_recovery(model, truth):
     assert result.identifiable and not result.warnings()
 
 
+@pytest.mark.needs_cc  # the fit compiles its step
 def test_recovery_from_a_start_far_off(model, truth):
     """The model file's K, Jm and R a factor 4-6 from the truth (both ways): multiple shooting
     on the measured states still reaches the truth from this one start."""
@@ -77,6 +79,7 @@ def coverage(model, truth, seeds):
     return np.array(hits), np.array(z)
 
 
+@pytest.mark.needs_cc  # the fit compiles its step
 def test_interval_coverage_few_seeds(model, truth):
     """4 seeds x 14 parameters: at least 50 of the 56 intervals cover (95% expected)."""
     hits, _ = coverage(model, truth, range(4))
@@ -84,6 +87,7 @@ def test_interval_coverage_few_seeds(model, truth):
 
 
 @pytest.mark.slow
+@pytest.mark.needs_cc  # the fit compiles its step
 def test_interval_coverage_20_seeds(model, truth):
     """20 seeds x 14 parameters: at least 90% of the 280 intervals cover (95% expected;
     266 +- 3.6), each parameter in at least 15 of 20. (With 14 parameters,
@@ -94,6 +98,7 @@ def test_interval_coverage_20_seeds(model, truth):
     assert np.all(np.abs(z.mean(axis=0)) < 1), z.mean(axis=0)
 
 
+@pytest.mark.needs_cc  # the fit compiles its step
 def test_unidentifiable_without_current(model, truth):
     """No current measured, km, R, L and kb free: i -> i/c with (km, R, L) -> c (km, R, L)
     leaves every output unchanged, so one direction per joint is named, kb in none."""
@@ -162,6 +167,7 @@ def test_bad_logs_exit_2(tmp_path, good_log, capsys, edit, names):
     assert len(err.splitlines()) == 1 and path in err and f": {names}: expected" in err, err
 
 
+@pytest.mark.needs_cc  # the fit compiles its step
 def test_log_round_trip_and_outputs(tmp_path, good_log, truth):
     """A written log reads back as simulated; identify's files load as a model and a
     scenario whose box tune accepts."""
@@ -186,6 +192,7 @@ def test_log_round_trip_and_outputs(tmp_path, good_log, truth):
 
 
 
+@pytest.mark.needs_cc  # the fit compiles its step
 def test_profile_likelihood_agrees_with_the_fisher_interval(model):
     """Joint 1's K and Jm free, the rest of the model right, a noisy log: at each end of K's
     Fisher 95% interval the profile likelihood (Jm and the initial state refitted, the noise

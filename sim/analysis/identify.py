@@ -274,8 +274,7 @@ class _Problem:
     SDs (weights) and the held combinations are its parameters, so a refit reuses it."""
 
     def __init__(self, model, logs: list[Log], params: list[Param]):
-        self.model, self.logs, self.params = model, logs, params
-        n = model.n
+        self.logs, n = logs, model.n
         self.nx, self.nz = layout.state(n).size, len(params)
         lay_p, self.lay_x = layout.plant_params(model.structure), layout.state(n)
         idx = [lay_p.index(p.key, p.joint) for p in params]
