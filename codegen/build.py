@@ -198,6 +198,15 @@ def compile_functions(functions: Sequence[ca.Function], name: str,
     return library
 
 
+def compiled_with_jacobian(f: ca.Function, optimize: Sequence[str] = OPTIMIZE) -> ca.Function:
+    """``f`` as compiled C (:func:`compile_functions`) with its Jacobian beside it, named
+    ``jac_<name>`` where CasADi's derivatives of the loaded function look for it."""
+    name, jac = f.name(), f.jacobian()
+    args = jac.sx_in() if jac.is_a("SXFunction") else jac.mx_in()
+    jac = ca.Function(f"jac_{name}", args, jac.call(args), jac.name_in(), jac.name_out())
+    return ca.external(name, str(compile_functions([f, jac], name, optimize)))
+
+
 def _run(cmd: list[str]) -> None:
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:

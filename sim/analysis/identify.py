@@ -38,7 +38,7 @@ import numpy as np
 import scipy.sparse
 import scipy.sparse.linalg
 
-from fracjoint.codegen.build import QUICK, compile_functions
+from fracjoint.codegen.build import QUICK, compiled_with_jacobian
 from fracjoint.derive import layout
 from fracjoint.derive.dynamics import derive_plant, rk4_step
 from fracjoint.derive.errors import InputError
@@ -283,6 +283,8 @@ class _Problem:
         self.rows = [[(c, self.lay_x.index(c.rsplit("_", 1)[0], int(c.rsplit("_", 1)[1]) - 1))
                       for c in log.measured] for log in logs]
         self.columns = [(li, c, r) for li, rows in enumerate(self.rows) for c, r in rows]
+        self.total = sum(y.size for log in logs for y in log.measured.values())  # residuals
+        self.pinned = np.zeros((self.nz, 0))  # null directions of z held at 0 in the fit
         self.x_sim: list[np.ndarray] = []  # the simulations from the model's values
         self.x_init = [self._initial_states(li, log) for li, log in enumerate(logs)]
         states = self.nx * sum(log.t.size for log in logs)
@@ -359,7 +361,6 @@ class _Problem:
         self.solver = ca.nlpsol("identify", "ipopt", nlp, opts)
         self._residual_jacobian = ca.Function("residual_jacobian", [w, pz], [jr])
         self._states = ca.Function("states", [w], states)
-        self.pinned = np.zeros((nz, 0))  # null directions of z held at 0 in the fit
 
     def _parameters(self, sigma: dict[str, float], scale: float) -> np.ndarray:
         """The NLP's parameters: weights 1/(scale sigma^2), the held combinations."""
@@ -371,10 +372,9 @@ class _Problem:
         return np.concatenate([weights, hold.ravel(order="F")])
 
     def solve(self, sigma: dict[str, float], w0: np.ndarray) -> tuple[np.ndarray, int]:
-        total = sum(y.size for log in self.logs for y in log.measured.values())
         bound = np.full(self.size, np.inf)
         bound[: self.nz] = np.log(FACTOR_BOUND)
-        sol = self.solver(x0=w0, p=self._parameters(sigma, total), lbg=0, ubg=0, lbx=-bound,
+        sol = self.solver(x0=w0, p=self._parameters(sigma, self.total), lbg=0, ubg=0, lbx=-bound,
                           ubx=bound)
         stats = self.solver.stats()
         self.status = stats["return_status"]
@@ -402,9 +402,8 @@ class _Problem:
 
     def noise(self, w: np.ndarray) -> dict[str, float]:
         """Each column's noise SD from its residuals (degrees of freedom shared by size)."""
-        total = sum(y.size for log in self.logs for y in log.measured.values())
         dof = self.nz + self.nx * len(self.logs)
-        return {c: max(float(np.sqrt(np.sum(e**2) / (e.size * (1 - dof / total)))),
+        return {c: max(float(np.sqrt(np.sum(e**2) / (e.size * (1 - dof / self.total)))),
                        _noise_floor(log.measured[c]))
                 for log, c, e in self._residuals(w)}
 
@@ -459,11 +458,7 @@ def _compiled_step(model, free: list[int]) -> ca.Function:
     xn = rk4_step(plant.ode)(x, u, p, ca.SX.zeros(n), h)
     digest = hashlib.sha1(sel.tobytes() + fixed.tobytes()).hexdigest()[:8]
     name = f"fj_identify_{model.structure.kind}{n}_{digest}"
-    f = ca.Function(name, [x, u, z, start, h], [xn])
-    jac = f.jacobian()
-    args = jac.sx_in()
-    jac = ca.Function(f"jac_{name}", args, jac.call(args), jac.name_in(), jac.name_out())
-    compiled = ca.external(name, str(compile_functions([f, jac], name, QUICK)))
+    compiled = compiled_with_jacobian(ca.Function(name, [x, u, z, start, h], [xn]), QUICK)
     xm, um, zm, hm = (ca.MX.sym(k, m) for k, m in (("x", nx), ("u", n), ("z", nz), ("h", 1)))
     return ca.Function("step", [xm, um, zm, hm], [compiled(xm, um, zm, values[free], hm)])
 

@@ -35,7 +35,7 @@ from dataclasses import dataclass, field, replace
 import casadi as ca
 import numpy as np
 
-from fracjoint.codegen.build import compile_functions
+from fracjoint.codegen.build import compiled_with_jacobian
 from fracjoint.derive import layout
 from fracjoint.derive.controller import build_controller
 from fracjoint.derive.layout import Structure
@@ -189,10 +189,7 @@ class Objective:
         J = (ca.sum2(cost) / self.steps) ** (1.0 / power)
         name = f"fj_tune_{design.kind}_p{power}_d{self.delay}"
         f = ca.Function(name, [z, data], [J], ["z", "data"], ["J"])
-        jac = f.jacobian()
-        jac = ca.Function(f"jac_{name}", jac.mx_in(), jac.call(jac.mx_in()), jac.name_in(),
-                          jac.name_out())
-        self.function = ca.external(name, str(compile_functions([f, jac], name)))
+        self.function = compiled_with_jacobian(f)
         self._batch: dict[int, ca.Function] = {}
 
     def batch(self, z, data):

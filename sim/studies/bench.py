@@ -502,6 +502,12 @@ SOBOL_RUNS = 4096
 SOBOL_TARGET = {"width": 0.05, "seconds": 600.0}  # issue 24: every 95% interval, 10 min
 
 
+def _ten_keys():
+    """The paper scenario (Oustaloup operator) and the distributions of :data:`SOBOL_KEYS`."""
+    return (load_scenario(overrides=[f'operator.method="{REFERENCE_RATIONAL}"']),
+            tuple(Distribution(kind, (key,), a, b) for kind, key, a, b in SOBOL_KEYS))
+
+
 def sobol_figures(runs: int = SOBOL_RUNS) -> dict:
     """Sobol indices of :data:`SOBOL_KEYS` from a polynomial chaos on ``runs`` compiled runs
     of the paper scenario (Oustaloup operator), every output of ``montecarlo --sobol``.
@@ -517,8 +523,7 @@ def sobol_figures(runs: int = SOBOL_RUNS) -> dict:
         ``runs``, ``wall_s``, the ``widest`` and ``median`` 95% interval over every index and
         output, Q² per output (``q2``), the chaos's ``warnings`` and the ``target``.
     """
-    scenario = load_scenario(overrides=[f'operator.method="{REFERENCE_RATIONAL}"'])
-    dists = tuple(Distribution(kind, (key,), a, b) for kind, key, a, b in SOBOL_KEYS)
+    scenario, dists = _ten_keys()
     with tempfile.TemporaryDirectory() as tmp:
         report = sobol_study(scenario, dists, runs, 1, Path(tmp), method="pce", progress=False)
     widths = [hi - lo for output in report["outputs"].values() for index in output.values()
@@ -551,8 +556,7 @@ def rare_figures(samples: int = RARE_LEVEL) -> dict:
         ``event``, ``estimate``, ``cov``, ``runs``, ``wall_s``, the design point's values
         (``design_point``) and the ``target``.
     """
-    scenario = load_scenario(overrides=[f'operator.method="{REFERENCE_RATIONAL}"'])
-    dists = tuple(Distribution(kind, (key,), a, b) for kind, key, a, b in SOBOL_KEYS)
+    scenario, dists = _ten_keys()
     with tempfile.TemporaryDirectory() as tmp:
         report = rare_study(scenario, dists, RARE_EVENT, samples, 1, Path(tmp), progress=False)
     return {k: report[k] for k in ("event", "estimate", "cov", "runs", "wall_s",
