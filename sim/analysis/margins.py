@@ -45,7 +45,7 @@ import numpy as np
 from fracjoint.derive import layout
 from fracjoint.derive.dynamics import derive_plant
 
-from ..core.closed_loop import controller_parameters, initial_state, operators
+from ..core.closed_loop import controller_parameters, operators, rest_state
 from ..core.scenario import Scenario
 
 SIGMA = 1e-6  # rad/s: the contour's distance right of the imaginary axis
@@ -56,14 +56,50 @@ COND_MAX = 1e6  # the plant's modes are used where its eigenvector matrix is thi
 ROUNDS = 3
 
 
+def loop_theta(scenario: Scenario, pose: np.ndarray | None = None) -> np.ndarray:
+    """θ = [p, k, λ1, λ2, q*] of a scenario about ``pose`` (default: the reference at t = 0):
+    everything the linearised loop depends on (:func:`fracjoint.derive.layout.loop_params`)."""
+    model, ctrl = scenario.model, scenario.controller
+    if pose is None:
+        pose = scenario.reference([0.0]).q[0]
+    lam1, lam2 = ctrl.orders
+    return layout.loop_params(model.structure).pack({
+        "p": model.params(), "k": controller_parameters(scenario), "lambda1": lam1,
+        "lambda2": lam2, "q": pose})
+
+
 @lru_cache(maxsize=8)
-def _jacobians(structure: layout.Structure) -> ca.Function:
-    """``(x, u, p) -> (A, B)``: the plant's Jacobians (exact, CasADi SX)."""
+def loop_matrices(structure: layout.Structure, exact: bool = True) -> ca.Function:
+    """``θ -> (A, B, M0, M1, M2)``: the plant's exact Jacobians at rest about the pose and the
+    controller's rows (module docstring), one SX Function of θ (:func:`loop_theta`). The
+    analysis evaluates it in floats, the rigorous proof on balls. ``exact``: θ'' read from
+    the plant state (else filtered from θ', M2)."""
     plant = derive_plant(structure)
-    x, u = ca.SX.sym("x", plant.nx), ca.SX.sym("u", plant.n)
-    p = ca.SX.sym("p", layout.plant_params(structure).size)
-    f = plant.ode(x, u, p, ca.SX.zeros(plant.n))
-    return ca.Function("plant_jacobians", [x, u, p], [ca.jacobian(f, x), ca.jacobian(f, u)])
+    n, lay, st = plant.n, layout.loop_params(structure), layout.state(plant.n)
+    theta = ca.SX.sym("theta", lay.size)
+    blocks = lay.split(theta)
+    p, q = blocks["p"], blocks["q"]
+    k = layout.controller_params(n).split(blocks["k"])
+    x0 = rest_state(structure)(q, p)
+    u0 = layout.plant_params(structure).split(p)["R"] * st.split(x0)["i"]
+    x, u = ca.SX.sym("x", plant.nx), ca.SX.sym("u", n)
+    f = plant.ode(x, u, p, ca.SX.zeros(n))
+    A, B = (ca.substitute(ca.jacobian(f, v), ca.vertcat(x, u), ca.vertcat(x0, u0))
+            for v in (x, u))
+
+    def sel(block: str) -> ca.DM:
+        E = np.zeros((n, st.size))
+        E[np.arange(n), np.arange(st.slice(block).start, st.slice(block).stop)] = 1.0
+        return ca.DM(E)
+
+    km = k["km_hat"]
+    accel_rows = A[st.slice("thetadot"), :] if exact else ca.SX.zeros(n, st.size)
+    M0 = sel("i") - (ca.diag(k["Jm_hat"]) @ accel_rows + ca.diag(k["Bm_hat"]) @ sel("thetadot")
+                     + ca.diag(k["K_hat"]) @ sel("theta")) / ca.repmat(km, 1, st.size)
+    M1 = -ca.diag(k["K_hat"] * k["K1"] / km) @ sel("q")
+    M2 = ca.SX.zeros(n, st.size) if exact else -ca.diag(k["Jm_hat"] / km) @ sel("thetadot")
+    return ca.Function("loop_matrices", [theta], [A, B, M0, M1, M2], ["theta"],
+                       ["A", "B", "M0", "M1", "M2"], {"cse": True})
 
 
 def _continuous_operator(order: float):
@@ -245,28 +281,11 @@ def coupled_loop(scenario: Scenario, pose: np.ndarray | None = None,
         The linearised loop broken at the motor voltages.
     """
     model, ctrl = scenario.model, scenario.controller
-    n, structure = model.n, model.structure
-    if pose is None:
-        pose = scenario.reference([0.0]).q[0]
-    x0 = initial_state(scenario, np.asarray(pose, float))
-    st = layout.state(n)
-    i0 = st.split(x0)["i"]
-    u0 = np.asarray(model.R) * i0
-    A, B = (np.asarray(m) for m in _jacobians(structure)(x0, u0, model.params()))
-    k = layout.controller_params(n).split(controller_parameters(scenario))
-
-    def sel(block: str) -> np.ndarray:
-        E = np.zeros((n, st.size))
-        E[np.arange(n), np.arange(st.slice(block).start, st.slice(block).stop)] = 1.0
-        return E
-
-    km = k["km_hat"]
     exact = ctrl.accel == "exact"
-    accel_rows = A[st.slice("thetadot")] if exact else np.zeros((n, st.size))
-    M0 = sel("i") - (k["Jm_hat"][:, None] * accel_rows + k["Bm_hat"][:, None] * sel("thetadot")
-                     + k["K_hat"][:, None] * sel("theta")) / km[:, None]
-    M1 = -(k["K_hat"] * k["K1"] / km)[:, None] * sel("q")
-    M2 = np.zeros_like(M0) if exact else -(k["Jm_hat"] / km)[:, None] * sel("thetadot")
+    theta = loop_theta(scenario, pose)
+    A, B, M0, M1, M2 = (np.asarray(m) for m in loop_matrices(model.structure, exact)(theta))
+    k = layout.controller_params(model.n).split(
+        layout.loop_params(model.structure).split(theta)["k"])
     if digital:
         outer, inner = operators(scenario)
 
@@ -284,7 +303,7 @@ def coupled_loop(scenario: Scenario, pose: np.ndarray | None = None,
     if digital and modes is None:  # the zero-order hold: e^{[[A, B], [0, 0]] dt}
         from scipy.linalg import expm  # SciPy loads in a second: only where it is needed
 
-        nx = A.shape[0]
+        nx, n = B.shape
         big = np.zeros((nx + n, nx + n))
         big[:nx, :nx], big[:nx, nx:] = A, B
         e = expm(big * scenario.dt)

@@ -30,9 +30,8 @@ from fracjoint.derive.dynamics import derive_plant
 from fracjoint.derive.errors import EnvironmentFailure
 from fracjoint.derive.stability import det, loop_functions
 
-from ..core.closed_loop import controller_parameters
 from ..core.scenario import Scenario
-from .margins import coupled_loop, coupled_margins, scenario_floors, slowest_rate
+from .margins import coupled_loop, coupled_margins, loop_theta, scenario_floors, slowest_rate
 
 W_MIN, W_MAX, POINTS = 1e-6, 1e7, 1500
 WINDING_POINTS = 500  # the winding's first grid: refinement adds points where the phase turns
@@ -81,14 +80,8 @@ def linear_loop(scenario: Scenario, pose: np.ndarray | None = None) -> LinearLoo
     LinearLoop
         The structure and θ.
     """
-    model, ctrl = scenario.model, scenario.controller
-    if pose is None:
-        pose = scenario.reference([0.0]).q[0]
-    lam1, lam2 = ctrl.orders
-    theta = layout.loop_params(model.structure).pack({
-        "p": model.params(), "k": controller_parameters(scenario), "lambda1": lam1,
-        "lambda2": lam2, "q": pose})
-    return LinearLoop(model.structure, theta)
+    theta = loop_theta(scenario, pose)
+    return LinearLoop(scenario.model.structure, theta)
 
 
 _evaluators: dict[layout.Structure, dict] = {}

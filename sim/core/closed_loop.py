@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass, replace
+from functools import lru_cache
 
 import casadi as ca
 import numpy as np
@@ -148,15 +149,27 @@ def operators(scenario: Scenario) -> tuple[SampledOperator, SampledOperator]:
             make_operator(-lam2, h, scenario.operator, samples))
 
 
+@lru_cache(maxsize=8)
+def rest_state(structure: layout.Structure) -> ca.Function:
+    """``(q, p) -> x``: rest at static equilibrium holding q, θ = q + K⁻¹ g(q), i = km⁻¹ g(q)
+    (SX: the simulation's start in numbers, the linearised loop's operating point in its
+    expression graph)."""
+    plant = derive_plant(structure)
+    q, p = ca.SX.sym("q", plant.n), ca.SX.sym("p", layout.plant_params(structure).size)
+    P, g = layout.plant_params(structure).split(p), plant.gravity(q, p)
+    zero = ca.SX.zeros(plant.n)
+    parts = {"q": q, "qdot": zero, "theta": q + g / P["K"], "thetadot": zero, "i": g / P["km"]}
+    x = ca.vertcat(*(parts[b.name] for b in layout.state(plant.n).blocks))
+    return ca.Function("rest_state", [q, p], [x])
+
+
 def initial_state(scenario: Scenario, q0: np.ndarray) -> np.ndarray:
-    """Rest at static equilibrium holding q0: θ = q + K⁻¹ g(q), i = km⁻¹ g(q).
+    """Rest at static equilibrium holding q0 (:func:`rest_state`).
 
     ``q0`` is the reference's start plus the scenario's ``simulation.q0_offset``.
     """
     model = scenario.model
-    g = np.asarray(derive_plant(model.structure).gravity(q0, model.params())).ravel()
-    return layout.state(model.n).pack({"q": q0, "qdot": 0.0, "theta": q0 + g / np.asarray(model.K),
-                                       "thetadot": 0.0, "i": g / np.asarray(model.km)})
+    return np.asarray(rest_state(model.structure)(q0, model.params())).ravel()
 
 
 def closed_loop_step(structure: layout.Structure | int, controller_step: ca.Function,
