@@ -184,14 +184,17 @@ def test_without_python_flint_rigorous_exits_3_with_the_install_command(monkeypa
     assert "pip install 'fracjoint[prove]'" in capsys.readouterr().err
 
 
-def test_the_checker_is_small_and_imports_nothing_of_fracjoint():
-    path = ROOT / "sim" / "prove" / "check.py"
+@pytest.mark.parametrize("name", ["check.py", "digital.py"])
+def test_the_checker_is_small_and_imports_nothing_of_fracjoint(name):
+    path = ROOT / "sim" / "prove" / name
     assert len(path.read_text().splitlines()) <= 300
     tree = ast.parse(path.read_text())
     names = [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
-    names += [n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)]
-    assert names and not any(name.startswith(("fracjoint", ".")) or not name
-                             for name in names), names
+    names += [n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)
+              and not n.level]
+    own = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.level}
+    assert own <= {"check", "digital"}, own  # the checker's own two files
+    assert names and not any(name.startswith("fracjoint") or not name for name in names), names
 
 
 def test_a_copy_of_the_file_checks_alone(proved):
@@ -215,3 +218,104 @@ def test_rigorous_proves_the_tuned_design_and_the_checker_accepts_the_file(tmp_p
     assert checker.main([str(out / "rigorous_fractional" / "certificate.json")]) == 0
     assert "rigorous certificate:** the continuous frozen-pose loop is proved stable" in (
         out / "report.md").read_text()
+
+
+# -- the digital loop ---------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def digital_proved(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("digital")
+    assert main(["certify", "--rigorous", "--digital", "--pose", POSE, "--disk-margin", "0.05",
+                 "--out", str(out)]) == 0
+    return out / "certificate.json"
+
+
+def test_the_digital_polynomial_equals_the_sampled_loop_at_random_frequencies():
+    """Φ̂ from the interpolated coefficients against an independent float evaluation of
+    det(I - A_d/z - z^-(d+1) B_d K(z)) (SciPy's expm, the operators' own responses, σ = 0),
+    scaled by (q^λ1 q^λ2)^n h^-5n."""
+    from scipy.linalg import expm
+
+    from fracjoint.sim.analysis.margins import coupled_loop
+    from fracjoint.sim.analysis.rigorous_digital import DigitalProver
+
+    scenario = load_scenario(None)
+    pose = np.array([0.4, 1.2])
+    prover = DigitalProver(scenario, None, path=False, pose=pose)
+    terms = prover.terms([])
+    loop = coupled_loop(scenario, pose, digital=True)
+    h, d, n, nx = scenario.dt, scenario.delay_steps, loop.n, loop.A.shape[0]
+    big = np.zeros((nx + n, nx + n))
+    big[:nx, :nx], big[:nx, nx:] = loop.A * h, loop.B * h
+    E = expm(big)
+    Ad, Bd = E[:nx, :nx], E[:nx, nx:]
+    lam1, lam2 = scenario.controller.orders
+    for w in np.random.default_rng(3).uniform(0.5, np.pi / h, 6):
+        z = np.exp(1j * w * h)
+        K = (loop.Kp + loop.Ki * loop.G2(np.array([1j * w])))[:, None] * \
+            (loop.M0 + loop.G1(np.array([1j * w]))[0] * loop.M1)
+        phi = np.linalg.det(np.eye(nx) - Ad / z - z ** -(d + 1) * Bd @ K)
+        q = (1 - 1 / z) / h
+        expected = phi * (q ** lam1 * q ** lam2) ** n * h ** -nx
+        ball = prover.value(terms, float(w), float(w))
+        got = complex(float(ball.real.mid()), float(ball.imag.mid()))
+        assert abs(got - expected) <= 1e-7 * abs(expected), (w, got, expected)
+        assert float(ball.real.rad()) <= 1e-20 * abs(expected)
+
+
+def test_the_digital_loop_is_proved_with_a_disk_floor_and_the_checker_accepts_it(
+        digital_proved, capsys):
+    cert = json.loads(digital_proved.read_text())
+    assert cert["proved"] and cert["format"] == "fracjoint-rigorous-digital-1"
+    assert cert["claim"]["statement"].startswith("the digital frozen-pose linearisation")
+    assert checker.main([str(digital_proved)]) == 0
+    assert "certificate holds: disk-margin floor 0.05" in capsys.readouterr().out
+
+
+def test_a_tampered_digital_file_is_rejected(digital_proved, tmp_path):
+    def shrink(cert):
+        lo, hi = cert["cells"][60]["enclosure"][0]
+        cert["cells"][60]["enclosure"][0] = [lo + (hi - lo) / 4, hi - (hi - lo) / 4]
+
+    def gain(cert):
+        cert["theta"][cert["gains"]["Kp"][0]] *= 1.5
+
+    def delay(cert):
+        cert["delay_steps"], cert["grid"] = 40, [13, 3]
+
+    assert any("too small" in e for e in _tampered(digital_proved, tmp_path, shrink))
+    assert any("gap" in e for e in _tampered(digital_proved, tmp_path,
+                                             lambda cert: cert["cells"].pop(60)))
+    assert _tampered(digital_proved, tmp_path, gain)
+    assert any("exponents" in e for e in _tampered(digital_proved, tmp_path, delay))
+
+
+def test_the_digital_disk_floor_is_refused_above_the_sampled_margin(tmp_path, capsys):
+    from fracjoint.sim.analysis.margins import coupled_loop, coupled_margins, worst
+
+    scenario = load_scenario(None)
+    sampled = worst(coupled_margins(coupled_loop(scenario, np.array([0.4, 1.2]),
+                                                 digital=True)))["disk"]
+    assert 0.09 < sampled < 0.11
+    assert main(["certify", "--rigorous", "--digital", "--pose", POSE, "--disk-margin",
+                 f"{sampled * 1.02:.4f}", "--out", str(tmp_path)]) == 1
+    assert "failing cell" in capsys.readouterr().out
+
+
+def test_an_unstable_digital_loop_is_refused_with_its_mode_count(tmp_path, capsys):
+    from fracjoint.sim.analysis.margins import coupled_loop
+
+    scenario = load_scenario(None, ["controller.Kp=[1.0,2.0]"])
+    assert coupled_loop(scenario, np.array([0.4, 1.2]), digital=True).unstable_zeros() == 4
+    assert main(["certify", "--rigorous", "--digital", "--pose", POSE,
+                 "--set", "controller.Kp=[1.0,2.0]", "--out", str(tmp_path)]) == 1
+    assert "4 closed-loop modes with |z| >= 1" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("flags, key", [(["--box", f"{FACTOR}=0.19:0.21", "--pose", POSE],
+                                         "--digital"),
+                                        (["--pose", POSE, "--set", "operator.method=gl-soe"],
+                                         "operator.method")])
+def test_what_the_digital_proof_does_not_cover_is_refused(flags, key, tmp_path, capsys):
+    assert main(["certify", "--rigorous", "--digital", *flags, "--out", str(tmp_path)]) == 2
+    assert key in capsys.readouterr().err

@@ -83,8 +83,6 @@ class Prover:
         self.flint.ctx.prec = PREC
         self.arb, self.acb = self.flint.arb, self.flint.acb
         structure = scenario.model.structure
-        coefficients, exponents = delta_coefficients(structure)
-        self.exponents = [list(e) for e in exponents]
         lay = layout.loop_params(structure)
         offsets = dict(zip((blk.name for blk in lay.blocks),
                            np.cumsum([0, *(blk.size for blk in lay.blocks)]).tolist(),
@@ -115,17 +113,29 @@ class Prover:
         if path:
             q = _reference(scenario)(x[m - 1])
             theta = ca.vertcat(theta[:offsets["q"]], q, theta[offsets["q"] + structure.n:])
-        out = ca.vertcat(coefficients(theta), theta[offsets["lambda1"]],
-                         theta[offsets["lambda2"]])
+        values, exponents = self._outputs(theta, structure)
+        self.exponents = [list(e) for e in exponents]
+        out = ca.vertcat(values, theta[offsets["lambda1"]], theta[offsets["lambda2"]])
         inputs = [x, theta0, dirs, lo, hi]
         self.values = program(ca.Function("values", inputs, [out], {"cse": True}))
         self.slopes = program(ca.Function("slopes", inputs, [ca.densify(ca.jacobian(out, x))],
-                                          {"cse": True}))
+                                          {"cse": True})) if self.end is None else None
         n, k = structure.n, offsets["k"]
         self.disk, self.gains = disk, {"Kp": list(range(k, k + n)),
                                        "Ki": list(range(k + n, k + 2 * n))}
         self.variants, self.checks = disk_checks(self.gains, disk)
         self.data = [self._data(v) for v in self.variants]
+
+    end: float | None = None  # the contour's end: None, ∞ (a high tail); digital: π/dt
+    unstable = "zeros in Re s >= 0"  # what a nonzero winding counts
+
+    def _outputs(self, theta: ca.SX, structure: layout.Structure) -> tuple[ca.SX, list]:
+        """What the cell program computes from θ, and the exponents: Δ Π P_j's coefficients."""
+        coefficients, exponents = delta_coefficients(structure)
+        return coefficients(theta), exponents
+
+    def prove_cell(self, cell: list[list[float]]) -> tuple[list[dict], int | None, dict | None]:
+        return prove_cell(self, cell)
 
     def _data(self, variant: list) -> list:
         """The programs' parameter inputs with a variant's θ entries scaled (the voltage
@@ -325,11 +335,12 @@ def prove_cell(pr: Prover, cell: list[list[float]]) -> tuple[list[dict], int | N
     zero = pr.exponents.index([0, 0, 0]) if [0, 0, 0] in pr.exponents else None
     if zero is None or c[zero].contains(0):
         return [], None, {"box": cell, "omega": [0.0, 0.0], "why": "Δ(0) may vanish"}
-    lead = max(range(len(e)), key=lambda k: float(e[k].mid()))
-    if not all(k == lead or (e[lead] - e[k]) > 0 for k in range(len(e))):
+    lead = None if pr.end is not None else max(range(len(e)), key=lambda k: float(e[k].mid()))
+    if lead is not None and not all(k == lead or (e[lead] - e[k]) > 0 for k in range(len(e))):
         return [], None, {"box": cell, "omega": [None, None], "why": "no single leading term"}
     w_lo = next((10.0**-k for k in range(1, 16) if _low(pr, c, e, zero, 10.0**-k)[0]), None)
-    w_hi = next((10.0**k for k in range(1, 16) if _high(pr, c, e, lead, 10.0**k)[0]), None)
+    w_hi = pr.end if lead is None else \
+        next((10.0**k for k in range(1, 16) if _high(pr, c, e, lead, 10.0**k)[0]), None)
     if w_lo is None or w_hi is None:
         return [], None, {"box": cell, "omega": [0.0 if w_lo is None else None] * 2,
                           "why": "tail bound fails"}
@@ -370,11 +381,14 @@ def prove_cell(pr: Prover, cell: list[list[float]]) -> tuple[list[dict], int | N
                                if share else None}
         values[mid] = pr.value(t, mid, mid)
         stack += [(mid, b, depth + 1), (a, mid, depth + 1)]
-    _, radius = _high(pr, c, e, lead, w_hi)
-    out.append({"box": cell, "kind": "high", "omega": [w_hi, None],
-                "enclosure": rectangle(acb(1 + arb(0, up(radius)), arb(0, up(radius))))})
-    winding -= _arg_in(arb, values[w_hi] / (t.mid[lead] * t.spin[lead]))
-    zeros = (e[lead] / 2 - winding / arb.pi()).unique_fmpz()
+    if lead is None:  # the digital contour ends at the Nyquist rate, where Φ is real
+        zeros = (-winding / arb.pi()).unique_fmpz()
+    else:
+        _, radius = _high(pr, c, e, lead, w_hi)
+        out.append({"box": cell, "kind": "high", "omega": [w_hi, None],
+                    "enclosure": rectangle(acb(1 + arb(0, up(radius)), arb(0, up(radius))))})
+        winding -= _arg_in(arb, values[w_hi] / (t.mid[lead] * t.spin[lead]))
+        zeros = (e[lead] / 2 - winding / arb.pi()).unique_fmpz()
     if zeros is None:
         return out, None, {"box": cell, "omega": [0.0, None], "why": "winding undetermined"}
     return out, int(zeros), None
@@ -394,7 +408,7 @@ def _tail_margin(pr: Prover, test: list, zero: int, lead: int, w_lo: float, w_hi
     coefficients: |F| within |g_0| ± Σ_(k>0) |g_k| w_lo^(e_k), and likewise at the top."""
     arb = pr.arb
     worst = None
-    for w, end in ((w_lo, zero), (w_hi, lead)):
+    for w, end in ((w_lo, zero), (w_hi, lead))[:1 if lead is None else 2]:
         total = arb(0)
         for i, (kappa, f) in enumerate(test):
             c, e = f.over, f.e
@@ -443,14 +457,14 @@ def prove(pr: Prover, depth_limit: int = CELL_DEPTH) -> Outcome:
     groups = 0
     while todo:
         cell, depth = todo.pop()
-        found, z, failure = prove_cell(pr, cell)
+        found, z, failure = pr.prove_cell(cell)
         if failure is None and z == 0:
             cells += found
             groups += 1
             continue
         if failure is None:  # resolved, but unstable: no halving makes it stable
             return Outcome(False, cells, groups,
-                           {"box": cell, "omega": [0.0, None], "why": f"{z} zeros in Re s >= 0"})
+                           {"box": cell, "omega": [0.0, None], "why": f"{z} {pr.unstable}"})
         if depth >= depth_limit or not cell:
             failure.pop("split", None)
             return Outcome(False, cells, groups, failure)
@@ -472,14 +486,21 @@ def certificate(pr: Prover, outcome: Outcome, claim: dict) -> dict:
 
 
 def certify(scenario: Scenario, box: Box | None, pose: np.ndarray | None = None,
-            disk: float | None = None) -> tuple[Outcome, dict]:
-    """Prove the continuous frozen-pose linearisation over ``box`` x the whole trajectory
-    (or at ``pose``), with the disk-margin floor ``disk``: the outcome and the contents of
-    ``certificate.json``."""
-    prover = Prover(scenario, box, path=pose is None, pose=pose, disk=disk)
+            disk: float | None = None, digital: bool = False) -> tuple[Outcome, dict]:
+    """Prove the frozen-pose linearisation, continuous or ``digital``
+    (:mod:`.rigorous_digital`), over ``box`` x the whole trajectory (or at ``pose``), with
+    the disk-margin floor ``disk``: the outcome and the contents of ``certificate.json``."""
+    if digital:
+        from .rigorous_digital import DigitalProver as kind
+    else:
+        kind = Prover
+    prover = kind(scenario, box, path=pose is None, pose=pose, disk=disk)
     outcome = prove(prover)
-    claim = {"statement": "the continuous frozen-pose linearisation has no zero of Δ in "
-             "Re s >= 0 (principal sheet) for every parameter of the domain and every ω",
+    loop = (f"digital frozen-pose linearisation (dt = {scenario.dt} s, zero-order hold, "
+            f"{scenario.delay_steps} sample(s) of delay) has no closed-loop mode with |z| >= 1"
+            if digital else "continuous frozen-pose linearisation has no zero of Δ in Re s "
+            ">= 0 (principal sheet)")
+    claim = {"statement": f"the {loop} for every parameter of the domain and every ω",
              "scenario": str(scenario.source), "box": box.to_json() if box else [],
              "pose": "the whole trajectory" if pose is None else np.asarray(pose).tolist(),
              "floors": [check["name"] for check in prover.checks]}

@@ -1,16 +1,15 @@
 """Re-verify a rigorous stability certificate from its file alone.
 
-``python -m fracjoint.prove.check DIR/certificate.json`` exits 0 only if everything holds:
+``python -m fracjoint.prove.check DIR/certificate.json`` exits 0 only if everything holds
+(continuous loops here; digital loops' cells in :mod:`.digital`):
 
 1. the parameter cells cover the domain with no gap (inside it, interiors disjoint, exact
    total volume) and each cell's frequency cells cover [0, ∞] in order;
-2. for every cell, the ball enclosure of Δ Π P_j (from the serialised coefficient program,
-   the exponents, θ and the pose program, recomputed here with python-flint) lies inside the
-   stored enclosure and in an open half-plane through 0 (tails: the bounds of the low and
-   high frequencies);
+2. every cell's ball enclosure of Δ Π P_j (recomputed with python-flint from the file's
+   programs, exponents and θ) lies in the stored one and in an open half-plane through 0
+   (tails: the low- and high-frequency bounds);
 3. per parameter cell, the summed argument increments give exactly zero zeros in Re s >= 0.
-
-It imports nothing of fracjoint: only the file format is shared.
+It imports nothing of fracjoint but this package: only the file format is shared.
 """
 
 from __future__ import annotations
@@ -244,9 +243,12 @@ def check_group(model: Model, box: list, cells: list) -> str | None:
 
 
 def check(cert: dict) -> list[str]:
-    """Every failure of a certificate (empty: it holds)."""
-    if cert.get("format") != "fracjoint-rigorous-1":
-        return ["not a fracjoint-rigorous-1 certificate"]
+    """Every failure of a certificate (empty: it holds); digital loops: :mod:`.digital`."""
+    group = check_group
+    if cert.get("format") == "fracjoint-rigorous-digital-1":
+        from .digital import check_group as group
+    elif cert.get("format") != "fracjoint-rigorous-1":
+        return ["not a fracjoint-rigorous-1 or -digital-1 certificate"]
     ctx.prec = cert["precision"]
     domain, groups = cert["domain"], {}
     if [d for d in domain[:len(cert["ranges"])]] != [[r["lo"], r["hi"]] for r in cert["ranges"]]:
@@ -269,11 +271,8 @@ def check(cert: dict) -> list[str]:
             if all(max(x[0], y[0]) < min(x[1], y[1]) for x, y in zip(a, b, strict=True)):
                 errors.append(f"cells {a} and {b} overlap")
     model = Model(cert)
-    for box, key in zip(boxes, groups, strict=True):
-        why = check_group(model, box, groups[key])
-        if why:
-            errors.append(f"cell {box}: {why}")
-    return errors
+    whys = ((box, group(model, box, groups[key])) for box, key in zip(boxes, groups, strict=True))
+    return errors + [f"cell {box}: {why}" for box, why in whys if why]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -17,10 +17,14 @@ from ..analysis.uncertainty import Box
 from ..core.io import write_text
 from ..core.scenario import Scenario
 
-#: What no rigorous certificate covers yet, stated in every summary.
-NOT_PROVED = ("the delay-margin floor: not covered by the rigorous certificate yet",
-              "the digital loop: not covered by the rigorous certificate yet",
-              "the time-varying nonlinear loop: outside any linear certificate")
+
+def not_proved(digital: bool) -> list[str]:
+    """What a rigorous certificate of the continuous or the digital loop does not cover."""
+    return ["the delay-margin floor: not covered by the rigorous certificate yet",
+            "the digital loop over a box or along the path: proved at one pose and the "
+            "scenario's values only (certify --digital --pose)" if digital else
+            "the digital loop: proved at one pose only (certify --digital --pose)",
+            "the time-varying nonlinear loop: outside any linear certificate"]
 
 
 def ready(scenario: Scenario, box: Box | None) -> None:
@@ -44,9 +48,10 @@ def ready(scenario: Scenario, box: Box | None) -> None:
 
 
 def prove_design(scenario: Scenario, box: Box | None, out: Path, pose: np.ndarray | None = None,
-                 disk: float | None = None, delay: float | None = None) -> dict:
-    """Prove the continuous frozen-pose loop of ``scenario`` over ``box`` x the trajectory
-    (or at ``pose``) and write ``out/certificate.json``.
+                 disk: float | None = None, delay: float | None = None,
+                 digital: bool = False) -> dict:
+    """Prove the frozen-pose loop of ``scenario``, continuous over ``box`` x the trajectory
+    (or at ``pose``), or ``digital`` at ``pose``, and write ``out/certificate.json``.
 
     Parameters
     ----------
@@ -62,6 +67,8 @@ def prove_design(scenario: Scenario, box: Box | None, out: Path, pose: np.ndarra
         A disk-margin floor to prove.
     delay : float, optional
         A delay-margin floor asked for: reported as not proved.
+    digital : bool
+        The loop as the digital controller runs it (one pose, no box).
 
     Returns
     -------
@@ -74,7 +81,7 @@ def prove_design(scenario: Scenario, box: Box | None, out: Path, pose: np.ndarra
     from ..analysis import rigorous  # python-flint and the prover: the [prove] extra
 
     start = time.perf_counter()
-    outcome, cert = rigorous.certify(scenario, box, pose=pose, disk=disk)
+    outcome, cert = rigorous.certify(scenario, box, pose=pose, disk=disk, digital=digital)
     seconds = time.perf_counter() - start
     floors = ["delay_s"] if delay else []
     if disk and scenario.model.n != 2:
@@ -85,7 +92,7 @@ def prove_design(scenario: Scenario, box: Box | None, out: Path, pose: np.ndarra
             "parameter_cells": outcome.groups, "cells": len(outcome.cells),
             "seconds": round(seconds, 2), "failure": outcome.failure,
             "floors_proved": cert["claim"]["floors"], "floors_not_proved": floors,
-            "not_proved": list(NOT_PROVED), "certificate": str(path)}
+            "not_proved": not_proved(digital), "digital": digital, "certificate": str(path)}
 
 
 def summary_line(summary: dict, disk: float | None) -> str:
