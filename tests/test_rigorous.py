@@ -184,7 +184,7 @@ def test_without_python_flint_rigorous_exits_3_with_the_install_command(monkeypa
     assert "pip install 'fracjoint[prove]'" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("name", ["check.py", "digital.py"])
+@pytest.mark.parametrize("name", ["check.py", "digital.py", "model.py"])
 def test_the_checker_is_small_and_imports_nothing_of_fracjoint(name):
     path = ROOT / "sim" / "prove" / name
     assert len(path.read_text().splitlines()) <= 300
@@ -192,8 +192,9 @@ def test_the_checker_is_small_and_imports_nothing_of_fracjoint(name):
     names = [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
     names += [n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)
               and not n.level]
-    own = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.level}
-    assert own <= {"check", "digital"}, own  # the checker's own two files
+    own = {n.module or a.name for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)
+           and n.level for a in n.names}
+    assert own <= {"check", "digital", "model"}, own  # the checker's own files
     assert names and not any(name.startswith("fracjoint") or not name for name in names), names
 
 

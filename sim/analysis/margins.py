@@ -57,8 +57,21 @@ ROUNDS = 3
 
 
 def loop_theta(scenario: Scenario, pose: np.ndarray | None = None) -> np.ndarray:
-    """θ = [p, k, λ1, λ2, q*] of a scenario about ``pose`` (default: the reference at t = 0):
-    everything the linearised loop depends on (:func:`fracjoint.derive.layout.loop_params`)."""
+    """θ = [p, k, λ1, λ2, q*]: everything the linearised loop depends on.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The model, the controller's parameters and its orders.
+    pose : ndarray or None
+        The link angles q* (rad, length n) of the operating point; None: the reference at
+        t = 0.
+
+    Returns
+    -------
+    ndarray
+        θ in the layout of :func:`fracjoint.derive.layout.loop_params`.
+    """
     model, ctrl = scenario.model, scenario.controller
     if pose is None:
         pose = scenario.reference([0.0]).q[0]

@@ -137,6 +137,11 @@ class Prover:
     def prove_cell(self, cell: list[list[float]]) -> tuple[list[dict], int | None, dict | None]:
         return prove_cell(self, cell)
 
+    def statement(self) -> str:
+        """What a proof establishes about the loop."""
+        return ("continuous frozen-pose linearisation has no zero of Δ in Re s >= 0 "
+                "(principal sheet)")
+
     def _data(self, variant: list) -> list:
         """The programs' parameter inputs with a variant's θ entries scaled (the voltage
         gains of channels opened, f = 0, or negated, f = -1)."""
@@ -485,23 +490,15 @@ def certificate(pr: Prover, outcome: Outcome, claim: dict) -> dict:
             "failure": outcome.failure, "cells": outcome.cells}
 
 
-def certify(scenario: Scenario, box: Box | None, pose: np.ndarray | None = None,
-            disk: float | None = None, digital: bool = False) -> tuple[Outcome, dict]:
-    """Prove the frozen-pose linearisation, continuous or ``digital``
-    (:mod:`.rigorous_digital`), over ``box`` x the whole trajectory (or at ``pose``), with
-    the disk-margin floor ``disk``: the outcome and the contents of ``certificate.json``."""
-    if digital:
-        from .rigorous_digital import DigitalProver as kind
-    else:
-        kind = Prover
-    prover = kind(scenario, box, path=pose is None, pose=pose, disk=disk)
+def certify(prover: Prover, scenario: Scenario, box: Box | None,
+            pose: np.ndarray | None = None) -> tuple[Outcome, dict]:
+    """Run ``prover`` (:class:`Prover`, or the digital loop's
+    :class:`~fracjoint.sim.analysis.rigorous_digital.DigitalProver`) over ``box`` x the whole
+    trajectory (or at ``pose``): the outcome and the contents of ``certificate.json``."""
     outcome = prove(prover)
-    loop = (f"digital frozen-pose linearisation (dt = {scenario.dt} s, zero-order hold, "
-            f"{scenario.delay_steps} sample(s) of delay) has no closed-loop mode with |z| >= 1"
-            if digital else "continuous frozen-pose linearisation has no zero of Δ in Re s "
-            ">= 0 (principal sheet)")
-    claim = {"statement": f"the {loop} for every parameter of the domain and every ω",
-             "scenario": str(scenario.source), "box": box.to_json() if box else [],
+    claim = {"statement": f"the {prover.statement()} for every parameter of the "
+             "domain and every ω", "scenario": str(scenario.source),
+             "box": box.to_json() if box else [],
              "pose": "the whole trajectory" if pose is None else np.asarray(pose).tolist(),
              "floors": [check["name"] for check in prover.checks]}
     return outcome, certificate(prover, outcome, claim)

@@ -90,6 +90,10 @@ class DigitalProver(Prover):
         nq, na = self.grid
         return values, list(itertools.product(range(nq), range(na), range(na)))
 
+    def statement(self) -> str:
+        return (f"digital frozen-pose linearisation (dt = {self.h} s, zero-order hold, "
+                f"{self.delay} sample(s) of delay) has no closed-loop mode with |z| >= 1")
+
     def header(self) -> dict:
         return {**super().header(), "format": FORMAT, "precision": PREC, "dt": self.h,
                 "delay_steps": self.delay, "shape": list(self.shape),

@@ -20,7 +20,7 @@ from fractions import Fraction
 
 from flint import acb, acb_mat, arb, arb_mat
 
-from .check import half, inside, mix, run, span, tail_margin, up
+from .model import half, inside, mix, run, span, tail_margin, up
 
 
 def coefficients(cert: dict, parts: list) -> dict:

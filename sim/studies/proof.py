@@ -19,7 +19,18 @@ from ..core.scenario import Scenario
 
 
 def not_proved(digital: bool) -> list[str]:
-    """What a rigorous certificate of the continuous or the digital loop does not cover."""
+    """What a rigorous certificate does not cover, stated in every summary.
+
+    Parameters
+    ----------
+    digital : bool
+        The certificate is of the digital loop (else the continuous one).
+
+    Returns
+    -------
+    list of str
+        One sentence per thing not proved.
+    """
     return ["the delay-margin floor: not covered by the rigorous certificate yet",
             "the digital loop over a box or along the path: proved at one pose and the "
             "scenario's values only (certify --digital --pose)" if digital else
@@ -78,10 +89,12 @@ def prove_design(scenario: Scenario, box: Box | None, out: Path, pose: np.ndarra
         ``floors_not_proved``, ``not_proved`` and
         the ``certificate`` path.
     """
-    from ..analysis import rigorous  # python-flint and the prover: the [prove] extra
+    from ..analysis import rigorous, rigorous_digital  # python-flint: the [prove] extra
 
     start = time.perf_counter()
-    outcome, cert = rigorous.certify(scenario, box, pose=pose, disk=disk, digital=digital)
+    kind = rigorous_digital.DigitalProver if digital else rigorous.Prover
+    outcome, cert = rigorous.certify(kind(scenario, box, path=pose is None, pose=pose,
+                                          disk=disk), scenario, box, pose)
     seconds = time.perf_counter() - start
     floors = ["delay_s"] if delay else []
     if disk and scenario.model.n != 2:

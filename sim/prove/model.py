@@ -1,0 +1,146 @@
+"""What both checkers share: the file's programs on balls, its θ variants, ball helpers.
+
+Part of the certificate checker (:mod:`.check`): python-flint and the standard library only.
+"""
+
+from __future__ import annotations
+
+import math
+
+from flint import acb, arb
+
+
+def run(prog: dict, inputs: list[list]) -> list[list]:
+    """The straight-line program of the file on arb balls."""
+    unary = {"neg": lambda a: -a, "twice": lambda a: 2 * a, "inv": lambda a: 1 / a,
+             "fabs": abs, "assign": lambda a: a,
+             "sq": lambda a: a * a if not a.contains(0) else arb(0).union(abs(a).upper() ** 2)}
+    binary = {"add": lambda a, b: a + b, "sub": lambda a, b: a - b, "mul": lambda a, b: a * b,
+              "div": lambda a, b: a / b, "atan2": arb.atan2, "fmin": lambda a, b: a.min(b),
+              "fmax": lambda a, b: a.max(b), "hypot": lambda a, b: (a * a + b * b).sqrt(),
+              "pow": power, "constpow": power}
+    work, outs = {}, [[arb(0)] * n for n in prog["outputs"]]
+    for op in prog["ops"]:
+        name = op[0]
+        if name == "const":
+            work[op[1]] = arb(float.fromhex(op[2]))
+        elif name == "input":
+            work[op[1]] = inputs[op[2]][op[3]]
+        elif name == "output":
+            outs[op[1]][op[2]] = work[op[3]]
+        elif name in unary:
+            work[op[1]] = unary[name](work[op[2]])
+        elif name in binary:
+            work[op[1]] = binary[name](work[op[2]], work[op[3]])
+        else:
+            work[op[1]] = getattr(work[op[2]], name)()
+    return outs
+
+
+def power(x, y):
+    if x > 0 or y.is_integer():
+        return x ** y
+    if x >= 0 and y > 0:
+        return arb(0).union(x.upper() ** y.lower()).union(x.upper() ** y.upper())
+    return arb.nan()
+
+
+def span(lo: float, hi: float):
+    return arb(lo).union(arb(hi))
+
+
+def inside(z, rect: list) -> bool:
+    """The ball z lies in the stored rectangle."""
+    return all(arb(lo).union(arb(hi)).contains(part) and lo <= hi
+               for part, (lo, hi) in zip((z.real, z.imag), rect, strict=True))
+
+
+def half(z):
+    """arg z for a ball known to lie in Re > 0, clipped to [-π/2, π/2]."""
+    return z.arg().intersection(arb(0).union(arb.pi() / 2).union(-arb.pi() / 2))
+
+
+class Model:
+    """The certificate's programs with its data: θ_0, directions, the ranges' ends."""
+
+    def __init__(self, cert: dict):
+        self.c = cert
+        self.variants, self.tests = disk_tests(cert["gains"], cert["disk"])
+        self.data = []
+        for variant in self.variants:
+            theta = list(cert["theta"])
+            dirs = [list(r["direction"]) for r in cert["ranges"]]
+            for i, f in variant:
+                theta[i] *= f
+                for d in dirs:
+                    d[i] *= f
+            self.data.append([[arb(v) for v in theta], [arb(v) for d in dirs for v in d],
+                              [arb(r["lo"]) for r in cert["ranges"]],
+                              [arb(r["hi"]) for r in cert["ranges"]]])
+
+    def terms(self, box: list, variant: int = 0) -> dict:
+        """Coefficients at the midpoint and over the cell, slopes, exponents, j^e."""
+        balls, mid = [span(lo, hi) for lo, hi in box], [(lo + hi) / 2 for lo, hi in box]
+        data = self.data[variant]
+        point = run(self.c["values"], [[arb(v) for v in mid], *data])[0]
+        naive = run(self.c["values"], [balls, *data])[0]
+        slope = run(self.c["slopes"], [balls, *data])[0]
+        n = len(point)
+        rows = [slope[i * n:(i + 1) * n] for i in range(len(box))]
+        over = []
+        for k in range(n):
+            centred = point[k] + sum((row[k] * (x - m) for row, x, m in
+                                      zip(rows, balls, mid, strict=True)), arb(0))
+            over.append(centred.intersection(naive[k]) if centred.overlaps(naive[k])
+                        else centred)
+        if any(not row[k].is_zero() for row in rows for k in (n - 2, n - 1)):
+            raise ValueError("the orders vary over a cell")
+        e = [a + b * point[-2] + cc * point[-1] for a, b, cc in self.c["exponents"]]
+        return {"mid": point[:-2], "over": over[:-2], "rows": [r[:-2] for r in rows], "e": e,
+                "spin": [acb(ek / 2).exp_pi_i() for ek in e], "box": balls, "x_mid": mid}
+
+
+def disk_tests(gains: dict, alpha: float | None) -> tuple[list, list]:
+    """θ variants (gains scaled: a channel open, all open, all negated) and the disk-margin
+    tests κ_0 |F_0| > Σ κ_i |F_i|, each F a combination [(weight, variant)]: channel j,
+    2|Δ| > α|Δ - 2Δ_0j| (exact); all at once, two joints, 4|Δ| > 4α|H| + α²|Δ_-1|,
+    H = (Δ + Δ_-1)/2 - 2Δ_0 (sufficient)."""
+    if not alpha:
+        return [[]], []
+    kp, ki = gains["Kp"], gains["Ki"]
+    variants = [[]] + [[[kp[j], 0.0], [ki[j], 0.0]] for j in range(len(kp))]
+    tests = [[(2.0, [(1.0, 0)]), (alpha, [(1.0, 0), (-2.0, j + 1)])] for j in range(len(kp))]
+    if len(kp) == 2:
+        variants += [[[i, 0.0] for i in kp + ki], [[i, -1.0] for i in kp + ki]]
+        tests.append([(4.0, [(1.0, 0)]), (4 * alpha, [(0.5, 0), (0.5, 4), (-2.0, 3)]),
+                      (alpha * alpha, [(1.0, 4)])])
+    return variants, tests
+
+
+def mix(terms: list[dict], combination: list) -> dict:
+    """A linear combination of variants' terms."""
+    out = dict(terms[combination[0][1]])
+    for key in ("mid", "over"):
+        out[key] = [sum(w * terms[v][key][k] for w, v in combination)
+                    for k in range(len(out[key]))]
+    out["rows"] = [[sum(w * terms[v]["rows"][i][k] for w, v in combination)
+                    for k in range(len(row))] for i, row in enumerate(out["rows"])]
+    return out
+
+
+def tail_margin(test: list, zero: int, lead: int, w: float, end: int):
+    """The same test below w (end = zero) or above it over |c_L| ω^e_L (end = lead)."""
+    scale = abs(test[0][1]["over"][lead]) if end == lead else arb(1)
+    total = arb(0)
+    for i, (kappa, f) in enumerate(test):
+        c, e = f["over"], f["e"]
+        spread = sum((abs(c[k]) * arb(w) ** (e[k] - (e[lead] if end == lead else 0))
+                      for k in range(len(c)) if k != end), arb(0)) / scale
+        total += kappa * (abs(c[end]) / scale + (-spread if i == 0 else spread)) * \
+            (1 if i == 0 else -1)
+    return total
+
+
+def up(x) -> float:
+    hi = x.upper()
+    return math.nextafter(float(hi.mid()) + float(hi.rad()) * (1 + 2**-50), math.inf)
