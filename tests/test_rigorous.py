@@ -231,10 +231,10 @@ def digital_proved(tmp_path_factory) -> Path:
     return out / "certificate.json"
 
 
-def test_the_digital_polynomial_equals_the_sampled_loop_at_random_frequencies():
-    """Φ̂ from the interpolated coefficients against an independent float evaluation of
-    det(I - A_d/z - z^-(d+1) B_d K(z)) (SciPy's expm, the operators' own responses, σ = 0),
-    scaled by (q^λ1 q^λ2)^n h^-5n."""
+def test_the_digital_determinant_equals_the_sampled_loop_at_random_frequencies():
+    """Φ̂ = det M on balls (the CasADi graph walked on arb balls, A_d by the ball exponential)
+    against an independent float evaluation of det(I - A_d/z - z^-(d+1) B_d K(z)) (SciPy's
+    expm, the operators' own responses, σ = 0), scaled by (q^λ1 q^λ2)^n h^-5n."""
     from scipy.linalg import expm
 
     from fracjoint.sim.analysis.margins import coupled_loop
@@ -258,10 +258,10 @@ def test_the_digital_polynomial_equals_the_sampled_loop_at_random_frequencies():
         phi = np.linalg.det(np.eye(nx) - Ad / z - z ** -(d + 1) * Bd @ K)
         q = (1 - 1 / z) / h
         expected = phi * (q ** lam1 * q ** lam2) ** n * h ** -nx
-        ball = prover.value(terms, float(w), float(w))
+        ball = prover.point(terms, float(w))
         got = complex(float(ball.real.mid()), float(ball.imag.mid()))
         assert abs(got - expected) <= 1e-7 * abs(expected), (w, got, expected)
-        assert float(ball.real.rad()) <= 1e-20 * abs(expected)
+        assert float(ball.real.rad()) <= 1e-12 * abs(expected)
 
 
 def test_the_digital_loop_is_proved_with_a_disk_floor_and_the_checker_accepts_it(
@@ -282,13 +282,13 @@ def test_a_tampered_digital_file_is_rejected(digital_proved, tmp_path):
         cert["theta"][cert["gains"]["Kp"][0]] *= 1.5
 
     def delay(cert):
-        cert["delay_steps"], cert["grid"] = 40, [13, 3]
+        cert["delay_steps"] = 3
 
     assert any("too small" in e for e in _tampered(digital_proved, tmp_path, shrink))
     assert any("gap" in e for e in _tampered(digital_proved, tmp_path,
                                              lambda cert: cert["cells"].pop(60)))
     assert _tampered(digital_proved, tmp_path, gain)
-    assert any("exponents" in e for e in _tampered(digital_proved, tmp_path, delay))
+    assert _tampered(digital_proved, tmp_path, delay)
 
 
 def test_the_digital_disk_floor_is_refused_above_the_sampled_margin(tmp_path, capsys):
@@ -313,10 +313,18 @@ def test_an_unstable_digital_loop_is_refused_with_its_mode_count(tmp_path, capsy
     assert "4 closed-loop modes with |z| >= 1" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("flags, key", [(["--box", f"{FACTOR}=0.19:0.21", "--pose", POSE],
-                                         "--digital"),
-                                        (["--pose", POSE, "--set", "operator.method=gl-soe"],
-                                         "operator.method")])
+@pytest.mark.parametrize("flags, key", [(["--set", "operator.method=gl-soe"], "operator.method"),
+                                        (["--set", "controller.accel=filtered"],
+                                         "controller.accel")])
 def test_what_the_digital_proof_does_not_cover_is_refused(flags, key, tmp_path, capsys):
-    assert main(["certify", "--rigorous", "--digital", *flags, "--out", str(tmp_path)]) == 2
+    assert main(["certify", "--rigorous", "--digital", "--pose", POSE, *flags,
+                 "--out", str(tmp_path)]) == 2
     assert key in capsys.readouterr().err
+
+
+def test_the_digital_loop_is_proved_over_a_box_and_the_checker_accepts_it(tmp_path, capsys):
+    assert main(["certify", "--rigorous", "--digital", "--pose", POSE, "--box",
+                 f"{FACTOR}=0.1995:0.2005", "--out", str(tmp_path)]) == 0
+    cert = json.loads((tmp_path / "certificate.json").read_text())
+    assert cert["domain"] == [[0.1995, 0.2005]] and cert["proved"]
+    assert checker.main([str(tmp_path / "certificate.json")]) == 0

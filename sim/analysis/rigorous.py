@@ -119,14 +119,13 @@ class Prover:
         inputs = [x, theta0, dirs, lo, hi]
         self.values = program(ca.Function("values", inputs, [out], {"cse": True}))
         self.slopes = program(ca.Function("slopes", inputs, [ca.densify(ca.jacobian(out, x))],
-                                          {"cse": True})) if self.end is None else None
+                                          {"cse": True}))
         n, k = structure.n, offsets["k"]
         self.disk, self.gains = disk, {"Kp": list(range(k, k + n)),
                                        "Ki": list(range(k + n, k + 2 * n))}
         self.variants, self.checks = disk_checks(self.gains, disk)
         self.data = [self._data(v) for v in self.variants]
 
-    end: float | None = None  # the contour's end: None, ∞ (a high tail); digital: π/dt
     unstable = "zeros in Re s >= 0"  # what a nonzero winding counts
 
     def _outputs(self, theta: ca.SX, structure: layout.Structure) -> tuple[ca.SX, list]:
@@ -340,12 +339,11 @@ def prove_cell(pr: Prover, cell: list[list[float]]) -> tuple[list[dict], int | N
     zero = pr.exponents.index([0, 0, 0]) if [0, 0, 0] in pr.exponents else None
     if zero is None or c[zero].contains(0):
         return [], None, {"box": cell, "omega": [0.0, 0.0], "why": "Δ(0) may vanish"}
-    lead = None if pr.end is not None else max(range(len(e)), key=lambda k: float(e[k].mid()))
-    if lead is not None and not all(k == lead or (e[lead] - e[k]) > 0 for k in range(len(e))):
+    lead = max(range(len(e)), key=lambda k: float(e[k].mid()))
+    if not all(k == lead or (e[lead] - e[k]) > 0 for k in range(len(e))):
         return [], None, {"box": cell, "omega": [None, None], "why": "no single leading term"}
     w_lo = next((10.0**-k for k in range(1, 16) if _low(pr, c, e, zero, 10.0**-k)[0]), None)
-    w_hi = pr.end if lead is None else \
-        next((10.0**k for k in range(1, 16) if _high(pr, c, e, lead, 10.0**k)[0]), None)
+    w_hi = next((10.0**k for k in range(1, 16) if _high(pr, c, e, lead, 10.0**k)[0]), None)
     if w_lo is None or w_hi is None:
         return [], None, {"box": cell, "omega": [0.0 if w_lo is None else None] * 2,
                           "why": "tail bound fails"}
@@ -386,14 +384,11 @@ def prove_cell(pr: Prover, cell: list[list[float]]) -> tuple[list[dict], int | N
                                if share else None}
         values[mid] = pr.value(t, mid, mid)
         stack += [(mid, b, depth + 1), (a, mid, depth + 1)]
-    if lead is None:  # the digital contour ends at the Nyquist rate, where Φ is real
-        zeros = (-winding / arb.pi()).unique_fmpz()
-    else:
-        _, radius = _high(pr, c, e, lead, w_hi)
-        out.append({"box": cell, "kind": "high", "omega": [w_hi, None],
-                    "enclosure": rectangle(acb(1 + arb(0, up(radius)), arb(0, up(radius))))})
-        winding -= _arg_in(arb, values[w_hi] / (t.mid[lead] * t.spin[lead]))
-        zeros = (e[lead] / 2 - winding / arb.pi()).unique_fmpz()
+    _, radius = _high(pr, c, e, lead, w_hi)
+    out.append({"box": cell, "kind": "high", "omega": [w_hi, None],
+                "enclosure": rectangle(acb(1 + arb(0, up(radius)), arb(0, up(radius))))})
+    winding -= _arg_in(arb, values[w_hi] / (t.mid[lead] * t.spin[lead]))
+    zeros = (e[lead] / 2 - winding / arb.pi()).unique_fmpz()
     if zeros is None:
         return out, None, {"box": cell, "omega": [0.0, None], "why": "winding undetermined"}
     return out, int(zeros), None
@@ -413,7 +408,7 @@ def _tail_margin(pr: Prover, test: list, zero: int, lead: int, w_lo: float, w_hi
     coefficients: |F| within |g_0| ± Σ_(k>0) |g_k| w_lo^(e_k), and likewise at the top."""
     arb = pr.arb
     worst = None
-    for w, end in ((w_lo, zero), (w_hi, lead))[:1 if lead is None else 2]:
+    for w, end in ((w_lo, zero), (w_hi, lead)):
         total = arb(0)
         for i, (kappa, f) in enumerate(test):
             c, e = f.over, f.e

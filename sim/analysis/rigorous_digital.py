@@ -6,19 +6,26 @@ samples late, and the operators G_i(z) = h^λi (1 - 1/z)^-λi of full-memory Gr�
 (the integer controller's running sum: λ = 1). In q = (1 - 1/z)/h, so that G_i = q^-λi, the
 characteristic function Φ = det(I - A_d/z - z^-(d+1) B_d K(z)) times (q^λ1 q^λ2)^n h^-5n is
 
-    Φ̂(q) = det [[A_d q - Â, (1 - hq)^(d+1) B̂], [K̃(q), q^λ1 q^λ2 I]],
-    Â = (A_d - I)/h,  B̂ = B_d/h,  K̃_j = (Kp_j q^λ2 + Ki_j)(M0_j q^λ1 + M1_j)
+    Φ̂ = det M,   M(x, q, a, b) = [[A_d q - Â, (1 - hq)^(d+1) B̂], [K̃, a b I]],
+    Â = (A_d - I)/h,  B̂ = B_d/h,  K̃_j = (Kp_j b + Ki_j)(M0_j a + M1_j),  a = q^λ1, b = q^λ2
 
-(the rows of :func:`~fracjoint.sim.analysis.margins.loop_matrices`). Φ̂ is a polynomial in
-q, a = q^λ1 and b = q^λ2 of degrees n(d + 5), n and n, so its coefficients c_ijk are
-interpolated exactly from determinants at the roots of unity scaled to |q| = 2/h, the end of
-the contour, in ball arithmetic (A_d by python-flint's ball matrix exponential). As z runs
-over the unit circle from 1 to -1 (ω from 0 to π/h), q runs from 0 to 2/h with
-q^e = ((2/h) sin(ωh/2))^e e^{je(π/2 - ωh/2)}; Φ̂ is continuous there, real at both ends and
-has the zeros of Φ for |z| > 1 (where q^λ has none), so the count of unstable closed-loop
-modes is Z = -Δarg Φ̂ / π with the cells of :mod:`.rigorous`: the low tail [0, ω_lo]
-(|q| <= ω), then frequency cells up to π/h, each with the enclosure Φ̂_m(√(ab)) +
-Φ̂_m'(W)(W - √(ab)) + Σ_k (c_k(cell) - c_k(m)) q^e_k(W) (m: the parameter cell's midpoint).
+(the rows of :func:`~fracjoint.sim.analysis.margins.loop_matrices` at the cell coordinate x).
+As ω runs from 0 to π/h (z over the upper unit circle), q = (2/h) sin(ωh/2) e^{j(π/2 - ωh/2)}
+runs from 0 to 2/h; Φ̂ is continuous there, real at both ends, and has the zeros of Φ for
+|z| > 1 (where q^λ has none), so the number of closed-loop modes with |z| >= 1 is
+Z = -Δarg Φ̂ / π.
+
+A cell is a parameter cell X (box x arc, as in :mod:`.rigorous`) times a frequency interval
+W. At its centre M_m = M(x_m, q_m, a_m, b_m) and G = M_m⁻¹; over the cell
+M - M_m = Σ_v δ_v D_v (mean value: v runs over the cell coordinates with D_v = ∂M/∂x_v, the
+derivatives of A_d and B_d those of e^{[[A, B], [0, 0]] h} by the block-triangular
+exponential, and over q, a, b with δ their range over W less the centre), and
+
+    Φ̂ ∈ det M_m (1 + Σ_v δ_v tr(G D_v) + R),  |R| <= Π_i (1 + r_i) - 1 - Σ_i r_i,
+
+r_i = Σ_v |δ_v| Σ_j |(G D_v)_ij| (det(I + F) = 1 + tr F + the principal minors of order >= 2,
+each at most the product of its rows' 1-norms). Every quantity is a ball (python-flint), so
+the enclosure holds for every point of the cell; the argument increments are summed at x_m.
 """
 
 from __future__ import annotations
@@ -36,10 +43,11 @@ from ..core.closed_loop import operators
 from ..core.scenario import Scenario
 from .balls import evaluate
 from .margins import loop_matrices
-from .rigorous import Prover, Terms, up
+from .rigorous import PER_DECADE, Prover, rectangle, up
 
 FORMAT = "fracjoint-rigorous-digital-1"
-PREC = 200  # bits: the interpolation spans |q| from 0 to 2/h
+OMEGA_DEPTH = 40  # a frequency cell is halved at most this often
+W_FIRST = 1e-3  # rad/s: the first frequency cell is [0, W_FIRST]
 
 
 def _check_loop(scenario: Scenario) -> None:
@@ -57,112 +65,255 @@ def _check_loop(scenario: Scenario) -> None:
 
 
 class DigitalProver(Prover):
-    """The cells of :mod:`.rigorous` for Φ̂ of the digital loop (module docstring)."""
+    """The cells of Φ̂ for the digital loop (module docstring)."""
 
     unstable = "closed-loop modes with |z| >= 1"
 
     def __init__(self, scenario: Scenario, box, path: bool = True, pose=None,
                  disk: float | None = None):
         _check_loop(scenario)
-        if box or path:
-            raise InputError("--box" if box else "--pose", "--box" if box else "--pose",
-                             "one pose and no box: the digital proof is at the scenario's "
-                             "parameter values and one frozen pose (cells over a box or the "
-                             "path are not supported yet)")
         flint = require("flint", "prove")
-        flint.ctx.prec = PREC
         n = scenario.model.n
         self.h, self.delay = float(scenario.dt), int(scenario.delay_steps)
         self.shape = (5 * n, n)
-        self.grid = (n * (self.delay + 5) + 1, n + 1)
         self.end = up(flint.arb.pi() / self.h)
         self.orders = tuple(float(v) for v in scenario.controller.orders)
         super().__init__(scenario, box, path=path, pose=pose, disk=disk)
-        self.flint.ctx.prec = PREC
 
     def _outputs(self, theta: ca.SX, structure: layout.Structure) -> tuple[ca.SX, list]:
-        """The loop's matrices, row by row: A, B, M0, M1, then Kp and Ki; the exponents
-        (i, j, k) of q^i a^j b^k."""
+        """The loop's matrices, row by row: A, B, M0, M1, then Kp and Ki."""
         A, B, M0, M1, _ = loop_matrices(structure, True)(theta)
         k = layout.controller_params(structure.n).split(
             layout.loop_params(structure).split(theta)["k"])
-        values = ca.densify(ca.vertcat(*(ca.vec(m.T) for m in (A, B, M0, M1)), k["Kp"], k["Ki"]))
-        nq, na = self.grid
-        return values, list(itertools.product(range(nq), range(na), range(na)))
+        return ca.densify(ca.vertcat(*(ca.vec(m.T) for m in (A, B, M0, M1)), k["Kp"],
+                                     k["Ki"])), []
 
     def statement(self) -> str:
         return (f"digital frozen-pose linearisation (dt = {self.h} s, zero-order hold, "
                 f"{self.delay} sample(s) of delay) has no closed-loop mode with |z| >= 1")
 
     def header(self) -> dict:
-        return {**super().header(), "format": FORMAT, "precision": PREC, "dt": self.h,
-                "delay_steps": self.delay, "shape": list(self.shape),
-                "orders": list(self.orders), "end": self.end}
+        return {**super().header(), "format": FORMAT, "dt": self.h, "delay_steps": self.delay,
+                "shape": list(self.shape), "orders": list(self.orders), "end": self.end}
 
     # -- balls -------------------------------------------------------------------------
 
-    def coefficients(self, parts: list) -> list:
-        """c_ijk of Φ̂ (real balls, in the order of the exponents) from the loop's matrices."""
-        flint, arb, acb = self.flint, self.arb, self.acb
+    def _loop(self, parts: list, slopes: list | None = None) -> dict:
+        """The matrices of a point or a cell (lists of balls); with ``slopes`` (∂parts/∂x_v
+        over the cell) also their derivatives, those of A_d and B_d by the exponential of
+        [[Z, Z_v], [0, Z]], Z = [[A, B], [0, 0]] h."""
+        flint, arb, h = self.flint, self.arb, self.arb(self.h)
         nx, n = self.shape
-        h, d, (nq, na) = arb(self.h), self.delay, self.grid
-        rows = [parts[i * nx:(i + 1) * nx] for i in range(nx)]
-        inputs = [parts[nx * nx + i * n:nx * nx + (i + 1) * n] for i in range(nx)]
-        at = nx * (nx + n)
-        m0 = [parts[at + j * nx:at + (j + 1) * nx] for j in range(n)]
-        m1 = [parts[at + (n + j) * nx:at + (n + j + 1) * nx] for j in range(n)]
-        kp, ki = parts[at + 2 * n * nx:at + 2 * n * nx + n], parts[at + 2 * n * nx + n:]
-        big = flint.arb_mat([[v * h for v in r] + [v * h for v in b] for r, b in
-                             zip(rows, inputs, strict=True)] + [[0] * (nx + n)] * n).exp()
-        ad = [[big[i, j] for j in range(nx)] for i in range(nx)]
-        a_hat = [[(ad[i][j] - (i == j)) / h for j in range(nx)] for i in range(nx)]
-        b_hat = [[big[i, nx + j] / h for j in range(n)] for i in range(nx)]
-        radius = [2 / h, *((2 / h) ** arb(lam) for lam in self.orders)]  # any radii: exact
-        sizes = (nq, na, na)
 
-        def det(q, a, b):
-            tail = (1 - h * q) ** (d + 1)
-            top = [[ad[i][j] * q - a_hat[i][j] for j in range(nx)]
-                   + [tail * b_hat[i][j] for j in range(n)] for i in range(nx)]
-            bottom = [[(kp[j] * b + ki[j]) * (m0[j][c] * a + m1[j][c]) for c in range(nx)]
-                      + [a * b if c == j else acb(0) for c in range(n)] for j in range(n)]
-            return flint.acb_mat(top + bottom).det()
+        def split(v):
+            it = iter(v)
+            out = {"A": [[next(it) for _ in range(nx)] for _ in range(nx)],
+                   "B": [[next(it) for _ in range(n)] for _ in range(nx)]}
+            out["M0"], out["M1"] = ([[next(it) for _ in range(nx)] for _ in range(n)]
+                                    for _ in range(2))
+            out["Kp"], out["Ki"] = [next(it) for _ in range(n)], [next(it) for _ in range(n)]
+            return out
 
-        def root(k: int, size: int):
-            return acb(0, 2 * arb.pi() * k / size).exp()
+        def z(m):
+            return [[v * h for v in m["A"][i]] + [v * h for v in m["B"][i]] for i in range(nx)] \
+                + [[arb(0)] * (nx + n) for _ in range(n)]
 
-        values = {p: det(*(r * root(i, m) for r, i, m in zip(radius, p, sizes, strict=True)))
-                  for p in itertools.product(*(range(m) for m in sizes))}
-        for axis, m in enumerate(sizes):  # the inverse transform, one variable at a time
-            values = {p: sum((values[(*p[:axis], i, *p[axis + 1:])] * root(-i * p[axis], m)
-                              for i in range(m)), acb(0)) / m for p in values}
-        return [(values[p] / math.prod(r ** i for r, i in zip(radius, p, strict=True))).real
-                for p in itertools.product(*(range(m) for m in sizes))]
+        loop = split(parts)
+        Z = z(loop)
+        E = flint.arb_mat(Z).exp()
+        loop["Ad"] = [[E[i, j] for j in range(nx)] for i in range(nx)]
+        loop["Bd"] = [[E[i, nx + j] for j in range(n)] for i in range(nx)]
+        loop["d"] = []
+        for row in slopes or []:
+            d, Zv, size = split(row), None, nx + n
+            Zv = z(d)
+            zero = [[arb(0)] * size for _ in range(size)]
+            F = flint.arb_mat([Z[i] + Zv[i] for i in range(size)]
+                              + [zero[i] + Z[i] for i in range(size)]).exp()
+            d["Ad"] = [[F[i, size + j] for j in range(nx)] for i in range(nx)]
+            d["Bd"] = [[F[i, size + nx + j] for j in range(n)] for i in range(nx)]
+            loop["d"].append(d)
+        return loop
 
-    def terms(self, cell: list[list[float]], variant: int = 0) -> Terms:
-        """The coefficients at the pose (a point: no parameter cell) and the exponents."""
+    def _matrix(self, m: dict, q, a, b, part: str = "M", d: dict | None = None):
+        """M (``part`` "M"), ∂M/∂q, ∂M/∂a, ∂M/∂b ("q", "a", "b") or, with ``d`` (a
+        coordinate's derivatives), ∂M/∂x_v ("x"), at (q, a, b), as an acb_mat."""
+        acb, h, dl = self.acb, self.arb(self.h), self.delay
+        nx, n = self.shape
+        zero = acb(0)
+        rows = []
+        for i in range(nx):
+            if part == "M":
+                row = [m["Ad"][i][j] * q - (m["Ad"][i][j] - (i == j)) / h for j in range(nx)]
+                row += [(1 - h * q) ** (dl + 1) * m["Bd"][i][j] / h for j in range(n)]
+            elif part == "q":
+                row = [acb(m["Ad"][i][j]) for j in range(nx)]
+                row += [-(dl + 1) * (1 - h * q) ** dl * m["Bd"][i][j] for j in range(n)]
+            elif part == "x":
+                row = [d["Ad"][i][j] * (q - 1 / h) for j in range(nx)]
+                row += [(1 - h * q) ** (dl + 1) * d["Bd"][i][j] / h for j in range(n)]
+            else:
+                row = [zero] * (nx + n)
+            rows.append(row)
+        for j in range(n):
+            gain, inner = m["Kp"][j] * b + m["Ki"][j], [m["M0"][j][k] * a + m["M1"][j][k]
+                                                       for k in range(nx)]
+            if part == "M":
+                row = [gain * v for v in inner] + [a * b * (k == j) for k in range(n)]
+            elif part == "a":
+                row = [gain * m["M0"][j][k] for k in range(nx)] + [b * (k == j) for k in range(n)]
+            elif part == "b":
+                row = [m["Kp"][j] * v for v in inner] + [a * (k == j) for k in range(n)]
+            elif part == "x":
+                dgain = d["Kp"][j] * b + d["Ki"][j]
+                row = [dgain * v + gain * (d["M0"][j][k] * a + d["M1"][j][k])
+                       for k, v in enumerate(inner)] + [zero] * n
+            else:
+                row = [zero] * (nx + n)
+            rows.append(row)
+        return self.flint.acb_mat(rows)
+
+    def _qab(self, w):
+        """(q, q^λ1, q^λ2) over the real ball w ⊂ [0, π/h]."""
+        arb, acb, h = self.arb, self.acb, self.arb(self.h)
+        r = 2 * (w * h / 2).sin() / h
+        phase = arb.pi() / 2 - w * h / 2
+        out = []
+        for e in (arb(1), *(arb(v) for v in self.orders)):
+            size = r ** e if r > 0 else arb(0).union(r.upper() ** e)
+            out.append(size * acb(0, e * phase).exp())
+        return out
+
+    def point(self, t: dict, w: float):
+        """Φ̂ at the cell's midpoint and ω = w (the end: exactly π/h)."""
+        if w == 0.0:
+            q = a = b = self.acb(0)
+        else:
+            q, a, b = self._qab(self.arb.pi() / self.h if w == self.end else self.arb(w))
+        return self._matrix(t["mid"], q, a, b).det()
+
+    def enclosure(self, t: dict, lo: float, hi: float) -> tuple:
+        """Φ̂ over [lo, hi] x the cell (module docstring), and the parameters' share of the
+        perturbation, one number per cell coordinate."""
+        arb, acb = self.arb, self.acb
+        w_m = math.sqrt(lo * hi) if lo > 0 else hi / 2
+        centre = self._qab(arb(w_m))
+        cell = self._qab(self._interval(lo, hi))
+        M_m = self._matrix(t["mid"], *centre)
+        G = M_m.inv()
+        terms = [(acb(x - xm), self._matrix(t["over"], *cell, "x", d))
+                 for x, xm, d in zip(t["box"], t["x_mid"], t["over"]["d"], strict=True)]
+        terms += [(c - m, self._matrix(t["over"], *cell, part))
+                  for c, m, part in zip(cell, centre, "qab", strict=True)]
+        size = M_m.nrows()
+        linear, parts = acb(0), []
+        for delta, D in terms:  # |δ_v| |G D_v| entrywise, and δ_v tr(G D_v)
+            F = G * D
+            radius = abs(delta).upper()
+            parts.append((abs(delta * F.trace()),
+                          [[radius * abs(F[i, j]) for j in range(size)] for i in range(size)]))
+            linear += delta * F.trace()
+        bound = [[sum((p[1][i][j] for p in parts), arb(0)) for j in range(size)]
+                 for i in range(size)]
+        scale = _balance([[float(v.upper()) for v in row] for row in bound])
+
+        def rows(entries):
+            return [sum((v * (scale[i] / scale[j]) for j, v in enumerate(row)), arb(0))
+                    for i, row in enumerate(entries)]
+
+        r = rows(bound)
+        rest = math.prod((1 + v for v in r), start=arb(1)) - 1 - sum(r, arb(0))
+        shares = [float((trace + sum(rows(entries), arb(0))).upper())
+                  for trace, entries in parts[:len(t["box"])]]
+        radius = arb(0, up(rest))
+        return M_m.det() * (1 + linear + acb(radius, radius)), shares
+
+    def terms(self, cell: list[list[float]], variant: int = 0) -> dict:
+        """The cell's loop at its midpoint and over it (with the slopes), as balls."""
         arb, data = self.arb, self.data[variant]
-        point = evaluate(self.values, [[], *data], arb)[0]
-        c, lam = self.coefficients(point[:-2]), point[-2:]
-        e = [i + j * lam[0] + k * lam[1] for i, j, k in self.exponents]
-        return Terms(c, c, [], e, [], [], [])
+        box = [self._interval(lo, hi) for lo, hi in cell]
+        mid = [(lo + hi) / 2 for lo, hi in cell]
+        point = evaluate(self.values, [[arb(v) for v in mid], *data], arb)[0]
+        whole = evaluate(self.values, [box, *data], arb)[0]
+        slope = evaluate(self.slopes, [box, *data], arb)[0]
+        size = len(point)
+        rows = [slope[i * size:(i + 1) * size] for i in range(len(cell))]
+        if any(not row[k].is_zero() for row in rows for k in (size - 2, size - 1)):
+            raise InputError("the box", "controller.lambda1", "fixed orders (a box over λ1 or "
+                             "λ2 is not supported by the proof)")
+        return {"mid": self._loop(point[:-2]),
+                "over": self._loop(whole[:-2], [row[:-2] for row in rows]),
+                "box": box, "x_mid": mid}
 
-    def _power(self, w, e):
-        """q^e over the real ball w ⊂ (0, π/h]: ((2/h) sin(wh/2))^e e^{je(π/2 - wh/2)}."""
-        arb, h = self.arb, self.h
-        return (2 * (w * h / 2).sin() / h) ** e * self.acb(0, e * (arb.pi() / 2 - w * h / 2)).exp()
+    def prove_cell(self, cell: list[list[float]]) -> tuple[list[dict], int | None, dict | None]:
+        """Frequency cells of one parameter cell from ω = 0 to π/h, its count of unstable
+        modes, or the first cell that fails (with ``split``: the coordinate to halve)."""
+        arb, acb = self.arb, self.acb
+        variants = [self.terms(cell, v) for v in range(len(self.variants))]
+        t = variants[0]
+        edges = [0.0, *(float(w) for w in _geomspace(W_FIRST, self.end))]
+        stack = [(a, b, 0) for a, b in itertools.pairwise(edges)][::-1]
+        values = {0.0: self.point(t, 0.0)}
+        winding, out = arb(0), []
+        while stack:
+            a, b, depth = stack.pop()
+            enclosure, shares = self.enclosure(t, a, b)
+            va = values[a]
+            r = acb(float(va.real.mid()), -float(va.imag.mid()))
+            if (enclosure * r).real > 0 and all(
+                    self._margin(variants, check, a, b) > 0 for check in self.checks):
+                vb = values.setdefault(b, self.point(t, b))
+                winding += _half(arb, vb * r) - _half(arb, va * r)
+                out.append({"box": cell, "kind": "mid", "omega": [a, b],
+                            "enclosure": rectangle(enclosure)})
+                continue
+            mid = math.sqrt(a * b) if a > 0 else b / 10
+            if depth >= OMEGA_DEPTH or not a < mid < b or (shares and max(shares) > 0.5):
+                return out, None, {"box": cell, "omega": [a, b], "why": "Φ may vanish",
+                                   "split": max(range(len(shares)), key=shares.__getitem__)
+                                   if shares else None}
+            values[mid] = self.point(t, mid)
+            stack += [(mid, b, depth + 1), (a, mid, depth + 1)]
+        zeros = (-winding / arb.pi()).unique_fmpz()
+        if zeros is None:
+            return out, None, {"box": cell, "omega": [0.0, self.end], "why": "winding "
+                               "undetermined"}
+        return out, int(zeros), None
 
-    def value(self, t: Terms, lo: float, hi: float):
-        """Φ̂ at ω = lo = hi (the end: exactly π/h), else over [lo, hi]: Φ̂(m) + Φ̂'(W)(W - m),
-        m = √(lo hi)."""
-        acb, h = self.acb, self.h
-        if lo == hi:
-            w = self.arb.pi() / h if lo == self.end else self.arb(lo)
-            return sum((c * self._power(w, e) for c, e in zip(t.mid, t.e, strict=True)), acb(0))
-        m, w = math.sqrt(lo * hi), self._interval(lo, hi)
-        slope = sum((c * e * self._power(w, e - 1) for c, e in zip(t.mid, t.e, strict=True)
-                     if not e.is_zero()), acb(0)) * acb(0, 1) * acb(0, -w * h).exp()
-        return self.value(t, m, m) + slope * (w - m)
+    def _margin(self, variants: list, check: dict, a: float, b: float):
+        """κ_0 |F_0| - Σ κ_i |F_i| over [a, b] x the cell, F a combination of variants."""
+        total = self.arb(0)
+        values = {}
+        for i, (kappa, mix) in enumerate(check["terms"]):
+            f = sum((w * values.setdefault(v, self.enclosure(variants[v], a, b)[0])
+                     for w, v in mix), self.acb(0))
+            total += kappa * abs(f) * (1 if i == 0 else -1)
+        return total
 
-    def widening(self, t: Terms, lo: float, hi: float) -> list[float]:
-        return []
+
+def _half(arb, z):
+    """arg z for a ball known to lie in Re > 0, clipped to [-π/2, π/2]."""
+    half = arb.pi() / 2
+    return z.arg().intersection(arb(0).union(half).union(-half))
+
+
+def _geomspace(lo: float, hi: float) -> list[float]:
+    """PER_DECADE points per decade from lo to hi, both ends exact."""
+    count = max(2, round(PER_DECADE * math.log10(hi / lo)) + 1)
+    points = [lo * (hi / lo) ** (k / (count - 1)) for k in range(count)]
+    points[0], points[-1] = lo, hi
+    return points
+
+
+def _balance(P: list[list[float]], sweeps: int = 8) -> list[float]:
+    """Powers of two s_i that balance the row and column sums of s_i P_ij / s_j (Osborne):
+    the similarity leaves det(I + F) and tr F alone and shrinks the row norms."""
+    n = len(P)
+    s = [1.0] * n
+    for _ in range(sweeps):
+        for i in range(n):
+            row = sum(P[i][j] * s[i] / s[j] for j in range(n) if j != i)
+            col = sum(P[j][i] * s[j] / s[i] for j in range(n) if j != i)
+            if row > 0 and col > 0:
+                s[i] *= 2.0 ** round(0.5 * math.log2(col / row))
+    return s

@@ -29,9 +29,6 @@ def _cmd_certify(args: argparse.Namespace) -> int:
             raise InputError("--pose", "--pose", "q1,q2,... in rad", args.pose) from None
         if pose.size != scenario.model.n:
             raise InputError("--pose", "--pose", f"{scenario.model.n} angles", args.pose)
-    if args.digital and (pose is None or box):
-        raise InputError(None, "--digital", "--pose Q1,... and no --box (the digital proof "
-                         "is at one pose and the scenario's values)")
     if args.disk_margin is not None and not 0 < args.disk_margin < 2:
         raise InputError(None, "--disk-margin", "a disk margin in (0, 2)",
                          args.disk_margin)
@@ -59,7 +56,7 @@ def add_certify(sub: argparse._SubParsersAction, scenario_options) -> object:
                        "[prove] extra), that the continuous frozen-pose linearisation has no "
                        "zero in Re s >= 0 for every point of the box and every pose on the "
                        "trajectory (or at --pose), every frequency; with --digital, that the "
-                       "digital loop at --pose has no closed-loop mode with |z| >= 1. Writes "
+                       "digital loop has no closed-loop mode with |z| >= 1. Writes "
                        "DIR/certificate.json, which `python -m fracjoint.prove.check` "
                        "re-verifies. Exit 1 when something asked for is not proved.")
     scenario_options(p, backend=False)
@@ -71,7 +68,7 @@ def add_certify(sub: argparse._SubParsersAction, scenario_options) -> object:
     p.add_argument("--delay-margin", type=float, metavar="S",
                    help="delay-margin floor (not proved rigorously yet: reported as such)")
     p.add_argument("--digital", action="store_true", help="the loop as the digital controller "
-                   "runs it (dt, zero-order hold, delay), at --pose, instead of the continuous")
+                   "runs it (dt, zero-order hold, delay) instead of the continuous loop")
     p.add_argument("--rigorous", action="store_true", help="the ball-arithmetic proof")
     p.add_argument("--out", default="out/certify", metavar="DIR",
                    help="output folder (default %(default)s)")

@@ -76,7 +76,7 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     from ..studies.tune_report import not_certified, rigorous_text
 
     if args.rigorous:
-        ready(scenario, box)  # before the tuning rather than after it
+        ready(scenario, box, not args.continuous)  # before the tuning rather than after it
 
     if args.front:
         report = front(scenario, box, poses, floors, out, kinds, free, args.seed, args.starts,

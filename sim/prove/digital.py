@@ -1,139 +1,188 @@
 """The checker's part for digital-loop certificates (``fracjoint-rigorous-digital-1``).
 
-From the file alone: the loop matrices (the serialised program at the pose), A_d and B_d by
-python-flint's ball matrix exponential of [[A, B], [0, 0]] dt, the polynomial
+From the file alone, for each parameter cell X and frequency cell W: the loop matrices
+(the serialised programs at X's midpoint x_m, over X, and their slopes), A_d and B_d by the
+ball exponential of Z = [[A, B], [0, 0]] dt (their slopes: the corner of the exponential of
+[[Z, Z'], [0, Z]]), the matrix
 
-    Φ̂(q) = det [[A_d q - (A_d - I)/dt, (1 - dt q)^(d+1) B_d/dt],
-                [(Kp_j b + Ki_j)(M0_j a + M1_j) (row j), a b I]],   a = q^λ1, b = q^λ2,
+    M(x, q, a, b) = [[A_d q - (A_d - I)/dt, (1 - dt q)^(d+1) B_d/dt],
+                     [(Kp_j b + Ki_j)(M0_j a + M1_j) (row j), a b I]],   a = q^λ1, b = q^λ2,
 
-its coefficients by the inverse discrete Fourier transform of determinants at the roots of
-unity (degrees n(d + 5) in q, n in a and b), then every frequency cell on the contour
-q = (1 - e^{-jω dt})/dt, ω from 0 to π/dt: the low bound, each enclosure, the disk tests and
-the winding, which must count no closed-loop mode with |z| >= 1.
+on the contour q = (1 - e^{-jω dt})/dt, and the enclosure of Φ̂ = det M over X x W:
+det M_m (1 + Σ_v δ_v tr(G D_v) + R), G = M_m⁻¹ at the cell's centre, D_v the derivatives over
+the cell, |R| <= Π(1 + r_i) - 1 - Σ r_i with r_i the rows of Σ_v |δ_v| |G D_v| after any
+diagonal similarity. Then each enclosure is inside the stored one and in the half-plane of
+the value at the cell's start, the disk tests hold, the cells cover ω from 0 to π/dt, and the
+argument increments at x_m count no closed-loop mode with |z| >= 1.
 """
 
 from __future__ import annotations
 
 import itertools
 import math
-from fractions import Fraction
 
 from flint import acb, acb_mat, arb, arb_mat
 
-from .model import half, inside, mix, run, span, tail_margin, up
+from .model import half, inside, mix_values, run, span, up
 
 
-def coefficients(cert: dict, parts: list) -> dict:
-    """{(i, j, k): real ball} of Φ̂ from the loop matrices (row by row: A, B, M0, M1, Kp,
-    Ki)."""
+def loop(cert: dict, parts: list, slopes: list) -> dict:
+    """The matrices (lists of balls) from the program's outputs, with each slope's."""
     nx, n = cert["shape"]
-    h, d, (nq, na) = arb(cert["dt"]), cert["delay_steps"], sizes_of(cert)
-    if len(parts) != nx * (nx + n) + 2 * n * nx + 2 * n:
+    h = arb(cert["dt"])
+    if len(parts) != nx * (nx + n) + 2 * n * nx + 2 * n + 2:
         raise ValueError("the program's outputs do not match the loop's shape")
-    take = iter(parts)
-    A = [[next(take) for _ in range(nx)] for _ in range(nx)]
-    B = [[next(take) for _ in range(n)] for _ in range(nx)]
-    M0, M1 = ([[next(take) for _ in range(nx)] for _ in range(n)] for _ in range(2))
-    Kp, Ki = [next(take) for _ in range(n)], [next(take) for _ in range(n)]
-    E = arb_mat([A[i] + B[i] for i in range(nx)] + [[0] * (nx + n) for _ in range(n)]) * h
-    E = E.exp()
-    sizes = (nq, na, na)
-    scale = [2 / h, arb(2 / h) ** arb(cert["orders"][0]), arb(2 / h) ** arb(cert["orders"][1])]
-    samples = {}
-    for p in itertools.product(*(range(m) for m in sizes)):
-        q, a, b = (r * acb(0, 2 * arb.pi() * i / m).exp()
-                   for r, i, m in zip(scale, p, sizes, strict=True))
-        M = [[E[i, j] * q - (E[i, j] - (i == j)) / h for j in range(nx)]
-             + [(1 - h * q) ** (d + 1) * E[i, nx + j] / h for j in range(n)] for i in range(nx)]
-        M += [[(Kp[j] * b + Ki[j]) * (M0[j][k] * a + M1[j][k]) for k in range(nx)]
-              + [a * b * (k == j) for k in range(n)] for j in range(n)]
-        samples[p] = acb_mat(M).det()
-    out = {}
-    for key in samples:  # c_key = mean of samples x conj(root)^(key . p), over the radii
-        turns = {p: sum((Fraction(k * i, m) for k, i, m in zip(key, p, sizes, strict=True)),
-                        Fraction(0)) for p in samples}
-        total = sum((v * acb(0, -2 * arb.pi() * turns[p].numerator / turns[p].denominator).exp()
-                     for p, v in samples.items()), acb(0))
-        out[key] = (total / math.prod(sizes) / math.prod(
-            r ** k for r, k in zip(scale, key, strict=True))).real
+
+    def split(v):
+        it = iter(v)
+        m = {"A": [[next(it) for _ in range(nx)] for _ in range(nx)],
+             "B": [[next(it) for _ in range(n)] for _ in range(nx)]}
+        m["M0"] = [[next(it) for _ in range(nx)] for _ in range(n)]
+        m["M1"] = [[next(it) for _ in range(nx)] for _ in range(n)]
+        m["Kp"], m["Ki"] = [next(it) for _ in range(n)], [next(it) for _ in range(n)]
+        m["Z"] = [[x * h for x in m["A"][i] + m["B"][i]] for i in range(nx)] \
+            + [[arb(0)] * (nx + n) for _ in range(n)]
+        return m
+
+    out = split(parts)
+    E = arb_mat(out["Z"]).exp()
+    out["Ad"] = [[E[i, j] for j in range(nx)] for i in range(nx)]
+    out["Bd"] = [[E[i, nx + j] for j in range(n)] for i in range(nx)]
+    out["d"] = []
+    size = nx + n
+    for row in slopes:
+        d = split(row)
+        E = arb_mat([out["Z"][i] + d["Z"][i] for i in range(size)]
+                    + [[arb(0)] * size + out["Z"][i] for i in range(size)]).exp()
+        d["Ad"] = [[E[i, size + j] for j in range(nx)] for i in range(nx)]
+        d["Bd"] = [[E[i, size + nx + j] for j in range(n)] for i in range(nx)]
+        out["d"].append(d)
     return out
 
 
-def sizes_of(cert: dict) -> tuple[int, int]:
-    """The interpolation grid, from the degrees (never from the file): n(d + 5) + 1, n + 1."""
-    n, d = cert["shape"][1], cert["delay_steps"]
-    return n * (d + 5) + 1, n + 1
+def matrix(cert: dict, m: dict, q, a, b, part: str, d: dict | None = None):
+    """M, or its derivative in q, a, b or (with ``d``) a cell coordinate ("x")."""
+    nx, n = cert["shape"]
+    h, k = arb(cert["dt"]), cert["delay_steps"]
+    hold = (1 - h * q) ** (k + 1)
+    rows = []
+    for i in range(nx):
+        Ad, Bd = m["Ad"][i], m["Bd"][i]
+        if part == "M":
+            rows.append([Ad[j] * q - (Ad[j] - (i == j)) / h for j in range(nx)]
+                        + [hold * Bd[j] / h for j in range(n)])
+        elif part == "q":
+            rows.append([acb(x) for x in Ad] + [-(k + 1) * (1 - h * q) ** k * x for x in Bd])
+        elif part == "x":
+            rows.append([x * (q - 1 / h) for x in d["Ad"][i]] + [hold * x / h for x in d["Bd"][i]])
+        else:
+            rows.append([acb(0)] * (nx + n))
+    for j in range(n):
+        g, v = m["Kp"][j] * b + m["Ki"][j], [m["M0"][j][c] * a + m["M1"][j][c] for c in range(nx)]
+        one = [acb(int(c == j)) for c in range(n)]
+        if part == "M":
+            rows.append([g * x for x in v] + [a * b * e for e in one])
+        elif part == "a":
+            rows.append([g * x for x in m["M0"][j]] + [b * e for e in one])
+        elif part == "b":
+            rows.append([m["Kp"][j] * x for x in v] + [a * e for e in one])
+        elif part == "x":
+            dg = d["Kp"][j] * b + d["Ki"][j]
+            rows.append([dg * v[c] + g * (d["M0"][j][c] * a + d["M1"][j][c]) for c in range(nx)]
+                        + [acb(0)] * n)
+        else:
+            rows.append([acb(0)] * (nx + n))
+    return acb_mat(rows)
 
 
-def terms(model, variant: int) -> dict:
-    """A variant's coefficients and exponents (the fields :func:`.check.mix` combines)."""
-    point = run(model.c["values"], [[], *model.data[variant]])[0]
-    c = coefficients(model.c, point[:-2])
-    keys = [tuple(k) for k in model.c["exponents"]]
-    e = [i + j * point[-2] + k * point[-1] for i, j, k in keys]
-    return {"mid": [c[k] for k in keys], "over": [c[k] for k in keys], "rows": [], "e": e}
+def qab(cert: dict, w):
+    """(q, q^λ1, q^λ2) for ω in the real ball w ⊂ [0, π/dt]."""
+    h = arb(cert["dt"])
+    r, phase = 2 * (w * h / 2).sin() / h, arb.pi() / 2 - w * h / 2
+    return [(r ** e if r > 0 else arb(0).union(r.upper() ** e)) * acb(0, e * phase).exp()
+            for e in (arb(1), *(arb(v) for v in cert["orders"]))]
 
 
-def power(w, e, h):
-    """q^e for ω in the real ball w ⊂ (0, π/h]."""
-    return (2 * (w * h / 2).sin() / h) ** e * acb(0, e * (arb.pi() / 2 - w * h / 2)).exp()
+def enclosure(cert: dict, t: dict, lo: float, hi: float):
+    """Φ̂ over [lo, hi] x the parameter cell (module docstring)."""
+    centre = qab(cert, arb(math.sqrt(lo * hi) if lo > 0 else hi / 2))
+    cell = qab(cert, span(lo, hi))
+    M = matrix(cert, t["mid"], *centre, "M")
+    G, size = M.inv(), M.nrows()
+    pairs = [(acb(x - xm), matrix(cert, t["over"], *cell, "x", d))
+             for x, xm, d in zip(t["box"], t["x_mid"], t["over"]["d"], strict=True)]
+    pairs += [(c - m, matrix(cert, t["over"], *cell, p))
+              for c, m, p in zip(cell, centre, "qab", strict=True)]
+    linear, bound = acb(0), [[arb(0)] * size for _ in range(size)]
+    for delta, D in pairs:
+        F = G * D
+        linear += delta * F.trace()
+        bound = [[bound[i][j] + abs(delta).upper() * abs(F[i, j]) for j in range(size)]
+                 for i in range(size)]
+    s = [1.0] * size  # any positive diagonal similarity is allowed: balance the rows
+    for _, i in itertools.product(range(8), range(size)):
+        row = sum(float(bound[i][j].upper()) * s[i] / s[j] for j in range(size) if j != i)
+        col = sum(float(bound[j][i].upper()) * s[j] / s[i] for j in range(size) if j != i)
+        if row > 0 and col > 0:
+            s[i] *= 2.0 ** round(0.5 * math.log2(col / row))
+    r = [sum((bound[i][j] * (s[i] / s[j]) for j in range(size)), arb(0)) for i in range(size)]
+    rest = arb(0, up(math.prod((1 + v for v in r), start=arb(1)) - 1 - sum(r, arb(0))))
+    return M.det() * (1 + linear + acb(rest, rest))
 
 
-def value(t: dict, lo, hi, h):
-    """Φ̂ at ω = lo (a ball) when hi is None, else over [lo, hi]: Φ̂(m) + Φ̂'(W)(W - m)."""
-    if hi is None:
-        return sum((c * power(lo, e, h) for c, e in zip(t["mid"], t["e"], strict=True)), acb(0))
-    m, w = math.sqrt(lo * hi), span(lo, hi)
-    slope = sum((c * e * power(w, e - 1, h) for c, e in zip(t["mid"], t["e"], strict=True)
-                 if not e.is_zero()), acb(0)) * acb(0, 1) * acb(0, -w * h).exp()
-    return value(t, arb(m), None, h) + slope * (w - m)
+def point(cert: dict, t: dict, w):
+    """Φ̂ at the parameter cell's midpoint, ω = w (a ball)."""
+    q, a, b = (acb(0),) * 3 if w == 0 else qab(cert, w)
+    return matrix(cert, t["mid"], q, a, b, "M").det()
+
+
+def terms(model, box: list, variant: int) -> dict:
+    """A variant's loop at the cell's midpoint and over it."""
+    data = model.data[variant]
+    balls, mid = [span(lo, hi) for lo, hi in box], [(lo + hi) / 2 for lo, hi in box]
+    at = run(model.c["values"], [[arb(v) for v in mid], *data])[0]
+    over = run(model.c["values"], [balls, *data])[0]
+    slope = run(model.c["slopes"], [balls, *data])[0]
+    size = len(at)
+    rows = [slope[i * size:(i + 1) * size] for i in range(len(box))]
+    if any(not row[k].is_zero() for row in rows for k in (size - 2, size - 1)):
+        raise ValueError("the orders vary over a cell")
+    return {"mid": loop(model.c, at, []), "over": loop(model.c, over, rows), "box": balls,
+            "x_mid": mid}
 
 
 def check_group(model, box: list, cells: list) -> str | None:
-    """The frequency cells of the (single) pose; None when every test holds."""
+    """The frequency cells of one parameter cell; None when every test holds."""
     cert = model.c
-    h, end = arb(cert["dt"]), arb.pi() / arb(cert["dt"])
+    end = arb.pi() / arb(cert["dt"])
     cells = sorted(cells, key=lambda c: c["omega"][0])
-    if box or cells[0]["kind"] != "low" or any(c["kind"] != "mid" for c in cells[1:]):
-        return "the cells are not one pose's low, mid, ..."
-    if cells[0]["omega"][0] != 0.0 or not arb(cells[-1]["omega"][1]) >= end:
-        return "the frequency cells do not reach 0 and π/dt"
+    if any(c["kind"] != "mid" for c in cells) or cells[0]["omega"][0] != 0.0 \
+            or not arb(cells[-1]["omega"][1]) >= end:
+        return "the frequency cells do not run from 0 to π/dt"
     for a, b in itertools.pairwise(cells):
-        if a["omega"][1] != b["omega"][0] or not a["omega"][0] < a["omega"][1]:
+        if a["omega"][1] != b["omega"][0]:
             return f"gap or overlap in ω at {a['omega'][1]}"
-    nq, na = sizes_of(cert)
-    if cert["exponents"] != [list(p) for p in itertools.product(range(nq), range(na), range(na))]:
-        return "the exponents are not every q^i a^j b^k of the degrees"
-    variants = [terms(model, v) for v in range(len(model.variants))]
-    t, keys = variants[0], [list(k) for k in cert["exponents"]]
-    c, e, zero = t["over"], t["e"], keys.index([0, 0, 0])
-    w_lo = cells[0]["omega"][1]
-    low = sum((abs(c[k]) * arb(w_lo) ** e[k] for k in range(len(c)) if k != zero), arb(0))
-    if not (all(e[k] > 0 for k in range(len(e)) if k != zero) and abs(c[zero]) - low > 0):
-        return f"the low-frequency bound fails below {w_lo}"
-    r_lo = arb(0, up(low))
-    if not inside(acb(c[zero]) + acb(r_lo, r_lo), cells[0]["enclosure"]):
-        return f"the stored enclosure of ω in [0, {w_lo}] is too small"
-    tests = [[(k, mix(variants, m)) for k, m in test] for test in model.tests]
-    if not all(tail_margin(x, zero, None, w_lo, zero) > 0 for x in tests):
-        return "a disk-margin test fails in the low tail"
-    winding = half(value(t, arb(w_lo), None, h) * (1 if c[zero] > 0 else -1))
-    for cell in cells[1:]:
+    variants = [terms(model, box, v) for v in range(len(model.variants))]
+    t, winding = variants[0], arb(0)
+    for cell in cells:
         a, b = cell["omega"]
-        enclosure = value(t, a, b, h)
-        if not inside(enclosure, cell["enclosure"]):
+        if not a < b:
+            return f"an empty frequency cell at {a}"
+        value = enclosure(cert, t, a, b)
+        if not inside(value, cell["enclosure"]):
             return f"the stored enclosure of ω in [{a}, {b}] is too small"
-        va = value(t, arb(a), None, h)
-        vb = value(t, end if cell is cells[-1] else arb(b), None, h)
+        va = point(cert, t, arb(a))
+        vb = point(cert, t, end if cell is cells[-1] else arb(b))
         r = acb(float(va.real.mid()), -float(va.imag.mid()))
-        if not (enclosure * r).real > 0:
+        if not (value * r).real > 0:
             return f"the enclosure of ω in [{a}, {b}] is in no half-plane"
-        for test in tests:
-            total = sum((k * abs(value(f, a, b, h)) * (1 if i == 0 else -1)
-                         for i, (k, f) in enumerate(test)), arb(0))
-            if not total > 0:
-                return f"a disk-margin test fails for ω in [{a}, {b}]"
+        if model.tests:
+            values = [value] + [enclosure(cert, x, a, b) for x in variants[1:]]
+            for test in model.tests:
+                total = sum((k * abs(mix_values(values, m)) * (1 if i == 0 else -1)
+                             for i, (k, m) in enumerate(test)), arb(0))
+                if not total > 0:
+                    return f"a disk-margin test fails for ω in [{a}, {b}]"
         winding += half(vb * r) - half(va * r)
     zeros = (-winding / arb.pi()).unique_fmpz()
     return None if zeros == 0 else f"closed-loop modes with |z| >= 1: {zeros}"
-

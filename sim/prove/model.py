@@ -144,3 +144,8 @@ def tail_margin(test: list, zero: int, lead: int, w: float, end: int):
 def up(x) -> float:
     hi = x.upper()
     return math.nextafter(float(hi.mid()) + float(hi.rad()) * (1 + 2**-50), math.inf)
+
+
+def mix_values(values: list, combination: list):
+    """Σ w values[v] over a combination [(w, v), ...] of the variants' values."""
+    return sum((w * values[v] for w, v in combination), acb(0))

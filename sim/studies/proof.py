@@ -31,31 +31,32 @@ def not_proved(digital: bool) -> list[str]:
     list of str
         One sentence per thing not proved.
     """
-    return ["the delay-margin floor: not covered by the rigorous certificate yet",
-            "the digital loop over a box or along the path: proved at one pose and the "
-            "scenario's values only (certify --digital --pose)" if digital else
-            "the digital loop: proved at one pose only (certify --digital --pose)",
+    loop = [] if digital else ["the digital loop: this certificate is of the continuous loop "
+                               "(certify --digital proves the loop as it runs)"]
+    return ["the delay-margin floor: not covered by the rigorous certificate yet", *loop,
             "the time-varying nonlinear loop: outside any linear certificate"]
 
 
-def ready(scenario: Scenario, box: Box | None) -> None:
+def ready(scenario: Scenario, box: Box | None, digital: bool = False) -> None:
     """Fail now, not after a long tune, where a proof cannot run.
 
     Parameters
     ----------
     scenario : Scenario
-        The design's scenario (its trajectory).
+        The design's scenario (its trajectory, operators and controller).
     box : Box or None
         The parameter box.
+    digital : bool
+        The proof will be of the digital loop.
 
     Raises EnvironmentFailure (exit 3) without the ``[prove]`` extra, InputError where the
     proof cannot be set up (a path without a closed-form inverse kinematics, a box the
-    loop's parameters are not affine in).
+    loop's parameters are not affine in, an operator the digital proof does not cover).
     """
     require("flint", "prove")
-    from ..analysis.rigorous import Prover  # python-flint is there now
+    from ..analysis import rigorous, rigorous_digital  # python-flint is there now
 
-    Prover(scenario, box)
+    (rigorous_digital.DigitalProver if digital else rigorous.Prover)(scenario, box)
 
 
 def prove_design(scenario: Scenario, box: Box | None, out: Path, pose: np.ndarray | None = None,

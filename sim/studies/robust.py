@@ -281,7 +281,7 @@ def robust_design(scenario: Scenario, box: Box, poses: np.ndarray, floors: Floor
             say(f"{kind}: proving the design in ball arithmetic")
             report["controllers"][kind]["rigorous"] = prove_design(
                 tuned, box, out / f"rigorous_{kind}", disk=floors.disk or None,
-                delay=floors.delay_s or None)
+                delay=floors.delay_s or None, digital=digital)
     say("figures and report")
     report["figures"] = design_figures(report, margin_grids, scenario, chosen, box, out) \
         if figures else []

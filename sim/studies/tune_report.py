@@ -275,7 +275,8 @@ def rigorous_text(summary: dict) -> str:
         One sentence.
     """
     proved = "".join(f", {name}" for name in summary["floors_proved"])
-    verdict = (f"the continuous frozen-pose loop is proved stable{proved}, over the set x the "
+    loop = "digital" if summary.get("digital") else "continuous"
+    verdict = (f"the {loop} frozen-pose loop is proved stable{proved}, over the set x the "
                "whole trajectory" if summary["stable"] else f"NOT proved: {summary['failure']}")
     return (f"{verdict} ({summary['parameter_cells']} parameter cells, {summary['cells']} "
             f"cells, {summary['seconds']:.0f} s, `{summary['certificate']}`); not covered: "
