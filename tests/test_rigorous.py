@@ -210,7 +210,7 @@ def test_rigorous_proves_the_tuned_design_and_the_checker_accepts_the_file(tmp_p
                  "simulation.T=1.0", "--set", "trajectory.period=1.0", "--set",
                  "trajectory.radius=0.01", "--box", f"{FACTOR}=0.199:0.201", "--poses", "2",
                  "--points", "8", "--starts", "0", "--disk-margin", "0", "--delay-margin", "0",
-                 "--rigorous", "--out", str(out), "--json"])
+                 "--continuous", "--rigorous", "--out", str(out), "--json"])
     entry = json.loads(capsys.readouterr().out)["controllers"]["fractional"]
     assert code == 0 and entry["certificate"]["certified"]
     assert entry["rigorous"]["stable"] and entry["rigorous"]["proved"]

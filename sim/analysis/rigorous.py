@@ -118,8 +118,10 @@ class Prover:
         out = ca.vertcat(values, theta[offsets["lambda1"]], theta[offsets["lambda2"]])
         inputs = [x, theta0, dirs, lo, hi]
         self.values = program(ca.Function("values", inputs, [out], {"cse": True}))
-        self.slopes = program(ca.Function("slopes", inputs, [ca.densify(ca.jacobian(out, x))],
-                                          {"cse": True}))
+        slopes = ca.densify(ca.jacobian(out, x))
+        self.slopes = program(ca.Function("slopes", inputs, [slopes], {"cse": True}))
+        self.curvature = program(ca.Function("curvature", inputs, [ca.densify(ca.jacobian(
+            slopes, x))], {"cse": True})) if self.second_order else None
         n, k = structure.n, offsets["k"]
         self.disk, self.gains = disk, {"Kp": list(range(k, k + n)),
                                        "Ki": list(range(k + n, k + 2 * n))}
@@ -127,6 +129,7 @@ class Prover:
         self.data = [self._data(v) for v in self.variants]
 
     unstable = "zeros in Re s >= 0"  # what a nonzero winding counts
+    second_order = False  # also the program of the slopes' slopes (``curvature``)
 
     def _outputs(self, theta: ca.SX, structure: layout.Structure) -> tuple[ca.SX, list]:
         """What the cell program computes from θ, and the exponents: Δ Π P_j's coefficients."""

@@ -23,8 +23,9 @@ exponential, and over q, a, b with δ their range over W less the centre), and
 
     Φ̂ ∈ det M_m (1 + Σ_v δ_v tr(G D_v) + R),  |R| <= Π_i (1 + r_i) - 1 - Σ_i r_i,
 
-r_i = Σ_v |δ_v| Σ_j |(G D_v)_ij| (det(I + F) = 1 + tr F + the principal minors of order >= 2,
-each at most the product of its rows' 1-norms). Every quantity is a ball (python-flint), so
+r_i the 2-norm of row i of Σ_v |δ_v| |G D_v| after an Osborne diagonal balancing (a
+similarity: det(I + F) = 1 + tr F + the principal minors of order >= 2, each at most the
+product of its rows' 2-norms by Hadamard's inequality). Every quantity is a ball (python-flint), so
 the enclosure holds for every point of the cell; the argument increments are summed at x_m.
 """
 
@@ -68,6 +69,7 @@ class DigitalProver(Prover):
     """The cells of Φ̂ for the digital loop (module docstring)."""
 
     unstable = "closed-loop modes with |z| >= 1"
+    second_order = True
 
     def __init__(self, scenario: Scenario, box, path: bool = True, pose=None,
                  disk: float | None = None):
@@ -94,7 +96,8 @@ class DigitalProver(Prover):
 
     def header(self) -> dict:
         return {**super().header(), "format": FORMAT, "dt": self.h, "delay_steps": self.delay,
-                "shape": list(self.shape), "orders": list(self.orders), "end": self.end}
+                "shape": list(self.shape), "orders": list(self.orders), "end": self.end,
+                "curvature": self.curvature}
 
     # -- balls -------------------------------------------------------------------------
 
@@ -217,15 +220,18 @@ class DigitalProver(Prover):
                  for i in range(size)]
         scale = _balance([[float(v.upper()) for v in row] for row in bound])
 
-        def rows(entries):
-            return [sum((v * (scale[i] / scale[j]) for j, v in enumerate(row)), arb(0))
-                    for i, row in enumerate(entries)]
+        def rows(entries, scale):  # 2-norms (Hadamard: |det| <= Π of the rows' 2-norms)
+            return [sum(((v.upper() * (scale[i] / scale[j])) ** 2 for j, v in enumerate(row)),
+                        arb(0)).sqrt() for i, row in enumerate(entries)]
 
-        r = rows(bound)
-        rest = math.prod((1 + v for v in r), start=arb(1)) - 1 - sum(r, arb(0))
-        shares = [float((trace + sum(rows(entries), arb(0))).upper())
-                  for trace, entries in parts[:len(t["box"])]]
-        radius = arb(0, up(rest))
+        def rest(r):
+            return math.prod((1 + v for v in r), start=arb(1)) - 1 - sum(r, arb(0))
+
+        r = rows(bound, scale)
+        shares = [float((trace + rest(rows(entries, _balance(
+            [[float(v.upper()) for v in row] for row in entries])))).upper())
+            for trace, entries in parts[:len(t["box"])]]  # a coordinate alone
+        radius = arb(0, up(rest(r)))
         return M_m.det() * (1 + linear + acb(radius, radius)), shares
 
     def terms(self, cell: list[list[float]], variant: int = 0) -> dict:
@@ -233,16 +239,28 @@ class DigitalProver(Prover):
         arb, data = self.arb, self.data[variant]
         box = [self._interval(lo, hi) for lo, hi in cell]
         mid = [(lo + hi) / 2 for lo, hi in cell]
-        point = evaluate(self.values, [[arb(v) for v in mid], *data], arb)[0]
-        whole = evaluate(self.values, [box, *data], arb)[0]
-        slope = evaluate(self.slopes, [box, *data], arb)[0]
-        size = len(point)
-        rows = [slope[i * size:(i + 1) * size] for i in range(len(cell))]
+        at = [[arb(v) for v in mid], *data]
+        point = evaluate(self.values, at, arb)[0]
+        size, m = len(point), len(cell)
+        rows_mid = evaluate(self.slopes, at, arb)[0]
+        whole, slope, curv = (evaluate(prog, [box, *data], arb)[0]
+                              for prog in (self.values, self.slopes, self.curvature))
+        steps = [x - xm for x, xm in zip(box, mid, strict=True)]
+
+        def centred(centre, over, rate):  # centre + Σ_e rate_e (x_e - m_e), within over
+            value = centre + sum((r * d for r, d in zip(rate, steps, strict=True)), arb(0))
+            return value.intersection(over) if value.overlaps(over) else value
+
+        parts = [centred(point[k], whole[k], [slope[k + size * e] for e in range(m)])
+                 for k in range(size)]
+        rows = [[centred(rows_mid[k + size * c], slope[k + size * c],
+                         [curv[k + size * c + size * m * e] for e in range(m)])
+                 for k in range(size)] for c in range(m)]
         if any(not row[k].is_zero() for row in rows for k in (size - 2, size - 1)):
             raise InputError("the box", "controller.lambda1", "fixed orders (a box over λ1 or "
                              "λ2 is not supported by the proof)")
         return {"mid": self._loop(point[:-2]),
-                "over": self._loop(whole[:-2], [row[:-2] for row in rows]),
+                "over": self._loop(parts[:-2], [row[:-2] for row in rows]),
                 "box": box, "x_mid": mid}
 
     def prove_cell(self, cell: list[list[float]]) -> tuple[list[dict], int | None, dict | None]:
@@ -310,10 +328,9 @@ def _balance(P: list[list[float]], sweeps: int = 8) -> list[float]:
     the similarity leaves det(I + F) and tr F alone and shrinks the row norms."""
     n = len(P)
     s = [1.0] * n
-    for _ in range(sweeps):
-        for i in range(n):
-            row = sum(P[i][j] * s[i] / s[j] for j in range(n) if j != i)
-            col = sum(P[j][i] * s[j] / s[i] for j in range(n) if j != i)
-            if row > 0 and col > 0:
-                s[i] *= 2.0 ** round(0.5 * math.log2(col / row))
+    for _, i in itertools.product(range(sweeps), range(n)):
+        row = sum(P[i][j] * s[i] / s[j] for j in range(n) if j != i)
+        col = sum(P[j][i] * s[j] / s[i] for j in range(n) if j != i)
+        if row > 0 and col > 0:
+            s[i] *= 2.0 ** round(0.5 * math.log2(col / row))
     return s

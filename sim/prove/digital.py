@@ -10,7 +10,7 @@ ball exponential of Z = [[A, B], [0, 0]] dt (their slopes: the corner of the exp
 
 on the contour q = (1 - e^{-jω dt})/dt, and the enclosure of Φ̂ = det M over X x W:
 det M_m (1 + Σ_v δ_v tr(G D_v) + R), G = M_m⁻¹ at the cell's centre, D_v the derivatives over
-the cell, |R| <= Π(1 + r_i) - 1 - Σ r_i with r_i the rows of Σ_v |δ_v| |G D_v| after any
+the cell, |R| <= Π(1 + r_i) - 1 - Σ r_i with r_i the rows' 2-norms of Σ_v |δ_v| |G D_v| after a
 diagonal similarity. Then each enclosure is inside the stored one and in the half-plane of
 the value at the cell's start, the disk tests hold, the cells cover ω from 0 to π/dt, and the
 argument increments at x_m count no closed-loop mode with |z| >= 1.
@@ -125,7 +125,8 @@ def enclosure(cert: dict, t: dict, lo: float, hi: float):
         col = sum(float(bound[j][i].upper()) * s[j] / s[i] for j in range(size) if j != i)
         if row > 0 and col > 0:
             s[i] *= 2.0 ** round(0.5 * math.log2(col / row))
-    r = [sum((bound[i][j] * (s[i] / s[j]) for j in range(size)), arb(0)) for i in range(size)]
+    r = [sum(((bound[i][j].upper() * (s[i] / s[j])) ** 2 for j in range(size)), arb(0)).sqrt()
+         for i in range(size)]  # the rows' 2-norms (Hadamard)
     rest = arb(0, up(math.prod((1 + v for v in r), start=arb(1)) - 1 - sum(r, arb(0))))
     return M.det() * (1 + linear + acb(rest, rest))
 
@@ -138,13 +139,21 @@ def point(cert: dict, t: dict, w):
 
 def terms(model, box: list, variant: int) -> dict:
     """A variant's loop at the cell's midpoint and over it."""
-    data = model.data[variant]
+    data, c = model.data[variant], model.c
     balls, mid = [span(lo, hi) for lo, hi in box], [(lo + hi) / 2 for lo, hi in box]
-    at = run(model.c["values"], [[arb(v) for v in mid], *data])[0]
-    over = run(model.c["values"], [balls, *data])[0]
-    slope = run(model.c["slopes"], [balls, *data])[0]
-    size = len(at)
-    rows = [slope[i * size:(i + 1) * size] for i in range(len(box))]
+    point = [[arb(v) for v in mid], *data]
+    at, at_slope = run(c["values"], point)[0], run(c["slopes"], point)[0]
+    over, slope, curv = (run(c[k], [balls, *data])[0] for k in ("values", "slopes", "curvature"))
+    size, m = len(at), len(box)
+
+    def centred(centre, whole, rates):  # the mean-value form, within the direct enclosure
+        v = centre + sum((r * (x - xm) for r, x, xm in zip(rates, balls, mid, strict=True)),
+                         arb(0))
+        return v.intersection(whole) if v.overlaps(whole) else v
+
+    over = [centred(at[k], over[k], slope[k::size]) for k in range(size)]
+    rows = [[centred(at_slope[k + size * i], slope[k + size * i],
+                     curv[k + size * i::size * m]) for k in range(size)] for i in range(m)]
     if any(not row[k].is_zero() for row in rows for k in (size - 2, size - 1)):
         raise ValueError("the orders vary over a cell")
     return {"mid": loop(model.c, at, []), "over": loop(model.c, over, rows), "box": balls,
