@@ -21,12 +21,14 @@ M - M_m = Σ_v δ_v D_v (mean value: v runs over the cell coordinates with D_v =
 derivatives of A_d and B_d those of e^{[[A, B], [0, 0]] h} by the block-triangular
 exponential, and over q, a, b with δ their range over W less the centre), and
 
-    Φ̂ ∈ det M_m (1 + Σ_v δ_v tr(G D_v) + R),  |R| <= Π_i (1 + r_i) - 1 - Σ_i r_i,
+    Φ̂ ∈ det M_m (1 + e_1 + e_2 + R),  F = Σ_v δ_v G D_v,  e_1 = tr F,
+    e_2 = ((tr F)² - tr F²)/2,  |R| <= Π_i (1 + r_i) - 1 - e_1(r) - e_2(r),
 
 r_i the 2-norm of row i of Σ_v |δ_v| |G D_v| after an Osborne diagonal balancing (a
-similarity: det(I + F) = 1 + tr F + the principal minors of order >= 2, each at most the
-product of its rows' 2-norms by Hadamard's inequality). Every quantity is a ball (python-flint), so
-the enclosure holds for every point of the cell; the argument increments are summed at x_m.
+similarity: det(I + F) is 1 + e_1 + e_2 plus the principal minors of order >= 3, each at
+most the product of its rows' 2-norms by Hadamard's inequality). Every quantity is a ball
+(python-flint), so the enclosure holds for every point of the cell; the argument increments
+are summed at x_m.
 """
 
 from __future__ import annotations
@@ -209,30 +211,31 @@ class DigitalProver(Prover):
         terms += [(c - m, self._matrix(t["over"], *cell, part))
                   for c, m, part in zip(cell, centre, "qab", strict=True)]
         size = M_m.nrows()
-        linear, parts = acb(0), []
-        for delta, D in terms:  # |δ_v| |G D_v| entrywise, and δ_v tr(G D_v)
-            F = G * D
-            radius = abs(delta).upper()
-            parts.append((abs(delta * F.trace()),
-                          [[radius * abs(F[i, j]) for j in range(size)] for i in range(size)]))
-            linear += delta * F.trace()
-        bound = [[sum((p[1][i][j] for p in parts), arb(0)) for j in range(size)]
+        Fs = [(delta, G * D) for delta, D in terms]
+        traces = [delta * F.trace() for delta, F in Fs]
+        # e_2(F) = ((tr F)² - tr F²)/2 exactly, F = Σ_v δ_v F_v; the orders >= 3 by row norms
+        square = {(v, w): Fs[v][0] * Fs[w][0] * (Fs[v][1] * Fs[w][1]).trace()
+                  for v, w in itertools.combinations_with_replacement(range(len(Fs)), 2)}
+        linear = sum(traces, acb(0))
+        second = (linear * linear - sum(((1 if v == w else 2) * x for (v, w), x in
+                                         square.items()), acb(0))) / 2
+        entries = [[[abs(delta).upper() * abs(F[i, j]) for j in range(size)] for i in range(size)]
+                   for delta, F in Fs]
+        bound = [[sum((e[i][j] for e in entries), arb(0)) for j in range(size)]
                  for i in range(size)]
-        scale = _balance([[float(v.upper()) for v in row] for row in bound])
 
-        def rows(entries, scale):  # 2-norms (Hadamard: |det| <= Π of the rows' 2-norms)
-            return [sum(((v.upper() * (scale[i] / scale[j])) ** 2 for j, v in enumerate(row)),
-                        arb(0)).sqrt() for i, row in enumerate(entries)]
+        def third(matrix):  # Π(1 + r_i) - 1 - e_1(r) - e_2(r), r the balanced rows' 2-norms
+            scale = _balance([[float(v.upper()) for v in row] for row in matrix])
+            r = [sum(((v.upper() * (scale[i] / scale[j])) ** 2 for j, v in enumerate(row)),
+                     arb(0)).sqrt() for i, row in enumerate(matrix)]
+            one = sum(r, arb(0))
+            return math.prod((1 + v for v in r), start=arb(1)) - 1 - one - \
+                (one * one - sum((v * v for v in r), arb(0))) / 2
 
-        def rest(r):
-            return math.prod((1 + v for v in r), start=arb(1)) - 1 - sum(r, arb(0))
-
-        r = rows(bound, scale)
-        shares = [float((trace + rest(rows(entries, _balance(
-            [[float(v.upper()) for v in row] for row in entries])))).upper())
-            for trace, entries in parts[:len(t["box"])]]  # a coordinate alone
-        radius = arb(0, up(rest(r)))
-        return M_m.det() * (1 + linear + acb(radius, radius)), shares
+        shares = [float((abs(traces[v]) + abs(square[v, v] - traces[v] * traces[v]) / 2
+                         + third(entries[v])).upper()) for v in range(len(t["box"]))]
+        radius = arb(0, up(third(bound)))
+        return M_m.det() * (1 + linear + second + acb(radius, radius)), shares
 
     def terms(self, cell: list[list[float]], variant: int = 0) -> dict:
         """The cell's loop at its midpoint and over it (with the slopes), as balls."""

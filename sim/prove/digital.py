@@ -9,11 +9,12 @@ ball exponential of Z = [[A, B], [0, 0]] dt (their slopes: the corner of the exp
                      [(Kp_j b + Ki_j)(M0_j a + M1_j) (row j), a b I]],   a = q^λ1, b = q^λ2,
 
 on the contour q = (1 - e^{-jω dt})/dt, and the enclosure of Φ̂ = det M over X x W:
-det M_m (1 + Σ_v δ_v tr(G D_v) + R), G = M_m⁻¹ at the cell's centre, D_v the derivatives over
-the cell, |R| <= Π(1 + r_i) - 1 - Σ r_i with r_i the rows' 2-norms of Σ_v |δ_v| |G D_v| after a
-diagonal similarity. Then each enclosure is inside the stored one and in the half-plane of
-the value at the cell's start, the disk tests hold, the cells cover ω from 0 to π/dt, and the
-argument increments at x_m count no closed-loop mode with |z| >= 1.
+det M_m (1 + e_1 + e_2 + R), G = M_m⁻¹ at the cell's centre, F = Σ_v δ_v G D_v with D_v the
+derivatives over the cell, e_1 = tr F, e_2 = ((tr F)² - tr F²)/2, and |R| <= Π(1 + r_i) - 1 -
+e_1(r) - e_2(r) with r_i the rows' 2-norms of Σ_v |δ_v| |G D_v| after a diagonal similarity.
+Then each enclosure is inside the stored one and in the half-plane of the value at the
+cell's start, the disk tests hold, the cells cover ω from 0 to π/dt, and the argument
+increments at x_m count no closed-loop mode with |z| >= 1.
 """
 
 from __future__ import annotations
@@ -113,12 +114,13 @@ def enclosure(cert: dict, t: dict, lo: float, hi: float):
              for x, xm, d in zip(t["box"], t["x_mid"], t["over"]["d"], strict=True)]
     pairs += [(c - m, matrix(cert, t["over"], *cell, p))
               for c, m, p in zip(cell, centre, "qab", strict=True)]
-    linear, bound = acb(0), [[arb(0)] * size for _ in range(size)]
-    for delta, D in pairs:
-        F = G * D
-        linear += delta * F.trace()
-        bound = [[bound[i][j] + abs(delta).upper() * abs(F[i, j]) for j in range(size)]
-                 for i in range(size)]
+    Fs = [(delta, G * D) for delta, D in pairs]
+    linear = sum((delta * F.trace() for delta, F in Fs), acb(0))
+    squares = sum((dv * dw * (Fv * Fw).trace() for (dv, Fv), (dw, Fw) in
+                   itertools.product(Fs, Fs)), acb(0))
+    second = (linear * linear - squares) / 2  # e_2(F) = ((tr F)² - tr F²)/2
+    bound = [[sum((abs(delta).upper() * abs(F[i, j]) for delta, F in Fs), arb(0))
+              for j in range(size)] for i in range(size)]
     s = [1.0] * size  # any positive diagonal similarity is allowed: balance the rows
     for _, i in itertools.product(range(8), range(size)):
         row = sum(float(bound[i][j].upper()) * s[i] / s[j] for j in range(size) if j != i)
@@ -127,8 +129,11 @@ def enclosure(cert: dict, t: dict, lo: float, hi: float):
             s[i] *= 2.0 ** round(0.5 * math.log2(col / row))
     r = [sum(((bound[i][j].upper() * (s[i] / s[j])) ** 2 for j in range(size)), arb(0)).sqrt()
          for i in range(size)]  # the rows' 2-norms (Hadamard)
-    rest = arb(0, up(math.prod((1 + v for v in r), start=arb(1)) - 1 - sum(r, arb(0))))
-    return M.det() * (1 + linear + acb(rest, rest))
+    one = sum(r, arb(0))
+    rest = math.prod((1 + v for v in r), start=arb(1)) - 1 - one - \
+        (one * one - sum((v * v for v in r), arb(0))) / 2  # the orders >= 3
+    rest = arb(0, up(rest))
+    return M.det() * (1 + linear + second + acb(rest, rest))
 
 
 def point(cert: dict, t: dict, w):
