@@ -188,14 +188,9 @@ class Prover:
         slope = evaluate(self.slopes, [box, *data], arb)[0]
         n = len(point)
         rows = [slope[i * n:(i + 1) * n] for i in range(len(cell))]
-        over = []
-        for k, (p, whole) in enumerate(zip(point, naive, strict=True)):
-            centred = p + sum((row[k] * (x - m) for row, x, m in zip(rows, box, mid,
-                                                                     strict=True)), arb(0))
-            over.append(centred.intersection(whole) if centred.overlaps(whole) else centred)
-        if any(not row[k].is_zero() for row in rows for k in (n - 2, n - 1)):
-            raise InputError("the box", "controller.lambda1", "fixed orders (a box over λ1 or "
-                             "λ2 is not supported by the proof)")
+        over = [centred(p, whole, [row[k] for row in rows], box, mid)
+                for k, (p, whole) in enumerate(zip(point, naive, strict=True))]
+        fixed_orders(rows)
         lam = point[-2:]
         e = [a + b * lam[0] + cc * lam[1] for a, b, cc in self.exponents]
         spin = [self.acb(ek / 2).exp_pi_i() for ek in e]
@@ -305,6 +300,29 @@ def _reference(scenario: Scenario) -> ca.Function:
     return ca.Function("q", [t], [ref(t)[0]])
 
 
+def centred(centre, whole, rates: list, box: list, mid: list):
+    """The mean-value form centre + Σ_e rates_e (x_e - m_e) over the cell ``box`` (balls)
+    about ``mid``, within the direct enclosure ``whole`` where they meet."""
+    value = centre + sum((r * (x - m) for r, x, m in zip(rates, box, mid, strict=True)),
+                         0 * centre)
+    return value.intersection(whole) if value.overlaps(whole) else value
+
+
+def fixed_orders(rows: list) -> None:
+    """The orders (the programs' last two outputs) must not vary over a cell: their slopes
+    in every coordinate are zero."""
+    if any(not row[k].is_zero() for row in rows for k in (-2, -1)):
+        raise InputError("the box", "controller.lambda1", "fixed orders (a box over λ1 or "
+                         "λ2 is not supported by the proof)")
+
+
+def frequency_edges(lo: float, hi: float) -> list[float]:
+    """The first frequency cells' edges: PER_DECADE per decade from lo to hi, ends exact."""
+    edges = np.geomspace(lo, hi, max(2, round(PER_DECADE * math.log10(hi / lo)) + 1))
+    edges[0], edges[-1] = lo, hi
+    return [float(w) for w in edges]
+
+
 def down(x) -> float:
     """A float <= every point of the ball x."""
     lo = x.lower()
@@ -327,7 +345,7 @@ def rectangle(z) -> list[list[float]]:
     return out
 
 
-def _arg_in(arb, z):
+def arg_in(arb, z):
     """arg z for a ball known to lie in Re > 0: clipped to [-π/2, π/2]."""
     half = arb.pi() / 2
     return z.arg().intersection(arb(0).union(half).union(-half))
@@ -363,10 +381,8 @@ def prove_cell(pr: Prover, cell: list[list[float]]) -> tuple[list[dict], int | N
     # Δ ≠ 0 over the whole cell, so its winding is the same at every point of it: sum the
     # increments at the cell's midpoint, where the balls are tight.
     values = {w_lo: pr.value(t, w_lo, w_lo)}
-    winding = _arg_in(arb, values[w_lo] * (1 if c[zero] > 0 else -1))
-    edges = np.geomspace(w_lo, w_hi, round(PER_DECADE * math.log10(w_hi / w_lo)) + 1)
-    edges[0], edges[-1] = w_lo, w_hi
-    stack = [(float(a), float(b), 0) for a, b in itertools.pairwise(edges)][::-1]
+    winding = arg_in(arb, values[w_lo] * (1 if c[zero] > 0 else -1))
+    stack = [(a, b, 0) for a, b in itertools.pairwise(frequency_edges(w_lo, w_hi))][::-1]
     while stack:
         a, b, depth = stack.pop()
         enclosure = pr.value(t, a, b)
@@ -374,7 +390,7 @@ def prove_cell(pr: Prover, cell: list[list[float]]) -> tuple[list[dict], int | N
         r = acb(float(va.real.mid()), -float(va.imag.mid()))
         if (enclosure * r).real > 0 and all(_margin(pr, test, a, b) > 0 for test in tests):
             vb = values.setdefault(b, pr.value(t, b, b))
-            winding += _arg_in(arb, vb * r) - _arg_in(arb, va * r)
+            winding += arg_in(arb, vb * r) - arg_in(arb, va * r)
             out.append({"box": cell, "kind": "mid", "omega": [a, b],
                         "enclosure": rectangle(enclosure)})
             continue
@@ -390,7 +406,7 @@ def prove_cell(pr: Prover, cell: list[list[float]]) -> tuple[list[dict], int | N
     _, radius = _high(pr, c, e, lead, w_hi)
     out.append({"box": cell, "kind": "high", "omega": [w_hi, None],
                 "enclosure": rectangle(acb(1 + arb(0, up(radius)), arb(0, up(radius))))})
-    winding -= _arg_in(arb, values[w_hi] / (t.mid[lead] * t.spin[lead]))
+    winding -= arg_in(arb, values[w_hi] / (t.mid[lead] * t.spin[lead]))
     zeros = (e[lead] / 2 - winding / arb.pi()).unique_fmpz()
     if zeros is None:
         return out, None, {"box": cell, "omega": [0.0, None], "why": "winding undetermined"}

@@ -46,7 +46,7 @@ from ..core.closed_loop import operators
 from ..core.scenario import Scenario
 from .balls import evaluate
 from .margins import loop_matrices
-from .rigorous import PER_DECADE, Prover, rectangle, up
+from .rigorous import Prover, arg_in, centred, fixed_orders, frequency_edges, rectangle, up
 
 FORMAT = "fracjoint-rigorous-digital-1"
 OMEGA_DEPTH = 40  # a frequency cell is halved at most this often
@@ -130,11 +130,10 @@ class DigitalProver(Prover):
         loop["Bd"] = [[E[i, nx + j] for j in range(n)] for i in range(nx)]
         loop["d"] = []
         for row in slopes or []:
-            d, Zv, size = split(row), None, nx + n
+            d, size = split(row), nx + n
             Zv = z(d)
-            zero = [[arb(0)] * size for _ in range(size)]
             F = flint.arb_mat([Z[i] + Zv[i] for i in range(size)]
-                              + [zero[i] + Z[i] for i in range(size)]).exp()
+                              + [[arb(0)] * size + Z[i] for i in range(size)]).exp()
             d["Ad"] = [[F[i, size + j] for j in range(nx)] for i in range(nx)]
             d["Bd"] = [[F[i, size + nx + j] for j in range(n)] for i in range(nx)]
             loop["d"].append(d)
@@ -248,20 +247,11 @@ class DigitalProver(Prover):
         rows_mid = evaluate(self.slopes, at, arb)[0]
         whole, slope, curv = (evaluate(prog, [box, *data], arb)[0]
                               for prog in (self.values, self.slopes, self.curvature))
-        steps = [x - xm for x, xm in zip(box, mid, strict=True)]
-
-        def centred(centre, over, rate):  # centre + Σ_e rate_e (x_e - m_e), within over
-            value = centre + sum((r * d for r, d in zip(rate, steps, strict=True)), arb(0))
-            return value.intersection(over) if value.overlaps(over) else value
-
-        parts = [centred(point[k], whole[k], [slope[k + size * e] for e in range(m)])
-                 for k in range(size)]
+        parts = [centred(point[k], whole[k], slope[k::size], box, mid) for k in range(size)]
         rows = [[centred(rows_mid[k + size * c], slope[k + size * c],
-                         [curv[k + size * c + size * m * e] for e in range(m)])
+                         curv[k + size * c::size * m], box, mid)
                  for k in range(size)] for c in range(m)]
-        if any(not row[k].is_zero() for row in rows for k in (size - 2, size - 1)):
-            raise InputError("the box", "controller.lambda1", "fixed orders (a box over λ1 or "
-                             "λ2 is not supported by the proof)")
+        fixed_orders(rows)
         return {"mid": self._loop(point[:-2]),
                 "over": self._loop(parts[:-2], [row[:-2] for row in rows]),
                 "box": box, "x_mid": mid}
@@ -272,7 +262,7 @@ class DigitalProver(Prover):
         arb, acb = self.arb, self.acb
         variants = [self.terms(cell, v) for v in range(len(self.variants))]
         t = variants[0]
-        edges = [0.0, *(float(w) for w in _geomspace(W_FIRST, self.end))]
+        edges = [0.0, *frequency_edges(W_FIRST, self.end)]
         stack = [(a, b, 0) for a, b in itertools.pairwise(edges)][::-1]
         values = {0.0: self.point(t, 0.0)}
         winding, out = arb(0), []
@@ -284,7 +274,7 @@ class DigitalProver(Prover):
             if (enclosure * r).real > 0 and all(
                     self._margin(variants, check, a, b) > 0 for check in self.checks):
                 vb = values.setdefault(b, self.point(t, b))
-                winding += _half(arb, vb * r) - _half(arb, va * r)
+                winding += arg_in(arb, vb * r) - arg_in(arb, va * r)
                 out.append({"box": cell, "kind": "mid", "omega": [a, b],
                             "enclosure": rectangle(enclosure)})
                 continue
@@ -310,20 +300,6 @@ class DigitalProver(Prover):
                      for w, v in mix), self.acb(0))
             total += kappa * abs(f) * (1 if i == 0 else -1)
         return total
-
-
-def _half(arb, z):
-    """arg z for a ball known to lie in Re > 0, clipped to [-π/2, π/2]."""
-    half = arb.pi() / 2
-    return z.arg().intersection(arb(0).union(half).union(-half))
-
-
-def _geomspace(lo: float, hi: float) -> list[float]:
-    """PER_DECADE points per decade from lo to hi, both ends exact."""
-    count = max(2, round(PER_DECADE * math.log10(hi / lo)) + 1)
-    points = [lo * (hi / lo) ** (k / (count - 1)) for k in range(count)]
-    points[0], points[-1] = lo, hi
-    return points
 
 
 def _balance(P: list[list[float]], sweeps: int = 8) -> list[float]:
