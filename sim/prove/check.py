@@ -23,7 +23,47 @@ from fractions import Fraction
 from flint import acb, arb, ctx
 
 from . import digital
-from .model import Model, half, inside, mix, span, tail_margin, up
+from .model import Model, centred, fixed, half, inside, run, span, up
+
+
+def terms(model: Model, box: list, variant: int = 0) -> dict:
+    """Coefficients at the midpoint and over the cell, slopes, exponents, j^e."""
+    balls, mid = [span(lo, hi) for lo, hi in box], [(lo + hi) / 2 for lo, hi in box]
+    data = model.data[variant]
+    point = run(model.c["values"], [[arb(v) for v in mid], *data])[0]
+    naive = run(model.c["values"], [balls, *data])[0]
+    slope = run(model.c["slopes"], [balls, *data])[0]
+    n = len(point)
+    rows = [slope[i * n:(i + 1) * n] for i in range(len(box))]
+    over = [centred(point[k], naive[k], [row[k] for row in rows], balls, mid) for k in range(n)]
+    fixed(rows)
+    e = [a + b * point[-2] + cc * point[-1] for a, b, cc in model.c["exponents"]]
+    return {"mid": point[:-2], "over": over[:-2], "rows": [r[:-2] for r in rows], "e": e,
+            "spin": [acb(ek / 2).exp_pi_i() for ek in e], "box": balls, "x_mid": mid}
+
+
+def mix(terms: list[dict], combination: list) -> dict:
+    """A linear combination of variants' terms."""
+    out = dict(terms[combination[0][1]])
+    for key in ("mid", "over"):
+        out[key] = [sum(w * terms[v][key][k] for w, v in combination)
+                    for k in range(len(out[key]))]
+    out["rows"] = [[sum(w * terms[v]["rows"][i][k] for w, v in combination)
+                    for k in range(len(row))] for i, row in enumerate(out["rows"])]
+    return out
+
+
+def tail_margin(test: list, zero: int, lead: int, w: float, end: int):
+    """The same test below w (end = zero) or above it over |c_L| ω^e_L (end = lead)."""
+    scale = abs(test[0][1]["over"][lead]) if end == lead else arb(1)
+    total = arb(0)
+    for i, (kappa, f) in enumerate(test):
+        c, e = f["over"], f["e"]
+        spread = sum((abs(c[k]) * arb(w) ** (e[k] - (e[lead] if end == lead else 0))
+                      for k in range(len(c)) if k != end), arb(0)) / scale
+        total += kappa * (abs(c[end]) / scale + (-spread if i == 0 else spread)) * \
+            (1 if i == 0 else -1)
+    return total
 
 
 def margin(test: list, a: float, b: float):
@@ -63,7 +103,7 @@ def check_group(model: Model, box: list, cells: list) -> str | None:
     for a, b in itertools.pairwise(cells):
         if a["omega"][1] != b["omega"][0] or not a["omega"][0] < a["omega"][1]:
             return f"gap or overlap in ω at {a['omega'][1]}"
-    t = model.terms(box)
+    t = terms(model, box)
     c, e = t["over"], t["e"]
     ex = [list(x) for x in model.c["exponents"]]
     zero, lead = ex.index([0, 0, 0]), max(range(len(e)), key=lambda k: float(e[k].mid()))
@@ -82,7 +122,7 @@ def check_group(model: Model, box: list, cells: list) -> str | None:
         return f"the stored enclosure of ω in [0, {w_lo}] is too small"
     if not inside(acb(1 + r_hi, r_hi), cells[-1]["enclosure"]):
         return f"the stored enclosure of ω >= {w_hi} is too small"
-    variants = [t] + [model.terms(box, v) for v in range(1, len(model.variants))]
+    variants = [t] + [terms(model, box, v) for v in range(1, len(model.variants))]
     tests = [[(k, mix(variants, m)) for k, m in test] for test in model.tests]
     if not all(tail_margin(x, zero, lead, w_lo, zero) > 0 and
                tail_margin(x, zero, lead, w_hi, lead) > 0 for x in tests):

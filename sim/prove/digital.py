@@ -24,7 +24,7 @@ import math
 
 from flint import acb, acb_mat, arb, arb_mat
 
-from .model import half, inside, mix_values, run, span, up
+from .model import centred, fixed, half, inside, mix_values, run, span, up
 
 
 def loop(cert: dict, parts: list, slopes: list) -> dict:
@@ -151,16 +151,10 @@ def terms(model, box: list, variant: int) -> dict:
     over, slope, curv = (run(c[k], [balls, *data])[0] for k in ("values", "slopes", "curvature"))
     size, m = len(at), len(box)
 
-    def centred(centre, whole, rates):  # the mean-value form, within the direct enclosure
-        v = centre + sum((r * (x - xm) for r, x, xm in zip(rates, balls, mid, strict=True)),
-                         arb(0))
-        return v.intersection(whole) if v.overlaps(whole) else v
-
-    over = [centred(at[k], over[k], slope[k::size]) for k in range(size)]
-    rows = [[centred(at_slope[k + size * i], slope[k + size * i],
-                     curv[k + size * i::size * m]) for k in range(size)] for i in range(m)]
-    if any(not row[k].is_zero() for row in rows for k in (size - 2, size - 1)):
-        raise ValueError("the orders vary over a cell")
+    over = [centred(at[k], over[k], slope[k::size], balls, mid) for k in range(size)]
+    rows = [[centred(at_slope[k + size * i], slope[k + size * i], curv[k + size * i::size * m],
+                     balls, mid) for k in range(size)] for i in range(m)]
+    fixed(rows)
     return {"mid": loop(model.c, at, []), "over": loop(model.c, over, rows), "box": balls,
             "x_mid": mid}
 

@@ -78,27 +78,6 @@ class Model:
                               [arb(r["lo"]) for r in cert["ranges"]],
                               [arb(r["hi"]) for r in cert["ranges"]]])
 
-    def terms(self, box: list, variant: int = 0) -> dict:
-        """Coefficients at the midpoint and over the cell, slopes, exponents, j^e."""
-        balls, mid = [span(lo, hi) for lo, hi in box], [(lo + hi) / 2 for lo, hi in box]
-        data = self.data[variant]
-        point = run(self.c["values"], [[arb(v) for v in mid], *data])[0]
-        naive = run(self.c["values"], [balls, *data])[0]
-        slope = run(self.c["slopes"], [balls, *data])[0]
-        n = len(point)
-        rows = [slope[i * n:(i + 1) * n] for i in range(len(box))]
-        over = []
-        for k in range(n):
-            centred = point[k] + sum((row[k] * (x - m) for row, x, m in
-                                      zip(rows, balls, mid, strict=True)), arb(0))
-            over.append(centred.intersection(naive[k]) if centred.overlaps(naive[k])
-                        else centred)
-        if any(not row[k].is_zero() for row in rows for k in (n - 2, n - 1)):
-            raise ValueError("the orders vary over a cell")
-        e = [a + b * point[-2] + cc * point[-1] for a, b, cc in self.c["exponents"]]
-        return {"mid": point[:-2], "over": over[:-2], "rows": [r[:-2] for r in rows], "e": e,
-                "spin": [acb(ek / 2).exp_pi_i() for ek in e], "box": balls, "x_mid": mid}
-
 
 def disk_tests(gains: dict, alpha: float | None) -> tuple[list, list]:
     """θ variants (gains scaled: a channel open, all open, all negated) and the disk-margin
@@ -117,33 +96,22 @@ def disk_tests(gains: dict, alpha: float | None) -> tuple[list, list]:
     return variants, tests
 
 
-def mix(terms: list[dict], combination: list) -> dict:
-    """A linear combination of variants' terms."""
-    out = dict(terms[combination[0][1]])
-    for key in ("mid", "over"):
-        out[key] = [sum(w * terms[v][key][k] for w, v in combination)
-                    for k in range(len(out[key]))]
-    out["rows"] = [[sum(w * terms[v]["rows"][i][k] for w, v in combination)
-                    for k in range(len(row))] for i, row in enumerate(out["rows"])]
-    return out
-
-
-def tail_margin(test: list, zero: int, lead: int, w: float, end: int):
-    """The same test below w (end = zero) or above it over |c_L| ω^e_L (end = lead)."""
-    scale = abs(test[0][1]["over"][lead]) if end == lead else arb(1)
-    total = arb(0)
-    for i, (kappa, f) in enumerate(test):
-        c, e = f["over"], f["e"]
-        spread = sum((abs(c[k]) * arb(w) ** (e[k] - (e[lead] if end == lead else 0))
-                      for k in range(len(c)) if k != end), arb(0)) / scale
-        total += kappa * (abs(c[end]) / scale + (-spread if i == 0 else spread)) * \
-            (1 if i == 0 else -1)
-    return total
-
-
 def up(x) -> float:
     hi = x.upper()
     return math.nextafter(float(hi.mid()) + float(hi.rad()) * (1 + 2**-50), math.inf)
+
+
+def centred(centre, whole, rates: list, balls: list, mid: list):
+    """The mean-value form centre + Σ_e rates_e (x_e - m_e) over the cell, within the direct
+    enclosure ``whole`` where they meet."""
+    v = centre + sum((r * (x - xm) for r, x, xm in zip(rates, balls, mid, strict=True)), arb(0))
+    return v.intersection(whole) if v.overlaps(whole) else v
+
+
+def fixed(rows: list) -> None:
+    """The orders (the programs' last two outputs) do not vary over the cell."""
+    if any(not row[k].is_zero() for row in rows for k in (-2, -1)):
+        raise ValueError("the orders vary over a cell")
 
 
 def mix_values(values: list, combination: list):
