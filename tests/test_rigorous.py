@@ -170,9 +170,33 @@ def test_a_disk_margin_floor_is_proved_below_the_margin_and_refused_above(tmp_pa
     assert checker.main([str(path)]) == 0
     cert = json.loads(path.read_text())
     cert["disk"] = 0.3  # a claimed floor the cells do not bear
-    assert any("disk-margin" in e for e in checker.check(cert))
+    assert any("margin test fails" in e for e in checker.check(cert))
     capsys.readouterr()
     assert main(["certify", "--rigorous", "--pose", POSE, "--disk-margin", "0.3",
+                 "--out", str(tmp_path / "high")]) == 1
+    assert "failing cell" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("digital", [False])
+def test_a_delay_floor_is_proved_below_the_sampled_margin_and_refused_above(digital, tmp_path,
+                                                                            capsys):
+    """The sampled delay margin (phase over crossover frequency, each channel and all at
+    once, :mod:`~fracjoint.sim.analysis.margins`) brackets the proved floor within 5 %."""
+    from fracjoint.sim.analysis.margins import coupled_loop, coupled_margins, worst
+
+    sampled = worst(coupled_margins(coupled_loop(load_scenario(None), np.array([0.4, 1.2]),
+                                                 digital=digital)))["delay_s"]
+    assert 0.019 < sampled < 0.022
+    flags = ["certify", "--rigorous", "--pose", POSE, *(["--digital"] if digital else [])]
+    assert main([*flags, "--delay-margin", f"{0.95 * sampled:.5f}",
+                 "--out", str(tmp_path / "low")]) == 0
+    assert "delay margin" in capsys.readouterr().out
+    path = tmp_path / "low" / "certificate.json"
+    assert checker.main([str(path)]) == 0
+    cert = json.loads(path.read_text())
+    cert["delay"] = 1.5 * sampled  # a claimed floor the cells do not bear
+    assert any("margin test fails" in e for e in checker.check(cert))
+    assert main([*flags, "--delay-margin", f"{1.05 * sampled:.5f}",
                  "--out", str(tmp_path / "high")]) == 1
     assert "failing cell" in capsys.readouterr().out
 

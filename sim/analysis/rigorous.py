@@ -23,9 +23,10 @@ cells do not resolve are halved. Every cell goes to ``certificate.json``, which
 :mod:`fracjoint.prove.check` re-verifies from the file alone.
 
 Proved: the continuous frozen-pose linearisation, for every parameter of the box and every
-pose on the path (or at one pose), every ω; with a disk-margin floor, the perturbed
-determinants too (:func:`disk_checks`). Not proved: the time-varying nonlinear loop, the
-digital loop, the delay-margin floor (see the robust-design guide, docs/robust.md).
+pose on the path (or at one pose), every ω; with disk- and delay-margin floors, the
+perturbed determinants too (:func:`margin_checks`). Not proved: the time-varying nonlinear
+loop (see the robust-design guide, docs/robust.md); the digital loop is
+:mod:`.rigorous_digital`'s.
 """
 
 from __future__ import annotations
@@ -54,6 +55,7 @@ PAD = 2.0**-24  # relative padding of the stored enclosures (the checker recompu
 PER_DECADE = 4  # first frequency cells per decade
 OMEGA_DEPTH = 40  # a frequency cell is halved at most this often
 CELL_DEPTH = 16  # a parameter cell is halved at most this often
+ARC_DEPTH = 10  # a delay test's arc of the unit circle is halved at most this often
 ARCS = 8  # first arcs of the trajectory
 
 
@@ -78,7 +80,8 @@ class Prover:
     """
 
     def __init__(self, scenario: Scenario, box: Box | None, path: bool = True,
-                 pose: np.ndarray | None = None, disk: float | None = None):
+                 pose: np.ndarray | None = None, disk: float | None = None,
+                 delay: float | None = None):
         self.flint = require("flint", "prove")
         self.flint.ctx.prec = PREC
         self.arb, self.acb = self.flint.arb, self.flint.acb
@@ -123,9 +126,9 @@ class Prover:
         self.curvature = program(ca.Function("curvature", inputs, [ca.densify(ca.jacobian(
             slopes, x))], {"cse": True})) if self.second_order else None
         n, k = structure.n, offsets["k"]
-        self.disk, self.gains = disk, {"Kp": list(range(k, k + n)),
+        self.disk, self.delay_floor, self.gains = disk, delay, {"Kp": list(range(k, k + n)),
                                        "Ki": list(range(k + n, k + 2 * n))}
-        self.variants, self.checks = disk_checks(self.gains, disk)
+        self.variants, self.checks = margin_checks(self.gains, disk, delay)
         self.data = [self._data(v) for v in self.variants]
 
     unstable = "zeros in Re s >= 0"  # what a nonzero winding counts
@@ -170,7 +173,7 @@ class Prover:
         return {"format": FORMAT, "precision": PREC, "values": self.values,
                 "slopes": self.slopes, "exponents": self.exponents,
                 "theta": self.theta.tolist(), "ranges": self.ranges, "domain": self.span,
-                "disk": self.disk, "gains": self.gains}
+                "disk": self.disk, "delay": self.delay_floor, "gains": self.gains}
 
     # -- balls -------------------------------------------------------------------------
 
@@ -245,34 +248,88 @@ class Terms:
     x_mid: list
 
 
-def disk_checks(gains: dict, alpha: float | None) -> tuple[list, list]:
-    """Variants of θ and the disk-margin tests on them.
+def margin_checks(gains: dict, disk: float | None = None,
+                  delay: float | None = None) -> tuple[list, list]:
+    """Variants of θ and the margin-floor tests on them.
 
-    With u_j = f v_j (f in the disk of gains (2 + αδ)/(2 - αδ), |δ| <= 1), Δ is affine in
-    f for one channel: Δ_f = Δ_0 + f (Δ - Δ_0), and (2 - αδ) Δ_f = 2Δ + αδ(Δ - 2Δ_0) is
-    zero-free on the disk iff 2|Δ| > α|Δ - 2Δ_0| (exact). For all channels at once and two
-    joints Δ_f is quadratic in f, (2 - αδ)² Δ_f = 4Δ + 4αδ H + α²δ² Δ_-1 with
-    H = (Δ + Δ_-1)/2 - 2Δ_0, and 4|Δ| > 4α|H| + α²|Δ_-1| suffices (conservative).
-    A test is [[κ_0, combination], [κ_1, combination], ...] meaning
-    κ_0 |F_0| - Σ κ_i |F_i| > 0, a combination [[weight, variant], ...]."""
-    if not alpha:
+    Both floors scale the voltages, u_j = f v_j. For one channel Δ is affine in f,
+    Δ_f = Δ_0 + f (Δ - Δ_0); for all channels at once and two joints it is quadratic,
+    Δ_f = P_0 + f P_1 + f² P_2 with P_0 = Δ_0 (all open), P_1 = (Δ - Δ_-1)/2 and
+    P_2 = (Δ + Δ_-1)/2 - Δ_0 (Δ_-1: all negated).
+
+    - Disk α, f = (2 + αδ)/(2 - αδ), |δ| <= 1: (2 - αδ) Δ_f = 2Δ + αδ(Δ - 2Δ_0) is zero-free
+      iff 2|Δ| > α|Δ - 2Δ_0| (exact); all at once (2 - αδ)² Δ_f = 4Δ + 4αδ (P_2 - P_0)
+      + α²δ² Δ_-1, and 4|Δ| > 4α|P_2 - P_0| + α²|Δ_-1| suffices. Such a test is
+      ``{"name", "terms": [[κ, combination], ...]}``: κ_0 |F_0| - Σ κ_i |F_i| > 0.
+    - Delay τ, f = e^(-jφ) with φ = ωθ in [0, ωτ]: Δ_f must not vanish on that arc of the
+      unit circle, tested on balls of f over sub-arcs (:func:`arc_free`). Such a test is
+      ``{"name", "delay": τ, "polynomial": [P_0, P_1, ...]}``.
+
+    Each F and P is a combination [[weight, variant], ...] of the variants' Δ."""
+    if not disk and not delay:
         return [[]], []
     kp, ki = gains["Kp"], gains["Ki"]
     n = len(kp)
-    variants: list[list] = [[]]
-    checks: list[dict] = []
-    for j in range(n):
-        variants.append([[kp[j], 0.0], [ki[j], 0.0]])
-        checks.append({"name": f"disk margin {alpha} of channel {j + 1}",
-                       "terms": [[2.0, [[1.0, 0]]], [alpha, [[1.0, 0], [-2.0, j + 1]]]]})
+    variants = [[]] + [[[kp[j], 0.0], [ki[j], 0.0]] for j in range(n)]
     if n == 2:
         variants += [[[i, 0.0] for i in kp + ki], [[i, -1.0] for i in kp + ki]]
-        opened, negated = n + 1, n + 2
-        checks.append({"name": f"disk margin {alpha} of all channels at once",
-                       "terms": [[4.0, [[1.0, 0]]],
-                                 [4 * alpha, [[0.5, 0], [0.5, negated], [-2.0, opened]]],
-                                 [alpha * alpha, [[1.0, negated]]]]})
+    opened, negated = n + 1, n + 2
+    checks: list[dict] = []
+    if disk:
+        checks += [{"name": f"disk margin {disk} of channel {j + 1}",
+                    "terms": [[2.0, [[1.0, 0]]], [disk, [[1.0, 0], [-2.0, j + 1]]]]}
+                   for j in range(n)]
+        if n == 2:
+            checks.append({"name": f"disk margin {disk} of all channels at once",
+                           "terms": [[4.0, [[1.0, 0]]],
+                                     [4 * disk, [[0.5, 0], [0.5, negated], [-2.0, opened]]],
+                                     [disk * disk, [[1.0, negated]]]]})
+    if delay:
+        checks += [{"name": f"delay margin {delay} s of channel {j + 1}", "delay": delay,
+                    "polynomial": [[[1.0, j + 1]], [[1.0, 0], [-1.0, j + 1]]]}
+                   for j in range(n)]
+        if n == 2:
+            checks.append({"name": f"delay margin {delay} s of all channels at once",
+                           "delay": delay, "polynomial": [
+                               [[1.0, opened]], [[0.5, 0], [-0.5, negated]],
+                               [[0.5, 0], [0.5, negated], [-1.0, opened]]]})
     return variants, checks
+
+
+def combinations(check: dict) -> list:
+    """The combinations of variants a test reads: its F_i or its P_k."""
+    return [mix for _, mix in check["terms"]] if "terms" in check else check["polynomial"]
+
+
+def holds(flint, check: dict, values: list, b: float | None) -> bool:
+    """A margin test on the enclosures ``values`` of its combinations over a cell whose
+    frequencies reach up to ``b`` (None: ∞)."""
+    if "terms" in check:
+        total = flint.arb(0)
+        for i, ((kappa, _), v) in enumerate(zip(check["terms"], values, strict=True)):
+            total += kappa * abs(v) * (1 if i == 0 else -1)
+        return bool(total > 0)
+    return arc_free(flint, values, None if b is None else up(flint.arb(b) * check["delay"]))
+
+
+def arc_free(flint, coefficients: list, phi: float | None, depth: int = ARC_DEPTH) -> bool:
+    """Σ_k P_k f^k ≠ 0 for every f = e^(-jφ), 0 <= φ <= ``phi`` (None or >= 2π: the whole
+    circle): the sub-arcs' balls of f exclude the zero, halved at most ``depth`` times."""
+    arb, acb = flint.arb, flint.acb
+    top = up(2 * arb.pi()) if phi is None else min(phi, up(2 * arb.pi()))
+    stack = [(0.0, top, 0)]
+    while stack:
+        lo, hi, level = stack.pop()
+        f = acb(0, -(arb(lo).union(arb(hi)))).exp()
+        value = acb(0)
+        for p in reversed(coefficients):
+            value = value * f + p
+        if abs(value) > 0:
+            continue
+        if level >= depth:
+            return False
+        stack += [(lo, (lo + hi) / 2, level + 1), ((lo + hi) / 2, hi, level + 1)]
+    return True
 
 
 def combine(terms: list[Terms], combination: list) -> Terms:
@@ -363,18 +420,20 @@ def prove_cell(pr: Prover, cell: list[list[float]]) -> tuple[list[dict], int | N
     lead = max(range(len(e)), key=lambda k: float(e[k].mid()))
     if not all(k == lead or (e[lead] - e[k]) > 0 for k in range(len(e))):
         return [], None, {"box": cell, "omega": [None, None], "why": "no single leading term"}
-    w_lo = next((10.0**-k for k in range(1, 16) if _low(pr, c, e, zero, 10.0**-k)[0]), None)
-    w_hi = next((10.0**k for k in range(1, 16) if _high(pr, c, e, lead, 10.0**k)[0]), None)
+    variants = [t] + [pr.terms(cell, v) for v in range(1, len(pr.variants))]
+    tests = [(check, [combine(variants, mix) for mix in combinations(check)])
+             for check in pr.checks]
+
+    def tail(bound, end: int, w: float, top: bool) -> bool:
+        return bound(pr, c, e, end, w)[0] and all(
+            holds(pr.flint, check, _tail_values(pr, fs, end, lead, w, top, c[lead]),
+                  None if top else w) for check, fs in tests)
+
+    w_lo = next((10.0**-k for k in range(1, 16) if tail(_low, zero, 10.0**-k, False)), None)
+    w_hi = next((10.0**k for k in range(1, 16) if tail(_high, lead, 10.0**k, True)), None)
     if w_lo is None or w_hi is None:
         return [], None, {"box": cell, "omega": [0.0 if w_lo is None else None] * 2,
-                          "why": "tail bound fails"}
-    variants = [t] + [pr.terms(cell, v) for v in range(1, len(pr.variants))]
-    tests = [[(kappa, combine(variants, mix)) for kappa, mix in check["terms"]]
-             for check in pr.checks]
-    for test, check in zip(tests, pr.checks, strict=True):
-        if not (_tail_margin(pr, test, zero, lead, w_lo, w_hi) > 0):
-            return [], None, {"box": cell, "omega": [0.0, None], "why": f"{check['name']}: "
-                              "the tails' bounds fail"}
+                          "why": "a tail bound fails (of Δ or of a margin test)"}
     _, radius = _low(pr, c, e, zero, w_lo)
     out = [{"box": cell, "kind": "low", "omega": [0.0, w_lo],
             "enclosure": rectangle(acb(c[zero]) + acb(arb(0, up(radius)), arb(0, up(radius))))}]
@@ -388,7 +447,9 @@ def prove_cell(pr: Prover, cell: list[list[float]]) -> tuple[list[dict], int | N
         enclosure = pr.value(t, a, b)
         va = values[a]
         r = acb(float(va.real.mid()), -float(va.imag.mid()))
-        if (enclosure * r).real > 0 and all(_margin(pr, test, a, b) > 0 for test in tests):
+        if (enclosure * r).real > 0 and all(
+                holds(pr.flint, check, [pr.value(f, a, b) for f in fs], b)
+                for check, fs in tests):
             vb = values.setdefault(b, pr.value(t, b, b))
             winding += arg_in(arb, vb * r) - arg_in(arb, va * r)
             out.append({"box": cell, "kind": "mid", "omega": [a, b],
@@ -413,31 +474,20 @@ def prove_cell(pr: Prover, cell: list[list[float]]) -> tuple[list[dict], int | N
     return out, int(zeros), None
 
 
-def _margin(pr: Prover, test: list, a: float, b: float):
-    """κ_0 |F_0| - Σ κ_i |F_i| over [a, b] x the cell (positive: the floor holds there)."""
-    (k0, f0), *rest = test
-    total = k0 * abs(pr.value(f0, a, b))
-    for kappa, f in rest:
-        total -= kappa * abs(pr.value(f, a, b))
-    return total
-
-
-def _tail_margin(pr: Prover, test: list, zero: int, lead: int, w_lo: float, w_hi: float):
-    """The same test on [0, w_lo] and on [w_hi, ∞) (there over |c_L| ω^(e_L)), from the
-    coefficients: |F| within |g_0| ± Σ_(k>0) |g_k| w_lo^(e_k), and likewise at the top."""
-    arb = pr.arb
-    worst = None
-    for w, end in ((w_lo, zero), (w_hi, lead)):
-        total = arb(0)
-        for i, (kappa, f) in enumerate(test):
-            c, e = f.over, f.e
-            scale = abs(test[0][1].over[lead]) if end == lead else arb(1)
-            spread = sum((abs(c[k]) * arb(w) ** (e[k] - (e[lead] if end == lead else 0))
-                          for k in range(len(c)) if k != end), arb(0)) / scale
-            size = abs(c[end]) / scale
-            total += kappa * (size - spread) if i == 0 else -kappa * (size + spread)
-        worst = total if worst is None else worst.min(total)
-    return worst
+def _tail_values(pr: Prover, fs: list, end: int, lead: int, w: float, top: bool,
+                 scale) -> list:
+    """Enclosures of the combinations F on [0, w] (``end`` the constant term) or, over
+    c_L (jω)^(e_L) (``scale`` = c_L), on [w, ∞) (``end`` the leading one):
+    g_end ± Σ_(k≠end) |g_k| w^(e_k - e_end)."""
+    arb, acb = pr.arb, pr.acb
+    out = []
+    for f in fs:
+        g, e = f.over, f.e
+        base = e[lead] if top else 0
+        spread = up(sum((abs(g[k]) * arb(w) ** (e[k] - base) for k in range(len(g))
+                         if k != end), arb(0)) / (abs(scale) if top else 1))
+        out.append(acb(g[end] / scale if top else g[end]) + acb(arb(0, spread), arb(0, spread)))
+    return out
 
 
 def _low(pr: Prover, c: list, e: list, zero: int, w: float) -> tuple[bool, Any]:

@@ -46,7 +46,17 @@ from ..core.closed_loop import operators
 from ..core.scenario import Scenario
 from .balls import evaluate
 from .margins import loop_matrices
-from .rigorous import Prover, arg_in, centred, fixed_orders, frequency_edges, rectangle, up
+from .rigorous import (
+    Prover,
+    arg_in,
+    centred,
+    combinations,
+    fixed_orders,
+    frequency_edges,
+    holds,
+    rectangle,
+    up,
+)
 
 FORMAT = "fracjoint-rigorous-digital-1"
 OMEGA_DEPTH = 40  # a frequency cell is halved at most this often
@@ -74,7 +84,7 @@ class DigitalProver(Prover):
     second_order = True
 
     def __init__(self, scenario: Scenario, box, path: bool = True, pose=None,
-                 disk: float | None = None):
+                 disk: float | None = None, delay: float | None = None):
         _check_loop(scenario)
         flint = require("flint", "prove")
         n = scenario.model.n
@@ -82,7 +92,7 @@ class DigitalProver(Prover):
         self.shape = (5 * n, n)
         self.end = up(flint.arb.pi() / self.h)
         self.orders = tuple(float(v) for v in scenario.controller.orders)
-        super().__init__(scenario, box, path=path, pose=pose, disk=disk)
+        super().__init__(scenario, box, path=path, pose=pose, disk=disk, delay=delay)
 
     def _outputs(self, theta: ca.SX, structure: layout.Structure) -> tuple[ca.SX, list]:
         """The loop's matrices, row by row: A, B, M0, M1, then Kp and Ki."""
@@ -271,8 +281,9 @@ class DigitalProver(Prover):
             enclosure, shares = self.enclosure(t, a, b)
             va = values[a]
             r = acb(float(va.real.mid()), -float(va.imag.mid()))
+            known = {0: enclosure}  # the variants' enclosures, shared by the tests
             if (enclosure * r).real > 0 and all(
-                    self._margin(variants, check, a, b) > 0 for check in self.checks):
+                    self._holds(variants, check, a, b, known) for check in self.checks):
                 vb = values.setdefault(b, self.point(t, b))
                 winding += arg_in(arb, vb * r) - arg_in(arb, va * r)
                 out.append({"box": cell, "kind": "mid", "omega": [a, b],
@@ -291,15 +302,12 @@ class DigitalProver(Prover):
                                "undetermined"}
         return out, int(zeros), None
 
-    def _margin(self, variants: list, check: dict, a: float, b: float):
-        """κ_0 |F_0| - Σ κ_i |F_i| over [a, b] x the cell, F a combination of variants."""
-        total = self.arb(0)
-        values = {}
-        for i, (kappa, mix) in enumerate(check["terms"]):
-            f = sum((w * values.setdefault(v, self.enclosure(variants[v], a, b)[0])
-                     for w, v in mix), self.acb(0))
-            total += kappa * abs(f) * (1 if i == 0 else -1)
-        return total
+    def _holds(self, variants: list, check: dict, a: float, b: float, values: dict) -> bool:
+        """A margin test over [a, b] x the cell (``values``: the variants' enclosures there,
+        filled as needed)."""
+        mixed = [sum((w * values.setdefault(v, self.enclosure(variants[v], a, b)[0])
+                      for w, v in mix), self.acb(0)) for mix in combinations(check)]
+        return holds(self.flint, check, mixed, b)
 
 
 def _balance(P: list[list[float]], sweeps: int = 8) -> list[float]:

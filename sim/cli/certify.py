@@ -32,6 +32,8 @@ def _cmd_certify(args: argparse.Namespace) -> int:
     if args.disk_margin is not None and not 0 < args.disk_margin < 2:
         raise InputError(None, "--disk-margin", "a disk margin in (0, 2)",
                          args.disk_margin)
+    if args.delay_margin is not None and not args.delay_margin > 0:
+        raise InputError(None, "--delay-margin", "a delay in seconds, > 0", args.delay_margin)
     from ..studies import proof  # python-flint and the prover, after the checks
 
     summary = proof.prove_design(scenario, box, Path(args.out), pose=pose,
@@ -40,7 +42,7 @@ def _cmd_certify(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
-        print(proof.summary_line(summary, args.disk_margin))
+        print(proof.summary_line(summary))
         if summary["failure"]:
             f = summary["failure"]
             print(f"failing cell: box {f['box']}, omega {f['omega']}: {f['why']}")
@@ -66,7 +68,8 @@ def add_certify(sub: argparse._SubParsersAction, scenario_options) -> object:
     p.add_argument("--disk-margin", type=float, metavar="A",
                    help="symmetric disk-margin floor, each channel and all at once")
     p.add_argument("--delay-margin", type=float, metavar="S",
-                   help="delay-margin floor (not proved rigorously yet: reported as such)")
+                   help="delay-margin floor in s, each channel and all at once (a delay in "
+                   "front of the voltages; digital: in front of the sampled response)")
     p.add_argument("--digital", action="store_true", help="the loop as the digital controller "
                    "runs it (dt, zero-order hold, delay) instead of the continuous loop")
     p.add_argument("--rigorous", action="store_true", help="the ball-arithmetic proof")

@@ -23,7 +23,7 @@ from fractions import Fraction
 from flint import acb, arb, ctx
 
 from . import digital
-from .model import Model, centred, fixed, half, inside, run, span, up
+from .model import Model, centred, combos, fixed, half, holds, inside, run, span, up
 
 
 def terms(model: Model, box: list, variant: int = 0) -> dict:
@@ -53,23 +53,17 @@ def mix(terms: list[dict], combination: list) -> dict:
     return out
 
 
-def tail_margin(test: list, zero: int, lead: int, w: float, end: int):
-    """The same test below w (end = zero) or above it over |c_L| ω^e_L (end = lead)."""
-    scale = abs(test[0][1]["over"][lead]) if end == lead else arb(1)
-    total = arb(0)
-    for i, (kappa, f) in enumerate(test):
+def tails(fs: list, end: int, lead: int, w: float, scale) -> list:
+    """Enclosures of the combinations on [0, w] (end = the constant term, scale None) or
+    over c_L (jω)^e_L on [w, ∞) (end = lead, scale = c_L): g_end ± Σ |g_k| w^(e_k - e_end)."""
+    out = []
+    for f in fs:
         c, e = f["over"], f["e"]
-        spread = sum((abs(c[k]) * arb(w) ** (e[k] - (e[lead] if end == lead else 0))
-                      for k in range(len(c)) if k != end), arb(0)) / scale
-        total += kappa * (abs(c[end]) / scale + (-spread if i == 0 else spread)) * \
-            (1 if i == 0 else -1)
-    return total
-
-
-def margin(test: list, a: float, b: float):
-    """κ_0 |F_0| - Σ κ_i |F_i| over [a, b] x the cell."""
-    return sum((k * abs(value(f, a, b)) * (1 if i == 0 else -1)
-                for i, (k, f) in enumerate(test)), arb(0))
+        base = e[lead] if scale is not None else 0
+        r = up(sum((abs(c[k]) * arb(w) ** (e[k] - base) for k in range(len(c)) if k != end),
+                   arb(0)) / (1 if scale is None else abs(scale)))
+        out.append(acb(c[end] if scale is None else c[end] / scale) + acb(arb(0, r), arb(0, r)))
+    return out
 
 
 def value(t: dict, lo: float, hi: float):
@@ -123,10 +117,10 @@ def check_group(model: Model, box: list, cells: list) -> str | None:
     if not inside(acb(1 + r_hi, r_hi), cells[-1]["enclosure"]):
         return f"the stored enclosure of ω >= {w_hi} is too small"
     variants = [t] + [terms(model, box, v) for v in range(1, len(model.variants))]
-    tests = [[(k, mix(variants, m)) for k, m in test] for test in model.tests]
-    if not all(tail_margin(x, zero, lead, w_lo, zero) > 0 and
-               tail_margin(x, zero, lead, w_hi, lead) > 0 for x in tests):
-        return "a disk-margin test fails in a tail"
+    tests = [(x, [mix(variants, m) for m in combos(x)]) for x in model.tests]
+    if not all(holds(x, tails(fs, zero, lead, w_lo, None), w_lo) and
+               holds(x, tails(fs, lead, lead, w_hi, c[lead]), None) for x, fs in tests):
+        return "a margin test fails in a tail"
     point = {}
 
     def at(w):
@@ -141,8 +135,8 @@ def check_group(model: Model, box: list, cells: list) -> str | None:
         r = acb(float(at(a).real.mid()), -float(at(a).imag.mid()))
         if not (enclosure * r).real > 0:
             return f"the enclosure of ω in [{a}, {b}] is in no half-plane"
-        if not all(margin(x, a, b) > 0 for x in tests):
-            return f"a disk-margin test fails for ω in [{a}, {b}]"
+        if not all(holds(x, [value(f, a, b) for f in fs], b) for x, fs in tests):
+            return f"a margin test fails for ω in [{a}, {b}]"
         winding += half(at(b) * r) - half(at(a) * r)
     winding -= half(at(w_hi) / (t["mid"][lead] * t["spin"][lead]))
     zeros = (e[lead] / 2 - winding / arb.pi()).unique_fmpz()
@@ -196,7 +190,8 @@ def main(argv: list[str] | None = None) -> int:
     for text in errors:
         print(text, file=sys.stderr)
     if not errors:
-        print(f"certificate holds: disk-margin floor {cert['disk'] or 'none'}, "
+        print(f"certificate holds: disk-margin floor {cert['disk'] or 'none'}, delay-margin "
+              f"floor {cert['delay'] or 'none'}, "
               f"{len(cert['cells'])} cells in {len({json.dumps(c['box']) for c in cert['cells']})}"
               " parameter cells")
     return 0 if not errors else 1

@@ -24,7 +24,7 @@ import math
 
 from flint import acb, acb_mat, arb, arb_mat
 
-from .model import centred, fixed, half, inside, mix_values, run, span, up
+from .model import centred, combos, fixed, half, holds, inside, mix_values, run, span, up
 
 
 def loop(cert: dict, parts: list, slopes: list) -> dict:
@@ -184,13 +184,10 @@ def check_group(model, box: list, cells: list) -> str | None:
         r = acb(float(va.real.mid()), -float(va.imag.mid()))
         if not (value * r).real > 0:
             return f"the enclosure of ω in [{a}, {b}] is in no half-plane"
-        if model.tests:
-            values = [value] + [enclosure(cert, x, a, b) for x in variants[1:]]
-            for test in model.tests:
-                total = sum((k * abs(mix_values(values, m)) * (1 if i == 0 else -1)
-                             for i, (k, m) in enumerate(test)), arb(0))
-                if not total > 0:
-                    return f"a disk-margin test fails for ω in [{a}, {b}]"
+        values = [value] + [enclosure(cert, x, a, b) for x in variants[1:]] \
+            if model.tests else []
+        if not all(holds(x, [mix_values(values, m) for m in combos(x)], b) for x in model.tests):
+            return f"a margin test fails for ω in [{a}, {b}]"
         winding += half(vb * r) - half(va * r)
     zeros = (-winding / arb.pi()).unique_fmpz()
     return None if zeros == 0 else f"closed-loop modes with |z| >= 1: {zeros}"

@@ -65,7 +65,7 @@ class Model:
 
     def __init__(self, cert: dict):
         self.c = cert
-        self.variants, self.tests = disk_tests(cert["gains"], cert["disk"])
+        self.variants, self.tests = margin_tests(cert["gains"], cert["disk"], cert["delay"])
         self.data = []
         for variant in self.variants:
             theta = list(cert["theta"])
@@ -79,21 +79,58 @@ class Model:
                               [arb(r["hi"]) for r in cert["ranges"]]])
 
 
-def disk_tests(gains: dict, alpha: float | None) -> tuple[list, list]:
-    """θ variants (gains scaled: a channel open, all open, all negated) and the disk-margin
-    tests κ_0 |F_0| > Σ κ_i |F_i|, each F a combination [(weight, variant)]: channel j,
-    2|Δ| > α|Δ - 2Δ_0j| (exact); all at once, two joints, 4|Δ| > 4α|H| + α²|Δ_-1|,
-    H = (Δ + Δ_-1)/2 - 2Δ_0 (sufficient)."""
-    if not alpha:
+def margin_tests(gains: dict, disk: float | None, delay: float | None) -> tuple[list, list]:
+    """θ variants (gains scaled: a channel open, all open, all negated) and the floors' tests,
+    each F or P a combination [(weight, variant)]. Disk α: (None, [(κ, F), ...]) meaning
+    κ_0 |F_0| > Σ κ_i |F_i|: channel j, 2|Δ| > α|Δ - 2Δ_0j| (exact); all at once, two
+    joints, 4|Δ| > 4α|H| + α²|Δ_-1|, H = (Δ + Δ_-1)/2 - 2Δ_0 (sufficient). Delay τ:
+    (τ, [P_0, P_1, ...]) meaning Σ P_k f^k ≠ 0 on the arc f = e^(-jφ), 0 <= φ <= ωτ:
+    channel j, Δ_0j + f (Δ - Δ_0j); all at once Δ_0 + f (Δ - Δ_-1)/2 + f² ((Δ + Δ_-1)/2 - Δ_0)."""
+    if not disk and not delay:
         return [[]], []
     kp, ki = gains["Kp"], gains["Ki"]
-    variants = [[]] + [[[kp[j], 0.0], [ki[j], 0.0]] for j in range(len(kp))]
-    tests = [[(2.0, [(1.0, 0)]), (alpha, [(1.0, 0), (-2.0, j + 1)])] for j in range(len(kp))]
-    if len(kp) == 2:
+    n = len(kp)
+    variants = [[]] + [[[kp[j], 0.0], [ki[j], 0.0]] for j in range(n)]
+    if n == 2:
         variants += [[[i, 0.0] for i in kp + ki], [[i, -1.0] for i in kp + ki]]
-        tests.append([(4.0, [(1.0, 0)]), (4 * alpha, [(0.5, 0), (0.5, 4), (-2.0, 3)]),
-                      (alpha * alpha, [(1.0, 4)])])
+    tests = []
+    if disk:
+        tests += [(None, [(2.0, [(1.0, 0)]), (disk, [(1.0, 0), (-2.0, j + 1)])])
+                  for j in range(n)]
+        if n == 2:
+            tests.append((None, [(4.0, [(1.0, 0)]), (4 * disk, [(0.5, 0), (0.5, 4), (-2.0, 3)]),
+                                 (disk * disk, [(1.0, 4)])]))
+    if delay:
+        tests += [(delay, [[(1.0, j + 1)], [(1.0, 0), (-1.0, j + 1)]]) for j in range(n)]
+        if n == 2:
+            tests.append((delay, [[(1.0, 3)], [(0.5, 0), (-0.5, 4)],
+                                  [(0.5, 0), (0.5, 4), (-1.0, 3)]]))
     return variants, tests
+
+
+def combos(test: tuple) -> list:
+    """The combinations of variants a test reads."""
+    return [m for _, m in test[1]] if test[0] is None else test[1]
+
+
+def holds(test: tuple, values: list, b: float | None) -> bool:
+    """A test on its combinations' enclosures over a cell with ω <= b (None: ∞)."""
+    if test[0] is None:
+        return bool(sum((k * abs(v) * (1 if i == 0 else -1)
+                         for i, ((k, _), v) in enumerate(zip(test[1], values, strict=True))),
+                        arb(0)) > 0)
+    top = up(2 * arb.pi())
+    stack = [(0.0, top if b is None else min(top, up(arb(b) * test[0])), 0)]
+    while stack:  # sub-arcs of f = e^(-jφ), halved at most 10 times
+        lo, hi, level = stack.pop()
+        f, value = acb(0, -span(lo, hi)).exp(), acb(0)
+        for p in reversed(values):
+            value = value * f + p
+        if not abs(value) > 0:
+            if level >= 10:
+                return False
+            stack += [(lo, (lo + hi) / 2, level + 1), ((lo + hi) / 2, hi, level + 1)]
+    return True
 
 
 def up(x) -> float:

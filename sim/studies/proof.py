@@ -33,8 +33,7 @@ def not_proved(digital: bool) -> list[str]:
     """
     loop = [] if digital else ["the digital loop: this certificate is of the continuous loop "
                                "(certify --digital proves the loop as it runs)"]
-    return ["the delay-margin floor: not covered by the rigorous certificate yet", *loop,
-            "the time-varying nonlinear loop: outside any linear certificate"]
+    return [*loop, "the time-varying nonlinear loop: outside any linear certificate"]
 
 
 def ready(scenario: Scenario, box: Box | None, digital: bool = False) -> None:
@@ -78,7 +77,7 @@ def prove_design(scenario: Scenario, box: Box | None, out: Path, pose: np.ndarra
     disk : float, optional
         A disk-margin floor to prove.
     delay : float, optional
-        A delay-margin floor asked for: reported as not proved.
+        A delay-margin floor to prove (s).
     digital : bool
         The loop as the digital controller runs it (one pose, no box).
 
@@ -95,11 +94,11 @@ def prove_design(scenario: Scenario, box: Box | None, out: Path, pose: np.ndarra
     start = time.perf_counter()
     kind = rigorous_digital.DigitalProver if digital else rigorous.Prover
     outcome, cert = rigorous.certify(kind(scenario, box, path=pose is None, pose=pose,
-                                          disk=disk), scenario, box, pose)
+                                          disk=disk, delay=delay), scenario, box, pose)
     seconds = time.perf_counter() - start
-    floors = ["delay_s"] if delay else []
-    if disk and scenario.model.n != 2:
-        floors.append("disk (all channels at once: two joints only)")
+    floors = [f"{name} (all channels at once: two joints only)"
+              for name, value in (("disk", disk), ("delay_s", delay))
+              if value and scenario.model.n != 2]
     path = out / "certificate.json"
     write_text(path, json.dumps(cert))
     return {"proved": outcome.proved and not floors, "stable": outcome.proved,
@@ -109,22 +108,20 @@ def prove_design(scenario: Scenario, box: Box | None, out: Path, pose: np.ndarra
             "not_proved": not_proved(digital), "digital": digital, "certificate": str(path)}
 
 
-def summary_line(summary: dict, disk: float | None) -> str:
+def summary_line(summary: dict) -> str:
     """The summary as one line.
 
     Parameters
     ----------
     summary : dict
         What :func:`prove_design` returns.
-    disk : float or None
-        The disk floor asked for.
 
     Returns
     -------
     str
-        The verdict, the cells, the time and the file.
+        The verdict, the floors proved, the cells, the time and the file.
     """
-    verdict = "NOT proved" if not summary["stable"] else "proved stable" + (
-        f", disk margin >= {disk}" if disk else "")
+    verdict = "NOT proved" if not summary["stable"] else "proved stable" + "".join(
+        f"; {name}" for name in summary["floors_proved"])
     return (f"{verdict}: {summary['parameter_cells']} parameter cells, {summary['cells']} "
             f"cells, {summary['seconds']:.1f} s; {summary['certificate']}")
