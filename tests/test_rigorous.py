@@ -162,22 +162,7 @@ def test_a_boundary_inside_the_path_is_refused_naming_the_cell(tmp_path):
     assert checker.check(cert)  # the file of a refused proof does not check either
 
 
-def test_a_disk_margin_floor_is_proved_below_the_margin_and_refused_above(tmp_path, capsys):
-    # the sampled coupled disk margin at this pose is 0.10 (channel 1) and 0.105 all at once
-    assert main(["certify", "--rigorous", "--pose", POSE, "--disk-margin", "0.05",
-                 "--out", str(tmp_path / "low")]) == 0
-    path = tmp_path / "low" / "certificate.json"
-    assert checker.main([str(path)]) == 0
-    cert = json.loads(path.read_text())
-    cert["disk"] = 0.3  # a claimed floor the cells do not bear
-    assert any("margin test fails" in e for e in checker.check(cert))
-    capsys.readouterr()
-    assert main(["certify", "--rigorous", "--pose", POSE, "--disk-margin", "0.3",
-                 "--out", str(tmp_path / "high")]) == 1
-    assert "failing cell" in capsys.readouterr().out
-
-
-@pytest.mark.parametrize("digital", [False])
+@pytest.mark.parametrize("digital", [False, True])
 def test_a_delay_floor_is_proved_below_the_sampled_margin_and_refused_above(digital, tmp_path,
                                                                             capsys):
     """The sampled delay margin (phase over crossover frequency, each channel and all at
@@ -315,15 +300,26 @@ def test_a_tampered_digital_file_is_rejected(digital_proved, tmp_path):
     assert _tampered(digital_proved, tmp_path, delay)
 
 
-def test_the_digital_disk_floor_is_refused_above_the_sampled_margin(tmp_path, capsys):
+@pytest.mark.parametrize("digital", [False, True])
+def test_the_disk_floor_is_proved_below_the_sampled_margin_and_refused_above(digital, tmp_path,
+                                                                             capsys):
+    """Within 3 % of the sampled disk margin (all channels at once: the Schur–Cohn test)."""
     from fracjoint.sim.analysis.margins import coupled_loop, coupled_margins, worst
 
     scenario = load_scenario(None)
     sampled = worst(coupled_margins(coupled_loop(scenario, np.array([0.4, 1.2]),
-                                                 digital=True)))["disk"]
+                                                 digital=digital)))["disk"]
     assert 0.09 < sampled < 0.11
-    assert main(["certify", "--rigorous", "--digital", "--pose", POSE, "--disk-margin",
-                 f"{sampled * 1.02:.4f}", "--out", str(tmp_path)]) == 1
+    flags = ["certify", "--rigorous", "--pose", POSE, *(["--digital"] if digital else [])]
+    assert main([*flags, "--disk-margin", f"{sampled * 0.98:.4f}",
+                 "--out", str(tmp_path / "low")]) == 0
+    path = tmp_path / "low" / "certificate.json"
+    assert checker.main([str(path)]) == 0
+    cert = json.loads(path.read_text())
+    cert["disk"] = 1.5 * sampled  # a claimed floor the cells do not bear
+    assert any("margin test fails" in e for e in checker.check(cert))
+    assert main([*flags, "--disk-margin", f"{sampled * 1.02:.4f}",
+                 "--out", str(tmp_path / "high")]) == 1
     assert "failing cell" in capsys.readouterr().out
 
 

@@ -255,17 +255,15 @@ def margin_checks(gains: dict, disk: float | None = None,
     Both floors scale the voltages, u_j = f v_j. For one channel Δ is affine in f,
     Δ_f = Δ_0 + f (Δ - Δ_0); for all channels at once and two joints it is quadratic,
     Δ_f = P_0 + f P_1 + f² P_2 with P_0 = Δ_0 (all open), P_1 = (Δ - Δ_-1)/2 and
-    P_2 = (Δ + Δ_-1)/2 - Δ_0 (Δ_-1: all negated).
+    P_2 = (Δ + Δ_-1)/2 - Δ_0 (Δ_-1: all negated). Each test is a polynomial that must not
+    vanish on a region (:func:`holds`), each coefficient a combination
+    [[weight, variant], ...] of the variants' Δ:
 
-    - Disk α, f = (2 + αδ)/(2 - αδ), |δ| <= 1: (2 - αδ) Δ_f = 2Δ + αδ(Δ - 2Δ_0) is zero-free
-      iff 2|Δ| > α|Δ - 2Δ_0| (exact); all at once (2 - αδ)² Δ_f = 4Δ + 4αδ (P_2 - P_0)
-      + α²δ² Δ_-1, and 4|Δ| > 4α|P_2 - P_0| + α²|Δ_-1| suffices. Such a test is
-      ``{"name", "terms": [[κ, combination], ...]}``: κ_0 |F_0| - Σ κ_i |F_i| > 0.
-    - Delay τ, f = e^(-jφ) with φ = ωθ in [0, ωτ]: Δ_f must not vanish on that arc of the
-      unit circle, tested on balls of f over sub-arcs (:func:`arc_free`). Such a test is
-      ``{"name", "delay": τ, "polynomial": [P_0, P_1, ...]}``.
-
-    Each F and P is a combination [[weight, variant], ...] of the variants' Δ."""
+    - disk α, f = (2 + αδ)/(2 - αδ) over |δ| <= 1 (``"region": "disk"``, in δ):
+      (2 - αδ) Δ_f = 2Δ + αδ (Δ - 2Δ_0) for a channel, and for all at once
+      (2 - αδ)² Δ_f = 4Δ + 4αδ (P_2 - P_0) + α²δ² Δ_-1;
+    - delay τ, f = e^(-jφ) with φ = ωθ in [0, ωτ] (``"region": "arc"``, in f): Δ_f itself.
+    """
     if not disk and not delay:
         return [[]], []
     kp, ki = gains["Kp"], gains["Ki"]
@@ -276,55 +274,70 @@ def margin_checks(gains: dict, disk: float | None = None,
     opened, negated = n + 1, n + 2
     checks: list[dict] = []
     if disk:
-        checks += [{"name": f"disk margin {disk} of channel {j + 1}",
-                    "terms": [[2.0, [[1.0, 0]]], [disk, [[1.0, 0], [-2.0, j + 1]]]]}
+        checks += [{"name": f"disk margin {disk} of channel {j + 1}", "region": "disk",
+                    "polynomial": [[[2.0, 0]], [[disk, 0], [-2.0 * disk, j + 1]]]}
                    for j in range(n)]
         if n == 2:
             checks.append({"name": f"disk margin {disk} of all channels at once",
-                           "terms": [[4.0, [[1.0, 0]]],
-                                     [4 * disk, [[0.5, 0], [0.5, negated], [-2.0, opened]]],
-                                     [disk * disk, [[1.0, negated]]]]})
+                           "region": "disk", "polynomial": [
+                               [[4.0, 0]], [[2 * disk, 0], [2 * disk, negated],
+                                            [-8 * disk, opened]], [[disk * disk, negated]]]})
     if delay:
-        checks += [{"name": f"delay margin {delay} s of channel {j + 1}", "delay": delay,
-                    "polynomial": [[[1.0, j + 1]], [[1.0, 0], [-1.0, j + 1]]]}
+        checks += [{"name": f"delay margin {delay} s of channel {j + 1}", "region": "arc",
+                    "delay": delay, "polynomial": [[[1.0, j + 1]], [[1.0, 0], [-1.0, j + 1]]]}
                    for j in range(n)]
         if n == 2:
             checks.append({"name": f"delay margin {delay} s of all channels at once",
-                           "delay": delay, "polynomial": [
+                           "region": "arc", "delay": delay, "polynomial": [
                                [[1.0, opened]], [[0.5, 0], [-0.5, negated]],
                                [[0.5, 0], [0.5, negated], [-1.0, opened]]]})
     return variants, checks
 
 
-def combinations(check: dict) -> list:
-    """The combinations of variants a test reads: its F_i or its P_k."""
-    return [mix for _, mix in check["terms"]] if "terms" in check else check["polynomial"]
+def holds(flint, check: dict, forms: list, weights: list, b: float | None) -> bool:
+    """A margin test over a cell whose frequencies reach up to ``b`` (None: ∞), on its
+    coefficients as first-order forms with ``weights`` (:func:`bound`)."""
+    if check["region"] == "disk":
+        return disk_free([bound(form, weights) for form in forms])
+    return arc_free(flint, forms, weights,
+                    None if b is None else up(flint.arb(b) * check["delay"]))
 
 
-def holds(flint, check: dict, values: list, b: float | None) -> bool:
-    """A margin test on the enclosures ``values`` of its combinations over a cell whose
-    frequencies reach up to ``b`` (None: ∞)."""
-    if "terms" in check:
-        total = flint.arb(0)
-        for i, ((kappa, _), v) in enumerate(zip(check["terms"], values, strict=True)):
-            total += kappa * abs(v) * (1 if i == 0 else -1)
-        return bool(total > 0)
-    return arc_free(flint, values, None if b is None else up(flint.arb(b) * check["delay"]))
+def disk_free(q: list) -> bool:
+    """Q_0 + Q_1 δ (+ Q_2 δ²) ≠ 0 for every |δ| <= 1 (balls): |Q_0| > Σ_(k>0) |Q_k|, or
+    for degree two (exactly, Schur–Cohn) |Q_0| > |Q_2| and
+    |Q_0|² - |Q_2|² > |conj(Q_0) Q_1 - Q_2 conj(Q_1)| (the reduced polynomial has no zero
+    in the disk, and by Rouché neither has Q)."""
+    triangle = bool(abs(q[0]) - sum((abs(v) for v in q[1:]), 0 * abs(q[0])) > 0)
+    if triangle or len(q) == 2:
+        return triangle
+    q0, q1, q2 = q
+    reduced = q0.conjugate() * q1 - q2 * q1.conjugate()
+    return bool(abs(q0) - abs(q2) > 0 and abs(q0) ** 2 - abs(q2) ** 2 - abs(reduced) > 0)
 
 
-def arc_free(flint, coefficients: list, phi: float | None, depth: int = ARC_DEPTH) -> bool:
+def bound(form: list, weights: list):
+    """The ball Σ_i form_i weights_i of a first-order form: terms times their coordinates'
+    ranges (the rest's weight is 1). Combining forms before this keeps the correlation of
+    their first-order terms, which combining balls loses."""
+    return sum((c * w for c, w in zip(form, weights, strict=True)), 0 * form[0])
+
+
+def arc_free(flint, coefficients: list, weights: list, phi: float | None,
+             depth: int = ARC_DEPTH) -> bool:
     """Σ_k P_k f^k ≠ 0 for every f = e^(-jφ), 0 <= φ <= ``phi`` (None or >= 2π: the whole
-    circle): the sub-arcs' balls of f exclude the zero, halved at most ``depth`` times."""
+    circle), P_k first-order forms: the sub-arcs' balls of f exclude the zero, halved at
+    most ``depth`` times."""
     arb, acb = flint.arb, flint.acb
     top = up(2 * arb.pi()) if phi is None else min(phi, up(2 * arb.pi()))
     stack = [(0.0, top, 0)]
     while stack:
         lo, hi, level = stack.pop()
         f = acb(0, -(arb(lo).union(arb(hi)))).exp()
-        value = acb(0)
-        for p in reversed(coefficients):
-            value = value * f + p
-        if abs(value) > 0:
+        value = coefficients[-1]
+        for p in reversed(coefficients[:-1]):
+            value = [v * f + c for v, c in zip(value, p, strict=True)]
+        if abs(bound(value, weights)) > 0:
             continue
         if level >= depth:
             return False
@@ -421,13 +434,14 @@ def prove_cell(pr: Prover, cell: list[list[float]]) -> tuple[list[dict], int | N
     if not all(k == lead or (e[lead] - e[k]) > 0 for k in range(len(e))):
         return [], None, {"box": cell, "omega": [None, None], "why": "no single leading term"}
     variants = [t] + [pr.terms(cell, v) for v in range(1, len(pr.variants))]
-    tests = [(check, [combine(variants, mix) for mix in combinations(check)])
+    tests = [(check, [combine(variants, mix) for mix in check["polynomial"]])
              for check in pr.checks]
 
     def tail(bound, end: int, w: float, top: bool) -> bool:
         return bound(pr, c, e, end, w)[0] and all(
-            holds(pr.flint, check, _tail_values(pr, fs, end, lead, w, top, c[lead]),
-                  None if top else w) for check, fs in tests)
+            holds(pr.flint, check, [[v] for v in _tail_values(pr, fs, end, lead, w, top,
+                                                              c[lead])],
+                  [acb(1)], None if top else w) for check, fs in tests)
 
     w_lo = next((10.0**-k for k in range(1, 16) if tail(_low, zero, 10.0**-k, False)), None)
     w_hi = next((10.0**k for k in range(1, 16) if tail(_high, lead, 10.0**k, True)), None)
@@ -448,7 +462,7 @@ def prove_cell(pr: Prover, cell: list[list[float]]) -> tuple[list[dict], int | N
         va = values[a]
         r = acb(float(va.real.mid()), -float(va.imag.mid()))
         if (enclosure * r).real > 0 and all(
-                holds(pr.flint, check, [pr.value(f, a, b) for f in fs], b)
+                holds(pr.flint, check, [[pr.value(f, a, b)] for f in fs], [acb(1)], b)
                 for check, fs in tests):
             vb = values.setdefault(b, pr.value(t, b, b))
             winding += arg_in(arb, vb * r) - arg_in(arb, va * r)

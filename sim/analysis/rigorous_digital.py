@@ -49,8 +49,8 @@ from .margins import loop_matrices
 from .rigorous import (
     Prover,
     arg_in,
+    bound,
     centred,
-    combinations,
     fixed_orders,
     frequency_edges,
     holds,
@@ -206,9 +206,10 @@ class DigitalProver(Prover):
             q, a, b = self._qab(self.arb.pi() / self.h if w == self.end else self.arb(w))
         return self._matrix(t["mid"], q, a, b).det()
 
-    def enclosure(self, t: dict, lo: float, hi: float) -> tuple:
-        """Φ̂ over [lo, hi] x the cell (module docstring), and the parameters' share of the
-        perturbation, one number per cell coordinate."""
+    def enclosure(self, t: dict, lo: float, hi: float) -> tuple[list, list, list]:
+        """Φ̂ over [lo, hi] x the cell (module docstring) as a first-order form: the terms
+        [det M_m, det M_m tr F_1, ..., det M_m (e_2 + R)] of the weights [1, δ_1, ..., 1]
+        (:func:`~.rigorous.bound`); and the cell coordinates' shares of the perturbation."""
         arb, acb = self.arb, self.acb
         w_m = math.sqrt(lo * hi) if lo > 0 else hi / 2
         centre = self._qab(arb(w_m))
@@ -244,7 +245,9 @@ class DigitalProver(Prover):
         shares = [float((abs(traces[v]) + abs(square[v, v] - traces[v] * traces[v]) / 2
                          + third(entries[v])).upper()) for v in range(len(t["box"]))]
         radius = arb(0, up(third(bound)))
-        return M_m.det() * (1 + linear + second + acb(radius, radius)), shares
+        det = M_m.det()
+        return ([det, *(det * F.trace() for _, F in Fs), det * (second + acb(radius, radius))],
+                [acb(1), *(delta for delta, _ in Fs), acb(1)], shares)
 
     def terms(self, cell: list[list[float]], variant: int = 0) -> dict:
         """The cell's loop at its midpoint and over it (with the slopes), as balls."""
@@ -278,12 +281,13 @@ class DigitalProver(Prover):
         winding, out = arb(0), []
         while stack:
             a, b, depth = stack.pop()
-            enclosure, shares = self.enclosure(t, a, b)
+            form, weights, shares = self.enclosure(t, a, b)
+            enclosure = bound(form, weights)
             va = values[a]
             r = acb(float(va.real.mid()), -float(va.imag.mid()))
-            known = {0: enclosure}  # the variants' enclosures, shared by the tests
+            known = {0: form}  # the variants' forms, shared by the tests
             if (enclosure * r).real > 0 and all(
-                    self._holds(variants, check, a, b, known) for check in self.checks):
+                    self._holds(variants, check, a, b, known, weights) for check in self.checks):
                 vb = values.setdefault(b, self.point(t, b))
                 winding += arg_in(arb, vb * r) - arg_in(arb, va * r)
                 out.append({"box": cell, "kind": "mid", "omega": [a, b],
@@ -302,12 +306,16 @@ class DigitalProver(Prover):
                                "undetermined"}
         return out, int(zeros), None
 
-    def _holds(self, variants: list, check: dict, a: float, b: float, values: dict) -> bool:
-        """A margin test over [a, b] x the cell (``values``: the variants' enclosures there,
-        filled as needed)."""
-        mixed = [sum((w * values.setdefault(v, self.enclosure(variants[v], a, b)[0])
-                      for w, v in mix), self.acb(0)) for mix in combinations(check)]
-        return holds(self.flint, check, mixed, b)
+    def _holds(self, variants: list, check: dict, a: float, b: float, forms: dict,
+               weights: list) -> bool:
+        """A margin test over [a, b] x the cell (``forms``: the variants' first-order forms
+        there, filled as needed), the combinations formed before their balls."""
+        mixes = check["polynomial"]
+        for v in {v for mix in mixes for _, v in mix} - forms.keys():
+            forms[v] = self.enclosure(variants[v], a, b)[0]
+        mixed = [[sum((w * forms[v][i] for w, v in mix), self.acb(0))
+                  for i in range(len(weights))] for mix in mixes]
+        return holds(self.flint, check, mixed, weights, b)
 
 
 def _balance(P: list[list[float]], sweeps: int = 8) -> list[float]:

@@ -23,7 +23,7 @@ from fractions import Fraction
 from flint import acb, arb, ctx
 
 from . import digital
-from .model import Model, centred, combos, fixed, half, holds, inside, run, span, up
+from .model import Model, centred, fixed, half, holds, inside, run, span, up
 
 
 def terms(model: Model, box: list, variant: int = 0) -> dict:
@@ -117,9 +117,11 @@ def check_group(model: Model, box: list, cells: list) -> str | None:
     if not inside(acb(1 + r_hi, r_hi), cells[-1]["enclosure"]):
         return f"the stored enclosure of ω >= {w_hi} is too small"
     variants = [t] + [terms(model, box, v) for v in range(1, len(model.variants))]
-    tests = [(x, [mix(variants, m) for m in combos(x)]) for x in model.tests]
-    if not all(holds(x, tails(fs, zero, lead, w_lo, None), w_lo) and
-               holds(x, tails(fs, lead, lead, w_hi, c[lead]), None) for x, fs in tests):
+    tests = [(x, [mix(variants, m) for m in x[2]]) for x in model.tests]
+    one = [acb(1)]
+    if not all(holds(x, [[v] for v in tails(fs, zero, lead, w_lo, None)], one, w_lo) and
+               holds(x, [[v] for v in tails(fs, lead, lead, w_hi, c[lead])], one, None)
+               for x, fs in tests):
         return "a margin test fails in a tail"
     point = {}
 
@@ -135,7 +137,7 @@ def check_group(model: Model, box: list, cells: list) -> str | None:
         r = acb(float(at(a).real.mid()), -float(at(a).imag.mid()))
         if not (enclosure * r).real > 0:
             return f"the enclosure of ω in [{a}, {b}] is in no half-plane"
-        if not all(holds(x, [value(f, a, b) for f in fs], b) for x, fs in tests):
+        if not all(holds(x, [[value(f, a, b)] for f in fs], one, b) for x, fs in tests):
             return f"a margin test fails for ω in [{a}, {b}]"
         winding += half(at(b) * r) - half(at(a) * r)
     winding -= half(at(w_hi) / (t["mid"][lead] * t["spin"][lead]))

@@ -24,7 +24,7 @@ import math
 
 from flint import acb, acb_mat, arb, arb_mat
 
-from .model import centred, combos, fixed, half, holds, inside, mix_values, run, span, up
+from .model import bound, centred, fixed, half, holds, inside, mix_forms, run, span, up
 
 
 def loop(cert: dict, parts: list, slopes: list) -> dict:
@@ -104,8 +104,9 @@ def qab(cert: dict, w):
             for e in (arb(1), *(arb(v) for v in cert["orders"]))]
 
 
-def enclosure(cert: dict, t: dict, lo: float, hi: float):
-    """Φ̂ over [lo, hi] x the parameter cell (module docstring)."""
+def enclosure(cert: dict, t: dict, lo: float, hi: float) -> tuple[list, list]:
+    """Φ̂ over [lo, hi] x the parameter cell (module docstring) as a first-order form: the
+    terms [det M, det M tr F_v ..., det M (e_2 + R)] and their weights [1, δ_v ..., 1]."""
     centre = qab(cert, arb(math.sqrt(lo * hi) if lo > 0 else hi / 2))
     cell = qab(cert, span(lo, hi))
     M = matrix(cert, t["mid"], *centre, "M")
@@ -133,7 +134,9 @@ def enclosure(cert: dict, t: dict, lo: float, hi: float):
     rest = math.prod((1 + v for v in r), start=arb(1)) - 1 - one - \
         (one * one - sum((v * v for v in r), arb(0))) / 2  # the orders >= 3
     rest = arb(0, up(rest))
-    return M.det() * (1 + linear + second + acb(rest, rest))
+    det = M.det()
+    return ([det, *(det * F.trace() for _, F in Fs), det * (second + acb(rest, rest))],
+            [acb(1), *(delta for delta, _ in Fs), acb(1)])
 
 
 def point(cert: dict, t: dict, w):
@@ -176,7 +179,8 @@ def check_group(model, box: list, cells: list) -> str | None:
         a, b = cell["omega"]
         if not a < b:
             return f"an empty frequency cell at {a}"
-        value = enclosure(cert, t, a, b)
+        form, weights = enclosure(cert, t, a, b)
+        value = bound(form, weights)
         if not inside(value, cell["enclosure"]):
             return f"the stored enclosure of ω in [{a}, {b}] is too small"
         va = point(cert, t, arb(a))
@@ -184,9 +188,10 @@ def check_group(model, box: list, cells: list) -> str | None:
         r = acb(float(va.real.mid()), -float(va.imag.mid()))
         if not (value * r).real > 0:
             return f"the enclosure of ω in [{a}, {b}] is in no half-plane"
-        values = [value] + [enclosure(cert, x, a, b) for x in variants[1:]] \
+        forms = [form] + [enclosure(cert, x, a, b)[0] for x in variants[1:]] \
             if model.tests else []
-        if not all(holds(x, [mix_values(values, m) for m in combos(x)], b) for x in model.tests):
+        if not all(holds(x, [mix_forms(forms, m) for m in x[2]], weights, b)
+                   for x in model.tests):
             return f"a margin test fails for ω in [{a}, {b}]"
         winding += half(vb * r) - half(va * r)
     zeros = (-winding / arb.pi()).unique_fmpz()

@@ -80,12 +80,12 @@ class Model:
 
 
 def margin_tests(gains: dict, disk: float | None, delay: float | None) -> tuple[list, list]:
-    """θ variants (gains scaled: a channel open, all open, all negated) and the floors' tests,
-    each F or P a combination [(weight, variant)]. Disk α: (None, [(κ, F), ...]) meaning
-    κ_0 |F_0| > Σ κ_i |F_i|: channel j, 2|Δ| > α|Δ - 2Δ_0j| (exact); all at once, two
-    joints, 4|Δ| > 4α|H| + α²|Δ_-1|, H = (Δ + Δ_-1)/2 - 2Δ_0 (sufficient). Delay τ:
-    (τ, [P_0, P_1, ...]) meaning Σ P_k f^k ≠ 0 on the arc f = e^(-jφ), 0 <= φ <= ωτ:
-    channel j, Δ_0j + f (Δ - Δ_0j); all at once Δ_0 + f (Δ - Δ_-1)/2 + f² ((Δ + Δ_-1)/2 - Δ_0)."""
+    """θ variants (gains scaled: a channel open, all open, all negated) and the floors' tests
+    (region, τ, [P_0, P_1, ...]): Σ P_k x^k ≠ 0 on the region, each P a combination
+    [(weight, variant)] of the variants' Δ. Disk α, x = δ over |δ| <= 1: channel j
+    2Δ + αδ(Δ - 2Δ_0j); all at once 4Δ + 4αδ((Δ + Δ_-1)/2 - 2Δ_0) + α²δ²Δ_-1. Delay τ,
+    x = f = e^(-jφ), 0 <= φ <= ωτ: channel j Δ_0j + f(Δ - Δ_0j); all at once
+    Δ_0 + f(Δ - Δ_-1)/2 + f²((Δ + Δ_-1)/2 - Δ_0)."""
     if not disk and not delay:
         return [[]], []
     kp, ki = gains["Kp"], gains["Ki"]
@@ -95,42 +95,47 @@ def margin_tests(gains: dict, disk: float | None, delay: float | None) -> tuple[
         variants += [[[i, 0.0] for i in kp + ki], [[i, -1.0] for i in kp + ki]]
     tests = []
     if disk:
-        tests += [(None, [(2.0, [(1.0, 0)]), (disk, [(1.0, 0), (-2.0, j + 1)])])
+        tests += [("disk", None, [[(2.0, 0)], [(disk, 0), (-2.0 * disk, j + 1)]])
                   for j in range(n)]
         if n == 2:
-            tests.append((None, [(4.0, [(1.0, 0)]), (4 * disk, [(0.5, 0), (0.5, 4), (-2.0, 3)]),
-                                 (disk * disk, [(1.0, 4)])]))
+            tests.append(("disk", None, [[(4.0, 0)], [(2 * disk, 0), (2 * disk, 4),
+                                                      (-8 * disk, 3)], [(disk * disk, 4)]]))
     if delay:
-        tests += [(delay, [[(1.0, j + 1)], [(1.0, 0), (-1.0, j + 1)]]) for j in range(n)]
+        tests += [("arc", delay, [[(1.0, j + 1)], [(1.0, 0), (-1.0, j + 1)]]) for j in range(n)]
         if n == 2:
-            tests.append((delay, [[(1.0, 3)], [(0.5, 0), (-0.5, 4)],
-                                  [(0.5, 0), (0.5, 4), (-1.0, 3)]]))
+            tests.append(("arc", delay, [[(1.0, 3)], [(0.5, 0), (-0.5, 4)],
+                                         [(0.5, 0), (0.5, 4), (-1.0, 3)]]))
     return variants, tests
 
 
-def combos(test: tuple) -> list:
-    """The combinations of variants a test reads."""
-    return [m for _, m in test[1]] if test[0] is None else test[1]
-
-
-def holds(test: tuple, values: list, b: float | None) -> bool:
-    """A test on its combinations' enclosures over a cell with ω <= b (None: ∞)."""
-    if test[0] is None:
-        return bool(sum((k * abs(v) * (1 if i == 0 else -1)
-                         for i, ((k, _), v) in enumerate(zip(test[1], values, strict=True))),
-                        arb(0)) > 0)
+def holds(test: tuple, forms: list, weights: list, b: float | None) -> bool:
+    """A test on its coefficients, first-order forms (:func:`bound`), over a cell with
+    ω <= b (None: ∞). Disk: |P_0| > Σ |P_k|, or (degree two, Schur–Cohn) |P_0| > |P_2| and
+    |P_0|² - |P_2|² > |conj(P_0) P_1 - P_2 conj(P_1)|. Arc: balls of f over sub-arcs."""
+    region, tau, _ = test
+    if region == "disk":
+        q = [bound(v, weights) for v in forms]
+        if abs(q[0]) - sum((abs(v) for v in q[1:]), arb(0)) > 0:
+            return True
+        return len(q) == 3 and abs(q[0]) > abs(q[2]) and abs(q[0]) ** 2 - abs(q[2]) ** 2 - abs(
+            q[0].conjugate() * q[1] - q[2] * q[1].conjugate()) > 0
     top = up(2 * arb.pi())
-    stack = [(0.0, top if b is None else min(top, up(arb(b) * test[0])), 0)]
+    stack = [(0.0, top if b is None else min(top, up(arb(b) * tau)), 0)]
     while stack:  # sub-arcs of f = e^(-jφ), halved at most 10 times
         lo, hi, level = stack.pop()
-        f, value = acb(0, -span(lo, hi)).exp(), acb(0)
-        for p in reversed(values):
-            value = value * f + p
-        if not abs(value) > 0:
+        f, value = acb(0, -span(lo, hi)).exp(), forms[-1]
+        for p in reversed(forms[:-1]):
+            value = [v * f + c for v, c in zip(value, p, strict=True)]
+        if not abs(bound(value, weights)) > 0:
             if level >= 10:
                 return False
             stack += [(lo, (lo + hi) / 2, level + 1), ((lo + hi) / 2, hi, level + 1)]
     return True
+
+
+def bound(form: list, weights: list):
+    """The ball Σ form_i weights_i of a first-order form (terms times their ranges)."""
+    return sum((c * w for c, w in zip(form, weights, strict=True)), acb(0))
 
 
 def up(x) -> float:
@@ -151,6 +156,7 @@ def fixed(rows: list) -> None:
         raise ValueError("the orders vary over a cell")
 
 
-def mix_values(values: list, combination: list):
-    """Σ w values[v] over a combination [(w, v), ...] of the variants' values."""
-    return sum((w * values[v] for w, v in combination), acb(0))
+def mix_forms(forms: list, combination: list) -> list:
+    """Σ w forms[v] over a combination [(w, v), ...] of the variants' first-order forms."""
+    return [sum((w * forms[v][i] for w, v in combination), acb(0))
+            for i in range(len(forms[0]))]
