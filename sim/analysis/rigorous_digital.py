@@ -209,7 +209,8 @@ class DigitalProver(Prover):
     def enclosure(self, t: dict, lo: float, hi: float) -> tuple[list, list, list]:
         """Φ̂ over [lo, hi] x the cell (module docstring) as a first-order form: the terms
         [det M_m, det M_m tr F_1, ..., det M_m (e_2 + R)] of the weights [1, δ_1, ..., 1]
-        (:func:`~.rigorous.bound`); and the cell coordinates' shares of the perturbation."""
+        (:func:`~.rigorous.bound`); and each coordinate's share of the perturbation, the
+        parameter cell's coordinates, then q, a and b (the frequency interval's)."""
         arb, acb = self.arb, self.acb
         w_m = math.sqrt(lo * hi) if lo > 0 else hi / 2
         centre = self._qab(arb(w_m))
@@ -243,7 +244,7 @@ class DigitalProver(Prover):
                 (one * one - sum((v * v for v in r), arb(0))) / 2
 
         shares = [float((abs(traces[v]) + abs(square[v, v] - traces[v] * traces[v]) / 2
-                         + third(entries[v])).upper()) for v in range(len(t["box"]))]
+                         + third(entries[v])).upper()) for v in range(len(Fs))]
         radius = arb(0, up(third(bound)))
         det = M_m.det()
         return ([det, *(det * F.trace() for _, F in Fs), det * (second + acb(radius, radius))],
@@ -294,10 +295,14 @@ class DigitalProver(Prover):
                             "enclosure": rectangle(enclosure)})
                 continue
             mid = math.sqrt(a * b) if a > 0 else b / 10
-            if depth >= OMEGA_DEPTH or not a < mid < b or (shares and max(shares) > 0.5):
+            # halve the parameter cell where one of its coordinates outweighs the frequency
+            # interval (or is large alone), else the interval
+            params, frequency = shares[:len(cell)], sum(shares[len(cell):])
+            if depth >= OMEGA_DEPTH or not a < mid < b or \
+                    (params and max(params) > min(0.5, frequency)):
                 return out, None, {"box": cell, "omega": [a, b], "why": "Φ may vanish",
-                                   "split": max(range(len(shares)), key=shares.__getitem__)
-                                   if shares else None}
+                                   "split": max(range(len(params)), key=params.__getitem__)
+                                   if params else None}
             values[mid] = self.point(t, mid)
             stack += [(mid, b, depth + 1), (a, mid, depth + 1)]
         zeros = (-winding / arb.pi()).unique_fmpz()
