@@ -14,6 +14,7 @@ import pytest
 from fracjoint.derive import layout
 from fracjoint.derive.stability import delta_coefficients, loop_functions
 from fracjoint.sim.analysis.stability import linear_loop, mimo_zeros
+from fracjoint.sim.analysis.uncertainty import make_box
 from fracjoint.sim.cli.main import main
 from fracjoint.sim.core.scenario import load_scenario
 
@@ -348,3 +349,14 @@ def test_the_digital_loop_is_proved_over_a_box_and_the_checker_accepts_it(tmp_pa
     cert = json.loads((tmp_path / "certificate.json").read_text())
     assert cert["domain"] == [[0.1995, 0.2005]] and cert["proved"]
     assert checker.main([str(tmp_path / "certificate.json")]) == 0
+
+
+def test_the_progress_reports_add_up_to_the_whole_domain():
+    scenario = load_scenario(None)
+    box = make_box([f"{FACTOR}=0.19:0.21"], "--box", scenario)
+    prover = rigorous.Prover(scenario, box)
+    prover.span[-1] = [0.0, 0.04]  # the path's first 0.04 s: eight first arcs
+    shares: list[float] = []
+    outcome = rigorous.prove(prover, report=shares.append)
+    assert outcome.proved and len(shares) == outcome.groups >= rigorous.ARCS
+    assert abs(sum(shares) - 1.0) < 1e-12

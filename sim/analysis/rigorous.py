@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -524,9 +525,10 @@ def _high(pr: Prover, c: list, e: list, lead: int, w: float) -> tuple[bool, Any]
     return bool(1 - radius > 0), radius
 
 
-def prove(pr: Prover, depth_limit: int = CELL_DEPTH) -> Outcome:
+def prove(pr: Prover, depth_limit: int = CELL_DEPTH,
+          report: Callable[[float], None] | None = None) -> Outcome:
     """Cover the domain by parameter cells, halving each one that does not resolve (at most
-    ``depth_limit`` times)."""
+    ``depth_limit`` times); ``report`` gets each proved cell's share of the domain."""
     first = [list(s) for s in pr.span]
     todo: list[tuple[list[list[float]], int]] = []
     if len(pr.span) > len(pr.ranges):
@@ -544,6 +546,9 @@ def prove(pr: Prover, depth_limit: int = CELL_DEPTH) -> Outcome:
         if failure is None and z == 0:
             cells += found
             groups += 1
+            if report:
+                report(math.prod((hi - lo) / (s1 - s0) for (lo, hi), (s0, s1)
+                                 in zip(cell, pr.span, strict=True)))
             continue
         if failure is None:  # resolved, but unstable: no halving makes it stable
             return Outcome(False, cells, groups,
@@ -569,11 +574,13 @@ def certificate(pr: Prover, outcome: Outcome, claim: dict) -> dict:
 
 
 def certify(prover: Prover, scenario: Scenario, box: Box | None,
-            pose: np.ndarray | None = None) -> tuple[Outcome, dict]:
+            pose: np.ndarray | None = None,
+            report: Callable[[float], None] | None = None) -> tuple[Outcome, dict]:
     """Run ``prover`` (:class:`Prover`, or the digital loop's
     :class:`~fracjoint.sim.analysis.rigorous_digital.DigitalProver`) over ``box`` x the whole
-    trajectory (or at ``pose``): the outcome and the contents of ``certificate.json``."""
-    outcome = prove(prover)
+    trajectory (or at ``pose``): the outcome and the contents of ``certificate.json``
+    (``report``: as in :func:`prove`)."""
+    outcome = prove(prover, report=report)
     claim = {"statement": f"the {prover.statement()} for every parameter of the "
              "domain and every ω", "scenario": str(scenario.source),
              "box": box.to_json() if box else [],

@@ -36,9 +36,14 @@ def _cmd_certify(args: argparse.Namespace) -> int:
         raise InputError(None, "--delay-margin", "a delay in seconds, > 0", args.delay_margin)
     from ..studies import proof  # python-flint and the prover, after the checks
 
-    summary = proof.prove_design(scenario, box, Path(args.out), pose=pose,
-                                 disk=args.disk_margin, delay=args.delay_margin,
-                                 digital=args.digital)
+    bar = _progress()
+    try:
+        summary = proof.prove_design(scenario, box, Path(args.out), pose=pose,
+                                     disk=args.disk_margin, delay=args.delay_margin,
+                                     digital=args.digital, report=bar and bar.update)
+    finally:
+        if bar:
+            bar.close()
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
@@ -49,6 +54,16 @@ def _cmd_certify(args: argparse.Namespace) -> int:
         for text in summary["floors_not_proved"]:
             print(f"floor {text}: not proved (stability only)", file=sys.stderr)
     return 0 if summary["proved"] else 1
+
+
+def _progress():
+    """On a terminal, a bar of the domain's share proved so far (else None)."""
+    if not sys.stderr.isatty():
+        return None
+    from tqdm import tqdm  # deferred: only a terminal shows a bar
+
+    return tqdm(total=1.0, delay=1.0, leave=False, file=sys.stderr,
+                bar_format="proved {percentage:.1f}% of the domain |{bar}| [{elapsed}]")
 
 
 def add_certify(sub: argparse._SubParsersAction, scenario_options) -> object:

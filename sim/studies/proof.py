@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -60,7 +61,7 @@ def ready(scenario: Scenario, box: Box | None, digital: bool = False) -> None:
 
 def prove_design(scenario: Scenario, box: Box | None, out: Path, pose: np.ndarray | None = None,
                  disk: float | None = None, delay: float | None = None,
-                 digital: bool = False) -> dict:
+                 digital: bool = False, report: Callable[[float], None] | None = None) -> dict:
     """Prove the frozen-pose loop of ``scenario``, continuous over ``box`` x the trajectory
     (or at ``pose``), or ``digital`` at ``pose``, and write ``out/certificate.json``.
 
@@ -79,7 +80,9 @@ def prove_design(scenario: Scenario, box: Box | None, out: Path, pose: np.ndarra
     delay : float, optional
         A delay-margin floor to prove (s).
     digital : bool
-        The loop as the digital controller runs it (one pose, no box).
+        The loop as the digital controller runs it.
+    report : callable, optional
+        Called with each proved parameter cell's share of the domain (progress).
 
     Returns
     -------
@@ -94,7 +97,8 @@ def prove_design(scenario: Scenario, box: Box | None, out: Path, pose: np.ndarra
     start = time.perf_counter()
     kind = rigorous_digital.DigitalProver if digital else rigorous.Prover
     outcome, cert = rigorous.certify(kind(scenario, box, path=pose is None, pose=pose,
-                                          disk=disk, delay=delay), scenario, box, pose)
+                                          disk=disk, delay=delay), scenario, box, pose,
+                                     report)
     seconds = time.perf_counter() - start
     floors = [f"{name} (all channels at once: two joints only)"
               for name, value in (("disk", disk), ("delay_s", delay))
