@@ -28,7 +28,9 @@ r_i the 2-norm of row i of Σ_v |δ_v| |G D_v| after an Osborne diagonal balanci
 similarity: det(I + F) is 1 + e_1 + e_2 plus the principal minors of order >= 3, each at
 most the product of its rows' 2-norms by Hadamard's inequality). Every quantity is a ball
 (python-flint), so the enclosure holds for every point of the cell; the argument increments
-are summed at x_m.
+are summed at x_m. The margin floors' tests (:func:`~.rigorous.margin_checks`) read the
+enclosures of several variants of Φ̂ as first-order forms, det M_m + Σ_v det M_m tr(G D_v) δ_v
++ det M_m (e_2 + R), and combine them before taking their balls.
 """
 
 from __future__ import annotations

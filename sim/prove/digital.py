@@ -13,7 +13,9 @@ det M_m (1 + e_1 + e_2 + R), G = M_m⁻¹ at the cell's centre, F = Σ_v δ_v G 
 derivatives over the cell, e_1 = tr F, e_2 = ((tr F)² - tr F²)/2, and |R| <= Π(1 + r_i) - 1 -
 e_1(r) - e_2(r) with r_i the rows' 2-norms of Σ_v |δ_v| |G D_v| after a diagonal similarity.
 Then each enclosure is inside the stored one and in the half-plane of the value at the
-cell's start, the disk tests hold, the cells cover ω from 0 to π/dt, and the argument
+cell's start, the margin tests hold on the variants' first-order forms
+det M_m + Σ_v det M_m tr(G D_v) δ_v + det M_m (e_2 + R), combined before their balls are
+taken (:func:`.model.holds`), the cells cover ω from 0 to π/dt, and the argument
 increments at x_m count no closed-loop mode with |z| >= 1.
 """
 
