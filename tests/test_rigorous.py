@@ -163,30 +163,6 @@ def test_a_boundary_inside_the_path_is_refused_naming_the_cell(tmp_path):
     assert checker.check(cert)  # the file of a refused proof does not check either
 
 
-@pytest.mark.parametrize("digital", [False, True])
-def test_a_delay_floor_is_proved_below_the_sampled_margin_and_refused_above(digital, tmp_path,
-                                                                            capsys):
-    """The sampled delay margin (phase over crossover frequency, each channel and all at
-    once, :mod:`~fracjoint.sim.analysis.margins`) brackets the proved floor within 5 %."""
-    from fracjoint.sim.analysis.margins import coupled_loop, coupled_margins, worst
-
-    sampled = worst(coupled_margins(coupled_loop(load_scenario(None), np.array([0.4, 1.2]),
-                                                 digital=digital)))["delay_s"]
-    assert 0.019 < sampled < 0.022
-    flags = ["certify", "--rigorous", "--pose", POSE, *(["--digital"] if digital else [])]
-    assert main([*flags, "--delay-margin", f"{0.95 * sampled:.5f}",
-                 "--out", str(tmp_path / "low")]) == 0
-    assert "delay margin" in capsys.readouterr().out
-    path = tmp_path / "low" / "certificate.json"
-    assert checker.main([str(path)]) == 0
-    cert = json.loads(path.read_text())
-    cert["delay"] = 1.5 * sampled  # a claimed floor the cells do not bear
-    assert any("margin test fails" in e for e in checker.check(cert))
-    assert main([*flags, "--delay-margin", f"{1.05 * sampled:.5f}",
-                 "--out", str(tmp_path / "high")]) == 1
-    assert "failing cell" in capsys.readouterr().out
-
-
 def test_without_python_flint_rigorous_exits_3_with_the_install_command(monkeypatch, capsys,
                                                                         tmp_path):
     monkeypatch.setitem(sys.modules, "flint", None)
@@ -302,25 +278,27 @@ def test_a_tampered_digital_file_is_rejected(digital_proved, tmp_path):
 
 
 @pytest.mark.parametrize("digital", [False, True])
-def test_the_disk_floor_is_proved_below_the_sampled_margin_and_refused_above(digital, tmp_path,
-                                                                             capsys):
-    """Within 3 % of the sampled disk margin (all channels at once: the Schur–Cohn test)."""
+@pytest.mark.parametrize("margin, flag, key, below, above, expected",
+                         [("disk", "--disk-margin", "disk", 0.98, 1.02, (0.09, 0.11)),
+                          ("delay_s", "--delay-margin", "delay", 0.95, 1.05, (0.019, 0.022))])
+def test_a_margin_floor_is_proved_below_the_sampled_margin_and_refused_above(
+        digital, margin, flag, key, below, above, expected, tmp_path, capsys):
+    """The sampled coupled margin (each channel and all at once,
+    :mod:`~fracjoint.sim.analysis.margins`) brackets the proved floor."""
     from fracjoint.sim.analysis.margins import coupled_loop, coupled_margins, worst
 
-    scenario = load_scenario(None)
-    sampled = worst(coupled_margins(coupled_loop(scenario, np.array([0.4, 1.2]),
-                                                 digital=digital)))["disk"]
-    assert 0.09 < sampled < 0.11
+    sampled = worst(coupled_margins(coupled_loop(load_scenario(None), np.array([0.4, 1.2]),
+                                                 digital=digital)))[margin]
+    assert expected[0] < sampled < expected[1]
     flags = ["certify", "--rigorous", "--pose", POSE, *(["--digital"] if digital else [])]
-    assert main([*flags, "--disk-margin", f"{sampled * 0.98:.4f}",
-                 "--out", str(tmp_path / "low")]) == 0
+    assert main([*flags, flag, f"{below * sampled:.5f}", "--out", str(tmp_path / "low")]) == 0
+    assert f"{key} margin" in capsys.readouterr().out
     path = tmp_path / "low" / "certificate.json"
     assert checker.main([str(path)]) == 0
     cert = json.loads(path.read_text())
-    cert["disk"] = 1.5 * sampled  # a claimed floor the cells do not bear
+    cert[key] = 1.5 * sampled  # a claimed floor the cells do not bear
     assert any("margin test fails" in e for e in checker.check(cert))
-    assert main([*flags, "--disk-margin", f"{sampled * 1.02:.4f}",
-                 "--out", str(tmp_path / "high")]) == 1
+    assert main([*flags, flag, f"{above * sampled:.5f}", "--out", str(tmp_path / "high")]) == 1
     assert "failing cell" in capsys.readouterr().out
 
 
