@@ -438,8 +438,8 @@ def prove_cell(pr: Prover, cell: list[list[float]]) -> tuple[list[dict], int | N
     tests = [(check, [combine(variants, mix) for mix in check["polynomial"]])
              for check in pr.checks]
 
-    def tail(bound, end: int, w: float, top: bool) -> bool:
-        return bound(pr, c, e, end, w)[0] and all(
+    def tail(limit, end: int, w: float, top: bool) -> bool:
+        return limit(pr, c, e, end, w)[0] and all(
             holds(pr.flint, check, [[v] for v in _tail_values(pr, fs, end, lead, w, top,
                                                               c[lead])],
                   [acb(1)], None if top else w) for check, fs in tests)
