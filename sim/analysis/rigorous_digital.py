@@ -208,11 +208,13 @@ class DigitalProver(Prover):
             q, a, b = self._qab(self.arb.pi() / self.h if w == self.end else self.arb(w))
         return self._matrix(t["mid"], q, a, b).det()
 
-    def enclosure(self, t: dict, lo: float, hi: float) -> tuple[list, list, list]:
+    def enclosure(self, t: dict, lo: float, hi: float,
+                  shares: bool = False) -> tuple[list, list, list]:
         """Φ̂ over [lo, hi] x the cell (module docstring) as a first-order form: the terms
         [det M_m, det M_m tr F_1, ..., det M_m (e_2 + R)] of the weights [1, δ_1, ..., 1]
-        (:func:`~.rigorous.bound`); and each coordinate's share of the perturbation, the
-        parameter cell's coordinates, then q, a and b (the frequency interval's)."""
+        (:func:`~.rigorous.bound`); with ``shares``, each coordinate's share of the
+        perturbation, the parameter cell's coordinates, then q, a and b (the frequency
+        interval's), else an empty list."""
         arb, acb = self.arb, self.acb
         w_m = math.sqrt(lo * hi) if lo > 0 else hi / 2
         centre = self._qab(arb(w_m))
@@ -225,7 +227,8 @@ class DigitalProver(Prover):
                   for c, m, part in zip(cell, centre, "qab", strict=True)]
         size = M_m.nrows()
         Fs = [(delta, G * D) for delta, D in terms]
-        traces = [delta * F.trace() for delta, F in Fs]
+        plain = [F.trace() for _, F in Fs]
+        traces = [delta * trace for (delta, _), trace in zip(Fs, plain, strict=True)]
         # e_2(F) = ((tr F)² - tr F²)/2 exactly, F = Σ_v δ_v F_v; the orders >= 3 by row norms
         square = {(v, w): Fs[v][0] * Fs[w][0] * (Fs[v][1] * Fs[w][1]).trace()
                   for v, w in itertools.combinations_with_replacement(range(len(Fs)), 2)}
@@ -245,12 +248,12 @@ class DigitalProver(Prover):
             return math.prod((1 + v for v in r), start=arb(1)) - 1 - one - \
                 (one * one - sum((v * v for v in r), arb(0))) / 2
 
-        shares = [float((abs(traces[v]) + abs(square[v, v] - traces[v] * traces[v]) / 2
-                         + third(entries[v])).upper()) for v in range(len(Fs))]
+        split = [float((abs(traces[v]) + abs(square[v, v] - traces[v] * traces[v]) / 2
+                        + third(entries[v])).upper()) for v in range(len(Fs))] if shares else []
         radius = arb(0, up(third(bound)))
         det = M_m.det()
-        return ([det, *(det * F.trace() for _, F in Fs), det * (second + acb(radius, radius))],
-                [acb(1), *(delta for delta, _ in Fs), acb(1)], shares)
+        return ([det, *(det * trace for trace in plain), det * (second + acb(radius, radius))],
+                [acb(1), *(delta for delta, _ in Fs), acb(1)], split)
 
     def terms(self, cell: list[list[float]], variant: int = 0) -> dict:
         """The cell's loop at its midpoint and over it (with the slopes), as balls."""
@@ -284,7 +287,8 @@ class DigitalProver(Prover):
         winding, out = arb(0), []
         while stack:
             a, b, depth = stack.pop()
-            form, weights, shares = self.enclosure(t, a, b)
+            # the coordinates' shares steer the parameter cell's halving: none without one
+            form, weights, shares = self.enclosure(t, a, b, shares=bool(cell))
             enclosure = bound(form, weights)
             va = values[a]
             r = acb(float(va.real.mid()), -float(va.imag.mid()))
