@@ -5,11 +5,14 @@ from __future__ import annotations
 import ast
 import copy
 import json
+import math
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from fracjoint.derive import layout
 from fracjoint.derive.stability import delta_coefficients, loop_functions
@@ -21,6 +24,7 @@ from fracjoint.sim.core.scenario import load_scenario
 flint = pytest.importorskip("flint", reason="needs the [prove] extra")
 
 from fracjoint.prove import check as checker  # noqa: E402  (python-flint first)
+from fracjoint.prove.model import cover  # noqa: E402
 from fracjoint.sim.analysis import rigorous  # noqa: E402
 from fracjoint.sim.analysis.balls import evaluate, program  # noqa: E402
 
@@ -336,5 +340,54 @@ def test_the_progress_reports_add_up_to_the_whole_domain():
     prover.span[-1] = [0.0, 0.04]  # the path's first 0.04 s: eight first arcs
     shares: list[float] = []
     outcome = rigorous.prove(prover, report=shares.append)
-    assert outcome.proved and len(shares) == outcome.groups >= rigorous.ARCS
+    mids = [c for c in outcome.cells if c["kind"] == "mid"]
+    assert outcome.proved and len(shares) == len(mids) > outcome.groups >= rigorous.ARCS
     assert abs(sum(shares) - 1.0) < 1e-12
+
+
+def _tiles(boxes: list, region: list) -> bool:
+    """The reference: exact total area and pairwise disjoint interiors, inside the region."""
+    from fractions import Fraction
+
+    def area(b):
+        return math.prod((Fraction(hi) - Fraction(lo) for lo, hi in b), start=Fraction(1))
+
+    inside = all(r[0] <= lo < hi <= r[1] for b in boxes
+                 for (lo, hi), r in zip(b, region, strict=True))
+    apart = all(any(max(x[0], y[0]) >= min(x[1], y[1]) for x, y in zip(a, b, strict=True))
+                for i, a in enumerate(boxes) for b in boxes[i + 1:])
+    return inside and apart and sum(map(area, boxes)) == area(region)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.data())
+def test_the_cover_check_agrees_with_exact_area_and_disjointness(data):
+    """Random guillotine partitions of a rectangle (cuts at halves and thirds), then one
+    change (a box split in two, dropped, doubled, widened or halved): the checker's cover
+    test accepts exactly what the reference accepts."""
+    boxes, todo = [], [[[0.0, 1.0], [0.0, 8.0]]]
+    while todo:
+        b = todo.pop()
+        if len(boxes) + len(todo) > 12 or not data.draw(st.booleans()):
+            boxes.append(b)
+            continue
+        d = data.draw(st.integers(0, 1))
+        lo, hi = b[d]
+        v = data.draw(st.sampled_from([(lo + hi) / 2, lo + (hi - lo) / 3]))
+        todo += [[*b[:d], [lo, v], *b[d + 1:]], [*b[:d], [v, hi], *b[d + 1:]]]
+    region = [[0.0, 1.0], [0.0, 8.0]]
+    assert cover(copy.deepcopy(boxes), region) is None
+    i = data.draw(st.integers(0, len(boxes) - 1))
+    change = data.draw(st.sampled_from(["split", "drop", "double", "widen", "shrink"]))
+    changed = copy.deepcopy(boxes)
+    if change == "split":  # still a tiling
+        (lo, hi), rest = changed.pop(i)
+        changed += [[[lo, (lo + hi) / 2], rest], [[(lo + hi) / 2, hi], rest]]
+    elif change == "drop":
+        changed.pop(i)
+    elif change == "double":
+        changed.append(changed[i])
+    else:  # one edge moved out by a quarter, or the box halved
+        lo, hi = changed[i][1]
+        changed[i][1] = [lo, hi + 0.25] if change == "widen" else [lo, (lo + hi) / 2]
+    assert (cover(copy.deepcopy(changed), region) is None) == _tiles(changed, region)

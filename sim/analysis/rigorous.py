@@ -6,35 +6,39 @@ polynomial Δ(s) Π P_j(s) = Σ_k c_k(θ) s^(e_k), e_k = a_k + b_k λ1 + c_k λ2
 zeros in the open left half-plane). Its coefficients are evaluated with python-flint's
 ``arb`` balls by walking the CasADi algorithm (:mod:`.balls`) over a *parameter cell*: a
 sub-box of the uncertainty box (θ affine in its keys) times an arc of the trajectory (the
-pose q(t) from the two-link inverse kinematics' own CasADi expression). For each parameter
-cell the frequency axis ω ∈ [0, ∞] is covered by
+pose q(t) from the two-link inverse kinematics' own CasADi expression).
 
-- a low tail [0, ω_lo]: |Δ - c_0| <= Σ_(k>0) |c_k| ω_lo^(e_k) < |c_0| (c_0 real);
-- a high tail [ω_hi, ∞): |Δ / (c_L (jω)^(e_L)) - 1| <= Σ_(k≠L) |c_k/c_L| ω_hi^(e_k - e_L) < 1;
-- frequency cells [a, b] in between, each with a ball enclosure of Δ(jω) over the whole
-  cell (second-order Taylor in ω, mean-value term in the parameters) that lies in an open
-  half-plane through 0 (subdivided until it does).
+The proof has two parts (:func:`prove`):
 
-Then Δ has no zero on the axis for any parameter of the cell, the argument's increment over
-each frequency cell is fixed within the half-plane, and the winding is the sum: the number of
-zeros in Re s >= 0 on the principal sheet is Z = e_L/2 - Δarg/π, a ball that must hold one
-integer, the same for the whole cell (Δ ≠ 0 throughout). Parameter cells whose frequency
-cells do not resolve are halved. Every cell goes to ``certificate.json``, which
+- **the count at one point**, the domain's centre x_c (the *spine*): ω ∈ [0, ∞] is covered
+  by a low tail [0, ω_lo] (|Δ - c_0| <= Σ_(k>0) |c_k| ω_lo^(e_k) < |c_0|, c_0 real), a high
+  tail [ω_hi, ∞) (|Δ / (c_L (jω)^(e_L)) - 1| <= Σ_(k≠L) |c_k/c_L| ω_hi^(e_k - e_L) < 1) and
+  frequency cells in between whose enclosures lie in open half-planes through 0; the
+  argument's increments sum to the winding, and the number of zeros in Re s >= 0 on the
+  principal sheet is Z = e_L/2 - Δarg/π, a ball that must hold the integer 0;
+- **zero exclusion everywhere**: the domain x [0, ∞] is cut into cells (parameter cell x
+  frequency interval, halved in whichever coordinate matters most, so the cut is local) on
+  each of which the ball enclosure of Δ (second-order Taylor in ω, mean-value term in the
+  parameters; the tails' bounds at the ends) excludes 0, and so does every margin floor's
+  polynomial (:func:`margin_checks`).
+
+Δ is continuous and nowhere zero on the connected domain x the axis, so the winding, an
+integer multiple of π fixed by the ends, cannot change: Z is the centre's everywhere (the
+zero-exclusion principle). Every cell goes to ``certificate.json``, which
 :mod:`fracjoint.prove.check` re-verifies from the file alone.
 
 Proved: the continuous frozen-pose linearisation, for every parameter of the box and every
 pose on the path (or at one pose), every ω; with disk- and delay-margin floors, the
-perturbed determinants too (:func:`margin_checks`). Not proved: the time-varying nonlinear
-loop (see the robust-design guide, docs/robust.md); the digital loop is
-:mod:`.rigorous_digital`'s.
+perturbed determinants too. Not proved: the time-varying nonlinear loop (see the
+robust-design guide, docs/robust.md); the digital loop is :mod:`.rigorous_digital`'s.
 """
-
 from __future__ import annotations
 
 import itertools
+import json
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import casadi as ca
@@ -58,6 +62,7 @@ OMEGA_DEPTH = 40  # a frequency cell is halved at most this often
 CELL_DEPTH = 16  # a parameter cell is halved at most this often
 ARC_DEPTH = 10  # a delay test's arc of the unit circle is halved at most this often
 ARCS = 8  # first arcs of the trajectory
+MEMO = 64  # parameter cells whose data is kept
 
 
 @dataclass
@@ -65,9 +70,10 @@ class Outcome:
     """The prover's verdict and the cells of its certificate."""
 
     proved: bool
-    cells: list[dict]
-    groups: int  # parameter cells proved
+    cells: list[dict]  # the cover of the domain x ω
+    groups: int  # parameter cells among them
     failure: dict | None = None
+    spine: list[dict] = field(default_factory=list)  # the frequency cells at the centre
 
 
 class Prover:
@@ -131,6 +137,7 @@ class Prover:
                                        "Ki": list(range(k + n, k + 2 * n))}
         self.variants, self.checks = margin_checks(self.gains, disk, delay)
         self.data = [self._data(v) for v in self.variants]
+        self._memo: dict[str, Any] = {}
 
     unstable = "zeros in Re s >= 0"  # what a nonzero winding counts
     second_order = False  # also the program of the slopes' slopes (``curvature``)
@@ -140,8 +147,55 @@ class Prover:
         coefficients, exponents = delta_coefficients(structure)
         return coefficients(theta), exponents
 
-    def prove_cell(self, cell: list[list[float]]) -> tuple[list[dict], int | None, dict | None]:
-        return prove_cell(self, cell)
+    def prepared(self, box: list[list[float]]) -> Any:
+        """The parameter cell's data for its frequency cells, kept for the last few cells
+        (the cover revisits a cell for each of its frequency intervals)."""
+        key = json.dumps(box)
+        if key not in self._memo:
+            if len(self._memo) >= MEMO:
+                self._memo.pop(next(iter(self._memo)))
+            self._memo[key] = self._prepare(box)
+        return self._memo[key]
+
+    def _prepare(self, box: list[list[float]]) -> tuple[list[Terms], list]:
+        """The variants' terms and each margin test's combinations of them."""
+        variants = [self.terms(box, v) for v in range(len(self.variants))]
+        return variants, [(check, [combine(variants, mix) for mix in check["polynomial"]])
+                          for check in self.checks]
+
+    def spine(self, point: list[list[float]]) -> tuple[list[dict], int | None, dict | None]:
+        """The frequency cells at one point, its zero count, or the cell that fails."""
+        return spine(self, point)
+
+    def start(self, box: list[list[float]]) -> tuple[list[dict], list[float]] | None:
+        """A parameter cell's tail cells and the first frequency cells' edges between
+        them, or None where a tail bound fails (of Δ or of a margin test)."""
+        found = _tails(self, box)
+        return None if found is None else found[:2]
+
+    def cell(self, box: list[list[float]], a: float, b: float) -> tuple[dict | None,
+                                                                       int | None, str]:
+        """The cell box x [a, b] if Δ and every margin test exclude 0 there, else None, the
+        coordinate to halve (None: the frequency interval) and why."""
+        variants, tests = self.prepared(box)
+        t = variants[0]
+        enclosure = self.value(t, a, b)
+        if enclosure.contains(0):
+            why = "Δ may vanish"
+        elif not all(holds(self.flint, check, [[self.value(f, a, b)] for f in fs],
+                           [self.acb(1)], b) for check, fs in tests):
+            why = "a margin test fails"
+        else:
+            return {"box": box, "kind": "mid", "omega": [a, b],
+                    "enclosure": rectangle(enclosure)}, None, ""
+        # halve the coordinate whose term alone exceeds |Δ|, or once the frequency interval
+        # is too short to matter, the largest term's
+        share = [math.inf if math.isnan(v) else v for v in self.widening(t, a, b)]
+        size = float(abs(self.value(t, math.sqrt(a * b), math.sqrt(a * b))).mid())
+        i = max(range(len(share)), key=share.__getitem__) if share else None
+        if i is not None and (share[i] > size or (b / a < 1 + 1e-3 and share[i] > 0)):
+            return None, i, why
+        return None, None, why
 
     def statement(self) -> str:
         """What a proof establishes about the loop."""
@@ -422,21 +476,19 @@ def arg_in(arb, z):
     return z.arg().intersection(arb(0).union(half).union(-half))
 
 
-def prove_cell(pr: Prover, cell: list[list[float]]) -> tuple[list[dict], int | None, dict | None]:
-    """Frequency cells of one parameter cell, its zero count, or the first cell that fails
-    (with ``split``: the coordinate whose width matters most there)."""
+def _tails(pr: Prover, box: list[list[float]]) -> tuple[list[dict], list[float], int,
+                                                     int] | None:
+    """The tail cells [0, ω_lo] and [ω_hi, ∞) of a parameter cell (Δ and every margin
+    test bounded there), the first edges between them, the constant and the leading
+    term's index; None where no tail bound holds."""
     arb, acb = pr.arb, pr.acb
-    t = pr.terms(cell)
-    c, e = t.over, t.e
+    variants, tests = pr.prepared(box)
+    c, e = variants[0].over, variants[0].e
     zero = pr.exponents.index([0, 0, 0]) if [0, 0, 0] in pr.exponents else None
-    if zero is None or c[zero].contains(0):
-        return [], None, {"box": cell, "omega": [0.0, 0.0], "why": "Δ(0) may vanish"}
     lead = max(range(len(e)), key=lambda k: float(e[k].mid()))
-    if not all(k == lead or (e[lead] - e[k]) > 0 for k in range(len(e))):
-        return [], None, {"box": cell, "omega": [None, None], "why": "no single leading term"}
-    variants = [t] + [pr.terms(cell, v) for v in range(1, len(pr.variants))]
-    tests = [(check, [combine(variants, mix) for mix in check["polynomial"]])
-             for check in pr.checks]
+    if zero is None or c[zero].contains(0) or not all(
+            k == lead or (e[lead] - e[k]) > 0 for k in range(len(e))):
+        return None
 
     def tail(limit, end: int, w: float, top: bool) -> bool:
         return limit(pr, c, e, end, w)[0] and all(
@@ -447,45 +499,49 @@ def prove_cell(pr: Prover, cell: list[list[float]]) -> tuple[list[dict], int | N
     w_lo = next((10.0**-k for k in range(1, 16) if tail(_low, zero, 10.0**-k, False)), None)
     w_hi = next((10.0**k for k in range(1, 16) if tail(_high, lead, 10.0**k, True)), None)
     if w_lo is None or w_hi is None:
-        return [], None, {"box": cell, "omega": [0.0 if w_lo is None else None] * 2,
+        return None
+    low, high = _low(pr, c, e, zero, w_lo)[1], _high(pr, c, e, lead, w_hi)[1]
+    cells = [{"box": box, "kind": "low", "omega": [0.0, w_lo], "enclosure": rectangle(
+                 acb(c[zero]) + acb(arb(0, up(low)), arb(0, up(low))))},
+             {"box": box, "kind": "high", "omega": [w_hi, None], "enclosure": rectangle(
+                 acb(1 + arb(0, up(high)), arb(0, up(high))))}]
+    return cells, frequency_edges(w_lo, w_hi), zero, lead
+
+
+def spine(pr: Prover, point: list[list[float]]) -> tuple[list[dict], int | None, dict | None]:
+    """The zero count at ``point`` (every coordinate's width zero): its tails and
+    frequency cells whose enclosures lie in half-planes through 0, halved until they do."""
+    arb, acb = pr.arb, pr.acb
+    found = _tails(pr, point)
+    if found is None:
+        return [], None, {"box": point, "omega": [0.0, None],
                           "why": "a tail bound fails (of Δ or of a margin test)"}
-    _, radius = _low(pr, c, e, zero, w_lo)
-    out = [{"box": cell, "kind": "low", "omega": [0.0, w_lo],
-            "enclosure": rectangle(acb(c[zero]) + acb(arb(0, up(radius)), arb(0, up(radius))))}]
-    # Δ ≠ 0 over the whole cell, so its winding is the same at every point of it: sum the
-    # increments at the cell's midpoint, where the balls are tight.
+    (low, high), edges, zero, lead = found
+    t = pr.prepared(point)[0][0]
+    out, w_lo, w_hi = [low], edges[0], edges[-1]
     values = {w_lo: pr.value(t, w_lo, w_lo)}
-    winding = arg_in(arb, values[w_lo] * (1 if c[zero] > 0 else -1))
-    stack = [(a, b, 0) for a, b in itertools.pairwise(frequency_edges(w_lo, w_hi))][::-1]
+    winding = arg_in(arb, values[w_lo] * (1 if t.over[zero] > 0 else -1))
+    stack = [(a, b, 0) for a, b in itertools.pairwise(edges)][::-1]
     while stack:
         a, b, depth = stack.pop()
-        enclosure = pr.value(t, a, b)
-        va = values[a]
+        enclosure, va = pr.value(t, a, b), values[a]
         r = acb(float(va.real.mid()), -float(va.imag.mid()))
-        if (enclosure * r).real > 0 and all(
-                holds(pr.flint, check, [[pr.value(f, a, b)] for f in fs], [acb(1)], b)
-                for check, fs in tests):
+        if (enclosure * r).real > 0:
             vb = values.setdefault(b, pr.value(t, b, b))
             winding += arg_in(arb, vb * r) - arg_in(arb, va * r)
-            out.append({"box": cell, "kind": "mid", "omega": [a, b],
+            out.append({"box": point, "kind": "mid", "omega": [a, b],
                         "enclosure": rectangle(enclosure)})
             continue
         mid = math.sqrt(a * b)
-        share = pr.widening(t, a, b)
-        if depth >= OMEGA_DEPTH or not a < mid < b or \
-                (share and max(share) > abs(va).mid() and b / a < 1 + 1e-3):
-            return out, None, {"box": cell, "omega": [a, b], "why": "Δ may vanish",
-                               "split": max(range(len(share)), key=share.__getitem__)
-                               if share else None}
+        if depth >= OMEGA_DEPTH or not a < mid < b:
+            return out, None, {"box": point, "omega": [a, b], "why": "Δ may vanish"}
         values[mid] = pr.value(t, mid, mid)
         stack += [(mid, b, depth + 1), (a, mid, depth + 1)]
-    _, radius = _high(pr, c, e, lead, w_hi)
-    out.append({"box": cell, "kind": "high", "omega": [w_hi, None],
-                "enclosure": rectangle(acb(1 + arb(0, up(radius)), arb(0, up(radius))))})
+    out.append(high)
     winding -= arg_in(arb, values[w_hi] / (t.mid[lead] * t.spin[lead]))
-    zeros = (e[lead] / 2 - winding / arb.pi()).unique_fmpz()
+    zeros = (t.e[lead] / 2 - winding / arb.pi()).unique_fmpz()
     if zeros is None:
-        return out, None, {"box": cell, "omega": [0.0, None], "why": "winding undetermined"}
+        return out, None, {"box": point, "omega": [0.0, None], "why": "winding undetermined"}
     return out, int(zeros), None
 
 
@@ -527,50 +583,66 @@ def _high(pr: Prover, c: list, e: list, lead: int, w: float) -> tuple[bool, Any]
 
 def prove(pr: Prover, depth_limit: int = CELL_DEPTH,
           report: Callable[[float], None] | None = None) -> Outcome:
-    """Cover the domain by parameter cells, halving each one that does not resolve (at most
-    ``depth_limit`` times); ``report`` gets each proved cell's share of the domain."""
+    """The zero count at the domain's centre, then the cover of the domain x ω by cells
+    that exclude 0 (module docstring), halving each undecided cell in ω (at most
+    :data:`OMEGA_DEPTH` times) or in a coordinate (at most ``depth_limit`` times);
+    ``report`` gets each proved cell's share of the domain."""
+    point = [[(lo + hi) / 2] * 2 for lo, hi in pr.span]
+    spine, zeros, failure = pr.spine(point)
+    if failure is None and zeros:
+        failure = {"box": point, "omega": [0.0, None], "why": f"{zeros} {pr.unstable}"}
+    if failure is not None:
+        return Outcome(False, [], 0, failure, spine)
     first = [list(s) for s in pr.span]
-    todo: list[tuple[list[list[float]], int]] = []
-    if len(pr.span) > len(pr.ranges):
-        t0, t1 = first[-1]
-        arcs = np.linspace(t0, t1, ARCS + 1)
-        todo = [([*first[:-1], [float(a), float(b)]], 0)
-                for a, b in itertools.pairwise(arcs)][::-1]  # popped from the path's start
-    else:
-        todo = [(first, 0)]
+    boxes = [first]
+    if len(pr.span) > len(pr.ranges):  # the path from its start, in arcs
+        arcs = np.linspace(*first[-1], ARCS + 1)
+        boxes = [[*first[:-1], [float(a), float(b)]] for a, b in itertools.pairwise(arcs)]
+    # (parameter cell, frequency interval or None: its first ones, its halvings in the
+    # coordinates and in ω, its share of the domain)
+    todo: list[tuple[list, list | None, int, int, float]] = [
+        (box, None, 0, 0, 1 / len(boxes)) for box in reversed(boxes)]
     cells: list[dict] = []
-    groups = 0
     while todo:
-        cell, depth = todo.pop()
-        found, z, failure = pr.prove_cell(cell)
-        if failure is None and z == 0:
-            cells += found
-            groups += 1
-            if report:
-                report(math.prod((hi - lo) / (s1 - s0) for (lo, hi), (s0, s1)
-                                 in zip(cell, pr.span, strict=True)))
-            continue
-        if failure is None:  # resolved, but unstable: no halving makes it stable
-            return Outcome(False, cells, groups,
-                           {"box": cell, "omega": [0.0, None], "why": f"{z} {pr.unstable}"})
-        if depth >= depth_limit or not cell:
-            failure.pop("split", None)
-            return Outcome(False, cells, groups, failure)
-        i = failure.pop("split", None)
-        if i is None:  # not a frequency cell: halve the relatively widest coordinate
-            i = max(range(len(cell)), key=lambda k: (cell[k][1] - cell[k][0])
+        box, omega, depth, level, share = todo.pop()
+        if omega is None:
+            found = pr.start(box)
+            if found is not None:
+                tails, edges = found
+                cells += tails
+                parts = list(itertools.pairwise(edges))
+                todo += [(box, list(w), depth, 0, share / len(parts)) for w in parts[::-1]]
+                continue
+            i, why = None, "a tail bound fails (of Δ or of a margin test)"
+        else:
+            cell, i, why = pr.cell(box, *omega)
+            if cell is not None:
+                cells.append(cell)
+                if report:
+                    report(share)
+                continue
+            a, b = omega
+            mid = math.sqrt(a * b) if a > 0 else b / 10
+            if i is None and level < OMEGA_DEPTH and a < mid < b:
+                todo += [(box, [mid, b], depth, level + 1, share / 2),
+                         (box, [a, mid], depth, level + 1, share / 2)]
+                continue
+        failure = {"box": box, "omega": omega or [0.0, None], "why": why}
+        if depth >= depth_limit or not box or (omega is not None and i is None):
+            return Outcome(False, cells, 0, failure, spine)
+        if i is None:  # the relatively widest coordinate
+            i = max(range(len(box)), key=lambda k: (box[k][1] - box[k][0])
                     / (pr.span[k][1] - pr.span[k][0]))
-        lo, hi = cell[i]
-        mid = (lo + hi) / 2
-        for part in ([mid, hi], [lo, mid]):
-            todo.append(([*cell[:i], part, *cell[i + 1:]], depth + 1))
-    return Outcome(True, cells, groups)
+        lo, hi = box[i]
+        for part in ([(lo + hi) / 2, hi], [lo, (lo + hi) / 2]):
+            todo.append(([*box[:i], part, *box[i + 1:]], omega, depth + 1, level, share / 2))
+    return Outcome(True, cells, len({json.dumps(c["box"]) for c in cells}), None, spine)
 
 
 def certificate(pr: Prover, outcome: Outcome, claim: dict) -> dict:
     """The file :mod:`fracjoint.prove.check` reads: the header, the claim and the cells."""
     return {**pr.header(), "claim": claim, "proved": outcome.proved,
-            "failure": outcome.failure, "cells": outcome.cells}
+            "failure": outcome.failure, "spine": outcome.spine, "cells": outcome.cells}
 
 
 def certify(prover: Prover, scenario: Scenario, box: Box | None,

@@ -27,10 +27,12 @@ exponential, and over q, a, b with δ their range over W less the centre), and
 r_i the 2-norm of row i of Σ_v |δ_v| |G D_v| after an Osborne diagonal balancing (a
 similarity: det(I + F) is 1 + e_1 + e_2 plus the principal minors of order >= 3, each at
 most the product of its rows' 2-norms by Hadamard's inequality). Every quantity is a ball
-(python-flint), so the enclosure holds for every point of the cell; the argument increments
-are summed at x_m. The margin floors' tests (:func:`~.rigorous.margin_checks`) read the
-enclosures of several variants of Φ̂ as first-order forms, det M_m + Σ_v det M_m tr(G D_v) δ_v
-+ det M_m (e_2 + R), and combine them before taking their balls.
+(python-flint), so the enclosure holds for every point of the cell. As in :mod:`.rigorous`,
+the count is taken at the domain's centre (cells in half-planes through 0, their argument
+increments summed) and every other cell need only exclude 0. The margin floors' tests
+(:func:`~.rigorous.margin_checks`) read the enclosures of several variants of Φ̂ as
+first-order forms, det M_m + Σ_v det M_m tr(G D_v) δ_v + det M_m (e_2 + R), and combine
+them before taking their balls.
 """
 
 from __future__ import annotations
@@ -275,47 +277,67 @@ class DigitalProver(Prover):
                 "over": self._loop(parts[:-2], [row[:-2] for row in rows]),
                 "box": box, "x_mid": mid}
 
-    def prove_cell(self, cell: list[list[float]]) -> tuple[list[dict], int | None, dict | None]:
-        """Frequency cells of one parameter cell from ω = 0 to π/h, its count of unstable
-        modes, or the first cell that fails (with ``split``: the coordinate to halve)."""
+    def _prepare(self, box: list[list[float]]) -> list[dict]:
+        return [self.terms(box, v) for v in range(len(self.variants))]
+
+    def start(self, box: list[list[float]]) -> tuple[list[dict], list[float]]:
+        """No tails: the contour ends at π/h."""
+        return [], [0.0, *frequency_edges(W_FIRST, self.end)]
+
+    def spine(self, point: list[list[float]]) -> tuple[list[dict], int | None, dict | None]:
+        """Frequency cells at one point from ω = 0 to π/h whose enclosures lie in
+        half-planes through 0, halved until they do, and its count of unstable modes."""
         arb, acb = self.arb, self.acb
-        variants = [self.terms(cell, v) for v in range(len(self.variants))]
-        t = variants[0]
-        edges = [0.0, *frequency_edges(W_FIRST, self.end)]
+        t = self.prepared(point)[0]
+        edges = self.start(point)[1]
         stack = [(a, b, 0) for a, b in itertools.pairwise(edges)][::-1]
         values = {0.0: self.point(t, 0.0)}
         winding, out = arb(0), []
         while stack:
             a, b, depth = stack.pop()
-            # the coordinates' shares steer the parameter cell's halving: none without one
-            form, weights, shares = self.enclosure(t, a, b, shares=bool(cell))
-            enclosure = bound(form, weights)
-            va = values[a]
+            enclosure, va = bound(*self.enclosure(t, a, b)[:2]), values[a]
             r = acb(float(va.real.mid()), -float(va.imag.mid()))
-            known = {0: form}  # the variants' forms, shared by the tests
-            if (enclosure * r).real > 0 and all(
-                    self._holds(variants, check, a, b, known, weights) for check in self.checks):
+            if (enclosure * r).real > 0:
                 vb = values.setdefault(b, self.point(t, b))
                 winding += arg_in(arb, vb * r) - arg_in(arb, va * r)
-                out.append({"box": cell, "kind": "mid", "omega": [a, b],
+                out.append({"box": point, "kind": "mid", "omega": [a, b],
                             "enclosure": rectangle(enclosure)})
                 continue
             mid = math.sqrt(a * b) if a > 0 else b / 10
-            # halve the parameter cell where one of its coordinates outweighs the frequency
-            # interval (or is large alone), else the interval
-            params, frequency = shares[:len(cell)], sum(shares[len(cell):])
-            if depth >= OMEGA_DEPTH or not a < mid < b or \
-                    (params and max(params) > min(0.5, frequency)):
-                return out, None, {"box": cell, "omega": [a, b], "why": "Φ may vanish",
-                                   "split": max(range(len(params)), key=params.__getitem__)
-                                   if params else None}
+            if depth >= OMEGA_DEPTH or not a < mid < b:
+                return out, None, {"box": point, "omega": [a, b], "why": "Φ may vanish"}
             values[mid] = self.point(t, mid)
             stack += [(mid, b, depth + 1), (a, mid, depth + 1)]
         zeros = (-winding / arb.pi()).unique_fmpz()
         if zeros is None:
-            return out, None, {"box": cell, "omega": [0.0, self.end], "why": "winding "
-                               "undetermined"}
+            return out, None, {"box": point, "omega": [0.0, self.end],
+                               "why": "winding undetermined"}
         return out, int(zeros), None
+
+    def cell(self, box: list[list[float]], a: float, b: float) -> tuple[dict | None,
+                                                                       int | None, str]:
+        """The cell box x [a, b] if Φ̂ and every margin test exclude 0 there, else None, the
+        coordinate to halve (None: the frequency interval) and why."""
+        variants = self.prepared(box)
+        wide = any(hi > lo for lo, hi in box)
+        form, weights, shares = self.enclosure(variants[0], a, b, shares=wide)
+        enclosure = bound(form, weights)
+        known = {0: form}  # the variants' forms, shared by the tests
+        if enclosure.contains(0):
+            why = "Φ may vanish"
+        elif not all(self._holds(variants, check, a, b, known, weights)
+                     for check in self.checks):
+            why = "a margin test fails"
+        else:
+            return {"box": box, "kind": "mid", "omega": [a, b],
+                    "enclosure": rectangle(enclosure)}, None, ""
+        # halve the coordinate that outweighs the frequency interval (or is large alone;
+        # a share that is not a number, as where the pose has no ball, is large)
+        params = [math.inf if math.isnan(v) else v for v in shares[:len(box)]]
+        frequency = sum(shares[len(box):])
+        if params and max(params) > min(0.5, frequency):
+            return None, max(range(len(params)), key=params.__getitem__), why
+        return None, None, why
 
     def _holds(self, variants: list, check: dict, a: float, b: float, forms: dict,
                weights: list) -> bool:

@@ -3,27 +3,28 @@
 ``python -m fracjoint.prove.check DIR/certificate.json`` exits 0 only if everything holds
 (continuous loops here, digital loops in :mod:`.digital`, shared parts in :mod:`.model`):
 
-1. the parameter cells cover the domain with no gap (inside it, interiors disjoint, exact
-   total volume) and each cell's frequency cells cover [0, ∞] in order;
+1. the cells tile the domain x [0, ∞] (digital: x [0, π/dt]): cut where no cell straddles,
+   recursively, down to single cells;
 2. every cell's ball enclosure of Δ Π P_j (recomputed with python-flint from the file's
-   programs, exponents and θ) lies in the stored one and in an open half-plane through 0
-   (tails: the low- and high-frequency bounds);
-3. per parameter cell, the summed argument increments give exactly zero zeros in Re s >= 0.
-It imports nothing of fracjoint but this package: only the file format is shared.
+   programs, exponents and θ; the tails: the low- and high-frequency bounds) lies in the
+   stored one and excludes 0, and so does every margin test's polynomial;
+3. at the spine, one point of the domain, the frequency cells tile [0, ∞], lie in open
+   half-planes through 0, and their argument increments give no zero in Re s >= 0.
+
+Δ is nowhere zero on the connected domain x the axis, so the count is the spine's
+everywhere. It imports nothing of fracjoint but this package: only the file format is shared.
 """
 
 from __future__ import annotations
 
-import itertools
 import json
 import math
 import sys
-from fractions import Fraction
 
 from flint import acb, arb, ctx
 
 from . import digital
-from .model import Model, centred, fixed, half, holds, inside, run, span, up
+from .model import Model, bound, centred, cover, fixed, half, holds, inside, mix, run, span, up
 
 
 def terms(model: Model, box: list, variant: int = 0) -> dict:
@@ -42,140 +43,134 @@ def terms(model: Model, box: list, variant: int = 0) -> dict:
             "spin": [acb(ek / 2).exp_pi_i() for ek in e], "box": balls, "x_mid": mid}
 
 
-def mix(terms: list[dict], combination: list) -> dict:
-    """A linear combination of variants' terms."""
-    out = dict(terms[combination[0][1]])
-    for key in ("mid", "over"):
-        out[key] = [sum(w * terms[v][key][k] for w, v in combination)
-                    for k in range(len(out[key]))]
-    out["rows"] = [[sum(w * terms[v]["rows"][i][k] for w, v in combination)
-                    for k in range(len(row))] for i, row in enumerate(out["rows"])]
-    return out
+def at(t: dict, w: float):
+    """Δ Π P_j at the cell's midpoint and ω = w."""
+    return sum((c * s * arb(w) ** x for c, s, x in zip(t["mid"], t["spin"], t["e"],
+                                                         strict=True)), acb(0))
 
 
-def tails(fs: list, end: int, lead: int, w: float, scale) -> list:
-    """Enclosures of the combinations on [0, w] (end = the constant term, scale None) or
-    over c_L (jω)^e_L on [w, ∞) (end = lead, scale = c_L): g_end ± Σ |g_k| w^(e_k - e_end)."""
-    out = []
-    for f in fs:
-        c, e = f["over"], f["e"]
-        base = e[lead] if scale is not None else 0
-        r = up(sum((abs(c[k]) * arb(w) ** (e[k] - base) for k in range(len(c)) if k != end),
-                   arb(0)) / (1 if scale is None else abs(scale)))
-        out.append(acb(c[end] if scale is None else c[end] / scale) + acb(arb(0, r), arb(0, r)))
-    return out
-
-
-def value(t: dict, lo: float, hi: float):
-    """Δ Π P_j at the midpoint (lo = hi), or over [lo, hi] x the cell: second-order Taylor
-    in ω about √(lo hi) at the midpoint, plus the mean-value term of the parameters."""
+def form(t: dict, lo: float, hi: float) -> tuple[list, list]:
+    """Δ Π P_j over [lo, hi] x the cell as a first-order form: second-order Taylor in ω
+    about m = √(lo hi) at the midpoint, plus the parameters' mean-value terms; the terms
+    [Δ(m), Δ'(m), Δ''(W), ∂_i Δ(W, X)...] of the weights [1, d, d²/2, x_i - m_i...]."""
     c, spin, e = t["mid"], t["spin"], t["e"]
-    if lo == hi:
-        return sum((ck * s * arb(lo) ** x for ck, s, x in zip(c, spin, e, strict=True)),
-                   acb(0))
     m, w = math.sqrt(lo * hi), span(lo, hi)
-    d, p = w - m, [w ** x for x in e]
+    p = [w ** x for x in e]
     slope = sum((ck * s * x * arb(m) ** (x - 1) for ck, s, x in zip(c, spin, e, strict=True)),
                 acb(0))
     bend = sum((ck * s * x * (x - 1) * q / (w * w) for ck, s, x, q in zip(c, spin, e, p,
                                                                          strict=True)), acb(0))
-    total = value(t, m, m) + d * slope + d * d / 2 * bend
-    for row, x, xm in zip(t["rows"], t["box"], t["x_mid"], strict=True):
-        total += (x - xm) * sum((j * s * q for j, s, q in zip(row, spin, p, strict=True)),
-                                acb(0))
-    return total
+    rows = [sum((j * s * q for j, s, q in zip(row, spin, p, strict=True)), acb(0))
+            for row in t["rows"]]
+    return [at(t, m), slope, bend, *rows], [acb(1), acb(w - m), acb((w - m) ** 2 / 2),
+                                           *(acb(x - xm) for x, xm in zip(t["box"], t["x_mid"],
+                                                                         strict=True))]
 
 
-def check_group(model: Model, box: list, cells: list) -> str | None:
-    """The frequency cells of one parameter cell; None when every test holds."""
-    cells = sorted(cells, key=lambda c: c["omega"][0])
-    kinds = [c["kind"] for c in cells]
-    if kinds[0] != "low" or kinds[-1] != "high" or set(kinds[1:-1]) - {"mid"}:
-        return "the frequency cells are not low, mid..., high"
-    if cells[0]["omega"][0] != 0.0 or cells[-1]["omega"][1] is not None:
-        return "the frequency cells do not reach 0 and infinity"
-    for a, b in itertools.pairwise(cells):
-        if a["omega"][1] != b["omega"][0] or not a["omega"][0] < a["omega"][1]:
-            return f"gap or overlap in ω at {a['omega'][1]}"
-    t = terms(model, box)
-    c, e = t["over"], t["e"]
-    ex = [list(x) for x in model.c["exponents"]]
-    zero, lead = ex.index([0, 0, 0]), max(range(len(e)), key=lambda k: float(e[k].mid()))
+def combine(variants: list, combination: list) -> dict:
+    """A linear combination of variants' terms (their coefficients: the ω-dependent factors
+    stay shared)."""
+    out = dict(variants[0], mid=mix([v["mid"] for v in variants], combination),
+               over=mix([v["over"] for v in variants], combination))
+    out["rows"] = [mix([v["rows"][i] for v in variants], combination)
+                   for i in range(len(out["rows"]))]
+    return out
+
+
+def ends(model: Model, t: dict) -> tuple[int, int]:
+    """The constant and the leading term's indices."""
+    zero = [list(x) for x in model.c["exponents"]].index([0, 0, 0])
+    return zero, max(range(len(t["e"])), key=lambda k: float(t["e"][k].mid()))
+
+
+def spread(c: list, e: list, end: int, w: float, scale) -> acb:
+    """±Σ_(k≠end) |c_k/scale| w^(e_k - e_end), the rest of a combination c beside its term
+    ``end``: on [0, w] (end the constant, scale 1), on [w, ∞) over c_L (jω)^e_L (end the
+    leading term, scale c_L)."""
+    r = up(sum((abs(c[k]) * arb(w) ** (e[k] - e[end]) for k in range(len(c)) if k != end),
+               arb(0)) / abs(scale))
+    return acb(arb(0, r), arb(0, r))
+
+
+def test(model: Model, variants: list, cell: dict, margins: bool = True) -> str | None:
+    """One cell: its enclosure inside the stored one and free of 0, and (``margins``)
+    every margin test."""
+    (a, b), kind, t = cell["omega"], cell["kind"], variants[0]
+    zero, lead = ends(model, t)
+    c, e, tests = t["over"], t["e"], model.tests if margins else []
+    if kind == "mid" and 0 < a < b:
+        weights, value = model.one, bound(*form(t, a, b))
+        polys = [[[bound(*form(combine(variants, m), a, b))] for m in x[2]] for x in tests]
+    elif (kind == "low" and a == 0 < b < 1 and all(x > 0 for x in e[:zero] + e[zero + 1:])) \
+            or (kind == "high" and b is None and a > 1 and all(
+                e[lead] - x > 0 for x in e[:lead] + e[lead + 1:])):
+        end, w, scale = (zero, b, 1) if kind == "low" else (lead, a, c[lead])
+        weights, value = model.one, (c[zero] if kind == "low" else 1) + spread(c, e, end, w,
+                                                                             scale)
+        gs = [[combine(variants, m)["over"] for m in x[2]] for x in tests]
+        polys = [[[g[end] / scale + spread(g, e, end, w, scale)] for g in p] for p in gs]
+    else:
+        return f"a {kind} cell cannot span ω in [{a}, {b}]"
+    if not inside(value, cell["enclosure"]):
+        return f"the stored enclosure of ω in [{a}, {b}] is too small"
+    if value.contains(0):
+        return f"Δ may vanish for ω in [{a}, {b}]"
+    if not all(holds(x, p, weights, b) for x, p in zip(tests, polys, strict=True)):
+        return f"a margin test fails for ω in [{a}, {b}]"
+    return None
+
+
+def count(model: Model, cells: list) -> str | None:
+    """The spine's zeros in Re s >= 0: e_L/2 - Δarg/π, the increments summed over cells
+    that each lie in an open half-plane through 0."""
+    t = terms(model, cells[0]["box"])
+    zero, lead = ends(model, t)
     w_lo, w_hi = cells[0]["omega"][1], cells[-1]["omega"][0]
-    if not (w_lo < 1 < w_hi):
-        return "tails must end below and start above ω = 1"
-    low = sum((abs(c[k]) * arb(w_lo) ** e[k] for k in range(len(c)) if k != zero), arb(0))
-    if not (all(e[k] > 0 for k in range(len(e)) if k != zero) and abs(c[zero]) - low > 0):
-        return f"the low-frequency bound fails below {w_lo}"
-    high = sum((abs(c[k] / c[lead]) * arb(w_hi) ** (e[k] - e[lead])
-                for k in range(len(c)) if k != lead), arb(0))
-    if not (all(e[lead] - e[k] > 0 for k in range(len(e)) if k != lead) and 1 - high > 0):
-        return f"the high-frequency bound fails above {w_hi}"
-    r_lo, r_hi = arb(0, up(low)), arb(0, up(high))
-    if not inside(acb(c[zero]) + acb(r_lo, r_lo), cells[0]["enclosure"]):
-        return f"the stored enclosure of ω in [0, {w_lo}] is too small"
-    if not inside(acb(1 + r_hi, r_hi), cells[-1]["enclosure"]):
-        return f"the stored enclosure of ω >= {w_hi} is too small"
-    variants = [t] + [terms(model, box, v) for v in range(1, len(model.variants))]
-    tests = [(x, [mix(variants, m) for m in x[2]]) for x in model.tests]
-    one = [acb(1)]
-    if not all(holds(x, [[v] for v in tails(fs, zero, lead, w_lo, None)], one, w_lo) and
-               holds(x, [[v] for v in tails(fs, lead, lead, w_hi, c[lead])], one, None)
-               for x, fs in tests):
-        return "a margin test fails in a tail"
-    point = {}
-
-    def at(w):
-        return point[w] if w in point else point.setdefault(w, value(t, w, w))
-
-    winding = half(at(w_lo) * (1 if c[zero] > 0 else -1))
+    why = next(filter(None, (test(model, [t], cell, False) for cell in cells)), None)
+    if why:
+        return why
+    winding = half(at(t, w_lo) * (1 if t["over"][zero] > 0 else -1))
     for cell in cells[1:-1]:
         a, b = cell["omega"]
-        enclosure = value(t, a, b)
-        if not inside(enclosure, cell["enclosure"]):
-            return f"the stored enclosure of ω in [{a}, {b}] is too small"
-        r = acb(float(at(a).real.mid()), -float(at(a).imag.mid()))
-        if not (enclosure * r).real > 0:
+        r = acb(float(at(t, a).real.mid()), -float(at(t, a).imag.mid()))
+        if not (bound(*form(t, a, b)) * r).real > 0:
             return f"the enclosure of ω in [{a}, {b}] is in no half-plane"
-        if not all(holds(x, [[value(f, a, b)] for f in fs], one, b) for x, fs in tests):
-            return f"a margin test fails for ω in [{a}, {b}]"
-        winding += half(at(b) * r) - half(at(a) * r)
-    winding -= half(at(w_hi) / (t["mid"][lead] * t["spin"][lead]))
-    zeros = (e[lead] / 2 - winding / arb.pi()).unique_fmpz()
+        winding += half(at(t, b) * r) - half(at(t, a) * r)
+    winding -= half(at(t, w_hi) / (t["mid"][lead] * t["spin"][lead]))
+    zeros = (t["e"][lead] / 2 - winding / arb.pi()).unique_fmpz()
     return None if zeros == 0 else f"zeros in Re s >= 0: {zeros}"
 
 
 def check(cert: dict) -> list[str]:
-    """Every failure of a certificate (empty: it holds); digital loops: :mod:`.digital`."""
-    group = check_group
-    if cert.get("format") == "fracjoint-rigorous-digital-1":
-        group = digital.check_group
-    elif cert.get("format") != "fracjoint-rigorous-1":
+    """Every failure of a certificate (empty: it holds)."""
+    kinds = {"fracjoint-rigorous-1": (sys.modules[__name__], None),
+             "fracjoint-rigorous-digital-1": (digital, cert.get("end"))}
+    if cert.get("format") not in kinds:
         return ["not a fracjoint-rigorous-1 or -digital-1 certificate"]
+    kind, top = kinds[cert["format"]]
     ctx.prec = cert["precision"]
-    domain, groups = cert["domain"], {}
-    if [d for d in domain[:len(cert["ranges"])]] != [[r["lo"], r["hi"]] for r in cert["ranges"]]:
+    domain, spine, model = cert["domain"], cert["spine"], Model(cert)
+    if domain[:len(cert["ranges"])] != [[r["lo"], r["hi"]] for r in cert["ranges"]]:
         return ["the domain does not match the ranges of the parameter map"]
+    point = spine[0]["box"] if spine else None
+    if point is None or len(point) != len(domain) or any(
+            c["box"] != point for c in spine) or not all(
+            d[0] <= lo == hi <= d[1] for (lo, hi), d in zip(point, domain, strict=True)):
+        return ["the spine is not one point of the domain"]
+    why = cover([[*c["box"], c["omega"]] for c in cert["cells"]], [*domain, [0.0, top]])
+    errors = [f"the cells: {why}"] if why else []
+    spine = sorted(spine, key=lambda c: c["omega"][0])
+    why = cover([[c["omega"]] for c in spine], [[0.0, top]]) or kind.count(model, spine)
+    errors += [f"the spine: {why}"] if why else []
+    groups: dict[str, list] = {}
     for cell in cert["cells"]:
         groups.setdefault(json.dumps(cell["box"]), []).append(cell)
-    boxes = [json.loads(k) for k in groups]
-    errors = []
-    for box in boxes:
-        if len(box) != len(domain) or any(not (d[0] <= lo < hi <= d[1])
-                                          for (lo, hi), d in zip(box, domain, strict=True)):
-            errors.append(f"cell {box} is not inside the domain {domain}")
-    total = sum((math.prod((Fraction(hi) - Fraction(lo) for lo, hi in b), start=Fraction(1))
-                 for b in boxes), Fraction(0))
-    if total != math.prod((Fraction(hi) - Fraction(lo) for lo, hi in domain),
-                          start=Fraction(1)):
-        errors.append("the parameter cells do not cover the domain (a gap or an overlap)")
-    for i, a in enumerate(boxes):
-        for b in boxes[i + 1:]:
-            if all(max(x[0], y[0]) < min(x[1], y[1]) for x, y in zip(a, b, strict=True)):
-                errors.append(f"cells {a} and {b} overlap")
-    model = Model(cert)
-    whys = ((box, group(model, box, groups[key])) for box, key in zip(boxes, groups, strict=True))
-    return errors + [f"cell {box}: {why}" for box, why in whys if why]
+    for cells in groups.values():
+        box = cells[0]["box"]
+        variants = [kind.terms(model, box, v) for v in range(len(model.variants))]
+        errors += [f"cell {box}: {why}" for why in (kind.test(model, variants, c) for c in cells)
+                   if why]
+    return errors
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -193,9 +188,8 @@ def main(argv: list[str] | None = None) -> int:
         print(text, file=sys.stderr)
     if not errors:
         print(f"certificate holds: disk-margin floor {cert['disk'] or 'none'}, delay-margin "
-              f"floor {cert['delay'] or 'none'}, "
-              f"{len(cert['cells'])} cells in {len({json.dumps(c['box']) for c in cert['cells']})}"
-              " parameter cells")
+              f"floor {cert['delay'] or 'none'}, {len(cert['cells'])} cells in "
+              f"{len({json.dumps(c['box']) for c in cert['cells']})} parameter cells")
     return 0 if not errors else 1
 
 

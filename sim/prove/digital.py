@@ -26,7 +26,7 @@ import math
 
 from flint import acb, acb_mat, arb, arb_mat
 
-from .model import bound, centred, fixed, half, holds, inside, mix_forms, run, span, up
+from .model import bound, centred, fixed, half, holds, inside, mix, run, span, up
 
 
 def loop(cert: dict, parts: list, slopes: list) -> dict:
@@ -164,37 +164,38 @@ def terms(model, box: list, variant: int) -> dict:
             "x_mid": mid}
 
 
-def check_group(model, box: list, cells: list) -> str | None:
-    """The frequency cells of one parameter cell; None when every test holds."""
+def test(model, variants: list, cell: dict, margins: bool = True) -> str | None:
+    """One cell: its enclosure inside the stored one and free of 0, and (``margins``)
+    every margin test on the variants' first-order forms."""
+    (a, b), tests = cell["omega"], model.tests if margins else []
+    if not (cell["kind"] == "mid" and 0 <= a < b):
+        return f"a {cell['kind']} cell cannot span ω in [{a}, {b}]"
+    form, weights = enclosure(model.c, variants[0], a, b)
+    value = bound(form, weights)
+    if not inside(value, cell["enclosure"]):
+        return f"the stored enclosure of ω in [{a}, {b}] is too small"
+    if value.contains(0):
+        return f"Φ may vanish for ω in [{a}, {b}]"
+    forms = [form] + [enclosure(model.c, x, a, b)[0] for x in variants[1:]] if tests else []
+    if not all(holds(x, [mix(forms, m) for m in x[2]], weights, b) for x in tests):
+        return f"a margin test fails for ω in [{a}, {b}]"
+    return None
+
+
+def count(model, cells: list) -> str | None:
+    """The spine's closed-loop modes with |z| >= 1: -Δarg Φ̂/π from ω = 0 to π/dt, the
+    increments summed over cells that each lie in an open half-plane through 0."""
     cert = model.c
     end = arb.pi() / arb(cert["dt"])
-    cells = sorted(cells, key=lambda c: c["omega"][0])
-    if any(c["kind"] != "mid" for c in cells) or cells[0]["omega"][0] != 0.0 \
-            or not arb(cells[-1]["omega"][1]) >= end:
-        return "the frequency cells do not run from 0 to π/dt"
-    for a, b in itertools.pairwise(cells):
-        if a["omega"][1] != b["omega"][0]:
-            return f"gap or overlap in ω at {a['omega'][1]}"
-    variants = [terms(model, box, v) for v in range(len(model.variants))]
-    t, winding = variants[0], arb(0)
+    if not arb(cert["end"]) >= end:
+        return "the frequency cells end before π/dt"
+    t, winding = terms(model, cells[0]["box"], 0), arb(0)
     for cell in cells:
-        a, b = cell["omega"]
-        if not a < b:
-            return f"an empty frequency cell at {a}"
-        form, weights = enclosure(cert, t, a, b)
-        value = bound(form, weights)
-        if not inside(value, cell["enclosure"]):
-            return f"the stored enclosure of ω in [{a}, {b}] is too small"
-        va = point(cert, t, arb(a))
-        vb = point(cert, t, end if cell is cells[-1] else arb(b))
+        (a, b), why = cell["omega"], test(model, [t], cell, False)
+        va, vb = point(cert, t, arb(a)), point(cert, t, end if cell is cells[-1] else arb(b))
         r = acb(float(va.real.mid()), -float(va.imag.mid()))
-        if not (value * r).real > 0:
-            return f"the enclosure of ω in [{a}, {b}] is in no half-plane"
-        forms = [form] + [enclosure(cert, x, a, b)[0] for x in variants[1:]] \
-            if model.tests else []
-        if not all(holds(x, [mix_forms(forms, m) for m in x[2]], weights, b)
-                   for x in model.tests):
-            return f"a margin test fails for ω in [{a}, {b}]"
+        if why or not (bound(*enclosure(cert, t, a, b)) * r).real > 0:
+            return why or f"the enclosure of ω in [{a}, {b}] is in no half-plane"
         winding += half(vb * r) - half(va * r)
     zeros = (-winding / arb.pi()).unique_fmpz()
     return None if zeros == 0 else f"closed-loop modes with |z| >= 1: {zeros}"

@@ -1,4 +1,5 @@
-"""What both checkers share: the file's programs on balls, its θ variants, ball helpers.
+"""What both loops' checks share: the cover, the programs on balls, the θ variants, the
+margin tests, ball helpers.
 
 Part of the certificate checker (:mod:`.check`): python-flint and the standard library only.
 """
@@ -66,6 +67,7 @@ class Model:
     def __init__(self, cert: dict):
         self.c = cert
         self.variants, self.tests = margin_tests(cert["gains"], cert["disk"], cert["delay"])
+        self.one = [acb(1)]
         self.data = []
         for variant in self.variants:
             theta = list(cert["theta"])
@@ -156,7 +158,38 @@ def fixed(rows: list) -> None:
         raise ValueError("the orders vary over a cell")
 
 
-def mix_forms(forms: list, combination: list) -> list:
-    """Σ w forms[v] over a combination [(w, v), ...] of the variants' first-order forms."""
+def mix(forms: list, combination: list) -> list:
+    """Σ w forms[v] over a combination [(w, v), ...] of the variants' forms (or lists of
+    coefficients)."""
     return [sum((w * forms[v][i] for w, v in combination), acb(0))
             for i in range(len(forms[0]))]
+
+
+def cover(boxes: list, region: list) -> str | None:
+    """None if the boxes ([lo, hi] per coordinate, hi None: ∞) tile the region: cut it
+    where no box straddles the cut, and its parts likewise, until each part is one box."""
+    def closed(b):
+        return [[lo, math.inf if hi is None else hi] for lo, hi in b]
+
+    stack = [(closed(region), [closed(b) for b in boxes])]
+    while stack:
+        region, boxes = stack.pop()
+        if len(boxes) == 1 and boxes[0] == region:
+            continue
+        cuts = []
+        for d in range(len(region)):
+            boxes.sort(key=lambda b: b[d][0])
+            reach = region[d][0]
+            for i in range(1, len(boxes)):
+                reach = max(reach, boxes[i - 1][d][1])
+                if reach <= boxes[i][d][0] and region[d][0] < boxes[i][d][0] < region[d][1]:
+                    cuts.append(i)
+            if cuts:
+                break
+        if not cuts:
+            return f"a gap or an overlap in {region}"
+        i = min(cuts, key=lambda k: abs(2 * k - len(boxes)))
+        v = boxes[i][d][0]
+        stack += [([*region[:d], [region[d][0], v], *region[d + 1:]], boxes[:i]),
+                  ([*region[:d], [v, region[d][1]], *region[d + 1:]], boxes[i:])]
+    return None
