@@ -333,16 +333,21 @@ def test_the_digital_loop_is_proved_over_a_box_and_the_checker_accepts_it(tmp_pa
     assert checker.main([str(tmp_path / "certificate.json")]) == 0
 
 
-def test_the_progress_reports_add_up_to_the_whole_domain():
+@pytest.mark.parametrize("workers", [1, 2])
+def test_the_progress_reports_add_up_to_the_whole_domain(workers):
+    """One process reports each cell, worker processes each part of the domain; either
+    way the shares add up to the domain and the checker accepts the cells."""
     scenario = load_scenario(None)
     box = make_box([f"{FACTOR}=0.19:0.21"], "--box", scenario)
     prover = rigorous.Prover(scenario, box)
-    prover.span[-1] = [0.0, 0.04]  # the path's first 0.04 s: eight first arcs
+    prover.span[-1] = [0.0, 0.04]  # the path's first 0.04 s
     shares: list[float] = []
-    outcome = rigorous.prove(prover, report=shares.append)
+    outcome = rigorous.prove(prover, report=shares.append, workers=workers)
     mids = [c for c in outcome.cells if c["kind"] == "mid"]
-    assert outcome.proved and len(shares) == len(mids) > outcome.groups >= rigorous.ARCS
+    parts = len(mids) if workers == 1 else rigorous.PARTS * workers
+    assert outcome.proved and len(shares) == parts and outcome.groups > 1
     assert abs(sum(shares) - 1.0) < 1e-12
+    assert checker.check(rigorous.certificate(prover, outcome, {})) == []
 
 
 def _tiles(boxes: list, region: list) -> bool:

@@ -61,8 +61,8 @@ PER_DECADE = 4  # first frequency cells per decade
 OMEGA_DEPTH = 40  # a frequency cell is halved at most this often
 CELL_DEPTH = 16  # a parameter cell is halved at most this often
 ARC_DEPTH = 10  # a delay test's arc of the unit circle is halved at most this often
-ARCS = 8  # first arcs of the trajectory
 MEMO = 64  # parameter cells whose data is kept
+PARTS = 4  # parts of the domain per worker process
 
 
 @dataclass
@@ -190,12 +190,21 @@ class Prover:
                     "enclosure": rectangle(enclosure)}, None, ""
         # halve the coordinate whose term alone exceeds |Δ|, or once the frequency interval
         # is too short to matter, the largest term's
-        share = [math.inf if math.isnan(v) else v for v in self.widening(t, a, b)]
+        share = self.widening(t, a, b)
         size = float(abs(self.value(t, math.sqrt(a * b), math.sqrt(a * b))).mid())
-        i = max(range(len(share)), key=share.__getitem__) if share else None
-        if i is not None and (share[i] > size or (b / a < 1 + 1e-3 and share[i] > 0)):
+        i = self.widest(box, share) if share else None
+        if i is not None and (not share[i] <= size or (b / a < 1 + 1e-3 and share[i] > 0)):
             return None, i, why
         return None, None, why
+
+    def widest(self, box: list[list[float]], shares: list[float]) -> int:
+        """The coordinate to halve: the largest share, one that is not a number (no ball,
+        as where the inverse kinematics fails over a long arc) the largest of all, ties to
+        the relatively widest."""
+        def key(k: int) -> tuple[float, float]:
+            return (math.inf if math.isnan(shares[k]) else shares[k],
+                    (box[k][1] - box[k][0]) / (self.span[k][1] - self.span[k][0]))
+        return max(range(len(box)), key=key)
 
     def statement(self) -> str:
         """What a proof establishes about the loop."""
@@ -582,26 +591,43 @@ def _high(pr: Prover, c: list, e: list, lead: int, w: float) -> tuple[bool, Any]
 
 
 def prove(pr: Prover, depth_limit: int = CELL_DEPTH,
-          report: Callable[[float], None] | None = None) -> Outcome:
+          report: Callable[[float], None] | None = None, workers: int = 1) -> Outcome:
     """The zero count at the domain's centre, then the cover of the domain x ω by cells
     that exclude 0 (module docstring), halving each undecided cell in ω (at most
     :data:`OMEGA_DEPTH` times) or in a coordinate (at most ``depth_limit`` times);
-    ``report`` gets each proved cell's share of the domain."""
+    ``report`` gets each proved cell's share of the domain. With ``workers`` > 1 the
+    domain is first cut into parts (halving the relatively widest coordinate) covered by
+    that many local processes."""
     point = [[(lo + hi) / 2] * 2 for lo, hi in pr.span]
     spine, zeros, failure = pr.spine(point)
     if failure is None and zeros:
         failure = {"box": point, "omega": [0.0, None], "why": f"{zeros} {pr.unstable}"}
     if failure is not None:
         return Outcome(False, [], 0, failure, spine)
-    first = [list(s) for s in pr.span]
-    boxes = [first]
-    if len(pr.span) > len(pr.ranges):  # the path from its start, in arcs
-        arcs = np.linspace(*first[-1], ARCS + 1)
-        boxes = [[*first[:-1], [float(a), float(b)]] for a, b in itertools.pairwise(arcs)]
+    parts = [([list(s) for s in pr.span], 0, 1.0)]
+    while workers > 1 and pr.span and len(parts) < PARTS * workers:
+        box, depth, share = parts.pop(0)
+        i = pr.widest(box, [math.nan] * len(box))
+        lo, hi = box[i]
+        parts += [([*box[:i], half, *box[i + 1:]], depth + 1, share / 2)
+                  for half in ([lo, (lo + hi) / 2], [(lo + hi) / 2, hi])]
+    parts.sort(key=lambda part: part[0])  # in the domain's order
+    if len(parts) == 1:
+        found = [_cover(pr, *parts[0], depth_limit, report)]
+    else:
+        found = _cover_parts(pr, parts, depth_limit, report, workers)
+    cells = [cell for part, _ in found for cell in part]
+    failure = next((why for _, why in found if why is not None), None)
+    return Outcome(failure is None, cells, len({json.dumps(c["box"]) for c in cells}),
+                   failure, spine)
+
+
+def _cover(pr: Prover, box: list, depth: int, share: float, depth_limit: int,
+           report: Callable[[float], None] | None) -> tuple[list[dict], dict | None]:
+    """The cells of :func:`prove` over one part of the domain, or the first that fails."""
     # (parameter cell, frequency interval or None: its first ones, its halvings in the
-    # coordinates and in ω, its share of the domain)
-    todo: list[tuple[list, list | None, int, int, float]] = [
-        (box, None, 0, 0, 1 / len(boxes)) for box in reversed(boxes)]
+    # coordinates and in ω, its share of the domain), halved only where undecided
+    todo: list[tuple[list, list | None, int, int, float]] = [(box, None, depth, 0, share)]
     cells: list[dict] = []
     while todo:
         box, omega, depth, level, share = todo.pop()
@@ -629,14 +655,39 @@ def prove(pr: Prover, depth_limit: int = CELL_DEPTH,
                 continue
         failure = {"box": box, "omega": omega or [0.0, None], "why": why}
         if depth >= depth_limit or not box or (omega is not None and i is None):
-            return Outcome(False, cells, 0, failure, spine)
+            return cells, failure
         if i is None:  # the relatively widest coordinate
-            i = max(range(len(box)), key=lambda k: (box[k][1] - box[k][0])
-                    / (pr.span[k][1] - pr.span[k][0]))
+            i = pr.widest(box, [math.nan] * len(box))
         lo, hi = box[i]
         for part in ([(lo + hi) / 2, hi], [lo, (lo + hi) / 2]):
             todo.append(([*box[:i], part, *box[i + 1:]], omega, depth + 1, level, share / 2))
-    return Outcome(True, cells, len({json.dumps(c["box"]) for c in cells}), None, spine)
+    return cells, None
+
+
+_FORKED: list[Prover] = []  # the prover that forked workers inherit
+
+
+def _cover_chunk(depth_limit: int, parts: list) -> list:
+    shares: list[float] = []
+    return [(*_cover(_FORKED[0], box, depth, share, depth_limit, shares.append), sum(shares))
+            for box, depth, share in parts]
+
+
+def _cover_parts(pr: Prover, parts: list, depth_limit: int,
+                 report: Callable[[float], None] | None, workers: int) -> list:
+    """:func:`_cover` of each part on local worker processes (forked: they inherit the
+    prover); ``report`` gets each part's proved share as it arrives."""
+    from ..core.batch import map_chunks
+
+    _FORKED[:] = [pr]
+
+    def arrived(_, results: list) -> None:
+        for *_, share in results:
+            report(share)
+
+    found = map_chunks(_cover_chunk, depth_limit, parts, scheduler="", workers=workers,
+                       chunk=1, progress=False, on_chunk=arrived if report else None)
+    return [(cells, failure) for cells, failure, _ in found]
 
 
 def certificate(pr: Prover, outcome: Outcome, claim: dict) -> dict:
@@ -646,13 +697,13 @@ def certificate(pr: Prover, outcome: Outcome, claim: dict) -> dict:
 
 
 def certify(prover: Prover, scenario: Scenario, box: Box | None,
-            pose: np.ndarray | None = None,
-            report: Callable[[float], None] | None = None) -> tuple[Outcome, dict]:
+            pose: np.ndarray | None = None, report: Callable[[float], None] | None = None,
+            workers: int = 1) -> tuple[Outcome, dict]:
     """Run ``prover`` (:class:`Prover`, or the digital loop's
     :class:`~fracjoint.sim.analysis.rigorous_digital.DigitalProver`) over ``box`` x the whole
     trajectory (or at ``pose``): the outcome and the contents of ``certificate.json``
-    (``report``: as in :func:`prove`)."""
-    outcome = prove(prover, report=report)
+    (``report``, ``workers``: as in :func:`prove`)."""
+    outcome = prove(prover, report=report, workers=workers)
     claim = {"statement": f"the {prover.statement()} for every parameter of the "
              "domain and every ω", "scenario": str(scenario.source),
              "box": box.to_json() if box else [],

@@ -331,12 +331,10 @@ class DigitalProver(Prover):
         else:
             return {"box": box, "kind": "mid", "omega": [a, b],
                     "enclosure": rectangle(enclosure)}, None, ""
-        # halve the coordinate that outweighs the frequency interval (or is large alone;
-        # a share that is not a number, as where the pose has no ball, is large)
-        params = [math.inf if math.isnan(v) else v for v in shares[:len(box)]]
-        frequency = sum(shares[len(box):])
-        if params and max(params) > min(0.5, frequency):
-            return None, max(range(len(params)), key=params.__getitem__), why
+        # halve the coordinate that outweighs the frequency interval (or is large alone)
+        i = self.widest(box, shares[:len(box)]) if wide else None
+        if i is not None and not shares[i] <= min(0.5, sum(shares[len(box):])):
+            return None, i, why
         return None, None, why
 
     def _holds(self, variants: list, check: dict, a: float, b: float, forms: dict,

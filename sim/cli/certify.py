@@ -34,13 +34,16 @@ def _cmd_certify(args: argparse.Namespace) -> int:
                          args.disk_margin)
     if args.delay_margin is not None and not args.delay_margin > 0:
         raise InputError(None, "--delay-margin", "a delay in seconds, > 0", args.delay_margin)
+    if args.workers is not None and args.workers < 1:
+        raise InputError(None, "--workers", "a number of processes, >= 1", args.workers)
     from ..studies import proof  # python-flint and the prover, after the checks
 
     bar = _progress()
     try:
         summary = proof.prove_design(scenario, box, Path(args.out), pose=pose,
                                      disk=args.disk_margin, delay=args.delay_margin,
-                                     digital=args.digital, report=bar and bar.update)
+                                     digital=args.digital, report=bar and bar.update,
+                                     workers=args.workers)
     finally:
         if bar:
             bar.close()
@@ -88,6 +91,8 @@ def add_certify(sub: argparse._SubParsersAction, scenario_options) -> object:
     p.add_argument("--digital", action="store_true", help="the loop as the digital controller "
                    "runs it (dt, zero-order hold, delay) instead of the continuous loop")
     p.add_argument("--rigorous", action="store_true", help="the ball-arithmetic proof")
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="local processes that cover parts of the domain (default: cores)")
     p.add_argument("--out", default="out/certify", metavar="DIR",
                    help="output folder (default %(default)s)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")

@@ -15,6 +15,7 @@ import numpy as np
 from fracjoint.derive.errors import require
 
 from ..analysis.uncertainty import Box
+from ..core.batch import default_workers
 from ..core.io import write_text
 from ..core.scenario import Scenario
 
@@ -61,7 +62,8 @@ def ready(scenario: Scenario, box: Box | None, digital: bool = False) -> None:
 
 def prove_design(scenario: Scenario, box: Box | None, out: Path, pose: np.ndarray | None = None,
                  disk: float | None = None, delay: float | None = None,
-                 digital: bool = False, report: Callable[[float], None] | None = None) -> dict:
+                 digital: bool = False, report: Callable[[float], None] | None = None,
+                 workers: int | None = None) -> dict:
     """Prove the frozen-pose loop of ``scenario``, continuous over ``box`` x the trajectory
     (or at ``pose``), or ``digital`` at ``pose``, and write ``out/certificate.json``.
 
@@ -82,7 +84,9 @@ def prove_design(scenario: Scenario, box: Box | None, out: Path, pose: np.ndarra
     digital : bool
         The loop as the digital controller runs it.
     report : callable, optional
-        Called with each proved parameter cell's share of the domain (progress).
+        Called with proved cells' shares of the domain (progress).
+    workers : int, optional
+        Local processes that cover parts of the domain (default: all cores).
 
     Returns
     -------
@@ -98,7 +102,7 @@ def prove_design(scenario: Scenario, box: Box | None, out: Path, pose: np.ndarra
     kind = rigorous_digital.DigitalProver if digital else rigorous.Prover
     outcome, cert = rigorous.certify(kind(scenario, box, path=pose is None, pose=pose,
                                           disk=disk, delay=delay), scenario, box, pose,
-                                     report)
+                                     report, workers or default_workers())
     seconds = time.perf_counter() - start
     floors = [f"{name} (all channels at once: two joints only)"
               for name, value in (("disk", disk), ("delay_s", delay))
