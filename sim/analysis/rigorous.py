@@ -49,6 +49,7 @@ from fracjoint.derive.errors import InputError, require
 from fracjoint.derive.kinematics import Circle, _circle_functions
 from fracjoint.derive.stability import delta_coefficients
 
+from ..core.batch import map_chunks
 from ..core.scenario import Scenario
 from .balls import evaluate, program
 from .stability import linear_loop
@@ -677,8 +678,6 @@ def _cover_parts(pr: Prover, parts: list, depth_limit: int,
                  report: Callable[[float], None] | None, workers: int) -> list:
     """:func:`_cover` of each part on local worker processes (forked: they inherit the
     prover); ``report`` gets each part's proved share as it arrives."""
-    from ..core.batch import map_chunks
-
     _FORKED[:] = [pr]
 
     def arrived(_, results: list) -> None:
