@@ -136,6 +136,26 @@ def test_a_removed_cell_leaves_a_gap_and_is_rejected(proved, tmp_path):
                                              lambda cert: cert["cells"].pop(40)))
 
 
+def test_a_tampered_spine_is_rejected(proved, tmp_path):
+    """The count is taken at the spine: it must be one point of the domain, its frequency
+    cells must tile the axis."""
+    def outside(cert):
+        for cell in cert["spine"]:
+            cell["box"] = [[0.25, 0.25]]
+
+    def gap(cert):
+        cert["spine"].pop(len(cert["spine"]) // 2)
+
+    assert any("not one point of the domain" in e for e in _tampered(proved, tmp_path, outside))
+    assert any(e.startswith("the spine: a gap") for e in _tampered(proved, tmp_path, gap))
+
+
+def test_a_bad_worker_count_is_one_line_naming_it(tmp_path, capsys):
+    assert main(["certify", "--rigorous", "--workers", "0", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--workers" in err[0]
+
+
 def test_a_changed_parameter_is_rejected(proved, tmp_path):
     scenario = load_scenario(None)
     changed = linear_loop(scenario.updated({"controller.Kp": 0.11})).theta != \
