@@ -237,22 +237,20 @@ class DigitalProver(Prover):
         linear = sum(traces, acb(0))
         second = (linear * linear - sum(((1 if v == w else 2) * x for (v, w), x in
                                          square.items()), acb(0))) / 2
-        entries = [[[abs(delta).upper() * abs(F[i, j]) for j in range(size)] for i in range(size)]
-                   for delta, F in Fs]
-        bound = [[sum((e[i][j] for e in entries), arb(0)) for j in range(size)]
-                 for i in range(size)]
+        reach = [abs(delta).upper() for delta, _ in Fs]
+        bound = [[sum((d * abs(F[i, j]) for d, (_, F) in zip(reach, Fs, strict=True)), arb(0))
+                  for j in range(size)] for i in range(size)]
 
-        def third(matrix):  # Π(1 + r_i) - 1 - e_1(r) - e_2(r), r the balanced rows' 2-norms
-            scale = _balance([[float(v.upper()) for v in row] for row in matrix])
-            r = [sum(((v.upper() * (scale[i] / scale[j])) ** 2 for j, v in enumerate(row)),
-                     arb(0)).sqrt() for i, row in enumerate(matrix)]
-            one = sum(r, arb(0))
-            return math.prod((1 + v for v in r), start=arb(1)) - 1 - one - \
-                (one * one - sum((v * v for v in r), arb(0))) / 2
-
+        # Π(1 + r_i) - 1 - e_1(r) - e_2(r), r the balanced rows' 2-norms
+        scale = _balance([[float(v.upper()) for v in row] for row in bound])
+        r = [sum(((v.upper() * (scale[i] / scale[j])) ** 2 for j, v in enumerate(row)),
+                 arb(0)).sqrt() for i, row in enumerate(bound)]
+        one = sum(r, arb(0))
+        radius = arb(0, up(math.prod((1 + v for v in r), start=arb(1)) - 1 - one
+                           - (one * one - sum((v * v for v in r), arb(0))) / 2))
+        # a coordinate's share: its first- and second-order terms alone
         split = [float((abs(traces[v]) + abs(square[v, v] - traces[v] * traces[v]) / 2
-                        + third(entries[v])).upper()) for v in range(len(Fs))] if shares else []
-        radius = arb(0, up(third(bound)))
+                        ).upper()) for v in range(len(Fs))] if shares else []
         det = M_m.det()
         return ([det, *(det * trace for trace in plain), det * (second + acb(radius, radius))],
                 [acb(1), *(delta for delta, _ in Fs), acb(1)], split)

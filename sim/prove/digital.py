@@ -122,7 +122,8 @@ def enclosure(cert: dict, t: dict, lo: float, hi: float) -> tuple[list, list]:
     squares = sum((dv * dw * (Fv * Fw).trace() for (dv, Fv), (dw, Fw) in
                    itertools.product(Fs, Fs)), acb(0))
     second = (linear * linear - squares) / 2  # e_2(F) = ((tr F)² - tr F²)/2
-    bound = [[sum((abs(delta).upper() * abs(F[i, j]) for delta, F in Fs), arb(0))
+    reach = [abs(delta).upper() for delta, _ in Fs]
+    bound = [[sum((d * abs(F[i, j]) for d, (_, F) in zip(reach, Fs, strict=True)), arb(0))
               for j in range(size)] for i in range(size)]
     s = [1.0] * size  # any positive diagonal similarity is allowed: balance the rows
     for _, i in itertools.product(range(8), range(size)):
