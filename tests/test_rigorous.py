@@ -280,7 +280,8 @@ def test_the_digital_loop_is_proved_with_a_disk_floor_and_the_checker_accepts_it
     assert cert["proved"] and cert["format"] == "fracjoint-rigorous-digital-1"
     assert cert["claim"]["statement"].startswith("the digital frozen-pose linearisation")
     assert checker.main([str(digital_proved)]) == 0
-    assert "certificate holds: disk-margin floor 0.05" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "certificate holds over the domain []" in out and "disk-margin floor 0.05" in out
 
 
 def test_a_tampered_digital_file_is_rejected(digital_proved, tmp_path):
@@ -294,11 +295,17 @@ def test_a_tampered_digital_file_is_rejected(digital_proved, tmp_path):
     def delay(cert):
         cert["delay_steps"] = 3
 
+    def beyond(cert):  # the count must read Φ̂ at π/dt inside its last cell
+        last = max(cert["spine"], key=lambda c: c["omega"][0])
+        cert["spine"].append({**last, "omega": [cert["end"], 1.5 * cert["end"]]})
+        cert["end"] *= 1.5
+
     assert any("too small" in e for e in _tampered(digital_proved, tmp_path, shrink))
     assert any("gap" in e for e in _tampered(digital_proved, tmp_path,
                                              lambda cert: cert["cells"].pop(60)))
     assert _tampered(digital_proved, tmp_path, gain)
     assert _tampered(digital_proved, tmp_path, delay)
+    assert any("does not hold π/dt" in e for e in _tampered(digital_proved, tmp_path, beyond))
 
 
 @pytest.mark.parametrize("digital", [False, True])

@@ -37,6 +37,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import multiprocessing
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -606,7 +607,8 @@ def prove(pr: Prover, depth_limit: int = CELL_DEPTH,
     if failure is not None:
         return Outcome(False, [], 0, failure, spine)
     parts = [([list(s) for s in pr.span], 0, 1.0)]
-    while workers > 1 and pr.span and len(parts) < PARTS * workers:
+    forks = multiprocessing.get_start_method() == "fork"  # workers inherit the prover
+    while forks and workers > 1 and pr.span and len(parts) < PARTS * workers:
         box, depth, share = parts.pop(0)
         i = pr.widest(box, [math.nan] * len(box))
         lo, hi = box[i]

@@ -150,7 +150,8 @@ def check(cert: dict) -> list[str]:
     kind, top = kinds[cert["format"]]
     ctx.prec = cert["precision"]
     domain, spine, model = cert["domain"], cert["spine"], Model(cert)
-    if domain[:len(cert["ranges"])] != [[r["lo"], r["hi"]] for r in cert["ranges"]]:
+    if domain[:len(cert["ranges"])] != [[r["lo"], r["hi"]] for r in cert["ranges"]] or not all(
+            lo < hi for lo, hi in domain):
         return ["the domain does not match the ranges of the parameter map"]
     point = spine[0]["box"] if spine else None
     if point is None or len(point) != len(domain) or any(
@@ -187,8 +188,9 @@ def main(argv: list[str] | None = None) -> int:
     for text in errors:
         print(text, file=sys.stderr)
     if not errors:
-        print(f"certificate holds: disk-margin floor {cert['disk'] or 'none'}, delay-margin "
-              f"floor {cert['delay'] or 'none'}, {len(cert['cells'])} cells in "
+        print(f"certificate holds over the domain {cert['domain']}: disk-margin floor "
+              f"{cert['disk'] or 'none'}, delay-margin floor {cert['delay'] or 'none'}, "
+              f"{len(cert['cells'])} cells in "
               f"{len({json.dumps(c['box']) for c in cert['cells']})} parameter cells")
     return 0 if not errors else 1
 

@@ -188,8 +188,8 @@ def count(model, cells: list) -> str | None:
     increments summed over cells that each lie in an open half-plane through 0."""
     cert = model.c
     end = arb.pi() / arb(cert["dt"])
-    if not arb(cert["end"]) >= end:
-        return "the frequency cells end before π/dt"
+    if not (arb(cert["end"]) >= end and arb(cells[-1]["omega"][0]) < end):
+        return "the last frequency cell does not hold π/dt"
     t, winding = terms(model, cells[0]["box"], 0), arb(0)
     for cell in cells:
         (a, b), why = cell["omega"], test(model, [t], cell, False)
