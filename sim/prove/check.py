@@ -92,9 +92,10 @@ def spread(c: list, e: list, end: int, w: float, scale) -> acb:
     return acb(arb(0, r), arb(0, r))
 
 
-def test(model: Model, variants: list, cell: dict, margins: bool = True) -> str | None:
-    """One cell: its enclosure inside the stored one and free of 0, and (``margins``)
-    every margin test."""
+def test(model: Model, variants: list, cell: dict, margins: bool = True,
+         facing=None) -> str | None:
+    """One cell: its enclosure inside the stored one and free of 0 (with ``facing``: in the
+    open half-plane Re(z facing) > 0), and (``margins``) every margin test."""
     (a, b), kind, t = cell["omega"], cell["kind"], variants[0]
     zero, lead = ends(model, t)
     c, e, tests = t["over"], t["e"], model.tests if margins else []
@@ -113,6 +114,8 @@ def test(model: Model, variants: list, cell: dict, margins: bool = True) -> str 
         return f"a {kind} cell cannot span ω in [{a}, {b}]"
     if not inside(value, cell["enclosure"]):
         return f"the stored enclosure of ω in [{a}, {b}] is too small"
+    if facing is not None and not (value * facing).real > 0:
+        return f"the enclosure of ω in [{a}, {b}] is in no half-plane"
     if value.contains(0):
         return f"Δ may vanish for ω in [{a}, {b}]"
     if not all(holds(x, p, weights, b) for x, p in zip(tests, polys, strict=True)):
@@ -125,18 +128,18 @@ def count(model: Model, cells: list) -> str | None:
     that each lie in an open half-plane through 0."""
     t = terms(model, cells[0]["box"])
     zero, lead = ends(model, t)
-    w_lo, w_hi = cells[0]["omega"][1], cells[-1]["omega"][0]
-    why = next(filter(None, (test(model, [t], cell, False) for cell in cells)), None)
+    why = test(model, [t], cells[0], False) or test(model, [t], cells[-1], False)
     if why:
         return why
-    winding = half(at(t, w_lo) * (1 if t["over"][zero] > 0 else -1))
-    for cell in cells[1:-1]:
-        a, b = cell["omega"]
-        r = acb(float(at(t, a).real.mid()), -float(at(t, a).imag.mid()))
-        if not (bound(*form(t, a, b)) * r).real > 0:
-            return f"the enclosure of ω in [{a}, {b}] is in no half-plane"
-        winding += half(at(t, b) * r) - half(at(t, a) * r)
-    winding -= half(at(t, w_hi) / (t["mid"][lead] * t["spin"][lead]))
+    values = [at(t, c["omega"][0]) for c in cells[1:]]  # at ω_lo, the edges, ω_hi
+    winding = half(values[0] * (1 if t["over"][zero] > 0 else -1))
+    for cell, va, vb in zip(cells[1:-1], values[:-1], values[1:], strict=True):
+        r = acb(float(va.real.mid()), -float(va.imag.mid()))
+        why = test(model, [t], cell, False, r)
+        if why:
+            return why
+        winding += half(vb * r) - half(va * r)
+    winding -= half(values[-1] / (t["mid"][lead] * t["spin"][lead]))
     zeros = (t["e"][lead] / 2 - winding / arb.pi()).unique_fmpz()
     return None if zeros == 0 else f"zeros in Re s >= 0: {zeros}"
 

@@ -165,9 +165,11 @@ def terms(model, box: list, variant: int) -> dict:
             "x_mid": mid}
 
 
-def test(model, variants: list, cell: dict, margins: bool = True) -> str | None:
-    """One cell: its enclosure inside the stored one and free of 0, and (``margins``)
-    every margin test on the variants' first-order forms."""
+def test(model, variants: list, cell: dict, margins: bool = True,
+         facing=None) -> str | None:
+    """One cell: its enclosure inside the stored one and free of 0 (with ``facing``: in the
+    open half-plane Re(z facing) > 0), and (``margins``) every margin test on the variants'
+    first-order forms."""
     (a, b), tests = cell["omega"], model.tests if margins else []
     if not (cell["kind"] == "mid" and 0 <= a < b):
         return f"a {cell['kind']} cell cannot span ω in [{a}, {b}]"
@@ -175,6 +177,8 @@ def test(model, variants: list, cell: dict, margins: bool = True) -> str | None:
     value = bound(form, weights)
     if not inside(value, cell["enclosure"]):
         return f"the stored enclosure of ω in [{a}, {b}] is too small"
+    if facing is not None and not (value * facing).real > 0:
+        return f"the enclosure of ω in [{a}, {b}] is in no half-plane"
     if value.contains(0):
         return f"Φ may vanish for ω in [{a}, {b}]"
     forms = [form] + [enclosure(model.c, x, a, b)[0] for x in variants[1:]] if tests else []
@@ -191,12 +195,12 @@ def count(model, cells: list) -> str | None:
     if not (arb(cert["end"]) >= end and arb(cells[-1]["omega"][0]) < end):
         return "the last frequency cell does not hold π/dt"
     t, winding = terms(model, cells[0]["box"], 0), arb(0)
-    for cell in cells:
-        (a, b), why = cell["omega"], test(model, [t], cell, False)
-        va, vb = point(cert, t, arb(a)), point(cert, t, end if cell is cells[-1] else arb(b))
+    values = [point(cert, t, arb(c["omega"][0])) for c in cells] + [point(cert, t, end)]
+    for cell, va, vb in zip(cells, values[:-1], values[1:], strict=True):
         r = acb(float(va.real.mid()), -float(va.imag.mid()))
-        if why or not (bound(*enclosure(cert, t, a, b)) * r).real > 0:
-            return why or f"the enclosure of ω in [{a}, {b}] is in no half-plane"
+        why = test(model, [t], cell, False, r)
+        if why:
+            return why
         winding += half(vb * r) - half(va * r)
     zeros = (-winding / arb.pi()).unique_fmpz()
     return None if zeros == 0 else f"closed-loop modes with |z| >= 1: {zeros}"
