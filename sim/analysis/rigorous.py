@@ -32,6 +32,7 @@ pose on the path (or at one pose), every ω; with disk- and delay-margin floors,
 perturbed determinants too. Not proved: the time-varying nonlinear loop (see the
 robust-design guide, docs/robust.md); the digital loop is :mod:`.rigorous_digital`'s.
 """
+
 from __future__ import annotations
 
 import itertools
@@ -610,10 +611,8 @@ def prove(pr: Prover, depth_limit: int = CELL_DEPTH,
     forks = multiprocessing.get_start_method() == "fork"  # workers inherit the prover
     while forks and workers > 1 and pr.span and len(parts) < PARTS * workers:
         box, depth, share = parts.pop(0)
-        i = pr.widest(box, [math.nan] * len(box))
-        lo, hi = box[i]
-        parts += [([*box[:i], half, *box[i + 1:]], depth + 1, share / 2)
-                  for half in ([lo, (lo + hi) / 2], [(lo + hi) / 2, hi])]
+        parts += [(half, depth + 1, share / 2)
+                  for half in _halves(box, pr.widest(box, [math.nan] * len(box)))]
     parts.sort(key=lambda part: part[0])  # in the domain's order
     if len(parts) == 1:
         found = [_cover(pr, *parts[0], depth_limit, report)]
@@ -661,19 +660,27 @@ def _cover(pr: Prover, box: list, depth: int, share: float, depth_limit: int,
             return cells, failure
         if i is None:  # the relatively widest coordinate
             i = pr.widest(box, [math.nan] * len(box))
-        lo, hi = box[i]
-        for part in ([(lo + hi) / 2, hi], [lo, (lo + hi) / 2]):
-            todo.append(([*box[:i], part, *box[i + 1:]], omega, depth + 1, level, share / 2))
+        todo += [(half, omega, depth + 1, level, share / 2) for half in _halves(box, i)[::-1]]
     return cells, None
+
+
+def _halves(box: list, i: int) -> list[list]:
+    """The lower and the upper half of ``box`` in coordinate ``i``."""
+    lo, hi = box[i]
+    return [[*box[:i], part, *box[i + 1:]] for part in ([lo, (lo + hi) / 2], [(lo + hi) / 2, hi])]
 
 
 _FORKED: list[Prover] = []  # the prover that forked workers inherit
 
 
 def _cover_chunk(depth_limit: int, parts: list) -> list:
-    shares: list[float] = []
-    return [(*_cover(_FORKED[0], box, depth, share, depth_limit, shares.append), sum(shares))
-            for box, depth, share in parts]
+    """:func:`_cover` of each part in a forked worker, with the share it proved."""
+    out = []
+    for box, depth, share in parts:
+        shares: list[float] = []
+        out.append((*_cover(_FORKED[0], box, depth, share, depth_limit, shares.append),
+                    sum(shares)))
+    return out
 
 
 def _cover_parts(pr: Prover, parts: list, depth_limit: int,

@@ -317,8 +317,7 @@ class DigitalProver(Prover):
         """The cell box x [a, b] if Φ̂ and every margin test exclude 0 there, else None, the
         coordinate to halve (None: the frequency interval) and why."""
         variants = self.prepared(box)
-        wide = any(hi > lo for lo, hi in box)
-        form, weights, shares = self.enclosure(variants[0], a, b, shares=wide)
+        form, weights, shares = self.enclosure(variants[0], a, b, shares=bool(box))
         enclosure = bound(form, weights)
         known = {0: form}  # the variants' forms, shared by the tests
         if enclosure.contains(0):
@@ -330,7 +329,7 @@ class DigitalProver(Prover):
             return {"box": box, "kind": "mid", "omega": [a, b],
                     "enclosure": rectangle(enclosure)}, None, ""
         # halve the coordinate that outweighs the frequency interval (or is large alone)
-        i = self.widest(box, shares[:len(box)]) if wide else None
+        i = self.widest(box, shares[:len(box)]) if box else None
         if i is not None and not shares[i] <= min(0.5, sum(shares[len(box):])):
             return None, i, why
         return None, None, why
