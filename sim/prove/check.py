@@ -24,7 +24,7 @@ import sys
 from flint import acb, arb, ctx
 
 from . import digital
-from .model import Model, bound, centred, cover, fixed, half, holds, inside, mix, run, span, up
+from .model import Model, bound, centred, cover, fixed, half, mix, run, span, up, verdict
 
 
 def terms(model: Model, box: list, variant: int = 0) -> dict:
@@ -112,15 +112,7 @@ def test(model: Model, variants: list, cell: dict, margins: bool = True,
         polys = [[[g[end] / scale + spread(g, e, end, w, scale)] for g in p] for p in gs]
     else:
         return f"a {kind} cell cannot span ω in [{a}, {b}]"
-    if not inside(value, cell["enclosure"]):
-        return f"the stored enclosure of ω in [{a}, {b}] is too small"
-    if facing is not None and not (value * facing).real > 0:
-        return f"the enclosure of ω in [{a}, {b}] is in no half-plane"
-    if value.contains(0):
-        return f"Δ may vanish for ω in [{a}, {b}]"
-    if not all(holds(x, p, weights, b) for x, p in zip(tests, polys, strict=True)):
-        return f"a margin test fails for ω in [{a}, {b}]"
-    return None
+    return verdict(value, cell, facing, "Δ", tests, polys, weights)
 
 
 def count(model: Model, cells: list) -> str | None:

@@ -26,7 +26,7 @@ import math
 
 from flint import acb, acb_mat, arb, arb_mat
 
-from .model import bound, centred, fixed, half, holds, inside, mix, run, span, up
+from .model import bound, centred, fixed, half, mix, run, span, up, verdict
 
 
 def loop(cert: dict, parts: list, slopes: list) -> dict:
@@ -175,16 +175,9 @@ def test(model, variants: list, cell: dict, margins: bool = True,
         return f"a {cell['kind']} cell cannot span ω in [{a}, {b}]"
     form, weights = enclosure(model.c, variants[0], a, b)
     value = bound(form, weights)
-    if not inside(value, cell["enclosure"]):
-        return f"the stored enclosure of ω in [{a}, {b}] is too small"
-    if facing is not None and not (value * facing).real > 0:
-        return f"the enclosure of ω in [{a}, {b}] is in no half-plane"
-    if value.contains(0):
-        return f"Φ may vanish for ω in [{a}, {b}]"
     forms = [form] + [enclosure(model.c, x, a, b)[0] for x in variants[1:]] if tests else []
-    if not all(holds(x, [mix(forms, m) for m in x[2]], weights, b) for x in tests):
-        return f"a margin test fails for ω in [{a}, {b}]"
-    return None
+    return verdict(value, cell, facing, "Φ", tests, ([mix(forms, m) for m in x[2]]
+                                                     for x in tests), weights)
 
 
 def count(model, cells: list) -> str | None:

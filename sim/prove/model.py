@@ -135,6 +135,23 @@ def holds(test: tuple, forms: list, weights: list, b: float | None) -> bool:
     return True
 
 
+def verdict(value, cell: dict, facing, name: str, tests: list, polys, weights: list
+            ) -> str | None:
+    """The end of a cell's test, for both loops: its enclosure ``value`` of ``name`` inside
+    the stored one and free of 0 (with ``facing``: in the open half-plane Re(z facing) > 0),
+    then each margin test on its polynomial's coefficients (``polys``, one per test)."""
+    a, b = cell["omega"]
+    if not inside(value, cell["enclosure"]):
+        return f"the stored enclosure of ω in [{a}, {b}] is too small"
+    if facing is not None and not (value * facing).real > 0:
+        return f"the enclosure of ω in [{a}, {b}] is in no half-plane"
+    if value.contains(0):
+        return f"{name} may vanish for ω in [{a}, {b}]"
+    if not all(holds(x, p, weights, b) for x, p in zip(tests, polys, strict=True)):
+        return f"a margin test fails for ω in [{a}, {b}]"
+    return None
+
+
 def bound(form: list, weights: list):
     """The ball Σ form_i weights_i of a first-order form (terms times their ranges)."""
     return sum((c * w for c, w in zip(form, weights, strict=True)), acb(0))
