@@ -194,7 +194,7 @@ def test_without_python_flint_rigorous_exits_3_with_the_install_command(monkeypa
     assert "pip install 'fracjoint[prove]'" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("name", ["check.py", "digital.py", "model.py"])
+@pytest.mark.parametrize("name", ["check.py", "digital.py", "disks.py", "model.py"])
 def test_the_checker_is_small_and_imports_nothing_of_fracjoint(name):
     path = ROOT / "sim" / "prove" / name
     assert len(path.read_text().splitlines()) <= 300
@@ -204,7 +204,7 @@ def test_the_checker_is_small_and_imports_nothing_of_fracjoint(name):
               and not n.level]
     own = {n.module or a.name for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)
            and n.level for a in n.names}
-    assert own <= {"check", "digital", "model"}, own  # the checker's own files
+    assert own <= {"check", "digital", "disks", "model"}, own  # the checker's own files
     assert names and not any(name.startswith("fracjoint") or not name for name in names), names
 
 
@@ -358,6 +358,71 @@ def test_the_digital_loop_is_proved_over_a_box_and_the_checker_accepts_it(tmp_pa
     cert = json.loads((tmp_path / "certificate.json").read_text())
     assert cert["domain"] == [[0.1995, 0.2005]] and cert["proved"]
     assert checker.main([str(tmp_path / "certificate.json")]) == 0
+
+
+def _inside(exact, m: complex, r: float) -> bool:
+    """The flint ball ``exact`` lies within r of m (decided by flint)."""
+    return bool(abs(exact - flint.acb(m.real, m.imag)) < r)
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.data())
+def test_the_float_disks_hold_every_exact_product_and_combination(data):
+    """Disk arithmetic (midpoints and radii in doubles) against exact products of points
+    on the disks' edges, in flint at 300 bits: every entry of A B and Σ c_k C_k holds its
+    exact value, across 2^-60 to 2^60 in scale and radii from none to large."""
+    from fracjoint.prove.disks import Disk, lin, mul
+
+    rng = np.random.default_rng(data.draw(st.integers(0, 2**32 - 1)))
+    n, k, p = (data.draw(st.integers(1, 7)) for _ in range(3))
+
+    def draw(shape):
+        scale = 2.0 ** rng.integers(-60, 61, shape)
+        m = (rng.standard_normal(shape) + 1j * rng.standard_normal(shape)) * scale
+        r = np.abs(m) * rng.choice([0.0, 1e-15, 1e-3, 1.0], shape)
+        return Disk(m, r)
+
+    def edge(d):  # an exact point on each entry's disk, as flint balls
+        turn = rng.uniform(0, 2 * np.pi, d.m.shape)
+        return np.vectorize(lambda m, r, a: flint.acb(m.real, m.imag) + flint.acb(r) * (
+            1 - flint.arb(2.0**-30)) * flint.acb(0, flint.arb(a)).exp(), otypes=[object])(
+            d.m, d.r, turn)
+
+    before, flint.ctx.prec = flint.ctx.prec, 300
+    try:
+        A, B, c, C = draw((n, k)), draw((k, p)), draw((k,)), draw((k, n, p))
+        got, combined = mul(A, B), lin(c, C)
+        a, b, cc, CC = edge(A), edge(B), edge(c), edge(C)
+        for i in range(n):
+            for j in range(p):
+                assert _inside(sum((a[i, x] * b[x, j] for x in range(k)), flint.acb(0)),
+                               got.m[i, j], got.r[i, j])
+                assert _inside(sum((cc[x] * CC[x, i, j] for x in range(k)), flint.acb(0)),
+                               combined.m[i, j], combined.r[i, j])
+    finally:
+        flint.ctx.prec = before
+
+
+def test_the_digital_cell_enclosure_holds_phi_at_random_points_of_the_cell():
+    """Φ̂ = N / det G over a cell (F and ω ranges at a pose) holds Φ̂ computed directly,
+    det M at points of the cell (the flint matrix at that point)."""
+    from fracjoint.prove import digital
+    from fracjoint.sim.analysis.rigorous_digital import DigitalProver
+
+    scenario = load_scenario(None)
+    box = make_box([f"{FACTOR}=0.9:1.1"], "--box", scenario)
+    prover = DigitalProver(scenario, box, path=False, pose=np.array([0.4, 1.2]))
+    rng, tight = np.random.default_rng(5), 0
+    omegas = [(0.0, 1e-3), (2.0, 2.5), (40.0, 45.0), (3000.0, prover.end)]
+    for cell in ([[0.9, 1.1]], [[1.0, 1.0125]]):
+        found = digital.judge(prover.model, [prover.terms(cell)], omegas, margins=False)
+        for (lo, hi), (value, _, got, _, _) in zip(omegas, found, strict=True):
+            phi = value * digital.scale(got["G"])
+            tight += not phi.contains(0)
+            for x, w in zip(rng.uniform(*cell[0], 3), rng.uniform(lo, hi, 3), strict=True):
+                point = prover.point(prover.terms([[float(x)] * 2]), float(w))
+                assert phi.contains(point), (cell, lo, hi, x, w)
+    assert tight >= 4  # the narrow cells' enclosures exclude 0: the test has teeth
 
 
 @pytest.mark.parametrize("workers", [1, 2])

@@ -64,8 +64,9 @@ PER_DECADE = 4  # first frequency cells per decade
 OMEGA_DEPTH = 40  # a frequency cell is halved at most this often
 CELL_DEPTH = 16  # a parameter cell is halved at most this often
 ARC_DEPTH = 10  # a delay test's arc of the unit circle is halved at most this often
-MEMO = 64  # parameter cells whose data is kept
-PARTS = 4  # parts of the domain per worker process
+MEMO = 256  # parameter cells whose data is kept
+PARTS = 16  # parts of the domain per worker process (enough to balance them)
+BATCH = 64  # frequency intervals of one parameter cell tested together, at most
 
 
 @dataclass
@@ -151,14 +152,17 @@ class Prover:
         return coefficients(theta), exponents
 
     def prepared(self, box: list[list[float]]) -> Any:
-        """The parameter cell's data for its frequency cells, kept for the last few cells
-        (the cover revisits a cell for each of its frequency intervals)."""
+        """The parameter cell's data for its frequency cells, kept for the cells used last
+        (the cover revisits a cell for each of its frequency intervals, and a halved cell
+        after its halves)."""
         key = json.dumps(box)
-        if key not in self._memo:
+        found = self._memo.pop(key, None)
+        if found is None:
             if len(self._memo) >= MEMO:
                 self._memo.pop(next(iter(self._memo)))
-            self._memo[key] = self._prepare(box)
-        return self._memo[key]
+            found = self._prepare(box)
+        self._memo[key] = found
+        return found
 
     def _prepare(self, box: list[list[float]]) -> tuple[list[Terms], list]:
         """The variants' terms and each margin test's combinations of them."""
@@ -199,6 +203,11 @@ class Prover:
         if i is not None and (not share[i] <= size or (b / a < 1 + 1e-3 and share[i] > 0)):
             return None, i, why
         return None, None, why
+
+    def cells(self, box: list[list[float]], omegas: list) -> list[tuple[dict | None, int | None,
+                                                                     str]]:
+        """:meth:`cell` for each frequency interval of ``omegas``."""
+        return [self.cell(box, a, b) for a, b in omegas]
 
     def widest(self, box: list[list[float]], shares: list[float]) -> int:
         """The coordinate to halve: the largest share, one that is not a number (no ball,
@@ -627,40 +636,49 @@ def prove(pr: Prover, depth_limit: int = CELL_DEPTH,
 def _cover(pr: Prover, box: list, depth: int, share: float, depth_limit: int,
            report: Callable[[float], None] | None) -> tuple[list[dict], dict | None]:
     """The cells of :func:`prove` over one part of the domain, or the first that fails."""
-    # (parameter cell, frequency interval or None: its first ones, its halvings in the
-    # coordinates and in ω, its share of the domain), halved only where undecided
-    todo: list[tuple[list, list | None, int, int, float]] = [(box, None, depth, 0, share)]
+    # (parameter cell, its halvings, its share of the domain, its frequency intervals with
+    # their halvings in ω and shares: None before its first ones), halved only where
+    # undecided; a parameter cell's intervals are tested together (Prover.cells)
+    todo: list[tuple[list, int, float, list | None]] = [(box, depth, share, None)]
     cells: list[dict] = []
     while todo:
-        box, omega, depth, level, share = todo.pop()
-        if omega is None:
+        box, depth, share, omegas = todo.pop()
+        if omegas is None:
             found = pr.start(box)
-            if found is not None:
-                tails, edges = found
-                cells += tails
-                parts = list(itertools.pairwise(edges))
-                todo += [(box, list(w), depth, 0, share / len(parts)) for w in parts[::-1]]
+            if found is None:
+                failure = {"box": box, "omega": [0.0, None],
+                           "why": "a tail bound fails (of Δ or of a margin test)"}
+                if depth >= depth_limit or not box:
+                    return cells, failure
+                todo += [(half, depth + 1, share / 2, None) for half in
+                         _halves(box, pr.widest(box, [math.nan] * len(box)))[::-1]]
                 continue
-            i, why = None, "a tail bound fails (of Δ or of a margin test)"
-        else:
-            cell, i, why = pr.cell(box, *omega)
+            tails, edges = found
+            cells += tails
+            parts = list(itertools.pairwise(edges))
+            omegas = [(list(w), 0, share / len(parts)) for w in parts]
+        again, halves = [], {}  # ω halves of each undecided interval, coordinate halves
+        for (w, level, part), (cell, i, why) in zip(
+                omegas, pr.cells(box, [w for w, _, _ in omegas]), strict=True):
             if cell is not None:
                 cells.append(cell)
                 if report:
-                    report(share)
+                    report(part)
                 continue
-            a, b = omega
+            a, b = w
             mid = math.sqrt(a * b) if a > 0 else b / 10
             if i is None and level < OMEGA_DEPTH and a < mid < b:
-                todo += [(box, [mid, b], depth, level + 1, share / 2),
-                         (box, [a, mid], depth, level + 1, share / 2)]
-                continue
-        failure = {"box": box, "omega": omega or [0.0, None], "why": why}
-        if depth >= depth_limit or not box or (omega is not None and i is None):
-            return cells, failure
-        if i is None:  # the relatively widest coordinate
-            i = pr.widest(box, [math.nan] * len(box))
-        todo += [(half, omega, depth + 1, level, share / 2) for half in _halves(box, i)[::-1]]
+                again += [([a, mid], level + 1, part / 2), ([mid, b], level + 1, part / 2)]
+            elif depth >= depth_limit or not box or i is None:
+                return cells, {"box": box, "omega": w, "why": why}
+            else:
+                halves.setdefault(i, []).append((w, level, part / 2))
+        for i, ws in halves.items():
+            todo += [(half, depth + 1, 0.0, ws) for half in _halves(box, i)[::-1]]
+        # the same cell next, its data at hand, at most BATCH intervals at a time (an
+        # undecided band meets its depth limit without all its neighbours' halvings)
+        todo += [(box, depth, share, again[k:k + BATCH])
+                 for k in range(0, len(again), BATCH)][::-1]
     return cells, None
 
 

@@ -16,23 +16,14 @@ runs from 0 to 2/h; Φ̂ is continuous there, real at both ends, and has the zer
 Z = -Δarg Φ̂ / π.
 
 A cell is a parameter cell X (box x arc, as in :mod:`.rigorous`) times a frequency interval
-W. At its centre M_m = M(x_m, q_m, a_m, b_m) and G = M_m⁻¹; over the cell
-M - M_m = Σ_v δ_v D_v (mean value: v runs over the cell coordinates with D_v = ∂M/∂x_v, the
-derivatives of A_d and B_d those of e^{[[A, B], [0, 0]] h} by the block-triangular
-exponential, and over q, a, b with δ their range over W less the centre), and
-
-    Φ̂ ∈ det M_m (1 + e_1 + e_2 + R),  F = Σ_v δ_v G D_v,  e_1 = tr F,
-    e_2 = ((tr F)² - tr F²)/2,  |R| <= Π_i (1 + r_i) - 1 - e_1(r) - e_2(r),
-
-r_i the 2-norm of row i of Σ_v |δ_v| |G D_v| after an Osborne diagonal balancing (a
-similarity: det(I + F) is 1 + e_1 + e_2 plus the principal minors of order >= 3, each at
-most the product of its rows' 2-norms by Hadamard's inequality). Every quantity is a ball
-(python-flint), so the enclosure holds for every point of the cell. As in :mod:`.rigorous`,
-the count is taken at the domain's centre (cells in half-planes through 0, their argument
-increments summed) and every other cell need only exclude 0. The margin floors' tests
-(:func:`~.rigorous.margin_checks`) read the enclosures of several variants of Φ̂ as
-first-order forms, det M_m + Σ_v det M_m tr(G D_v) δ_v + det M_m (e_2 + R), and combine
-them before taking their balls.
+W. Its enclosure is the checker's own (:func:`fracjoint.prove.digital.enclosure`: N =
+det(G M) = Φ̂ det G, G a float inverse of M at the cell's centre, to second order in the
+mean-value perturbation with a Hadamard bound on the rest, the 12 x 12 algebra in verified
+midpoint-radius floats), so what the prover accepts the checker recomputes to the bit on
+the same machine. As in :mod:`.rigorous`, the count is taken at the domain's centre (cells
+whose Φ̂ lies in a half-plane through 0, their argument increments summed) and every other
+cell need only exclude 0, and every margin floor's test (:func:`fracjoint.prove.model.holds`)
+its polynomial, on the variants' first-order forms of Φ̂ combined before their balls.
 """
 
 from __future__ import annotations
@@ -45,22 +36,13 @@ import casadi as ca
 from fracjoint.derive import layout
 from fracjoint.derive.errors import InputError, require
 from fracjoint.derive.operators import FilterOperator, GLOperator
+from fracjoint.prove import digital
+from fracjoint.prove.model import Model, holds
 
 from ..core.closed_loop import operators
 from ..core.scenario import Scenario
-from .balls import evaluate
 from .margins import loop_matrices
-from .rigorous import (
-    Prover,
-    arg_in,
-    bound,
-    centred,
-    fixed_orders,
-    frequency_edges,
-    holds,
-    rectangle,
-    up,
-)
+from .rigorous import Prover, arg_in, frequency_edges, rectangle, up
 
 FORMAT = "fracjoint-rigorous-digital-1"
 OMEGA_DEPTH = 40  # a frequency cell is halved at most this often
@@ -97,6 +79,7 @@ class DigitalProver(Prover):
         self.end = up(flint.arb.pi() / self.h)
         self.orders = tuple(float(v) for v in scenario.controller.orders)
         super().__init__(scenario, box, path=path, pose=pose, disk=disk, delay=delay)
+        self.model = Model(self.header())  # the checker's view of the certificate
 
     def _outputs(self, theta: ca.SX, structure: layout.Structure) -> tuple[ca.SX, list]:
         """The loop's matrices, row by row: A, B, M0, M1, then Kp and Ki."""
@@ -115,165 +98,14 @@ class DigitalProver(Prover):
                 "shape": list(self.shape), "orders": list(self.orders), "end": self.end,
                 "curvature": self.curvature}
 
-    # -- balls -------------------------------------------------------------------------
-
-    def _loop(self, parts: list, slopes: list | None = None) -> dict:
-        """The matrices of a point or a cell (lists of balls); with ``slopes`` (∂parts/∂x_v
-        over the cell) also their derivatives, those of A_d and B_d by the exponential of
-        [[Z, Z_v], [0, Z]], Z = [[A, B], [0, 0]] h."""
-        flint, arb, h = self.flint, self.arb, self.arb(self.h)
-        nx, n = self.shape
-
-        def split(v):
-            it = iter(v)
-            out = {"A": [[next(it) for _ in range(nx)] for _ in range(nx)],
-                   "B": [[next(it) for _ in range(n)] for _ in range(nx)]}
-            out["M0"], out["M1"] = ([[next(it) for _ in range(nx)] for _ in range(n)]
-                                    for _ in range(2))
-            out["Kp"], out["Ki"] = [next(it) for _ in range(n)], [next(it) for _ in range(n)]
-            return out
-
-        def z(m):
-            return [[v * h for v in m["A"][i]] + [v * h for v in m["B"][i]] for i in range(nx)] \
-                + [[arb(0)] * (nx + n) for _ in range(n)]
-
-        loop = split(parts)
-        Z = z(loop)
-        E = flint.arb_mat(Z).exp()
-        loop["Ad"] = [[E[i, j] for j in range(nx)] for i in range(nx)]
-        loop["Bd"] = [[E[i, nx + j] for j in range(n)] for i in range(nx)]
-        loop["d"] = []
-        for row in slopes or []:
-            d, size = split(row), nx + n
-            Zv = z(d)
-            F = flint.arb_mat([Z[i] + Zv[i] for i in range(size)]
-                              + [[arb(0)] * size + Z[i] for i in range(size)]).exp()
-            d["Ad"] = [[F[i, size + j] for j in range(nx)] for i in range(nx)]
-            d["Bd"] = [[F[i, size + nx + j] for j in range(n)] for i in range(nx)]
-            loop["d"].append(d)
-        return loop
-
-    def _matrix(self, m: dict, q, a, b, part: str = "M", d: dict | None = None):
-        """M (``part`` "M"), ∂M/∂q, ∂M/∂a, ∂M/∂b ("q", "a", "b") or, with ``d`` (a
-        coordinate's derivatives), ∂M/∂x_v ("x"), at (q, a, b), as an acb_mat."""
-        acb, h, dl = self.acb, self.arb(self.h), self.delay
-        nx, n = self.shape
-        zero = acb(0)
-        rows = []
-        for i in range(nx):
-            if part == "M":
-                row = [m["Ad"][i][j] * q - (m["Ad"][i][j] - (i == j)) / h for j in range(nx)]
-                row += [(1 - h * q) ** (dl + 1) * m["Bd"][i][j] / h for j in range(n)]
-            elif part == "q":
-                row = [acb(m["Ad"][i][j]) for j in range(nx)]
-                row += [-(dl + 1) * (1 - h * q) ** dl * m["Bd"][i][j] for j in range(n)]
-            elif part == "x":
-                row = [d["Ad"][i][j] * (q - 1 / h) for j in range(nx)]
-                row += [(1 - h * q) ** (dl + 1) * d["Bd"][i][j] / h for j in range(n)]
-            else:
-                row = [zero] * (nx + n)
-            rows.append(row)
-        for j in range(n):
-            gain, inner = m["Kp"][j] * b + m["Ki"][j], [m["M0"][j][k] * a + m["M1"][j][k]
-                                                       for k in range(nx)]
-            if part == "M":
-                row = [gain * v for v in inner] + [a * b * (k == j) for k in range(n)]
-            elif part == "a":
-                row = [gain * m["M0"][j][k] for k in range(nx)] + [b * (k == j) for k in range(n)]
-            elif part == "b":
-                row = [m["Kp"][j] * v for v in inner] + [a * (k == j) for k in range(n)]
-            elif part == "x":
-                dgain = d["Kp"][j] * b + d["Ki"][j]
-                row = [dgain * v + gain * (d["M0"][j][k] * a + d["M1"][j][k])
-                       for k, v in enumerate(inner)] + [zero] * n
-            else:
-                row = [zero] * (nx + n)
-            rows.append(row)
-        return self.flint.acb_mat(rows)
-
-    def _qab(self, w):
-        """(q, q^λ1, q^λ2) over the real ball w ⊂ [0, π/h]."""
-        arb, acb, h = self.arb, self.acb, self.arb(self.h)
-        r = 2 * (w * h / 2).sin() / h
-        phase = arb.pi() / 2 - w * h / 2
-        out = []
-        for e in (arb(1), *(arb(v) for v in self.orders)):
-            size = r ** e if r > 0 else arb(0).union(r.upper() ** e)
-            out.append(size * acb(0, e * phase).exp())
-        return out
+    def terms(self, cell: list[list[float]], variant: int = 0) -> dict:
+        """The cell's loop at its midpoint and over it (the checker's)."""
+        return digital.terms(self.model, cell, variant)
 
     def point(self, t: dict, w: float):
         """Φ̂ at the cell's midpoint and ω = w (the end: exactly π/h)."""
-        if w == 0.0:
-            q = a = b = self.acb(0)
-        else:
-            q, a, b = self._qab(self.arb.pi() / self.h if w == self.end else self.arb(w))
-        return self._matrix(t["mid"], q, a, b).det()
-
-    def enclosure(self, t: dict, lo: float, hi: float,
-                  shares: bool = False) -> tuple[list, list, list]:
-        """Φ̂ over [lo, hi] x the cell (module docstring) as a first-order form: the terms
-        [det M_m, det M_m tr F_1, ..., det M_m (e_2 + R)] of the weights [1, δ_1, ..., 1]
-        (:func:`~.rigorous.bound`); with ``shares``, each coordinate's share of the
-        perturbation, the parameter cell's coordinates, then q, a and b (the frequency
-        interval's), else an empty list."""
-        arb, acb = self.arb, self.acb
-        w_m = math.sqrt(lo * hi) if lo > 0 else hi / 2
-        centre = self._qab(arb(w_m))
-        cell = self._qab(self._interval(lo, hi))
-        M_m = self._matrix(t["mid"], *centre)
-        G = M_m.inv()
-        terms = [(acb(x - xm), self._matrix(t["over"], *cell, "x", d))
-                 for x, xm, d in zip(t["box"], t["x_mid"], t["over"]["d"], strict=True)]
-        terms += [(c - m, self._matrix(t["over"], *cell, part))
-                  for c, m, part in zip(cell, centre, "qab", strict=True)]
-        size = M_m.nrows()
-        Fs = [(delta, G * D) for delta, D in terms]
-        plain = [F.trace() for _, F in Fs]
-        traces = [delta * trace for (delta, _), trace in zip(Fs, plain, strict=True)]
-        # e_2(F) = ((tr F)² - tr F²)/2 exactly, F = Σ_v δ_v F_v; the orders >= 3 by row norms
-        square = {(v, w): Fs[v][0] * Fs[w][0] * (Fs[v][1] * Fs[w][1]).trace()
-                  for v, w in itertools.combinations_with_replacement(range(len(Fs)), 2)}
-        linear = sum(traces, acb(0))
-        second = (linear * linear - sum(((1 if v == w else 2) * x for (v, w), x in
-                                         square.items()), acb(0))) / 2
-        reach = [abs(delta).upper() for delta, _ in Fs]
-        bound = [[sum((d * abs(F[i, j]) for d, (_, F) in zip(reach, Fs, strict=True)), arb(0))
-                  for j in range(size)] for i in range(size)]
-
-        # Π(1 + r_i) - 1 - e_1(r) - e_2(r), r the balanced rows' 2-norms
-        scale = _balance([[float(v.upper()) for v in row] for row in bound])
-        r = [sum(((v.upper() * (scale[i] / scale[j])) ** 2 for j, v in enumerate(row)),
-                 arb(0)).sqrt() for i, row in enumerate(bound)]
-        one = sum(r, arb(0))
-        radius = arb(0, up(math.prod((1 + v for v in r), start=arb(1)) - 1 - one
-                           - (one * one - sum((v * v for v in r), arb(0))) / 2))
-        # a coordinate's share: its first- and second-order terms alone
-        split = [float((abs(traces[v]) + abs(square[v, v] - traces[v] * traces[v]) / 2
-                        ).upper()) for v in range(len(Fs))] if shares else []
-        det = M_m.det()
-        return ([det, *(det * trace for trace in plain), det * (second + acb(radius, radius))],
-                [acb(1), *(delta for delta, _ in Fs), acb(1)], split)
-
-    def terms(self, cell: list[list[float]], variant: int = 0) -> dict:
-        """The cell's loop at its midpoint and over it (with the slopes), as balls."""
-        arb, data = self.arb, self.data[variant]
-        box = [self._interval(lo, hi) for lo, hi in cell]
-        mid = [(lo + hi) / 2 for lo, hi in cell]
-        at = [[arb(v) for v in mid], *data]
-        point = evaluate(self.values, at, arb)[0]
-        size, m = len(point), len(cell)
-        rows_mid = evaluate(self.slopes, at, arb)[0]
-        whole, slope, curv = (evaluate(prog, [box, *data], arb)[0]
-                              for prog in (self.values, self.slopes, self.curvature))
-        parts = [centred(point[k], whole[k], slope[k::size], box, mid) for k in range(size)]
-        rows = [[centred(rows_mid[k + size * c], slope[k + size * c],
-                         curv[k + size * c::size * m], box, mid)
-                 for k in range(size)] for c in range(m)]
-        fixed_orders(rows)
-        return {"mid": self._loop(point[:-2]),
-                "over": self._loop(parts[:-2], [row[:-2] for row in rows]),
-                "box": box, "x_mid": mid}
+        return digital.point(self.model.c, t, self.arb.pi() / self.h if w == self.end
+                             else self.arb(w))
 
     def _prepare(self, box: list[list[float]]) -> list[dict]:
         return [self.terms(box, v) for v in range(len(self.variants))]
@@ -283,7 +115,7 @@ class DigitalProver(Prover):
         return [], [0.0, *frequency_edges(W_FIRST, self.end)]
 
     def spine(self, point: list[list[float]]) -> tuple[list[dict], int | None, dict | None]:
-        """Frequency cells at one point from ω = 0 to π/h whose enclosures lie in
+        """Frequency cells at one point from ω = 0 to π/h whose enclosures of Φ̂ lie in
         half-planes through 0, halved until they do, and its count of unstable modes."""
         arb, acb = self.arb, self.acb
         t = self.prepared(point)[0]
@@ -293,7 +125,8 @@ class DigitalProver(Prover):
         winding, out = arb(0), []
         while stack:
             a, b, depth = stack.pop()
-            enclosure, va = bound(*self.enclosure(t, a, b)[:2]), values[a]
+            value, _, got, _, _ = digital.judge(self.model, [t], [(a, b)], margins=False)[0]
+            enclosure, va = value * digital.scale(got["G"]), values[a]
             r = acb(float(va.real.mid()), -float(va.imag.mid()))
             if (enclosure * r).real > 0:
                 vb = values.setdefault(b, self.point(t, b))
@@ -312,48 +145,25 @@ class DigitalProver(Prover):
                                "why": "winding undetermined"}
         return out, int(zeros), None
 
-    def cell(self, box: list[list[float]], a: float, b: float) -> tuple[dict | None,
-                                                                       int | None, str]:
-        """The cell box x [a, b] if Φ̂ and every margin test exclude 0 there, else None, the
-        coordinate to halve (None: the frequency interval) and why."""
-        variants = self.prepared(box)
-        form, weights, shares = self.enclosure(variants[0], a, b, shares=bool(box))
-        enclosure = bound(form, weights)
-        known = {0: form}  # the variants' forms, shared by the tests
-        if enclosure.contains(0):
-            why = "Φ may vanish"
-        elif not all(self._holds(variants, check, a, b, known, weights)
-                     for check in self.checks):
-            why = "a margin test fails"
-        else:
-            return {"box": box, "kind": "mid", "omega": [a, b],
-                    "enclosure": rectangle(enclosure)}, None, ""
-        # halve the coordinate that outweighs the frequency interval (or is large alone)
-        i = self.widest(box, shares[:len(box)]) if box else None
-        if i is not None and not shares[i] <= min(0.5, sum(shares[len(box):])):
-            return None, i, why
-        return None, None, why
-
-    def _holds(self, variants: list, check: dict, a: float, b: float, forms: dict,
-               weights: list) -> bool:
-        """A margin test over [a, b] x the cell (``forms``: the variants' first-order forms
-        there, filled as needed), the combinations formed before their balls."""
-        mixes = check["polynomial"]
-        for v in {v for mix in mixes for _, v in mix} - forms.keys():
-            forms[v] = self.enclosure(variants[v], a, b)[0]
-        mixed = [[sum((w * forms[v][i] for w, v in mix), self.acb(0))
-                  for i in range(len(weights))] for mix in mixes]
-        return holds(self.flint, check, mixed, weights, b)
-
-
-def _balance(P: list[list[float]], sweeps: int = 8) -> list[float]:
-    """Powers of two s_i that balance the row and column sums of s_i P_ij / s_j (Osborne):
-    the similarity leaves det(I + F) and tr F alone and shrinks the row norms."""
-    n = len(P)
-    s = [1.0] * n
-    for _, i in itertools.product(range(sweeps), range(n)):
-        row = sum(P[i][j] * s[i] / s[j] for j in range(n) if j != i)
-        col = sum(P[j][i] * s[j] / s[i] for j in range(n) if j != i)
-        if row > 0 and col > 0:
-            s[i] *= 2.0 ** round(0.5 * math.log2(col / row))
-    return s
+    def cells(self, box: list[list[float]], omegas: list) -> list[tuple[dict | None, int | None,
+                                                                     str]]:
+        """Each cell box x [a, b] of ``omegas`` (all at once) if N and every margin test
+        exclude 0 there, else None, the coordinate to halve (None: the frequency interval)
+        and why."""
+        out = []
+        for (a, b), (value, weights, got, tests, polys) in zip(
+                omegas, digital.judge(self.model, self.prepared(box), omegas), strict=True):
+            if value.contains(0):
+                why = "Φ may vanish"
+            elif not all(holds(x, p, weights, b) for x, p in zip(tests, polys, strict=False)):
+                why = "a margin test fails"
+            else:
+                out.append(({"box": box, "kind": "mid", "omega": [a, b],
+                             "enclosure": rectangle(value)}, None, ""))
+                continue
+            # halve the coordinate that outweighs the frequency interval (or is large alone)
+            shares = got["shares"]
+            i = self.widest(box, shares[:len(box)]) if box else None
+            split = i is not None and not shares[i] <= min(0.5, sum(shares[len(box):]))
+            out.append((None, i if split else None, why))
+        return out

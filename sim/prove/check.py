@@ -115,6 +115,11 @@ def test(model: Model, variants: list, cell: dict, margins: bool = True,
     return verdict(value, cell, facing, "Δ", tests, polys, weights)
 
 
+def tests(model: Model, variants: list, cells: list) -> list[str | None]:
+    """The cells of one parameter cell, each by :func:`test`."""
+    return [test(model, variants, c) for c in cells]
+
+
 def count(model: Model, cells: list) -> str | None:
     """The spine's zeros in Re s >= 0: e_L/2 - Δarg/π, the increments summed over cells
     that each lie in an open half-plane through 0."""
@@ -164,8 +169,7 @@ def check(cert: dict) -> list[str]:
     for cells in groups.values():
         box = cells[0]["box"]
         variants = [kind.terms(model, box, v) for v in range(len(model.variants))]
-        errors += [f"cell {box}: {why}" for why in (kind.test(model, variants, c) for c in cells)
-                   if why]
+        errors += [f"cell {box}: {why}" for why in kind.tests(model, variants, cells) if why]
     return errors
 
 

@@ -3,37 +3,49 @@
 From the file alone, for each parameter cell X and frequency cell W: the loop matrices
 (the serialised programs at X's midpoint x_m, over X, and their slopes), A_d and B_d by the
 ball exponential of Z = [[A, B], [0, 0]] dt (their slopes: the corner of the exponential of
-[[Z, Z'], [0, Z]]), the matrix
+[[Z, Z'], [0, Z]]), and the matrix, affine in the six coefficients c = (1, q, (1 - dt q)^(d+1),
+ab, a, b) on the contour q = (1 - e^{-jω dt})/dt, a = q^λ1, b = q^λ2,
 
-    M(x, q, a, b) = [[A_d q - (A_d - I)/dt, (1 - dt q)^(d+1) B_d/dt],
-                     [(Kp_j b + Ki_j)(M0_j a + M1_j) (row j), a b I]],   a = q^λ1, b = q^λ2,
+    M = Σ_k c_k C_k = [[A_d q - (A_d - I)/dt, (1 - dt q)^(d+1) B_d/dt],
+                       [(Kp_j b + Ki_j)(M0_j a + M1_j) (row j), a b I]].
 
-on the contour q = (1 - e^{-jω dt})/dt, and the enclosure of Φ̂ = det M over X x W:
-det M_m (1 + e_1 + e_2 + R), G = M_m⁻¹ at the cell's centre, F = Σ_v δ_v G D_v with D_v the
-derivatives over the cell, e_1 = tr F, e_2 = ((tr F)² - tr F²)/2, and |R| <= Π(1 + r_i) - 1 -
-e_1(r) - e_2(r) with r_i the rows' 2-norms of Σ_v |δ_v| |G D_v| after a diagonal similarity.
+Over X x W, with G a float inverse of M at the cell's centre and D_v the derivatives of M
+over the cell (mean value: v runs over X's coordinates and q, a, b, δ_v their ranges less
+the centre), G M = I + F, F = E + Σ_v δ_v G D_v, E = G M_m - I, and
+
+    N = det(G M) ∈ 1 + e_1 + e_2 + R,  e_1 = tr F,  e_2 = ((tr F)² - tr F²)/2,
+    |R| <= Σ_(k>=3) e_k(r),
+
+r_i the 2-norm of row i of Σ_v |δ_v| |G D_v| (|E| with weight 1) after a diagonal
+similarity by powers of two (Osborne balancing; any similarity keeps det(I + F)): the
+principal minors of order k >= 3, each at most its rows' product (Hadamard). Φ̂ = det M =
+N / det G is nonzero exactly where N is; a cover cell stores N, a spine cell Φ̂.
+
+The 12 x 12 algebra runs in verified midpoint-radius arithmetic on doubles (:mod:`.disks`);
+the scalars, the determinants and the tests are flint's.
 Then each enclosure is inside the stored one and in the half-plane of the value at the
-cell's start, the margin tests hold on the variants' first-order forms
-det M_m + Σ_v det M_m tr(G D_v) δ_v + det M_m (e_2 + R), combined before their balls are
-taken (:func:`.model.holds`), the cells cover ω from 0 to π/dt, and the argument
-increments at x_m count no closed-loop mode with |z| >= 1.
+cell's start, the margin tests hold on the variants' first-order forms (N/det G with the
+terms [1, tr F_v ..., e_2 + R], combined before their balls: :func:`.model.holds`), the
+cells cover ω from 0 to π/dt, and the argument increments at x_m count no closed-loop mode
+with |z| >= 1.
 """
 
 from __future__ import annotations
 
-import itertools
 import math
 
+import numpy as np
 from flint import acb, acb_mat, arb, arb_mat
 
+from .disks import EPS, Disk, ball, disk, grow, invert, lin, mul
 from .model import bound, centred, fixed, half, mix, run, span, up, verdict
 
 
 def loop(cert: dict, parts: list, slopes: list) -> dict:
     """The matrices (lists of balls) from the program's outputs, with each slope's."""
     nx, n = cert["shape"]
-    h = arb(cert["dt"])
-    if len(parts) != nx * (nx + n) + 2 * n * nx + 2 * n + 2:
+    h, size = arb(cert["dt"]), nx + n
+    if len(parts) != nx * size + 2 * n * nx + 2 * n + 2:
         raise ValueError("the program's outputs do not match the loop's shape")
 
     def split(v):
@@ -44,7 +56,7 @@ def loop(cert: dict, parts: list, slopes: list) -> dict:
         m["M1"] = [[next(it) for _ in range(nx)] for _ in range(n)]
         m["Kp"], m["Ki"] = [next(it) for _ in range(n)], [next(it) for _ in range(n)]
         m["Z"] = [[x * h for x in m["A"][i] + m["B"][i]] for i in range(nx)] \
-            + [[arb(0)] * (nx + n) for _ in range(n)]
+            + [[arb(0)] * size for _ in range(n)]
         return m
 
     out = split(parts)
@@ -52,7 +64,6 @@ def loop(cert: dict, parts: list, slopes: list) -> dict:
     out["Ad"] = [[E[i, j] for j in range(nx)] for i in range(nx)]
     out["Bd"] = [[E[i, nx + j] for j in range(n)] for i in range(nx)]
     out["d"] = []
-    size = nx + n
     for row in slopes:
         d = split(row)
         E = arb_mat([out["Z"][i] + d["Z"][i] for i in range(size)]
@@ -63,39 +74,30 @@ def loop(cert: dict, parts: list, slopes: list) -> dict:
     return out
 
 
-def matrix(cert: dict, m: dict, q, a, b, part: str, d: dict | None = None):
-    """M, or its derivative in q, a, b or (with ``d``) a cell coordinate ("x")."""
+def matrices(cert: dict, m: dict, d: dict | None = None) -> list:
+    """C_0 ... C_5 of M (module docstring) as lists of balls; with ``d`` (a coordinate's
+    slopes, ``m`` the values over the cell) their derivatives."""
     nx, n = cert["shape"]
-    h, k = arb(cert["dt"]), cert["delay_steps"]
-    hold = (1 - h * q) ** (k + 1)
-    rows = []
+    h, size = arb(cert["dt"]), nx + n
+    C = [[[arb(0)] * size for _ in range(size)] for _ in range(6)]
+
+    def times(x: str, y: str, j: int, k: int):  # (x_j y_jk)', or x_j y_jk
+        return m[x][j] * m[y][j][k] if d is None else d[x][j] * m[y][j][k] + \
+            m[x][j] * d[y][j][k]
+
+    g = m if d is None else d
     for i in range(nx):
-        Ad, Bd = m["Ad"][i], m["Bd"][i]
-        if part == "M":
-            rows.append([Ad[j] * q - (Ad[j] - (i == j)) / h for j in range(nx)]
-                        + [hold * Bd[j] / h for j in range(n)])
-        elif part == "q":
-            rows.append([acb(x) for x in Ad] + [-(k + 1) * (1 - h * q) ** k * x for x in Bd])
-        elif part == "x":
-            rows.append([x * (q - 1 / h) for x in d["Ad"][i]] + [hold * x / h for x in d["Bd"][i]])
-        else:
-            rows.append([acb(0)] * (nx + n))
+        for j in range(nx):
+            C[0][i][j], C[1][i][j] = -(g["Ad"][i][j] - (i == j and d is None)) / h, g["Ad"][i][j]
+        for j in range(n):
+            C[2][i][nx + j] = g["Bd"][i][j] / h
     for j in range(n):
-        g, v = m["Kp"][j] * b + m["Ki"][j], [m["M0"][j][c] * a + m["M1"][j][c] for c in range(nx)]
-        one = [acb(int(c == j)) for c in range(n)]
-        if part == "M":
-            rows.append([g * x for x in v] + [a * b * e for e in one])
-        elif part == "a":
-            rows.append([g * x for x in m["M0"][j]] + [b * e for e in one])
-        elif part == "b":
-            rows.append([m["Kp"][j] * x for x in v] + [a * e for e in one])
-        elif part == "x":
-            dg = d["Kp"][j] * b + d["Ki"][j]
-            rows.append([dg * v[c] + g * (d["M0"][j][c] * a + d["M1"][j][c]) for c in range(nx)]
-                        + [acb(0)] * n)
-        else:
-            rows.append([acb(0)] * (nx + n))
-    return acb_mat(rows)
+        for k in range(nx):
+            for c, (x, y) in zip((0, 3, 4, 5), (("Ki", "M1"), ("Kp", "M0"), ("Ki", "M0"),
+                                                ("Kp", "M1")), strict=True):
+                C[c][nx + j][k] = times(x, y, j, k)
+        C[3][nx + j][nx + j] = arb(int(d is None))
+    return C
 
 
 def qab(cert: dict, w):
@@ -106,78 +108,133 @@ def qab(cert: dict, w):
             for e in (arb(1), *(arb(v) for v in cert["orders"]))]
 
 
-def enclosure(cert: dict, t: dict, lo: float, hi: float) -> tuple[list, list]:
-    """Φ̂ over [lo, hi] x the parameter cell (module docstring) as a first-order form: the
-    terms [det M, det M tr F_v ..., det M (e_2 + R)] and their weights [1, δ_v ..., 1]."""
-    centre = qab(cert, arb(math.sqrt(lo * hi) if lo > 0 else hi / 2))
-    cell = qab(cert, span(lo, hi))
-    M = matrix(cert, t["mid"], *centre, "M")
-    G, size = M.inv(), M.nrows()
-    pairs = [(acb(x - xm), matrix(cert, t["over"], *cell, "x", d))
-             for x, xm, d in zip(t["box"], t["x_mid"], t["over"]["d"], strict=True)]
-    pairs += [(c - m, matrix(cert, t["over"], *cell, p))
-              for c, m, p in zip(cell, centre, "qab", strict=True)]
-    Fs = [(delta, G * D) for delta, D in pairs]
-    linear = sum((delta * F.trace() for delta, F in Fs), acb(0))
-    squares = sum((dv * dw * (Fv * Fw).trace() for (dv, Fv), (dw, Fw) in
-                   itertools.product(Fs, Fs)), acb(0))
-    second = (linear * linear - squares) / 2  # e_2(F) = ((tr F)² - tr F²)/2
-    reach = [abs(delta).upper() for delta, _ in Fs]
-    bound = [[sum((d * abs(F[i, j]) for d, (_, F) in zip(reach, Fs, strict=True)), arb(0))
-              for j in range(size)] for i in range(size)]
-    s = [1.0] * size  # any positive diagonal similarity is allowed: balance the rows
-    for _, i in itertools.product(range(8), range(size)):
-        row = sum(float(bound[i][j].upper()) * s[i] / s[j] for j in range(size) if j != i)
-        col = sum(float(bound[j][i].upper()) * s[j] / s[i] for j in range(size) if j != i)
-        if row > 0 and col > 0:
-            s[i] *= 2.0 ** round(0.5 * math.log2(col / row))
-    r = [sum(((bound[i][j].upper() * (s[i] / s[j])) ** 2 for j in range(size)), arb(0)).sqrt()
-         for i in range(size)]  # the rows' 2-norms (Hadamard)
-    one = sum(r, arb(0))
-    rest = math.prod((1 + v for v in r), start=arb(1)) - 1 - one - \
-        (one * one - sum((v * v for v in r), arb(0))) / 2  # the orders >= 3
-    rest = arb(0, up(rest))
-    det = M.det()
-    return ([det, *(det * F.trace() for _, F in Fs), det * (second + acb(rest, rest))],
-            [acb(1), *(delta for delta, _ in Fs), acb(1)])
+def coefficients(cert: dict, q, a, b) -> list:
+    """c = (1, q, (1 - dt q)^(d+1), ab, a, b) and its derivatives in q, a and b (balls)."""
+    h, k = arb(cert["dt"]), cert["delay_steps"]
+    one, zero = acb(1), acb(0)
+    return [[one, q, (1 - h * q) ** (k + 1), a * b, a, b],
+            [zero, one, -(k + 1) * h * (1 - h * q) ** k, zero, zero, zero],
+            [zero, zero, zero, b, one, zero], [zero, zero, zero, a, zero, one]]
+
+
+def enclosure(cert: dict, t: dict, omegas: list) -> list[tuple[list, list, dict]]:
+    """N = det(G M) over each [lo, hi] of ``omegas`` x the parameter cell (module docstring),
+    all at once, as first-order forms: the terms [1, tr E, tr G D_v ..., e_2 + R] of the
+    weights [1, 1, δ_v ..., 1], and what the prover reads: G and each coordinate's share (its
+    first- and second-order terms), the cell's coordinates, then q, a and b."""
+    centres = [qab(cert, arb(math.sqrt(lo * hi) if lo > 0 else hi / 2)) for lo, hi in omegas]
+    cells = [qab(cert, span(lo, hi)) for lo, hi in omegas]
+    c = disk([coefficients(cert, *x) for x in cells])
+    box = [acb(x - xm) for x, xm in zip(t["box"], t["x_mid"], strict=True)]
+    deltas = [[acb(1), *box, *(x - m for x, m in zip(cell, centre, strict=True))]
+              for cell, centre in zip(cells, centres, strict=True)]
+    reach, (n, v) = np.array([[up(abs(x)) for x in row] for row in deltas]), np.shape(deltas)
+    M = lin(disk([coefficients(cert, *x)[0] for x in centres]), t["mid"])
+    with np.errstate(all="ignore"):
+        G = np.array([invert(x) for x in M.m])
+        g, size = Disk(G[:, None], np.zeros(G[:, None].shape)), G.shape[-1]
+        E = mul(Disk(G, g.r[:, 0]), M)
+        D = [Disk((E.m - np.eye(size))[:, None], grow(E.r + EPS * abs(E.m))[:, None])]
+        if t["d"] is not None:
+            D.append(mul(g, lin(Disk(c.m[:, 0], c.r[:, 0]), t["d"])))
+        D.append(mul(g, lin(Disk(c.m[:, 1:], c.r[:, 1:]), t["over"])))
+        F = Disk(*(np.concatenate(x, axis=1) for x in zip(*D, strict=True)))  # E, G D_v ...
+        trace = Disk(np.trace(F.m, axis1=2, axis2=3), grow(np.trace(F.r + EPS * abs(F.m),
+                                                                    axis1=2, axis2=3)))
+        turned = [x.transpose(0, 1, 3, 2).reshape(n, v, -1).transpose(0, 2, 1) for x in F]
+        square = mul(Disk(F.m.reshape(n, v, -1), F.r.reshape(n, v, -1)), Disk(*turned))
+        B = grow(np.einsum("bv,bvij->bij", reach, abs(F.m) + F.r))  # >= Σ_v |δ_v| |G D_v|
+        s, off = np.ones((n, size)), B * (1 - np.eye(size))
+        for _ in range(8):  # balance the off-diagonal row and column sums (Osborne)
+            rows = s * np.einsum("bij,bj->bi", off, 1 / s)
+            cols = np.einsum("bj,bji->bi", s, off) / s
+            s = s * 2.0 ** np.round(0.5 * np.log2(np.where((rows > 0) & (cols > 0),
+                                                           cols / rows, 1)))
+        r = grow(np.sqrt(((B * s[:, :, None] / s[:, None, :]) ** 2).sum(2)))
+        e = np.zeros((n, size + 1))
+        e[:, 0] = 1
+        for x in r.T:  # e_k(r), every term >= 0
+            e[:, 1:] = e[:, 1:] + x[:, None] * e[:, :-1]
+        rest = np.where(np.isfinite(e[:, 3:].sum(1)), grow(e[:, 3:].sum(1)), np.inf)
+        d = disk(deltas)
+        quad = mul(Disk(d.m[:, None], d.r[:, None]), mul(square, Disk(d.m[..., None],
+                                                                      d.r[..., None])))
+        one = np.abs(trace.m) + trace.r  # the shares, for the prover's choice alone
+        shares = reach * one + reach**2 * (abs(np.einsum("bvv->bv", square.m) - trace.m**2)
+                                           + np.einsum("bvv->bv", square.r) + 2 * one * trace.r) / 2
+    out = []
+    for k, row in enumerate(deltas):
+        tr = [ball(m, x) for m, x in zip(trace.m[k], trace.r[k], strict=True)]
+        linear = sum((x * y for x, y in zip(row, tr, strict=True)), acb(0))
+        rad = arb(0, float(rest[k]))
+        out.append(([acb(1), *tr, (linear * linear - ball(quad.m[k, 0, 0], quad.r[k, 0, 0])) / 2
+                     + acb(rad, rad)], [acb(1), *row, acb(1)],
+                    {"G": G[k], "shares": shares[k, 1:].tolist()}))
+    return out
+
+
+def scale(G: np.ndarray):
+    """1/det G (Φ̂ = N/det G), exactly for the float matrix G."""
+    return 1 / acb_mat([[acb(z.real, z.imag) for z in row] for row in G]).det()
 
 
 def point(cert: dict, t: dict, w):
     """Φ̂ at the parameter cell's midpoint, ω = w (a ball)."""
-    q, a, b = (acb(0),) * 3 if w == 0 else qab(cert, w)
-    return matrix(cert, t["mid"], q, a, b, "M").det()
+    c = coefficients(cert, *((acb(0),) * 3 if w == 0 else qab(cert, w)))[0]
+    return sum((x * C for x, C in zip(c, t["exact"], strict=True)), 0 * t["exact"][0]).det()
 
 
 def terms(model, box: list, variant: int) -> dict:
-    """A variant's loop at the cell's midpoint and over it."""
+    """A variant's loop at the cell's midpoint (C_k as disks and exact) and over it (C_k and
+    their slopes, stacked on the first axis)."""
     data, c = model.data[variant], model.c
     balls, mid = [span(lo, hi) for lo, hi in box], [(lo + hi) / 2 for lo, hi in box]
     point = [[arb(v) for v in mid], *data]
     at, at_slope = run(c["values"], point)[0], run(c["slopes"], point)[0]
     over, slope, curv = (run(c[k], [balls, *data])[0] for k in ("values", "slopes", "curvature"))
     size, m = len(at), len(box)
-
     over = [centred(at[k], over[k], slope[k::size], balls, mid) for k in range(size)]
     rows = [[centred(at_slope[k + size * i], slope[k + size * i], curv[k + size * i::size * m],
                      balls, mid) for k in range(size)] for i in range(m)]
     fixed(rows)
-    return {"mid": loop(model.c, at, []), "over": loop(model.c, over, rows), "box": balls,
-            "x_mid": mid}
+    at, over = loop(c, at, []), loop(c, over, rows)
+    exact = matrices(c, at)
+    slopes = [matrices(c, over, d) for d in over["d"]]
+    return {"mid": disk(exact), "exact": [acb_mat(C) for C in exact],
+            "over": disk(matrices(c, over)), "box": balls, "x_mid": mid,
+            "d": disk([[C[k] for C in slopes] for k in range(6)]) if slopes else None}
 
 
-def test(model, variants: list, cell: dict, margins: bool = True,
-         facing=None) -> str | None:
-    """One cell: its enclosure inside the stored one and free of 0 (with ``facing``: in the
-    open half-plane Re(z facing) > 0), and (``margins``) every margin test on the variants'
-    first-order forms."""
-    (a, b), tests = cell["omega"], model.tests if margins else []
-    if not (cell["kind"] == "mid" and 0 <= a < b):
-        return f"a {cell['kind']} cell cannot span ω in [{a}, {b}]"
-    form, weights = enclosure(model.c, variants[0], a, b)
-    value = bound(form, weights)
-    forms = [form] + [enclosure(model.c, x, a, b)[0] for x in variants[1:]] if tests else []
-    return verdict(value, cell, facing, "Φ", tests, ([mix(forms, m) for m in x[2]]
-                                                     for x in tests), weights)
+def judge(model, variants: list, omegas: list, margins: bool = True) -> list[tuple]:
+    """For each [a, b] of ``omegas`` x the cell: N, its weights, what :func:`enclosure` tells
+    the prover, the margin tests and (lazily, one list per test) their coefficients' forms of
+    Φ̂ = N/det G."""
+    tests = model.tests if margins else []
+    found = [enclosure(model.c, x, omegas) for x in (variants if tests else variants[:1])]
+
+    def polys(k: int):
+        if tests:
+            phi = [[scale(f[k][2]["G"]) * x for x in f[k][0]] for f in found]
+            yield from ([mix(phi, m) for m in x[2]] for x in tests)
+
+    return [(bound(form, weights), weights, got, tests, polys(k))
+            for k, (form, weights, got) in enumerate(found[0])]
+
+
+def tests(model, variants: list, cells: list, margins: bool = True,
+          facing=None) -> list[str | None]:
+    """Cells of one parameter cell: each enclosure inside the stored one and free of 0 (with
+    ``facing``: Φ̂'s, in the open half-plane Re(z facing) > 0, else N's), and (``margins``)
+    every margin test."""
+    if any(not (c["kind"] == "mid" and 0 <= c["omega"][0] < c["omega"][1]) for c in cells):
+        return [None if c["kind"] == "mid" and 0 <= c["omega"][0] < c["omega"][1] else
+                f"a {c['kind']} cell cannot span ω in {c['omega']}" for c in cells]
+    out = []
+    for cell, (value, weights, got, checks, polys) in zip(
+            cells, judge(model, variants, [c["omega"] for c in cells], margins), strict=True):
+        value = value if facing is None else value * scale(got["G"])
+        out.append(verdict(value, cell, facing, "Φ", checks, polys, weights))
+    return out
 
 
 def count(model, cells: list) -> str | None:
@@ -191,7 +248,7 @@ def count(model, cells: list) -> str | None:
     values = [point(cert, t, arb(c["omega"][0])) for c in cells] + [point(cert, t, end)]
     for cell, va, vb in zip(cells, values[:-1], values[1:], strict=True):
         r = acb(float(va.real.mid()), -float(va.imag.mid()))
-        why = test(model, [t], cell, False, r)
+        why = tests(model, [t], [cell], False, r)[0]
         if why:
             return why
         winding += half(vb * r) - half(va * r)
