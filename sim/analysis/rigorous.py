@@ -628,20 +628,29 @@ def prove(pr: Prover, depth_limit: int = CELL_DEPTH,
     else:
         found = _cover_parts(pr, parts, depth_limit, report, workers)
     cells = [cell for part, _ in found for cell in part]
-    failure = next((why for _, why in found if why is not None), None)
+    failures = [why for _, why in found if why is not None]  # the first that is not STOPPED
+    failure = next((why for why in failures if why != STOPPED), failures[0]) \
+        if failures else None
     return Outcome(failure is None, cells, len({json.dumps(c["box"]) for c in cells}),
                    failure, spine)
 
 
+STOPPED = {"box": [], "omega": [0.0, None], "why": "stopped: another part failed"}
+
+
 def _cover(pr: Prover, box: list, depth: int, share: float, depth_limit: int,
-           report: Callable[[float], None] | None) -> tuple[list[dict], dict | None]:
-    """The cells of :func:`prove` over one part of the domain, or the first that fails."""
+           report: Callable[[float], None] | None,
+           stop: Any = None) -> tuple[list[dict], dict | None]:
+    """The cells of :func:`prove` over one part of the domain, or the first that fails
+    (:data:`STOPPED` once ``stop``, an event, is set)."""
     # (parameter cell, its halvings, its share of the domain, its frequency intervals with
     # their halvings in ω and shares: None before its first ones), halved only where
     # undecided; a parameter cell's intervals are tested together (Prover.cells)
     todo: list[tuple[list, int, float, list | None]] = [(box, depth, share, None)]
     cells: list[dict] = []
     while todo:
+        if stop is not None and stop.is_set():
+            return cells, STOPPED
         box, depth, share, omegas = todo.pop()
         if omegas is None:
             found = pr.start(box)
@@ -688,16 +697,20 @@ def _halves(box: list, i: int) -> list[list]:
     return [[*box[:i], part, *box[i + 1:]] for part in ([lo, (lo + hi) / 2], [(lo + hi) / 2, hi])]
 
 
-_FORKED: list[Prover] = []  # the prover that forked workers inherit
+_FORKED: list = []  # the prover and the stop event that forked workers inherit
 
 
 def _cover_chunk(depth_limit: int, parts: list) -> list:
-    """:func:`_cover` of each part in a forked worker, with the share it proved."""
+    """:func:`_cover` of each part in a forked worker, with the share it proved; a part
+    that fails stops the others."""
+    pr, stop = _FORKED
     out = []
     for box, depth, share in parts:
         shares: list[float] = []
-        out.append((*_cover(_FORKED[0], box, depth, share, depth_limit, shares.append),
-                    sum(shares)))
+        cells, failure = _cover(pr, box, depth, share, depth_limit, shares.append, stop)
+        if failure is not None:
+            stop.set()
+        out.append((cells, failure, sum(shares)))
     return out
 
 
@@ -705,7 +718,7 @@ def _cover_parts(pr: Prover, parts: list, depth_limit: int,
                  report: Callable[[float], None] | None, workers: int) -> list:
     """:func:`_cover` of each part on local worker processes (forked: they inherit the
     prover); ``report`` gets each part's proved share as it arrives."""
-    _FORKED[:] = [pr]
+    _FORKED[:] = [pr, multiprocessing.get_context("fork").Event()]
 
     def arrived(_, results: list) -> None:
         for *_, share in results:
