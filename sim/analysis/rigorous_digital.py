@@ -155,7 +155,7 @@ class DigitalProver(Prover):
                 omegas, digital.judge(self.model, self.prepared(box), omegas), strict=True):
             if value.contains(0):
                 why = "Φ may vanish"
-            elif not all(holds(x, p, weights, b) for x, p in zip(tests, polys, strict=False)):
+            elif not all(holds(x, p, weights, b) for x, p in zip(tests, polys, strict=True)):
                 why = "a margin test fails"
             else:
                 out.append(({"box": box, "kind": "mid", "omega": [a, b],

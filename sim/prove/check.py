@@ -18,13 +18,12 @@ everywhere. It imports nothing of fracjoint but this package: only the file form
 from __future__ import annotations
 
 import json
-import math
 import sys
 
 from flint import acb, arb, ctx
 
 from . import digital
-from .model import Model, bound, centred, cover, fixed, half, mix, run, span, up, verdict
+from .model import Model, bound, centre, centred, cover, fixed, half, mix, run, span, up, verdict
 
 
 def terms(model: Model, box: list, variant: int = 0) -> dict:
@@ -54,7 +53,7 @@ def form(t: dict, lo: float, hi: float) -> tuple[list, list]:
     about m = √(lo hi) at the midpoint, plus the parameters' mean-value terms; the terms
     [Δ(m), Δ'(m), Δ''(W), ∂_i Δ(W, X)...] of the weights [1, d, d²/2, x_i - m_i...]."""
     c, spin, e = t["mid"], t["spin"], t["e"]
-    m, w = math.sqrt(lo * hi), span(lo, hi)
+    m, w = centre(lo, hi), span(lo, hi)
     p = [w ** x for x in e]
     slope = sum((ck * s * x * arb(m) ** (x - 1) for ck, s, x in zip(c, spin, e, strict=True)),
                 acb(0))

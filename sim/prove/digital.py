@@ -32,13 +32,11 @@ with |z| >= 1.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from flint import acb, acb_mat, arb, arb_mat
 
 from .disks import EPS, Disk, ball, disk, grow, invert, lin, mul
-from .model import bound, centred, fixed, half, mix, run, span, up, verdict
+from .model import bound, centre, centred, fixed, half, mix, run, span, up, verdict
 
 
 def loop(cert: dict, parts: list, slopes: list) -> dict:
@@ -122,7 +120,7 @@ def enclosure(cert: dict, t: dict, omegas: list) -> list[tuple[list, list, dict]
     all at once, as first-order forms: the terms [1, tr E, tr G D_v ..., e_2 + R] of the
     weights [1, 1, δ_v ..., 1], and what the prover reads: G and each coordinate's share (its
     first- and second-order terms), the cell's coordinates, then q, a and b."""
-    centres = [qab(cert, arb(math.sqrt(lo * hi) if lo > 0 else hi / 2)) for lo, hi in omegas]
+    centres = [qab(cert, arb(centre(lo, hi) if lo > 0 else hi / 2)) for lo, hi in omegas]
     cells = [qab(cert, span(lo, hi)) for lo, hi in omegas]
     c = disk([coefficients(cert, *x) for x in cells])
     box = [acb(x - xm) for x, xm in zip(t["box"], t["x_mid"], strict=True)]
@@ -134,7 +132,8 @@ def enclosure(cert: dict, t: dict, omegas: list) -> list[tuple[list, list, dict]
         G = np.array([invert(x) for x in M.m])
         g, size = Disk(G[:, None], np.zeros(G[:, None].shape)), G.shape[-1]
         E = mul(Disk(G, g.r[:, 0]), M)
-        D = [Disk((E.m - np.eye(size))[:, None], grow(E.r + EPS * abs(E.m))[:, None])]
+        D = [Disk((E.m - np.eye(size))[:, None], grow(E.r + EPS * (abs(E.m) + np.eye(size)))[
+            :, None])]
         if t["d"] is not None:
             D.append(mul(g, lin(Disk(c.m[:, 0], c.r[:, 0]), t["d"])))
         D.append(mul(g, lin(Disk(c.m[:, 1:], c.r[:, 1:]), t["over"])))
@@ -150,15 +149,17 @@ def enclosure(cert: dict, t: dict, omegas: list) -> list[tuple[list, list, dict]
             cols = np.einsum("bj,bji->bi", s, off) / s
             s = s * 2.0 ** np.round(0.5 * np.log2(np.where((rows > 0) & (cols > 0),
                                                            cols / rows, 1)))
-        r = grow(np.sqrt(((B * s[:, :, None] / s[:, None, :]) ** 2).sum(2)))
+        r = grow(np.sqrt(((B * s[:, :, None] / s[:, None, :]) ** 2).sum(2))) + 2.0**-500
         e = np.zeros((n, size + 1))
         e[:, 0] = 1
         for x in r.T:  # e_k(r), every term >= 0
             e[:, 1:] = e[:, 1:] + x[:, None] * e[:, :-1]
-        rest = np.where(np.isfinite(e[:, 3:].sum(1)), grow(e[:, 3:].sum(1)), np.inf)
         d = disk(deltas)
         quad = mul(Disk(d.m[:, None], d.r[:, None]), mul(square, Disk(d.m[..., None],
                                                                       d.r[..., None])))
+        finite = np.isfinite(e[:, 3:].sum(1)) & np.isfinite(abs(trace.m) + trace.r).all(1) \
+            & np.isfinite(abs(quad.m) + quad.r).all((1, 2))  # else no bound at all
+        rest = np.where(finite, grow(e[:, 3:].sum(1)), np.inf)
         one = np.abs(trace.m) + trace.r  # the shares, for the prover's choice alone
         shares = reach * one + reach**2 * (abs(np.einsum("bvv->bv", square.m) - trace.m**2)
                                            + np.einsum("bvv->bv", square.r) + 2 * one * trace.r) / 2
@@ -227,7 +228,8 @@ def tests(model, variants: list, cells: list, margins: bool = True,
     ``facing``: Φ̂'s, in the open half-plane Re(z facing) > 0, else N's), and (``margins``)
     every margin test."""
     if any(not (c["kind"] == "mid" and 0 <= c["omega"][0] < c["omega"][1]) for c in cells):
-        return [None if c["kind"] == "mid" and 0 <= c["omega"][0] < c["omega"][1] else
+        return ["untested: a cell beside it is malformed" if c["kind"] == "mid" and
+                0 <= c["omega"][0] < c["omega"][1] else
                 f"a {c['kind']} cell cannot span ω in {c['omega']}" for c in cells]
     out = []
     for cell, (value, weights, got, checks, polys) in zip(

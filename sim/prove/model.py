@@ -51,9 +51,14 @@ def span(lo: float, hi: float):
 
 
 def inside(z, rect: list) -> bool:
-    """The ball z lies in the stored rectangle."""
-    return all(arb(lo).union(arb(hi)).contains(part) and lo <= hi
+    """The ball z lies in the stored rectangle (finite)."""
+    return all(arb(lo).union(arb(hi)).contains(part) and -math.inf < lo <= hi < math.inf
                for part, (lo, hi) in zip((z.real, z.imag), rect, strict=True))
+
+
+def centre(lo: float, hi: float) -> float:
+    """√(lo hi), a point of [lo, hi] even where lo hi underflows."""
+    return min(max(math.sqrt(lo) * math.sqrt(hi), lo), hi)
 
 
 def half(z):
