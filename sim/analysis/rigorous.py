@@ -628,9 +628,9 @@ def prove(pr: Prover, depth_limit: int = CELL_DEPTH,
     else:
         found = _cover_parts(pr, parts, depth_limit, report, workers)
     cells = [cell for part, _ in found for cell in part]
-    failures = [why for _, why in found if why is not None]  # the first that is not STOPPED
+    failures = [why for _, why in found if why is not None]
     failure = next((why for why in failures if why != STOPPED), failures[0]) \
-        if failures else None
+        if failures else None  # the first that is not a stopped part's
     return Outcome(failure is None, cells, len({json.dumps(c["box"]) for c in cells}),
                    failure, spine)
 

@@ -130,8 +130,9 @@ def enclosure(cert: dict, t: dict, omegas: list) -> list[tuple[list, list, dict]
     M = lin(disk([coefficients(cert, *x)[0] for x in centres]), t["mid"])
     with np.errstate(all="ignore"):
         G = np.array([invert(x) for x in M.m])
-        g, size = Disk(G[:, None], np.zeros(G[:, None].shape)), G.shape[-1]
-        E = mul(Disk(G, g.r[:, 0]), M)
+        size = G.shape[-1]
+        E = mul(Disk(G, np.zeros(G.shape)), M)
+        g = Disk(G[:, None], np.zeros(G[:, None].shape))  # G beside each G D_v
         D = [Disk((E.m - np.eye(size))[:, None], grow(E.r + EPS * (abs(E.m) + np.eye(size)))[
             :, None])]
         if t["d"] is not None:
@@ -182,12 +183,13 @@ def scale(G: np.ndarray):
 def point(cert: dict, t: dict, w):
     """Φ̂ at the parameter cell's midpoint, ω = w (a ball)."""
     c = coefficients(cert, *((acb(0),) * 3 if w == 0 else qab(cert, w)))[0]
-    return sum((x * C for x, C in zip(c, t["exact"], strict=True)), 0 * t["exact"][0]).det()
+    return sum((x * acb_mat(C) for x, C in zip(c, t["exact"], strict=True)),
+               acb(0) * acb_mat(t["exact"][0])).det()
 
 
 def terms(model, box: list, variant: int) -> dict:
-    """A variant's loop at the cell's midpoint (C_k as disks and exact) and over it (C_k and
-    their slopes, stacked on the first axis)."""
+    """A variant's loop at the cell's midpoint (C_k as disks, and as balls for
+    :func:`point`) and over it (C_k and their slopes, stacked on the first axis)."""
     data, c = model.data[variant], model.c
     balls, mid = [span(lo, hi) for lo, hi in box], [(lo + hi) / 2 for lo, hi in box]
     point = [[arb(v) for v in mid], *data]
@@ -201,7 +203,7 @@ def terms(model, box: list, variant: int) -> dict:
     at, over = loop(c, at, []), loop(c, over, rows)
     exact = matrices(c, at)
     slopes = [matrices(c, over, d) for d in over["d"]]
-    return {"mid": disk(exact), "exact": [acb_mat(C) for C in exact],
+    return {"mid": disk(exact), "exact": exact,
             "over": disk(matrices(c, over)), "box": balls, "x_mid": mid,
             "d": disk([[C[k] for C in slopes] for k in range(6)]) if slopes else None}
 
@@ -227,10 +229,11 @@ def tests(model, variants: list, cells: list, margins: bool = True,
     """Cells of one parameter cell: each enclosure inside the stored one and free of 0 (with
     ``facing``: Φ̂'s, in the open half-plane Re(z facing) > 0, else N's), and (``margins``)
     every margin test."""
-    if any(not (c["kind"] == "mid" and 0 <= c["omega"][0] < c["omega"][1]) for c in cells):
-        return ["untested: a cell beside it is malformed" if c["kind"] == "mid" and
-                0 <= c["omega"][0] < c["omega"][1] else
-                f"a {c['kind']} cell cannot span ω in {c['omega']}" for c in cells]
+    ok = [c["kind"] == "mid" and 0 <= c["omega"][0] < c["omega"][1] for c in cells]
+    if not all(ok):
+        return ["untested: a cell beside it is malformed" if good else
+                f"a {c['kind']} cell cannot span ω in {c['omega']}" for c, good in zip(
+                    cells, ok, strict=True)]
     out = []
     for cell, (value, weights, got, checks, polys) in zip(
             cells, judge(model, variants, [c["omega"] for c in cells], margins), strict=True):
