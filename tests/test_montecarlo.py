@@ -180,9 +180,12 @@ def test_montecarlo_without_pyarrow_exits_3(monkeypatch, capsys, tmp_path):
 @pytest.mark.needs_cc
 def test_a_killed_study_resumes_to_the_same_table(tmp_path):
     """Killed (SIGKILL) once the table holds some samples, then --resume: the same
-    samples.parquet, bytes and all, as an uninterrupted run, computing only the rest."""
+    samples.parquet, bytes and all, as an uninterrupted run, computing only the rest.
+    Enough samples that the study runs on for seconds after its first write (with 160 it
+    could finish within the poll's 50 ms)."""
     pytest.importorskip("pyarrow")
-    args = ["montecarlo", "--samples", "160", *STUDY, "--seed", "5", "--json"]
+    samples = 1000
+    args = ["montecarlo", "--samples", str(samples), *STUDY, "--seed", "5", "--json"]
     cli = [sys.executable, "-m", "fracjoint.sim.cli"]
     whole, part = tmp_path / "whole", tmp_path / "part"
     subprocess.run([*cli, *args, "--out", str(whole)], check=True, capture_output=True)
@@ -197,12 +200,12 @@ def test_a_killed_study_resumes_to_the_same_table(tmp_path):
         os.killpg(proc.pid, signal.SIGKILL)  # the study and its worker processes
         proc.wait(timeout=60)
     done = _read(part / "samples.parquet").num_rows
-    assert 0 < done < 160
+    assert 0 < done < samples
     assert not (part / "summary.json").exists()
     resumed = subprocess.run([*cli, *args, "--out", str(part), "--resume"], check=True,
                              capture_output=True, text=True)
     summary = json.loads(resumed.stdout)
-    assert summary["computed"] == 160 - done and summary["resumed"] == done
+    assert summary["computed"] == samples - done and summary["resumed"] == done
     a, b = _read(whole / "samples.parquet"), _read(part / "samples.parquet")
     assert a.equals(b, check_metadata=True)
     assert (whole / "samples.parquet").read_bytes() == (part / "samples.parquet").read_bytes()
