@@ -154,8 +154,7 @@ def loop_functions(structure: Structure | int) -> dict[str, ca.Function]:
 
 def _joint_rows(s, sl1, sl2, blk: dict, g: dict, j: int) -> tuple:
     """Joint j's motor polynomial P, its θ-i determinant f and the numerator of its
-    correction K P⁻¹ (K - km F) = num / (P f), in any ring holding s, s^λ1 and s^λ2
-    (:class:`Cx` on the axis, :class:`Poly` for the coefficients): one algebra for both."""
+    correction K P⁻¹ (K - km F) = num / (P f), from s, s^λ1 and s^λ2 (:class:`Cx`)."""
     K, Jm, Bm, km = blk["K"][j], blk["Jm"][j], blk["Bm"][j], blk["km"][j]
     s2 = s * s
     P = Jm * s2 + Bm * s + K
@@ -166,84 +165,6 @@ def _joint_rows(s, sl1, sl2, blk: dict, g: dict, j: int) -> tuple:
     e3 = (blk["L"][j] * s + blk["R"][j]) * sl1 * sl2 - C_scaled * sl1
     f = P * e3 + km * b3                                     # det of the θ-i block
     return P, f, K * (K * f - km * (a3 * P + b3 * K))
-
-
-class Poly:
-    """A polynomial in s, σ1 = s^λ1, σ2 = s^λ2 with real CasADi coefficients, as
-    {(a, b, c): coefficient of s^a σ1^b σ2^c}; zero coefficients are dropped."""
-
-    def __init__(self, terms: dict):
-        self.terms = {k: v for k, v in terms.items() if not (v.is_constant() and
-                                                              float(v) == 0.0)}
-
-    def __add__(self, o):
-        o = _poly(o)
-        out = dict(self.terms)
-        for k, v in o.terms.items():
-            out[k] = out[k] + v if k in out else v
-        return Poly(out)
-
-    __radd__ = __add__
-
-    def __neg__(self):
-        return Poly({k: -v for k, v in self.terms.items()})
-
-    def __sub__(self, o):
-        return self + (-_poly(o))
-
-    def __rsub__(self, o):
-        return _poly(o) - self
-
-    def __mul__(self, o):
-        o = _poly(o)
-        out: dict = {}
-        for k1, v1 in self.terms.items():
-            for k2, v2 in o.terms.items():
-                k = (k1[0] + k2[0], k1[1] + k2[1], k1[2] + k2[2])
-                out[k] = out[k] + v1 * v2 if k in out else v1 * v2
-        return Poly(out)
-
-    __rmul__ = __mul__
-
-    def __truediv__(self, o):
-        """Division by a real coefficient only."""
-        return Poly({k: v / o for k, v in self.terms.items()})
-
-
-def _poly(v) -> Poly:
-    return v if isinstance(v, Poly) else Poly({(0, 0, 0): ca.SX(v)})
-
-
-@lru_cache(maxsize=8)
-def delta_coefficients(structure: Structure | int) -> tuple[ca.Function, tuple]:
-    """Δ(s) Π P_j(s) as a polynomial in s, s^λ1, s^λ2: ``(coefficients, exponents)``.
-
-    ``coefficients`` is a Function of θ with one real output per monomial, ``exponents``
-    the monomials' (a, b, c) (s^a s^(bλ1) s^(cλ2)). Row j of the link matrix is multiplied
-    by P_j f_j, so no division is left: det of that matrix is Δ Π P_j, finite at s = 0
-    (where only the constant term remains) and exact in its leading term. The motor
-    polynomials P_j (Jm, Bm, K > 0) have their zeros in the open left half-plane, so the
-    count of zeros in Re s >= 0 is Δ's. The same joint algebra as :func:`loop_functions`.
-    """
-    layout = loop_params(structure)
-    n = as_structure(structure).n
-    theta = ca.SX.sym("theta", layout.size)
-    th = layout.split(theta)
-    plant = derive_plant(structure)
-    p, k, q = th["p"], th["k"], th["q"]
-    blk, g = layout.block("p").inner.split(p), layout.block("k").inner.split(k)
-    D = plant.mass(q, p)
-    G = ca.jacobian(plant.gravity(q, p), q)
-    s, sl1, sl2 = Poly({(1, 0, 0): ca.SX(1)}), Poly({(0, 1, 0): ca.SX(1)}), \
-        Poly({(0, 0, 1): ca.SX(1)})
-    rows = [_joint_rows(s, sl1, sl2, blk, g, j) for j in range(n)]
-    Q = [[(P * f) * (D[r, c] * s * s + G[r, c] + (blk["K"][r] if r == c else 0))
-          - (num if r == c else 0) for c in range(n)] for r, (P, f, num) in enumerate(rows)]
-    delta = det(Q)
-    exponents = tuple(sorted(delta.terms))
-    return (ca.Function("delta_coefficients", [theta],
-                        [ca.vertcat(*(delta.terms[e] for e in exponents))], ["theta"], ["c"],
-                        {"cse": True}), exponents)
 
 
 def _loop_gain(w, lam1, lam2, blk, g, D, G, j, s, s2) -> Cx:

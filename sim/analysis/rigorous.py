@@ -1,36 +1,41 @@
 """A proof of stability of the frozen-pose linearisation, in complex ball arithmetic.
 
-The continuous loop's characteristic function, cleared of divisions, is the generalised
-polynomial Δ(s) Π P_j(s) = Σ_k c_k(θ) s^(e_k), e_k = a_k + b_k λ1 + c_k λ2
-(:func:`fracjoint.derive.stability.delta_coefficients`; the motor polynomials P_j have their
-zeros in the open left half-plane). Its coefficients are evaluated with python-flint's
-``arb`` balls by walking the CasADi algorithm (:mod:`.balls`) over a *parameter cell*: a
-sub-box of the uncertainty box (θ affine in its keys) times an arc of the trajectory (the
-pose q(t) from the two-link inverse kinematics' own CasADi expression).
+The loop of :func:`fracjoint.sim.analysis.margins.coupled_loop` about the pose, with θ''
+read from the plant state, continuous or as the digital controller runs it (the state
+sampled every h, the voltage held, applied d samples late, the operators full-memory
+Grünwald–Letnikov), has a characteristic function Φ = det M, M = Σ_k c_k C_k affine in
+seven coefficients c_k, polynomials in three frequency variables:
 
-The proof has two parts (:func:`prove`):
+- digital: q = (1 - e^{-jωh})/h, a = q^λ1, b = q^λ2 from ω = 0 to π/h; the state rows
+  [A_d q - (A_d - I)/h, (1 - hq)^(d+1) B_d/h], the controller rows
+  [(Kp_j b + Ki_j)(M0_j a + M1_j), a b e_j]; Φ has the zeros of the closed loop for |z| > 1;
+- continuous: σ = 1/(1 + s), α = 1/(1 + s^λ1), β = 1/(1 + s^λ2), s = jω from ω = 0 to ∞:
+  the rows above with s for q, divided by 1 + s and (1 + s^λ1)(1 + s^λ2), so that M is
+  bounded and tends to a matrix of determinant 1 as ω -> ∞; Φ has the zeros of the
+  closed loop in Re s >= 0 (principal sheet).
 
-- **the count at one point**, the domain's centre x_c (the *spine*): ω ∈ [0, ∞] is covered
-  by a low tail [0, ω_lo] (|Δ - c_0| <= Σ_(k>0) |c_k| ω_lo^(e_k) < |c_0|, c_0 real), a high
-  tail [ω_hi, ∞) (|Δ / (c_L (jω)^(e_L)) - 1| <= Σ_(k≠L) |c_k/c_L| ω_hi^(e_k - e_L) < 1) and
-  frequency cells in between whose enclosures lie in open half-planes through 0; the
-  argument's increments sum to the winding, and the number of zeros in Re s >= 0 on the
-  principal sheet is Z = e_L/2 - Δarg/π, a ball that must hold the integer 0;
-- **zero exclusion everywhere**: the domain x [0, ∞] is cut into cells (parameter cell x
-  frequency interval, halved in whichever coordinate matters most, so the cut is local) on
-  each of which the ball enclosure of Δ (second-order Taylor in ω, mean-value term in the
-  parameters; the tails' bounds at the ends) excludes 0, and so does every margin floor's
-  polynomial (:func:`margin_checks`).
+The matrices C_k come from one CasADi program of the cell coordinate x (the box's keys,
+θ affine in them, then the time on the path: the pose of the two-link inverse kinematics)
+evaluated on python-flint balls (:mod:`.balls`). The proof has two parts (:func:`prove`):
 
-Δ is continuous and nowhere zero on the connected domain x the axis, so the winding, an
-integer multiple of π fixed by the ends, cannot change: Z is the centre's everywhere (the
-zero-exclusion principle). Every cell goes to ``certificate.json``, which
-:mod:`fracjoint.prove.check` re-verifies from the file alone.
+- **the count at one point**, the domain's centre (the *spine*): frequency cells whose
+  enclosures of Φ lie in open half-planes through 0; their argument increments give
+  Z = -Δarg Φ/π, which must be 0;
+- **zero exclusion everywhere**: the domain x the frequencies is cut into cells (parameter
+  cell x frequency interval, halved where undecided, in whichever coordinate matters most)
+  on each of which the enclosure of det(G M) excludes 0, and so does every margin floor's
+  polynomial.
 
-Proved: the continuous frozen-pose linearisation, for every parameter of the box and every
-pose on the path (or at one pose), every ω; with disk- and delay-margin floors, the
-perturbed determinants too. Not proved: the time-varying nonlinear loop (see the
-robust-design guide, docs/robust.md); the digital loop is :mod:`.rigorous_digital`'s.
+Φ is continuous and nowhere zero on the connected domain x the frequencies, so Z is the
+centre's everywhere. The enclosure is the checker's own (:func:`fracjoint.prove.loop.
+enclosure`: the mean value over the cell to second order with a Hadamard bound on the
+rest, the 12 x 12 algebra in verified midpoint-radius floats), so what the prover accepts,
+:mod:`fracjoint.prove.check` recomputes to the bit on the same machine from the file alone.
+
+Proved: the frozen-pose linearisation, for every parameter of the box and every pose on
+the path (or at one pose), every ω; with disk- and delay-margin floors, the perturbed
+determinants too. Not proved: the time-varying nonlinear loop (see the robust-design
+guide, docs/robust.md).
 """
 
 from __future__ import annotations
@@ -49,21 +54,23 @@ import numpy as np
 from fracjoint.derive import layout
 from fracjoint.derive.errors import InputError, require
 from fracjoint.derive.kinematics import Circle, _circle_functions
-from fracjoint.derive.stability import delta_coefficients
+from fracjoint.derive.operators import FilterOperator, GLOperator
 
 from ..core.batch import map_chunks
+from ..core.closed_loop import operators
 from ..core.scenario import Scenario
-from .balls import evaluate, program
+from .balls import program
+from .margins import loop_matrices
 from .stability import linear_loop
 from .uncertainty import Box
 
-FORMAT = "fracjoint-rigorous-1"
 PREC = 80  # bits of the balls
 PAD = 2.0**-24  # relative padding of the stored enclosures (the checker recomputes its own)
 PER_DECADE = 4  # first frequency cells per decade
+W_FIRST = 1e-3  # rad/s: the first frequency cell is [0, W_FIRST]
+W_TOP = 1e8  # rad/s: the continuous loop's last cell is [W_TOP, ∞]
 OMEGA_DEPTH = 40  # a frequency cell is halved at most this often
 CELL_DEPTH = 16  # a parameter cell is halved at most this often
-ARC_DEPTH = 10  # a delay test's arc of the unit circle is halved at most this often
 MEMO = 256  # parameter cells whose data is kept
 PARTS = 16  # parts of the domain per worker process (enough to balance them)
 BATCH = 64  # frequency intervals of one parameter cell tested together, at most
@@ -84,23 +91,26 @@ class Prover:
     """The data of a certificate (programs, θ, ranges, path) and its cell tests.
 
     The cell coordinates x are the box's ranges (scenario units), then the time on the path.
-    One program maps (x, θ_0, directions, lo, hi) to the coefficients c_k and λ1, λ2, with
+    One program maps (x, θ_0, directions, lo, hi) to the blocks of the C_k, with
     θ = θ_0 + Σ_r (x_r - lo_r)/(hi_r - lo_r) d_r and the pose q(t) of the inverse
-    kinematics; a second gives its Jacobian in x. Over a cell the coefficients are the
-    centred form F(mid) + J(cell) (x - mid), intersected with F(cell).
+    kinematics; a second gives its Jacobian in x, a third the Jacobian's.
     """
 
     def __init__(self, scenario: Scenario, box: Box | None, path: bool = True,
                  pose: np.ndarray | None = None, disk: float | None = None,
-                 delay: float | None = None):
+                 delay: float | None = None, digital: bool = False):
         self.flint = require("flint", "prove")
+        from fracjoint.prove.loop import Model  # python-flint is there now
+
         self.flint.ctx.prec = PREC
         self.arb, self.acb = self.flint.arb, self.flint.acb
+        if digital:
+            _check_loop(scenario)
+        self.h = float(scenario.dt) if digital else None
+        self.delay = int(scenario.delay_steps) if digital else 0
+        self.end = up(self.arb.pi() / self.h) if digital else None
         structure = scenario.model.structure
         lay = layout.loop_params(structure)
-        offsets = dict(zip((blk.name for blk in lay.blocks),
-                           np.cumsum([0, *(blk.size for blk in lay.blocks)]).tolist(),
-                           strict=False))
         ranges = box.ranges if box else ()
         base = scenario.updated(box.assignments([r.lo for r in ranges])) if box else scenario
         start = scenario.reference([0.0]).q[0] if pose is None else np.asarray(pose, float)
@@ -113,7 +123,7 @@ class Prover:
             self.ranges.append({"label": r.label, "lo": r.lo, "hi": r.hi,
                                 "direction": (theta_hi - self.theta).tolist()})
         if box:
-            self._check_affine(scenario, box, start)
+            self._check_box(scenario, box, start, lay)
         self.span = [[r["lo"], r["hi"]] for r in self.ranges]
         if path:
             self.span.append([0.0, float(scenario.trajectory.period)])
@@ -125,89 +135,134 @@ class Prover:
         for r in range(nr):
             theta = theta + (x[r] - lo[r]) / (hi[r] - lo[r]) * dirs[r * size:(r + 1) * size]
         if path:
-            q = _reference(scenario)(x[m - 1])
-            theta = ca.vertcat(theta[:offsets["q"]], q, theta[offsets["q"] + structure.n:])
-        values, exponents = self._outputs(theta, structure)
-        self.exponents = [list(e) for e in exponents]
-        out = ca.vertcat(values, theta[offsets["lambda1"]], theta[offsets["lambda2"]])
-        inputs = [x, theta0, dirs, lo, hi]
+            q, at = _reference(scenario)(x[m - 1]), lay.slice("q")
+            theta = ca.vertcat(theta[:at.start], q, theta[at.stop:])
+        inputs, out = [x, theta0, dirs, lo, hi], self._outputs(theta, structure)
         self.values = program(ca.Function("values", inputs, [out], {"cse": True}))
         slopes = ca.densify(ca.jacobian(out, x))
         self.slopes = program(ca.Function("slopes", inputs, [slopes], {"cse": True}))
         self.curvature = program(ca.Function("curvature", inputs, [ca.densify(ca.jacobian(
-            slopes, x))], {"cse": True})) if self.second_order else None
-        n, k = structure.n, offsets["k"]
+            slopes, x))], {"cse": True}))
+        n, k = structure.n, lay.slice("k").start
+        self.orders = [float(self.theta[lay.slice(b).start]) for b in ("lambda1", "lambda2")]
         self.disk, self.delay_floor, self.gains = disk, delay, {"Kp": list(range(k, k + n)),
-                                       "Ki": list(range(k + n, k + 2 * n))}
-        self.variants, self.checks = margin_checks(self.gains, disk, delay)
-        self.data = [self._data(v) for v in self.variants]
+                                                                "Ki": list(range(k + n, k + 2 * n))}
+        self.floors = [f"{name} of channel {j + 1}" for name in _floor_names(disk, delay)
+                       for j in range(n)] + [f"{name} of all channels at once" for name in
+                                             _floor_names(disk, delay) if n == 2]
+        self.model = Model(self.header())  # the checker's view of the certificate
+        self.variants = self.model.variants
         self._memo: dict[str, Any] = {}
 
-    unstable = "zeros in Re s >= 0"  # what a nonzero winding counts
-    second_order = False  # also the program of the slopes' slopes (``curvature``)
+    @property
+    def unstable(self) -> str:
+        """What a nonzero count counts."""
+        return "closed-loop modes with |z| >= 1" if self.h else "zeros in Re s >= 0"
 
-    def _outputs(self, theta: ca.SX, structure: layout.Structure) -> tuple[ca.SX, list]:
-        """What the cell program computes from θ, and the exponents: Δ Π P_j's coefficients."""
-        coefficients, exponents = delta_coefficients(structure)
-        return coefficients(theta), exponents
+    def _outputs(self, theta: ca.SX, structure: layout.Structure) -> ca.SX:
+        """The blocks of the C_k, row by row (:func:`fracjoint.prove.loop.blocks`)."""
+        A, B, M0, M1, _ = loop_matrices(structure, True)(theta)
+        k = layout.controller_params(structure.n).split(
+            layout.loop_params(structure).split(theta)["k"])
+        kp, ki = ca.diag(k["Kp"]), ca.diag(k["Ki"])
+        eye = ca.SX.eye(A.shape[0])
+        state = [ca.horzcat(A, B) * self.h] if self.h else [eye, -(eye + A), B]
+        return ca.densify(ca.vertcat(*(ca.vec(m.T) for m in (*state, kp @ M0, ki @ M0,
+                                                               kp @ M1, ki @ M1))))
 
-    def prepared(self, box: list[list[float]]) -> Any:
-        """The parameter cell's data for its frequency cells, kept for the cells used last
-        (the cover revisits a cell for each of its frequency intervals, and a halved cell
-        after its halves)."""
+    def statement(self) -> str:
+        """What a proof establishes about the loop."""
+        if self.h:
+            return (f"digital frozen-pose linearisation (dt = {self.h} s, zero-order hold, "
+                    f"{self.delay} sample(s) of delay) has no closed-loop mode with |z| >= 1")
+        return ("continuous frozen-pose linearisation has no closed-loop zero in Re s >= 0 "
+                "(principal sheet)")
+
+    def header(self) -> dict:
+        """Everything but the cells: what the checker needs to re-evaluate them."""
+        from fracjoint.prove.check import FORMAT
+
+        return {"format": FORMAT, "precision": PREC, "values": self.values,
+                "slopes": self.slopes, "curvature": self.curvature,
+                "theta": self.theta.tolist(), "ranges": self.ranges, "domain": self.span,
+                "disk": self.disk, "delay": self.delay_floor, "gains": self.gains,
+                "dt": self.h, "delay_steps": self.delay, "orders": self.orders,
+                "shape": [self.theta.size and 5 * len(self.gains["Kp"]), len(self.gains["Kp"])],
+                "end": self.end}
+
+    def prepared(self, box: list[list[float]]) -> list[dict]:
+        """The variants' terms of a parameter cell, kept for the cells used last (the cover
+        revisits a cell for each of its frequency intervals, and a halved cell after its
+        halves)."""
+        from fracjoint.prove.loop import terms
+
         key = json.dumps(box)
         found = self._memo.pop(key, None)
         if found is None:
             if len(self._memo) >= MEMO:
                 self._memo.pop(next(iter(self._memo)))
-            found = self._prepare(box)
+            found = [terms(self.model, box, v) for v in range(len(self.variants))]
         self._memo[key] = found
         return found
 
-    def _prepare(self, box: list[list[float]]) -> tuple[list[Terms], list]:
-        """The variants' terms and each margin test's combinations of them."""
-        variants = [self.terms(box, v) for v in range(len(self.variants))]
-        return variants, [(check, [combine(variants, mix) for mix in check["polynomial"]])
-                          for check in self.checks]
+    def edges(self) -> list[float | None]:
+        """The first frequency cells' edges, from 0 to π/h or to ∞ (None)."""
+        if self.h:
+            return [0.0, *frequency_edges(W_FIRST, self.end)]
+        return [0.0, *frequency_edges(W_FIRST, W_TOP), None]
 
     def spine(self, point: list[list[float]]) -> tuple[list[dict], int | None, dict | None]:
-        """The frequency cells at one point, its zero count, or the cell that fails."""
-        return spine(self, point)
+        """Frequency cells at one point whose enclosures of Φ lie in half-planes through 0,
+        halved until they do, and its count of unstable modes."""
+        from fracjoint.prove.check import half, judge, phi
 
-    def start(self, box: list[list[float]]) -> tuple[list[dict], list[float]] | None:
-        """A parameter cell's tail cells and the first frequency cells' edges between
-        them, or None where a tail bound fails (of Δ or of a margin test)."""
-        found = _tails(self, box)
-        return None if found is None else found[:2]
-
-    def cell(self, box: list[list[float]], a: float, b: float) -> tuple[dict | None,
-                                                                       int | None, str]:
-        """The cell box x [a, b] if Δ and every margin test exclude 0 there, else None, the
-        coordinate to halve (None: the frequency interval) and why."""
-        variants, tests = self.prepared(box)
-        t = variants[0]
-        enclosure = self.value(t, a, b)
-        if enclosure.contains(0):
-            why = "Δ may vanish"
-        elif not all(holds(self.flint, check, [[self.value(f, a, b)] for f in fs],
-                           [self.acb(1)], b) for check, fs in tests):
-            why = "a margin test fails"
-        else:
-            return {"box": box, "kind": "mid", "omega": [a, b],
-                    "enclosure": rectangle(enclosure)}, None, ""
-        # halve the coordinate whose term alone exceeds |Δ|, or once the frequency interval
-        # is too short to matter, the largest term's
-        share = self.widening(t, a, b)
-        size = float(abs(self.value(t, math.sqrt(a * b), math.sqrt(a * b))).mid())
-        i = self.widest(box, share) if share else None
-        if i is not None and (not share[i] <= size or (b / a < 1 + 1e-3 and share[i] > 0)):
-            return None, i, why
-        return None, None, why
+        arb, acb = self.arb, self.acb
+        t = self.prepared(point)[0]
+        stack = [(a, b, 0) for a, b in itertools.pairwise(self.edges())][::-1]
+        values = {0.0: phi(self.model, t, 0.0)}
+        winding, out = arb(0), []
+        while stack:
+            a, b, depth = stack.pop()
+            va = values[a]
+            r = acb(float(va.real.mid()), -float(va.imag.mid()))
+            value, why, _ = judge(self.model, [t], [(a, b)], False, r)[0]
+            if why is None:
+                vb = values.get(b) or values.setdefault(b, phi(
+                    self.model, t, arb.pi() / self.h if self.h and b == self.end else b))
+                winding += half(vb * r) - half(va * r)
+                out.append({"box": point, "omega": [a, b], "enclosure": rectangle(value)})
+                continue
+            mid = split(a, b)
+            if depth >= OMEGA_DEPTH or mid is None:
+                return out, None, {"box": point, "omega": [a, b], "why": "Φ may vanish"}
+            values[mid] = phi(self.model, t, mid)
+            stack += [(mid, b, depth + 1), (a, mid, depth + 1)]
+        zeros = (-winding / arb.pi()).unique_fmpz()
+        if zeros is None:
+            return out, None, {"box": point, "omega": [0.0, self.end],
+                               "why": "winding undetermined"}
+        return out, int(zeros), None
 
     def cells(self, box: list[list[float]], omegas: list) -> list[tuple[dict | None, int | None,
                                                                      str]]:
-        """:meth:`cell` for each frequency interval of ``omegas``."""
-        return [self.cell(box, a, b) for a, b in omegas]
+        """Each cell box x [a, b] of ``omegas`` (all at once) if N and every margin test
+        exclude 0 there, else None, the coordinate to halve (None: the frequency interval)
+        and why."""
+        from fracjoint.prove.check import judge
+
+        out = []
+        for (a, b), (value, why, got) in zip(omegas, judge(self.model, self.prepared(box),
+                                                           omegas), strict=True):
+            if why is None:
+                out.append(({"box": box, "omega": [a, b], "enclosure": rectangle(value)},
+                            None, ""))
+                continue
+            # halve the coordinate that outweighs the frequency interval (or is large alone)
+            shares = got["shares"]
+            i = self.widest(box, shares[:len(box)]) if box else None
+            halve = i is not None and not shares[i] <= min(0.5, sum(shares[len(box):]))
+            out.append((None, i if halve else None, why))
+        return out
 
     def widest(self, box: list[list[float]], shares: list[float]) -> int:
         """The coordinate to halve: the largest share, one that is not a number (no ball,
@@ -218,221 +273,44 @@ class Prover:
                     (box[k][1] - box[k][0]) / (self.span[k][1] - self.span[k][0]))
         return max(range(len(box)), key=key)
 
-    def statement(self) -> str:
-        """What a proof establishes about the loop."""
-        return ("continuous frozen-pose linearisation has no zero of Δ in Re s >= 0 "
-                "(principal sheet)")
-
-    def _data(self, variant: list) -> list:
-        """The programs' parameter inputs with a variant's θ entries scaled (the voltage
-        gains of channels opened, f = 0, or negated, f = -1)."""
-        theta, dirs = self.theta.copy(), [np.asarray(r["direction"]) for r in self.ranges]
-        for index, factor in variant:
-            theta[index] *= factor
-            for d in dirs:
-                d[index] *= factor
-        return [[self.arb(v) for v in theta], [self.arb(v) for d in dirs for v in d],
-                [self.arb(r["lo"]) for r in self.ranges],
-                [self.arb(r["hi"]) for r in self.ranges]]
-
-    def _check_affine(self, scenario: Scenario, box: Box, pose: np.ndarray) -> None:
-        """θ must be affine in the box's keys: the centre equals the affine map's value."""
+    def _check_box(self, scenario: Scenario, box: Box, pose: np.ndarray,
+                   lay: layout.Layout) -> None:
+        """θ must be affine in the box's keys (the centre equals the affine map's value),
+        and the orders fixed."""
         mid = [(r.lo + r.hi) / 2 for r in box.ranges]
         theta = linear_loop(scenario.updated(box.assignments(mid)), pose).theta
         guess = self.theta + sum(0.5 * np.asarray(r["direction"]) for r in self.ranges)
         if np.max(np.abs(theta - guess) / (1e-300 + np.abs(theta) + np.abs(guess))) > 1e-12:
             raise InputError("the box", box.ranges[0].label, "ranges in which the linearised "
                              "loop's parameters are affine (a proof needs that map)")
-
-    def header(self) -> dict:
-        """Everything but the cells: what the checker needs to re-evaluate them."""
-        return {"format": FORMAT, "precision": PREC, "values": self.values,
-                "slopes": self.slopes, "exponents": self.exponents,
-                "theta": self.theta.tolist(), "ranges": self.ranges, "domain": self.span,
-                "disk": self.disk, "delay": self.delay_floor, "gains": self.gains}
-
-    # -- balls -------------------------------------------------------------------------
-
-    def _interval(self, lo: float, hi: float):
-        return self.arb(lo).union(self.arb(hi))
-
-    def terms(self, cell: list[list[float]], variant: int = 0) -> Terms:
-        """The cell's coefficients at its midpoint and over it, their slopes in x over it,
-        and the exponents (the orders must not vary over the cell), of Δ or a variant."""
-        arb, data = self.arb, self.data[variant]
-        box = [self._interval(lo, hi) for lo, hi in cell]
-        mid = [(lo + hi) / 2 for lo, hi in cell]
-        point = evaluate(self.values, [[arb(v) for v in mid], *data], arb)[0]
-        naive = evaluate(self.values, [box, *data], arb)[0]
-        slope = evaluate(self.slopes, [box, *data], arb)[0]
-        n = len(point)
-        rows = [slope[i * n:(i + 1) * n] for i in range(len(cell))]
-        over = [centred(p, whole, [row[k] for row in rows], box, mid)
-                for k, (p, whole) in enumerate(zip(point, naive, strict=True))]
-        fixed_orders(rows)
-        lam = point[-2:]
-        e = [a + b * lam[0] + cc * lam[1] for a, b, cc in self.exponents]
-        spin = [self.acb(ek / 2).exp_pi_i() for ek in e]
-        return Terms(point[:-2], over[:-2], [row[:-2] for row in rows], e, spin, box, mid)
-
-    def value(self, t: Terms, lo: float, hi: float):
-        """Δ Π P_j at the cell's midpoint for ω = lo = hi; else over [lo, hi] x the cell:
-        Taylor in ω at the midpoint x_m to second order (remainder over [lo, hi]) plus the
-        mean-value term of x, Δ(m) + Δ'(m) d + Δ''(W) d²/2 + Σ_i (x_i - x_m,i) ∂_i Δ(W, X),
-        d = ω - m, m = √(lo hi)."""
-        arb, acb = self.arb, self.acb
-        if lo == hi:
-            w = arb(lo)
-            return sum((ck * sk * w ** ek for ck, sk, ek in zip(t.mid, t.spin, t.e,
-                                                                strict=True)), acb(0))
-        m = math.sqrt(lo * hi)
-        w, mm = self._interval(lo, hi), arb(m)
-        d = w - m
-        slope = sum((ck * sk * ek * mm ** (ek - 1) for ck, sk, ek in zip(t.mid, t.spin, t.e,
-                                                                         strict=True)), acb(0))
-        powers = [w ** ek for ek in t.e]
-        bend = sum((ck * sk * ek * (ek - 1) * pk / (w * w)
-                    for ck, sk, ek, pk in zip(t.mid, t.spin, t.e, powers, strict=True)), acb(0))
-        total = self.value(t, m, m) + d * slope + d * d / 2 * bend
-        for row, x, xm in zip(t.slopes, t.box, t.x_mid, strict=True):
-            d_x = sum((jk * sk * pk for jk, sk, pk in zip(row, t.spin, powers, strict=True)),
-                      acb(0))
-            total += (x - xm) * d_x
-        return total
-
-    def widening(self, t: Terms, lo: float, hi: float) -> list[float]:
-        """Each coordinate's share of the enclosure's size over [lo, hi] (where to split)."""
-        w = self._interval(lo, hi)
-        powers = [w ** ek for ek in t.e]
-        return [float(abs(sum((jk * sk * pk for jk, sk, pk in zip(row, t.spin, powers,
-                                                                   strict=True)), self.acb(0))
-                          ).mid()) * float((x - xm).mid() + (x - xm).rad())
-                for row, x, xm in zip(t.slopes, t.box, t.x_mid, strict=True)]
+        for r in self.ranges:
+            if any(r["direction"][lay.slice(b).start] for b in ("lambda1", "lambda2")):
+                raise InputError("the box", r["label"], "fixed orders (a box over λ1 or "
+                                 "λ2 is not supported by the proof)")
 
 
-@dataclass
-class Terms:
-    """One parameter cell's data: coefficients at the midpoint and over the cell, their
-    slopes in each coordinate over the cell, exponents and j^e, the cell as balls."""
-
-    mid: list
-    over: list
-    slopes: list
-    e: list
-    spin: list
-    box: list
-    x_mid: list
+def _floor_names(disk: float | None, delay: float | None) -> list[str]:
+    return [f"disk margin {disk}"] * bool(disk) + [f"delay margin {delay} s"] * bool(delay)
 
 
-def margin_checks(gains: dict, disk: float | None = None,
-                  delay: float | None = None) -> tuple[list, list]:
-    """Variants of θ and the margin-floor tests on them.
-
-    Both floors scale the voltages, u_j = f v_j. For one channel Δ is affine in f,
-    Δ_f = Δ_0 + f (Δ - Δ_0); for all channels at once and two joints it is quadratic,
-    Δ_f = P_0 + f P_1 + f² P_2 with P_0 = Δ_0 (all open), P_1 = (Δ - Δ_-1)/2 and
-    P_2 = (Δ + Δ_-1)/2 - Δ_0 (Δ_-1: all negated). Each test is a polynomial that must not
-    vanish on a region (:func:`holds`), each coefficient a combination
-    [[weight, variant], ...] of the variants' Δ:
-
-    - disk α, f = (2 + αδ)/(2 - αδ) over |δ| <= 1 (``"region": "disk"``, in δ):
-      (2 - αδ) Δ_f = 2Δ + αδ (Δ - 2Δ_0) for a channel, and for all at once
-      (2 - αδ)² Δ_f = 4Δ + 4αδ (P_2 - P_0) + α²δ² Δ_-1;
-    - delay τ, f = e^(-jφ) with φ = ωθ in [0, ωτ] (``"region": "arc"``, in f): Δ_f itself.
-    """
-    if not disk and not delay:
-        return [[]], []
-    kp, ki = gains["Kp"], gains["Ki"]
-    n = len(kp)
-    variants = [[]] + [[[kp[j], 0.0], [ki[j], 0.0]] for j in range(n)]
-    if n == 2:
-        variants += [[[i, 0.0] for i in kp + ki], [[i, -1.0] for i in kp + ki]]
-    opened, negated = n + 1, n + 2
-    checks: list[dict] = []
-    if disk:
-        checks += [{"name": f"disk margin {disk} of channel {j + 1}", "region": "disk",
-                    "polynomial": [[[2.0, 0]], [[disk, 0], [-2.0 * disk, j + 1]]]}
-                   for j in range(n)]
-        if n == 2:
-            checks.append({"name": f"disk margin {disk} of all channels at once",
-                           "region": "disk", "polynomial": [
-                               [[4.0, 0]], [[2 * disk, 0], [2 * disk, negated],
-                                            [-8 * disk, opened]], [[disk * disk, negated]]]})
-    if delay:
-        checks += [{"name": f"delay margin {delay} s of channel {j + 1}", "region": "arc",
-                    "delay": delay, "polynomial": [[[1.0, j + 1]], [[1.0, 0], [-1.0, j + 1]]]}
-                   for j in range(n)]
-        if n == 2:
-            checks.append({"name": f"delay margin {delay} s of all channels at once",
-                           "region": "arc", "delay": delay, "polynomial": [
-                               [[1.0, opened]], [[0.5, 0], [-0.5, negated]],
-                               [[0.5, 0], [0.5, negated], [-1.0, opened]]]})
-    return variants, checks
+def _check_loop(scenario: Scenario) -> None:
+    """The digital proof covers full-memory GL operators (or the integer controller) and θ''
+    read from the plant state."""
+    for op in operators(scenario):
+        exact = (isinstance(op, GLOperator) and op.full) or \
+            (isinstance(op, FilterOperator) and op.name == "integrator")
+        if not exact:
+            raise InputError(scenario.source, "operator.method", "full-memory Grünwald–Letnikov "
+                             "(\"gl\", memory covering the run): the digital proof's operator")
+    if scenario.controller.accel != "exact":
+        raise InputError(scenario.source, "controller.accel", "\"exact\" (the digital proof "
+                         "reads θ'' from the plant state)", scenario.controller.accel)
 
 
-def holds(flint, check: dict, forms: list, weights: list, b: float | None) -> bool:
-    """A margin test over a cell whose frequencies reach up to ``b`` (None: ∞), on its
-    coefficients as first-order forms with ``weights`` (:func:`bound`)."""
-    if check["region"] == "disk":
-        return disk_free([bound(form, weights) for form in forms])
-    return arc_free(flint, forms, weights,
-                    None if b is None else up(flint.arb(b) * check["delay"]))
-
-
-def disk_free(q: list) -> bool:
-    """Q_0 + Q_1 δ (+ Q_2 δ²) ≠ 0 for every |δ| <= 1 (balls): |Q_0| > Σ_(k>0) |Q_k|, or
-    for degree two (exactly, Schur–Cohn) |Q_0| > |Q_2| and
-    |Q_0|² - |Q_2|² > |conj(Q_0) Q_1 - Q_2 conj(Q_1)| (the reduced polynomial has no zero
-    in the disk, and by Rouché neither has Q)."""
-    triangle = bool(abs(q[0]) - sum((abs(v) for v in q[1:]), 0 * abs(q[0])) > 0)
-    if triangle or len(q) == 2:
-        return triangle
-    q0, q1, q2 = q
-    reduced = q0.conjugate() * q1 - q2 * q1.conjugate()
-    return bool(abs(q0) - abs(q2) > 0 and abs(q0) ** 2 - abs(q2) ** 2 - abs(reduced) > 0)
-
-
-def bound(form: list, weights: list):
-    """The ball Σ_i form_i weights_i of a first-order form: terms times their coordinates'
-    ranges (the rest's weight is 1). Combining forms before this keeps the correlation of
-    their first-order terms, which combining balls loses."""
-    return sum((c * w for c, w in zip(form, weights, strict=True)), 0 * form[0])
-
-
-def arc_free(flint, coefficients: list, weights: list, phi: float | None,
-             depth: int = ARC_DEPTH) -> bool:
-    """Σ_k P_k f^k ≠ 0 for every f = e^(-jφ), 0 <= φ <= ``phi`` (None or >= 2π: the whole
-    circle), P_k first-order forms: the sub-arcs' balls of f exclude the zero, halved at
-    most ``depth`` times."""
-    arb, acb = flint.arb, flint.acb
-    top = up(2 * arb.pi()) if phi is None else min(phi, up(2 * arb.pi()))
-    stack = [(0.0, top, 0)]
-    while stack:
-        lo, hi, level = stack.pop()
-        f = acb(0, -(arb(lo).union(arb(hi)))).exp()
-        value = coefficients[-1]
-        for p in reversed(coefficients[:-1]):
-            value = [v * f + c for v, c in zip(value, p, strict=True)]
-        if abs(bound(value, weights)) > 0:
-            continue
-        if level >= depth:
-            return False
-        stack += [(lo, (lo + hi) / 2, level + 1), ((lo + hi) / 2, hi, level + 1)]
-    return True
-
-
-def combine(terms: list[Terms], combination: list) -> Terms:
-    """A linear combination of variants' terms (the same exponents and cell)."""
-    first = terms[combination[0][1]]
-
-    def mix(field: str, k: int | None = None):
-        parts = [(w, getattr(terms[v], field) if k is None else getattr(terms[v], field)[k])
-                 for w, v in combination]
-        return [sum((w * p[i] for w, p in parts), 0 * parts[0][1][i])
-                for i in range(len(parts[0][1]))]
-
-    return Terms(mix("mid"), mix("over"), [mix("slopes", i) for i in range(len(first.slopes))],
-                 first.e, first.spin, first.box, first.x_mid)
+def split(a: float, b: float | None) -> float | None:
+    """Where a frequency interval is halved (None: it cannot be)."""
+    mid = 10 * a if b is None else math.sqrt(a * b) if a > 0 else b / 10
+    return mid if a < mid and (b is None or mid < b) else None
 
 
 def _reference(scenario: Scenario) -> ca.Function:
@@ -444,22 +322,6 @@ def _reference(scenario: Scenario) -> ca.Function:
     ref = _circle_functions(traj, float(model.l[0]), float(model.l[1]), scenario.elbow)[1]
     t = ca.SX.sym("t")
     return ca.Function("q", [t], [ref(t)[0]])
-
-
-def centred(centre, whole, rates: list, box: list, mid: list):
-    """The mean-value form centre + Σ_e rates_e (x_e - m_e) over the cell ``box`` (balls)
-    about ``mid``, within the direct enclosure ``whole`` where they meet."""
-    value = centre + sum((r * (x - m) for r, x, m in zip(rates, box, mid, strict=True)),
-                         0 * centre)
-    return value.intersection(whole) if value.overlaps(whole) else value
-
-
-def fixed_orders(rows: list) -> None:
-    """The orders (the programs' last two outputs) must not vary over a cell: their slopes
-    in every coordinate are zero."""
-    if any(not row[k].is_zero() for row in rows for k in (-2, -1)):
-        raise InputError("the box", "controller.lambda1", "fixed orders (a box over λ1 or "
-                         "λ2 is not supported by the proof)")
 
 
 def frequency_edges(lo: float, hi: float) -> list[float]:
@@ -491,117 +353,6 @@ def rectangle(z) -> list[list[float]]:
     return out
 
 
-def arg_in(arb, z):
-    """arg z for a ball known to lie in Re > 0: clipped to [-π/2, π/2]."""
-    half = arb.pi() / 2
-    return z.arg().intersection(arb(0).union(half).union(-half))
-
-
-def _tails(pr: Prover, box: list[list[float]]) -> tuple[list[dict], list[float], int,
-                                                     int] | None:
-    """The tail cells [0, ω_lo] and [ω_hi, ∞) of a parameter cell (Δ and every margin
-    test bounded there), the first edges between them, the constant and the leading
-    term's index; None where no tail bound holds."""
-    arb, acb = pr.arb, pr.acb
-    variants, tests = pr.prepared(box)
-    c, e = variants[0].over, variants[0].e
-    zero = pr.exponents.index([0, 0, 0]) if [0, 0, 0] in pr.exponents else None
-    lead = max(range(len(e)), key=lambda k: float(e[k].mid()))
-    if zero is None or c[zero].contains(0) or not all(
-            k == lead or (e[lead] - e[k]) > 0 for k in range(len(e))):
-        return None
-
-    def tail(limit, end: int, w: float, top: bool) -> bool:
-        return limit(pr, c, e, end, w)[0] and all(
-            holds(pr.flint, check, [[v] for v in _tail_values(pr, fs, end, lead, w, top,
-                                                              c[lead])],
-                  [acb(1)], None if top else w) for check, fs in tests)
-
-    w_lo = next((10.0**-k for k in range(1, 16) if tail(_low, zero, 10.0**-k, False)), None)
-    w_hi = next((10.0**k for k in range(1, 16) if tail(_high, lead, 10.0**k, True)), None)
-    if w_lo is None or w_hi is None:
-        return None
-    low, high = _low(pr, c, e, zero, w_lo)[1], _high(pr, c, e, lead, w_hi)[1]
-    cells = [{"box": box, "kind": "low", "omega": [0.0, w_lo], "enclosure": rectangle(
-                 acb(c[zero]) + acb(arb(0, up(low)), arb(0, up(low))))},
-             {"box": box, "kind": "high", "omega": [w_hi, None], "enclosure": rectangle(
-                 acb(1 + arb(0, up(high)), arb(0, up(high))))}]
-    return cells, frequency_edges(w_lo, w_hi), zero, lead
-
-
-def spine(pr: Prover, point: list[list[float]]) -> tuple[list[dict], int | None, dict | None]:
-    """The zero count at ``point`` (every coordinate's width zero): its tails and
-    frequency cells whose enclosures lie in half-planes through 0, halved until they do."""
-    arb, acb = pr.arb, pr.acb
-    found = _tails(pr, point)
-    if found is None:
-        return [], None, {"box": point, "omega": [0.0, None],
-                          "why": "a tail bound fails (of Δ or of a margin test)"}
-    (low, high), edges, zero, lead = found
-    t = pr.prepared(point)[0][0]
-    out, w_lo, w_hi = [low], edges[0], edges[-1]
-    values = {w_lo: pr.value(t, w_lo, w_lo)}
-    winding = arg_in(arb, values[w_lo] * (1 if t.over[zero] > 0 else -1))
-    stack = [(a, b, 0) for a, b in itertools.pairwise(edges)][::-1]
-    while stack:
-        a, b, depth = stack.pop()
-        enclosure, va = pr.value(t, a, b), values[a]
-        r = acb(float(va.real.mid()), -float(va.imag.mid()))
-        if (enclosure * r).real > 0:
-            vb = values.setdefault(b, pr.value(t, b, b))
-            winding += arg_in(arb, vb * r) - arg_in(arb, va * r)
-            out.append({"box": point, "kind": "mid", "omega": [a, b],
-                        "enclosure": rectangle(enclosure)})
-            continue
-        mid = math.sqrt(a * b)
-        if depth >= OMEGA_DEPTH or not a < mid < b:
-            return out, None, {"box": point, "omega": [a, b], "why": "Δ may vanish"}
-        values[mid] = pr.value(t, mid, mid)
-        stack += [(mid, b, depth + 1), (a, mid, depth + 1)]
-    out.append(high)
-    winding -= arg_in(arb, values[w_hi] / (t.mid[lead] * t.spin[lead]))
-    zeros = (t.e[lead] / 2 - winding / arb.pi()).unique_fmpz()
-    if zeros is None:
-        return out, None, {"box": point, "omega": [0.0, None], "why": "winding undetermined"}
-    return out, int(zeros), None
-
-
-def _tail_values(pr: Prover, fs: list, end: int, lead: int, w: float, top: bool,
-                 scale) -> list:
-    """Enclosures of the combinations F on [0, w] (``end`` the constant term) or, over
-    c_L (jω)^(e_L) (``scale`` = c_L), on [w, ∞) (``end`` the leading one):
-    g_end ± Σ_(k≠end) |g_k| w^(e_k - e_end)."""
-    arb, acb = pr.arb, pr.acb
-    out = []
-    for f in fs:
-        g, e = f.over, f.e
-        base = e[lead] if top else 0
-        spread = up(sum((abs(g[k]) * arb(w) ** (e[k] - base) for k in range(len(g))
-                         if k != end), arb(0)) / (abs(scale) if top else 1))
-        out.append(acb(g[end] / scale if top else g[end]) + acb(arb(0, spread), arb(0, spread)))
-    return out
-
-
-def _low(pr: Prover, c: list, e: list, zero: int, w: float) -> tuple[bool, Any]:
-    """|Δ - c_0| <= R < |c_0| on [0, w] (every other exponent positive, w < 1)."""
-    radius = pr.arb(0)
-    for k, (ck, ek) in enumerate(zip(c, e, strict=True)):
-        if k != zero:
-            if not ek > 0:
-                return False, radius
-            radius += abs(ck) * pr.arb(w) ** ek
-    return bool(abs(c[zero]) - radius > 0), radius
-
-
-def _high(pr: Prover, c: list, e: list, lead: int, w: float) -> tuple[bool, Any]:
-    """|Δ / (c_L (jω)^(e_L)) - 1| <= R < 1 on [w, ∞) (w > 1)."""
-    radius = pr.arb(0)
-    for k, (ck, ek) in enumerate(zip(c, e, strict=True)):
-        if k != lead:
-            radius += abs(ck / c[lead]) * pr.arb(w) ** (ek - e[lead])
-    return bool(1 - radius > 0), radius
-
-
 def prove(pr: Prover, depth_limit: int = CELL_DEPTH,
           report: Callable[[float], None] | None = None, workers: int = 1) -> Outcome:
     """The zero count at the domain's centre, then the cover of the domain x ω by cells
@@ -613,7 +364,7 @@ def prove(pr: Prover, depth_limit: int = CELL_DEPTH,
     point = [[(lo + hi) / 2] * 2 for lo, hi in pr.span]
     spine, zeros, failure = pr.spine(point)
     if failure is None and zeros:
-        failure = {"box": point, "omega": [0.0, None], "why": f"{zeros} {pr.unstable}"}
+        failure = {"box": point, "omega": [0.0, pr.end], "why": f"{zeros} {pr.unstable}"}
     if failure is not None:
         return Outcome(False, [], 0, failure, spine)
     parts = [([list(s) for s in pr.span], 0, 1.0)]
@@ -653,18 +404,7 @@ def _cover(pr: Prover, box: list, depth: int, share: float, depth_limit: int,
             return cells, STOPPED
         box, depth, share, omegas = todo.pop()
         if omegas is None:
-            found = pr.start(box)
-            if found is None:
-                failure = {"box": box, "omega": [0.0, None],
-                           "why": "a tail bound fails (of Δ or of a margin test)"}
-                if depth >= depth_limit or not box:
-                    return cells, failure
-                todo += [(half, depth + 1, share / 2, None) for half in
-                         _halves(box, pr.widest(box, [math.nan] * len(box)))[::-1]]
-                continue
-            tails, edges = found
-            cells += tails
-            parts = list(itertools.pairwise(edges))
+            parts = list(itertools.pairwise(pr.edges()))
             omegas = [(list(w), 0, share / len(parts)) for w in parts]
         again, halves = [], {}  # ω halves of each undecided interval, coordinate halves
         for (w, level, part), (cell, i, why) in zip(
@@ -675,8 +415,8 @@ def _cover(pr: Prover, box: list, depth: int, share: float, depth_limit: int,
                     report(part)
                 continue
             a, b = w
-            mid = math.sqrt(a * b) if a > 0 else b / 10
-            if i is None and level < OMEGA_DEPTH and a < mid < b:
+            mid = split(a, b)
+            if i is None and level < OMEGA_DEPTH and mid is not None:
                 again += [([a, mid], level + 1, part / 2), ([mid, b], level + 1, part / 2)]
             elif depth >= depth_limit or not box or i is None:
                 return cells, {"box": box, "omega": w, "why": why}
@@ -738,14 +478,12 @@ def certificate(pr: Prover, outcome: Outcome, claim: dict) -> dict:
 def certify(prover: Prover, scenario: Scenario, box: Box | None,
             pose: np.ndarray | None = None, report: Callable[[float], None] | None = None,
             workers: int = 1) -> tuple[Outcome, dict]:
-    """Run ``prover`` (:class:`Prover`, or the digital loop's
-    :class:`~fracjoint.sim.analysis.rigorous_digital.DigitalProver`) over ``box`` x the whole
-    trajectory (or at ``pose``): the outcome and the contents of ``certificate.json``
-    (``report``, ``workers``: as in :func:`prove`)."""
+    """Run ``prover`` over ``box`` x the whole trajectory (or at ``pose``): the outcome and
+    the contents of ``certificate.json`` (``report``, ``workers``: as in :func:`prove`)."""
     outcome = prove(prover, report=report, workers=workers)
     claim = {"statement": f"the {prover.statement()} for every parameter of the "
              "domain and every ω", "scenario": str(scenario.source),
              "box": box.to_json() if box else [],
              "pose": "the whole trajectory" if pose is None else np.asarray(pose).tolist(),
-             "floors": [check["name"] for check in prover.checks]}
+             "floors": prover.floors}
     return outcome, certificate(prover, outcome, claim)

@@ -1,152 +1,166 @@
 """Re-verify a rigorous stability certificate from its file alone.
 
-``python -m fracjoint.prove.check DIR/certificate.json`` exits 0 only if everything holds
-(continuous loops here, digital loops in :mod:`.digital`, shared parts in :mod:`.model`):
+``python -m fracjoint.prove.check DIR/certificate.json`` exits 0 only if everything holds:
 
-1. the cells tile the domain x [0, ∞] (digital: x [0, π/dt]): cut where no cell straddles,
-   recursively, down to single cells;
-2. every cell's ball enclosure of Δ Π P_j (recomputed with python-flint from the file's
-   programs, exponents and θ; the tails: the low- and high-frequency bounds) lies in the
-   stored one and excludes 0, and so does every margin test's polynomial;
-3. at the spine, one point of the domain, the frequency cells tile [0, ∞], lie in open
-   half-planes through 0, and their argument increments give no zero in Re s >= 0.
+1. the cells tile the domain x [0, ω_end] (∞, or π/dt for the digital loop): cut where no
+   cell straddles, recursively, down to single cells;
+2. on every cell, N = det(G M) (:func:`.loop.enclosure`, from the file's programs, G a
+   float inverse of M at the cell's centre, F = G M - I = E + Σ_v δ_v G D_v by the mean
+   value over the cell) lies in N ∈ 1 + tr F + e_2 + R, e_2 = ((tr F)² - tr F²)/2 exactly to
+   second order, |R| <= Σ_(k>=3) e_k(r) (r: the rows' 2-norms of Σ|δ_v||G D_v| after a
+   diagonal similarity; Hadamard): inside the stored enclosure and free of 0, and every
+   margin floor's polynomial in the variants' Φ = N/det G has no zero on its region;
+3. at the spine, one point of the domain, Φ on the frequency cells lies in open half-planes
+   through 0, and the argument's increment gives Z = -Δarg Φ/π = 0 modes in Re s >= 0
+   (digital: |z| >= 1).
 
-Δ is nowhere zero on the connected domain x the axis, so the count is the spine's
-everywhere. It imports nothing of fracjoint but this package: only the file format is shared.
+Φ is nowhere zero on the connected domain x [0, ω_end], so Z is the spine's everywhere.
+It imports nothing of fracjoint but this package: only the file format is shared.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import sys
 
 from flint import acb, arb, ctx
 
-from . import digital
-from .model import Model, bound, centre, centred, cover, fixed, half, mix, run, span, up, verdict
+from .loop import Model, enclosure, scale, span, terms, up
+
+FORMAT = "fracjoint-rigorous-2"
 
 
-def terms(model: Model, box: list, variant: int = 0) -> dict:
-    """Coefficients at the midpoint and over the cell, slopes, exponents, j^e."""
-    balls, mid = [span(lo, hi) for lo, hi in box], [(lo + hi) / 2 for lo, hi in box]
-    data = model.data[variant]
-    point = run(model.c["values"], [[arb(v) for v in mid], *data])[0]
-    naive = run(model.c["values"], [balls, *data])[0]
-    slope = run(model.c["slopes"], [balls, *data])[0]
-    n = len(point)
-    rows = [slope[i * n:(i + 1) * n] for i in range(len(box))]
-    over = [centred(point[k], naive[k], [row[k] for row in rows], balls, mid) for k in range(n)]
-    fixed(rows)
-    e = [a + b * point[-2] + cc * point[-1] for a, b, cc in model.c["exponents"]]
-    return {"mid": point[:-2], "over": over[:-2], "rows": [r[:-2] for r in rows], "e": e,
-            "spin": [acb(ek / 2).exp_pi_i() for ek in e], "box": balls, "x_mid": mid}
+def bound(form: list, weights: list):
+    """Σ form_i weights_i: a first-order form's ball."""
+    return sum((c * w for c, w in zip(form, weights, strict=True)), acb(0))
 
 
-def at(t: dict, w: float):
-    """Δ Π P_j at the cell's midpoint and ω = w."""
-    return sum((c * s * arb(w) ** x for c, s, x in zip(t["mid"], t["spin"], t["e"],
-                                                         strict=True)), acb(0))
+def holds(test: tuple, forms: list, weights: list, b: float | None) -> bool:
+    """Σ P_k x^k ≠ 0 over the test's region, ω <= b (None: ∞), P_k first-order forms. Disk:
+    |P_0| > Σ |P_k|, or (degree two, Schur–Cohn) |P_0| > |P_2| and |P_0|² - |P_2|² >
+    |conj(P_0) P_1 - P_2 conj(P_1)|. Arc: balls of x = e^(-jφ) over sub-arcs."""
+    region, tau, _ = test
+    if region == "disk":
+        q = [bound(v, weights) for v in forms]
+        if abs(q[0]) - sum((abs(v) for v in q[1:]), arb(0)) > 0:
+            return True
+        return len(q) == 3 and abs(q[0]) > abs(q[2]) and abs(q[0]) ** 2 - abs(q[2]) ** 2 - abs(
+            q[0].conjugate() * q[1] - q[2] * q[1].conjugate()) > 0
+    top = up(2 * arb.pi())
+    stack = [(0.0, top if b is None else min(top, up(arb(b) * tau)), 0)]
+    while stack:  # sub-arcs of x = e^(-jφ), halved at most 10 times
+        lo, hi, level = stack.pop()
+        x, value = acb(0, -span(lo, hi)).exp(), forms[-1]
+        for p in reversed(forms[:-1]):
+            value = [v * x + c for v, c in zip(value, p, strict=True)]
+        if not abs(bound(value, weights)) > 0:
+            if level >= 10:
+                return False
+            stack += [(lo, (lo + hi) / 2, level + 1), ((lo + hi) / 2, hi, level + 1)]
+    return True
 
 
-def form(t: dict, lo: float, hi: float) -> tuple[list, list]:
-    """Δ Π P_j over [lo, hi] x the cell as a first-order form: second-order Taylor in ω
-    about m = √(lo hi) at the midpoint, plus the parameters' mean-value terms; the terms
-    [Δ(m), Δ'(m), Δ''(W), ∂_i Δ(W, X)...] of the weights [1, d, d²/2, x_i - m_i...]."""
-    c, spin, e = t["mid"], t["spin"], t["e"]
-    m, w = centre(lo, hi), span(lo, hi)
-    p = [w ** x for x in e]
-    slope = sum((ck * s * x * arb(m) ** (x - 1) for ck, s, x in zip(c, spin, e, strict=True)),
-                acb(0))
-    bend = sum((ck * s * x * (x - 1) * q / (w * w) for ck, s, x, q in zip(c, spin, e, p,
-                                                                         strict=True)), acb(0))
-    rows = [sum((j * s * q for j, s, q in zip(row, spin, p, strict=True)), acb(0))
-            for row in t["rows"]]
-    return [at(t, m), slope, bend, *rows], [acb(1), acb(w - m), acb((w - m) ** 2 / 2),
-                                           *(acb(x - xm) for x, xm in zip(t["box"], t["x_mid"],
-                                                                         strict=True))]
+def inside(z, rect: list) -> bool:
+    """The ball z lies in the stored rectangle (finite)."""
+    return all(span(lo, hi).contains(part) and -math.inf < lo <= hi < math.inf
+               for part, (lo, hi) in zip((z.real, z.imag), rect, strict=True))
 
 
-def combine(variants: list, combination: list) -> dict:
-    """A linear combination of variants' terms (their coefficients: the ω-dependent factors
-    stay shared)."""
-    out = dict(variants[0], mid=mix([v["mid"] for v in variants], combination),
-               over=mix([v["over"] for v in variants], combination))
-    out["rows"] = [mix([v["rows"][i] for v in variants], combination)
-                   for i in range(len(out["rows"]))]
+def judge(model: Model, variants: list, omegas: list, margins: bool = True,
+          facing=None) -> list[tuple]:
+    """For each [a, b] of ``omegas`` x the parameter cell: N (with ``facing``: Φ), why it
+    fails (None: N is free of 0, with ``facing`` in the open half-plane Re(z facing) > 0,
+    and with ``margins`` every margin test holds on the variants' Φ, combined as first-order
+    forms before their balls) and what :func:`.loop.enclosure` tells the prover."""
+    checks, out = model.tests if margins else [], []
+    found = [enclosure(model.c, t, omegas) for t in (variants if checks else variants[:1])]
+    for k, (_, b) in enumerate(omegas):
+        form, weights, got = found[0][k]
+        value = bound(form, weights) * (1 if facing is None else scale(got["G"]))
+        why = "in no half-plane" if facing is not None and not (value * facing).real > 0 \
+            else "Φ may vanish" if value.contains(0) else None
+        if why is None and checks:
+            phi = [[scale(f[k][2]["G"]) * x for x in f[k][0]] for f in found]
+            if not all(holds(x, [[sum((w * phi[v][i] for w, v in p), acb(0)) for i in range(
+                    len(form))] for p in x[2]], weights, b) for x in checks):
+                why = "a margin test fails"
+        out.append((value, why, got))
     return out
 
 
-def ends(model: Model, t: dict) -> tuple[int, int]:
-    """The constant and the leading term's indices."""
-    zero = [list(x) for x in model.c["exponents"]].index([0, 0, 0])
-    return zero, max(range(len(t["e"])), key=lambda k: float(t["e"][k].mid()))
+def tests(model: Model, variants: list, cells: list, margins: bool = True,
+          facing=None) -> list[str | None]:
+    """The cells of one parameter cell by :func:`judge`, each inside its stored enclosure."""
+    return [f"the stored enclosure of ω in {c['omega']} is too small" if not inside(
+        value, c["enclosure"]) else why and f"{why} for ω in {c['omega']}" for c, (value, why, _)
+            in zip(cells, judge(model, variants, [c["omega"] for c in cells], margins, facing),
+                   strict=True)]
 
 
-def spread(c: list, e: list, end: int, w: float, scale) -> acb:
-    """±Σ_(k≠end) |c_k/scale| w^(e_k - e_end), the rest of a combination c beside its term
-    ``end``: on [0, w] (end the constant, scale 1), on [w, ∞) over c_L (jω)^e_L (end the
-    leading term, scale c_L)."""
-    r = up(sum((abs(c[k]) * arb(w) ** (e[k] - e[end]) for k in range(len(c)) if k != end),
-               arb(0)) / abs(scale))
-    return acb(arb(0, r), arb(0, r))
-
-
-def test(model: Model, variants: list, cell: dict, margins: bool = True,
-         facing=None) -> str | None:
-    """One cell: its enclosure inside the stored one and free of 0 (with ``facing``: in the
-    open half-plane Re(z facing) > 0), and (``margins``) every margin test."""
-    (a, b), kind, t = cell["omega"], cell["kind"], variants[0]
-    zero, lead = ends(model, t)
-    c, e, tests = t["over"], t["e"], model.tests if margins else []
-    if kind == "mid" and 0 < a < b:
-        weights, value = model.one, bound(*form(t, a, b))
-        polys = [[[bound(*form(combine(variants, m), a, b))] for m in x[2]] for x in tests]
-    elif (kind == "low" and a == 0 < b < 1 and all(x > 0 for x in e[:zero] + e[zero + 1:])) \
-            or (kind == "high" and b is None and a > 1 and all(
-                e[lead] - x > 0 for x in e[:lead] + e[lead + 1:])):
-        end, w, scale = (zero, b, 1) if kind == "low" else (lead, a, c[lead])
-        weights, value = model.one, (c[zero] if kind == "low" else 1) + spread(c, e, end, w,
-                                                                             scale)
-        gs = [[combine(variants, m)["over"] for m in x[2]] for x in tests]
-        polys = [[[g[end] / scale + spread(g, e, end, w, scale)] for g in p] for p in gs]
-    else:
-        return f"a {kind} cell cannot span ω in [{a}, {b}]"
-    return verdict(value, cell, facing, "Δ", tests, polys, weights)
-
-
-def tests(model: Model, variants: list, cells: list) -> list[str | None]:
-    """The cells of one parameter cell, each by :func:`test`."""
-    return [test(model, variants, c) for c in cells]
+def phi(model: Model, t: dict, w) -> acb:
+    """Φ at the parameter cell's midpoint for ω = w (a float, a ball, None: ∞)."""
+    form, weights, got = enclosure(model.c, t, [(w, w)])[0]
+    return bound(form, weights) * scale(got["G"])
 
 
 def count(model: Model, cells: list) -> str | None:
-    """The spine's zeros in Re s >= 0: e_L/2 - Δarg/π, the increments summed over cells
-    that each lie in an open half-plane through 0."""
-    t = terms(model, cells[0]["box"])
-    zero, lead = ends(model, t)
-    why = test(model, [t], cells[0], False) or test(model, [t], cells[-1], False)
-    if why:
-        return why
-    values = [at(t, c["omega"][0]) for c in cells[1:]]  # at ω_lo, the edges, ω_hi
-    winding = half(values[0] * (1 if t["over"][zero] > 0 else -1))
-    for cell, va, vb in zip(cells[1:-1], values[:-1], values[1:], strict=True):
+    """The spine's zeros: -Δarg Φ/π over ω from 0 to the end, the increments summed over
+    cells that each lie in an open half-plane through 0."""
+    cert, t, winding = model.c, terms(model, cells[0]["box"]), arb(0)
+    end = None if cert["dt"] is None else arb.pi() / arb(cert["dt"])
+    if end is not None and not (arb(cert["end"]) >= end and arb(cells[-1]["omega"][0]) < end):
+        return "the last frequency cell does not hold π/dt"
+    values = [phi(model, t, c["omega"][0]) for c in cells] + [phi(model, t, end)]
+    for cell, va, vb in zip(cells, values[:-1], values[1:], strict=True):
         r = acb(float(va.real.mid()), -float(va.imag.mid()))
-        why = test(model, [t], cell, False, r)
+        why = tests(model, [t], [cell], False, r)[0]
         if why:
             return why
         winding += half(vb * r) - half(va * r)
-    winding -= half(values[-1] / (t["mid"][lead] * t["spin"][lead]))
-    zeros = (t["e"][lead] / 2 - winding / arb.pi()).unique_fmpz()
-    return None if zeros == 0 else f"zeros in Re s >= 0: {zeros}"
+    zeros = (-winding / arb.pi()).unique_fmpz()
+    return None if zeros == 0 else f"unstable closed-loop modes: {zeros}"
+
+
+def half(z):
+    """arg z for a ball known to lie in Re > 0, clipped to [-π/2, π/2]."""
+    return z.arg().intersection(arb(0).union(arb.pi() / 2).union(-arb.pi() / 2))
+
+
+def cover(boxes: list, region: list) -> str | None:
+    """None if the boxes ([lo, hi] per coordinate, hi None: ∞) tile the region: cut it
+    where no box straddles the cut, and its parts likewise, until each part is one box."""
+    def closed(b):
+        return [[lo, math.inf if hi is None else hi] for lo, hi in b]
+
+    stack = [(closed(region), [closed(b) for b in boxes])]
+    while stack:
+        region, boxes = stack.pop()
+        if len(boxes) == 1 and boxes[0] == region:
+            continue
+        cuts = []
+        for d in range(len(region)):
+            boxes.sort(key=lambda b: b[d][0])
+            reach = region[d][0]
+            for i in range(1, len(boxes)):
+                reach = max(reach, boxes[i - 1][d][1])
+                if reach <= boxes[i][d][0] and region[d][0] < boxes[i][d][0] < region[d][1]:
+                    cuts.append(i)
+            if cuts:
+                break
+        if not cuts:
+            return f"a gap or an overlap in {region}"
+        i = min(cuts, key=lambda k: abs(2 * k - len(boxes)))
+        v = boxes[i][d][0]
+        stack += [([*region[:d], [region[d][0], v], *region[d + 1:]], boxes[:i]),
+                  ([*region[:d], [v, region[d][1]], *region[d + 1:]], boxes[i:])]
+    return None
 
 
 def check(cert: dict) -> list[str]:
     """Every failure of a certificate (empty: it holds)."""
-    kinds = {"fracjoint-rigorous-1": (sys.modules[__name__], None),
-             "fracjoint-rigorous-digital-1": (digital, cert.get("end"))}
-    if cert.get("format") not in kinds:
-        return ["not a fracjoint-rigorous-1 or -digital-1 certificate"]
-    kind, top = kinds[cert["format"]]
+    if cert.get("format") != FORMAT:
+        return [f"not a {FORMAT} certificate"]
     ctx.prec = cert["precision"]
     domain, spine, model = cert["domain"], cert["spine"], Model(cert)
     if domain[:len(cert["ranges"])] != [[r["lo"], r["hi"]] for r in cert["ranges"]] or not all(
@@ -157,18 +171,19 @@ def check(cert: dict) -> list[str]:
             c["box"] != point for c in spine) or not all(
             d[0] <= lo == hi <= d[1] for (lo, hi), d in zip(point, domain, strict=True)):
         return ["the spine is not one point of the domain"]
+    top = None if cert["dt"] is None else cert["end"]
     why = cover([[*c["box"], c["omega"]] for c in cert["cells"]], [*domain, [0.0, top]])
     errors = [f"the cells: {why}"] if why else []
     spine = sorted(spine, key=lambda c: c["omega"][0])
-    why = cover([[c["omega"]] for c in spine], [[0.0, top]]) or kind.count(model, spine)
+    why = cover([[c["omega"]] for c in spine], [[0.0, top]]) or count(model, spine)
     errors += [f"the spine: {why}"] if why else []
     groups: dict[str, list] = {}
     for cell in cert["cells"]:
         groups.setdefault(json.dumps(cell["box"]), []).append(cell)
     for cells in groups.values():
         box = cells[0]["box"]
-        variants = [kind.terms(model, box, v) for v in range(len(model.variants))]
-        errors += [f"cell {box}: {why}" for why in kind.tests(model, variants, cells) if why]
+        variants = [terms(model, box, v) for v in range(len(model.variants))]
+        errors += [f"cell {box}: {why}" for why in tests(model, variants, cells) if why]
     return errors
 
 
@@ -181,16 +196,15 @@ def main(argv: list[str] | None = None) -> int:
         with open(args[0]) as f:
             cert = json.load(f)
         errors = check(cert)
-    except (OSError, ValueError, KeyError, TypeError, IndexError) as exc:
+    except Exception as exc:  # a file it cannot read is a certificate that does not hold
         errors = [f"unreadable certificate: {exc!r}"]
     for text in errors:
         print(text, file=sys.stderr)
     if not errors:
         print(f"certificate holds over the domain {cert['domain']}: disk-margin floor "
               f"{cert['disk'] or 'none'}, delay-margin floor {cert['delay'] or 'none'}, "
-              f"{len(cert['cells'])} cells in "
-              f"{len({json.dumps(c['box']) for c in cert['cells']})} parameter cells")
-    return 0 if not errors else 1
+              f"{len(cert['cells'])} cells")
+    return 1 if errors else 0
 
 
 if __name__ == "__main__":

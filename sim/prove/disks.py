@@ -60,7 +60,6 @@ def mul(A: Disk, B: Disk) -> Disk:
     return Disk(A.m @ B.m, grow(am @ B.r + A.r @ (bm + B.r) + EPS * (am @ bm)))
 
 
-
 def invert(X: np.ndarray) -> np.ndarray:
     """A float inverse (any matrix does: NaN where X is singular)."""
     try:

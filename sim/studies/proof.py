@@ -55,9 +55,9 @@ def ready(scenario: Scenario, box: Box | None, digital: bool = False) -> None:
     loop's parameters are not affine in, an operator the digital proof does not cover).
     """
     require("flint", "prove")
-    from ..analysis import rigorous, rigorous_digital  # python-flint is there now
+    from ..analysis import rigorous  # python-flint is there now
 
-    (rigorous_digital.DigitalProver if digital else rigorous.Prover)(scenario, box)
+    rigorous.Prover(scenario, box, digital=digital)
 
 
 def prove_design(scenario: Scenario, box: Box | None, out: Path, pose: np.ndarray | None = None,
@@ -96,13 +96,13 @@ def prove_design(scenario: Scenario, box: Box | None, out: Path, pose: np.ndarra
         ``floors_not_proved``, ``not_proved`` and
         the ``certificate`` path.
     """
-    from ..analysis import rigorous, rigorous_digital  # python-flint: the [prove] extra
+    from ..analysis import rigorous  # python-flint: the [prove] extra
 
     start = time.perf_counter()
-    kind = rigorous_digital.DigitalProver if digital else rigorous.Prover
-    outcome, cert = rigorous.certify(kind(scenario, box, path=pose is None, pose=pose,
-                                          disk=disk, delay=delay), scenario, box, pose,
-                                     report, workers or default_workers())
+    prover = rigorous.Prover(scenario, box, path=pose is None, pose=pose, disk=disk,
+                             delay=delay, digital=digital)
+    outcome, cert = rigorous.certify(prover, scenario, box, pose, report,
+                                     workers or default_workers())
     seconds = time.perf_counter() - start
     floors = [f"{name} (all channels at once: two joints only)"
               for name, value in (("disk", disk), ("delay_s", delay))

@@ -1,0 +1,258 @@
+"""The loop matrix of a certificate on balls, and the enclosure of its determinant.
+
+M = Σ_k c_k C_k: the C_k from the file's programs (cell midpoint, over the cell, slopes),
+the c_k polynomials in three frequency variables v (:func:`variables`). Digital (dt):
+v = (q, q^λ1, q^λ2), q = (1 - e^{-jωdt})/dt; continuous: v = (σ, α, β) = 1/(1 + (s, s^λ1,
+s^λ2)), s = jω, which keeps M bounded up to ω = ∞. Part of the checker (:mod:`.check`).
+"""
+
+from __future__ import annotations
+
+import math
+import operator
+
+import numpy as np
+from flint import acb, acb_mat, arb, arb_mat
+
+from .disks import EPS, Disk, ball, disk, grow, invert, lin, mul
+
+OPS = {"neg": operator.neg, "twice": lambda a: 2 * a, "inv": lambda a: 1 / a, "fabs": abs,
+       "assign": lambda a: a, "sq": lambda a: a * a if not a.contains(0) else arb(0).union(
+           abs(a).upper() ** 2), "add": operator.add, "sub": operator.sub, "mul": operator.mul,
+       "div": operator.truediv, "atan2": arb.atan2, "fmin": arb.min, "fmax": arb.max,
+       "hypot": lambda a, b: (a * a + b * b).sqrt(), "pow": lambda a, b: power(a, b),
+       "constpow": lambda a, b: power(a, b)}
+
+
+def run(prog: dict, inputs: list[list]) -> list:
+    """The file's straight-line program on arb balls (its first output)."""
+    work, out = {}, [arb(0)] * prog["outputs"][0]
+    for op, at, *args in prog["ops"]:
+        if op == "const":
+            work[at] = arb(float.fromhex(args[0]))
+        elif op == "input":
+            work[at] = inputs[args[0]][args[1]]
+        elif op == "output":
+            out[args[0]] = work[args[1]] if at == 0 else out[args[0]]
+        else:  # an operation of OPS, else an arb method (exp, sin, sqrt, ...)
+            work[at] = (OPS.get(op) or getattr(arb, op))(*(work[i] for i in args))
+    return out
+
+
+def power(x, y):
+    if x > 0 or y.is_integer():
+        return x ** y
+    return arb(0).union(x.upper() ** y.lower()).union(x.upper() ** y.upper()) \
+        if x >= 0 and y > 0 else arb.nan()
+
+
+def span(lo, hi):
+    return arb(lo).union(arb(hi))
+
+
+def up(x) -> float:
+    hi = x.upper()
+    return math.nextafter(float(hi.mid()) + float(hi.rad()) * (1 + 2**-50), math.inf)
+
+
+class Model:
+    """The certificate with its θ variants (:func:`margin_tests`) as program inputs."""
+
+    def __init__(self, cert: dict):
+        self.c, ranges = cert, cert["ranges"]
+        self.variants, self.tests = margin_tests(cert["gains"], cert["disk"], cert["delay"])
+        ends = [[arb(r["lo"]) for r in ranges], [arb(r["hi"]) for r in ranges]]
+        self.data = [[[arb(v * dict(variant).get(i % len(cert["theta"]), 1)) for i, v in
+                       enumerate(vec)] for vec in (cert["theta"], [
+                           x for r in ranges for x in r["direction"]])] + ends
+                     for variant in self.variants]
+
+
+def margin_tests(gains: dict, disk: float | None, delay: float | None) -> tuple[list, list]:
+    """θ variants (channel j's gains zero, all zero, all negated) and the floors' tests
+    (region, τ, [P_0, P_1, ...]): Σ P_k x^k ≠ 0 over the region, each P a combination
+    [(weight, variant)] of the variants' determinants (Φ; Φ_j, Φ_0, Φ_-1). Disk α, |x| <= 1:
+    2Φ + αx(Φ - 2Φ_j); 4Φ + 4αx((Φ + Φ_-1)/2 - 2Φ_0) + α²x²Φ_-1. Delay τ, x = e^(-jφ),
+    0 <= φ <= ωτ: Φ_j + x(Φ - Φ_j); Φ_0 + x(Φ - Φ_-1)/2 + x²((Φ + Φ_-1)/2 - Φ_0)."""
+    if not (disk or delay):
+        return [[]], []
+    kp, ki = gains["Kp"], gains["Ki"]
+    n = len(kp)
+    variants = [[]] + [[[kp[j], 0.0], [ki[j], 0.0]] for j in range(n)] + (
+        [[[i, 0.0] for i in kp + ki], [[i, -1.0] for i in kp + ki]] if n == 2 else [])
+    tests = [("disk", None, [[(2.0, 0)], [(disk, 0), (-2.0 * disk, j + 1)]])
+             for j in range(n) if disk]
+    tests += [("arc", delay, [[(1.0, j + 1)], [(1.0, 0), (-1.0, j + 1)]])
+              for j in range(n) if delay]
+    if disk and n == 2:
+        tests.append(("disk", None, [[(4.0, 0)], [(2 * disk, 0), (2 * disk, 4), (-8 * disk, 3)],
+                                     [(disk * disk, 4)]]))
+    if delay and n == 2:
+        tests.append(("arc", delay, [[(1.0, 3)], [(0.5, 0), (-0.5, 4)],
+                                     [(0.5, 0), (0.5, 4), (-1.0, 3)]]))
+    return variants, tests
+
+
+def variables(cert: dict, w, top: bool = False) -> list:
+    """The frequency variables v for ω in the real ball w (``top``: w holds 1/ω instead)."""
+    dt = cert["dt"]
+    r, phase = (2 * (w * dt / 2).sin() / dt, arb.pi() / 2 - w * dt / 2) if dt else (
+        w, arb.pi() / (-2 if top else 2))  # (jω)^e, or 1/(jω)^e from 1/ω
+    z = [(r ** e if r > 0 else arb(0).union(r.upper() ** e)) * acb(0, e * phase).exp()
+         for e in (arb(1), *map(arb, cert["orders"]))]
+    return z if dt else [x / (x + 1) if top else 1 / (1 + x) for x in z]
+
+
+def coefficients(cert: dict, x, y, z) -> list:
+    """The c_k at v = (x, y, z) and their derivatives in x, y and z: rows of seven."""
+    one, o = acb(1), acb(0)
+    if cert["dt"] is not None:
+        h, k = arb(cert["dt"]), cert["delay_steps"]
+        return [[one, x, (1 - h * x) ** (k + 1), y * z, y, z, one],
+                [o, one, -(k + 1) * h * (1 - h * x) ** k, o, o, o, o],
+                [o, o, o, z, one, o, o], [o, o, o, y, o, one, o]]
+    return [[one, x, x, (1 - y) * (1 - z), (1 - y) * z, y * (1 - z), y * z],
+            [o, one, one, o, o, o, o], [o, o, o, z - 1, -z, 1 - z, z],
+            [o, o, o, y - 1, 1 - y, -y, y]]
+
+
+def blocks(cert: dict, out: list) -> tuple[list, list]:
+    """A program's outputs as the state blocks (digital: [A, B] dt; continuous: X, Y, Z)
+    and the controller rows Kp_j M0_j, Ki_j M0_j, Kp_j M1_j, Ki_j M1_j."""
+    (nx, n), it = cert["shape"], iter(out)
+
+    def take(rows: int, cols: int) -> list:
+        return [[next(it) for _ in range(cols)] for _ in range(rows)]
+
+    state = take(nx, nx + n) if cert["dt"] is not None else [take(nx, nx), take(nx, nx),
+                                                             take(nx, n)]
+    rows = [take(n, nx) for _ in range(4)]
+    if next(it, None) is not None:
+        raise ValueError("the program's outputs do not match the loop's shape")
+    return state, rows
+
+
+def matrices(cert: dict, out: list, slope: list | None = None) -> list:
+    """C_0 ... C_6: the state rows [X, 0], [Y, 0], [0, Z] (digital: -(A_d - I)/dt, A_d,
+    B_d/dt from the exponential of [[A, B], [0, 0]] dt), the controller rows [Kp_j M0_j, I],
+    Ki_j M0_j, Kp_j M1_j, Ki_j M1_j; with a coordinate's ``slope`` (``out`` over the cell)
+    their derivatives in it (digital: the corner of the exponential of [[Z, Z'], [0, Z]])."""
+    (nx, n), o = cert["shape"], int(slope is None)
+    size, zero = nx + n, [[arb(0)] * (nx + n)] * n
+    state, rows = blocks(cert, out if o else slope)
+    if cert["dt"] is not None:
+        h, Z = arb(cert["dt"]), blocks(cert, out)[0] + zero
+        E = arb_mat(Z if o else [a + b for a, b in zip(Z, state + zero, strict=True)]
+                    + [[arb(0)] * size + z for z in Z]).exp()
+        c = (1 - o) * size
+        Ad = [[E[i, c + j] for j in range(nx)] for i in range(nx)]
+        state = [[[-(x - o * (i == j)) / h for j, x in enumerate(r)] for i, r in enumerate(Ad)],
+                 Ad, [[E[i, c + nx + j] / h for j in range(n)] for i in range(nx)]]
+    C = [[[arb(0)] * size for _ in range(size)] for _ in range(7)]
+    for k, S in enumerate(state):
+        for i, row in enumerate(S):
+            C[k][i][nx * (k == 2):nx * (k == 2) + len(row)] = row
+    for k, R in enumerate(rows):
+        for j, row in enumerate(R):
+            C[3 + k][nx + j][:nx] = row
+            C[3][nx + j][nx + j] = arb(o)
+    return C
+
+
+def centred(at, whole, rates: list, box: list, mid: list):
+    """The mean-value form at + Σ_i rates_i (x_i - m_i) over the cell, within the direct
+    enclosure ``whole`` where they meet."""
+    v = at + sum((r * (x - m) for r, x, m in zip(rates, box, mid, strict=True)), arb(0))
+    return v.intersection(whole) if v.overlaps(whole) else v
+
+
+def terms(model: Model, box: list, variant: int = 0) -> dict:
+    """A variant's C_k at the parameter cell's midpoint and over it, and their slopes in
+    each coordinate (as disks, stacked on the first axis)."""
+    data, c = model.data[variant], model.c
+    balls, mid = [span(lo, hi) for lo, hi in box], [(lo + hi) / 2 for lo, hi in box]
+    at, at_slope = (run(c[k], [[arb(v) for v in mid], *data]) for k in ("values", "slopes"))
+    over, slope, curv = (run(c[k], [balls, *data]) for k in ("values", "slopes", "curvature"))
+    size, m = len(at), len(box)
+    over = [centred(at[k], over[k], slope[k::size], balls, mid) for k in range(size)]
+    rows = [[centred(at_slope[k + size * i], slope[k + size * i], curv[k + size * i::size * m],
+                     balls, mid) for k in range(size)] for i in range(m)]
+    slopes = [matrices(c, over, row) for row in rows]
+    return {"mid": disk(matrices(c, at)), "over": disk(matrices(c, over)), "box": balls,
+            "x_mid": mid, "d": disk([[C[k] for C in slopes] for k in range(7)]) if m else None}
+
+
+def frequencies(cert: dict, lo, hi) -> tuple[list, list]:
+    """v over ω in [lo, hi] (hi None: ∞) and at a point of it: √(lo hi), hi/2 from 0, 2 lo
+    to ∞; lo = hi: that point, a float or a ball (None: ∞)."""
+    if lo is hi:
+        at = variables(cert, arb(0 if lo is None else lo), lo is None)
+        return at, at
+    centre = 2 * lo if hi is None else hi / 2 if lo == 0 else \
+        min(max(math.sqrt(lo) * math.sqrt(hi), lo), hi)
+    over = variables(cert, span(0, up(1 / arb(lo))), True) if hi is None else \
+        variables(cert, span(lo, hi))
+    return over, variables(cert, arb(centre))
+
+
+def enclosure(cert: dict, t: dict, omegas: list) -> list[tuple[list, list, dict]]:
+    """For each [lo, hi] of ``omegas`` x the parameter cell: N = det(G M) as a first-order
+    form, the terms [1, tr E, tr G D_v ..., e_2 + R] of the weights [1, 1, δ_v ..., 1]
+    (:mod:`.check`), and G with each coordinate's share of the width (for the prover)."""
+    found = [frequencies(cert, lo, hi) for lo, hi in omegas]
+    c = disk([coefficients(cert, *over) for over, _ in found])
+    box = [acb(x - xm) for x, xm in zip(t["box"], t["x_mid"], strict=True)]
+    deltas = [[acb(1), *box, *(x - m for x, m in zip(over, at, strict=True))]
+              for over, at in found]
+    reach, (n, v) = np.array([[up(abs(x)) for x in row] for row in deltas]), np.shape(deltas)
+    M = lin(disk([coefficients(cert, *at)[0] for _, at in found]), t["mid"])
+    with np.errstate(all="ignore"):
+        G = np.array([invert(x) for x in M.m])
+        size = G.shape[-1]
+        E = mul(Disk(G, np.zeros(G.shape)), M)
+        g = Disk(G[:, None], np.zeros(G[:, None].shape))
+        D = [Disk((E.m - np.eye(size))[:, None],
+                  grow(E.r + EPS * (abs(E.m) + np.eye(size)))[:, None])]
+        if t["d"] is not None:
+            D.append(mul(g, lin(Disk(c.m[:, 0], c.r[:, 0]), t["d"])))
+        D.append(mul(g, lin(Disk(c.m[:, 1:], c.r[:, 1:]), t["over"])))
+        F = Disk(*(np.concatenate(x, axis=1) for x in zip(*D, strict=True)))  # E, G D_v ...
+        trace = Disk(np.trace(F.m, axis1=2, axis2=3),
+                     grow(np.trace(F.r + EPS * abs(F.m), axis1=2, axis2=3)))
+        turned = [x.transpose(0, 1, 3, 2).reshape(n, v, -1).transpose(0, 2, 1) for x in F]
+        square = mul(Disk(F.m.reshape(n, v, -1), F.r.reshape(n, v, -1)), Disk(*turned))
+        B = grow(np.einsum("bv,bvij->bij", reach, abs(F.m) + F.r))  # >= Σ_v |δ_v| |G D_v|
+        s, off = np.ones((n, size)), B * (1 - np.eye(size))
+        for _ in range(8):  # balance the off-diagonal row and column sums (Osborne)
+            rows = s * np.einsum("bij,bj->bi", off, 1 / s)
+            cols = np.einsum("bj,bji->bi", s, off) / s
+            s = s * 2.0 ** np.round(0.5 * np.log2(np.where((rows > 0) & (cols > 0),
+                                                           cols / rows, 1)))
+        r = grow(np.sqrt(((B * s[:, :, None] / s[:, None, :]) ** 2).sum(2))) + 2.0**-500
+        e = np.zeros((n, size + 1))
+        e[:, 0] = 1
+        for x in r.T:  # e_k(r), every term >= 0
+            e[:, 1:] = e[:, 1:] + x[:, None] * e[:, :-1]
+        d = disk(deltas)
+        quad = mul(Disk(d.m[:, None], d.r[:, None]), mul(square, Disk(d.m[..., None],
+                                                                      d.r[..., None])))
+        finite = np.isfinite(e[:, 3:].sum(1)) & np.isfinite(abs(trace.m) + trace.r).all(1) \
+            & np.isfinite(abs(quad.m) + quad.r).all((1, 2))  # else no bound at all
+        rest = np.where(finite, grow(e[:, 3:].sum(1)), np.inf)
+        one = np.abs(trace.m) + trace.r
+        shares = reach * one + reach**2 * (abs(np.einsum("bvv->bv", square.m) - trace.m**2)
+                                           + np.einsum("bvv->bv", square.r) + 2 * one * trace.r) / 2
+    out = []
+    for k, row in enumerate(deltas):
+        tr = [ball(m, x) for m, x in zip(trace.m[k], trace.r[k], strict=True)]
+        linear = sum((x * y for x, y in zip(row, tr, strict=True)), acb(0))
+        rad = arb(0, float(rest[k]))
+        out.append(([acb(1), *tr, (linear * linear - ball(quad.m[k, 0, 0], quad.r[k, 0, 0])) / 2
+                     + acb(rad, rad)], [acb(1), *row, acb(1)],
+                    {"G": G[k], "shares": shares[k, 1:].tolist()}))
+    return out
+
+
+def scale(G: np.ndarray):
+    """1/det G (Φ = N/det G), exactly for the float matrix G."""
+    return 1 / acb_mat([[acb(z.real, z.imag) for z in row] for row in G]).det()
