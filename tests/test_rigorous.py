@@ -24,8 +24,9 @@ from fracjoint.sim.core.scenario import load_scenario
 flint = pytest.importorskip("flint", reason="needs the [prove] extra")
 
 from fracjoint.prove import check as checker  # noqa: E402  (python-flint first)
+from fracjoint.prove.balls import derivatives, run  # noqa: E402
 from fracjoint.prove.check import cover, phi  # noqa: E402
-from fracjoint.prove.loop import enclosure, run, scale, terms  # noqa: E402
+from fracjoint.prove.loop import enclosure, scale, terms  # noqa: E402
 from fracjoint.sim.analysis import rigorous  # noqa: E402
 from fracjoint.sim.analysis.balls import program  # noqa: E402
 from fracjoint.sim.analysis.margins import coupled_loop, loop_matrices  # noqa: E402
@@ -46,28 +47,43 @@ def coarse_balls():
 
 def test_the_ball_evaluator_contains_casadi_at_random_points(coarse_balls):
     """The checker's program runner on arb balls holds CasADi's float evaluation of the same
-    graph: Δ on the axis (of ω and θ) and the loop matrices (of θ), at points and over boxes."""
+    graph, Δ on the axis (of ω and θ) and the loop matrices (of θ), at points and over boxes;
+    its forward derivatives in the first input (first and second) agree with CasADi's at
+    points, and over an interval of ω the first holds the mean slope between its ends (the
+    mean value theorem)."""
     loop = linear_loop(load_scenario(None))
     arb, rng = flint.arb, np.random.default_rng(1)
     w, theta = ca.SX.sym("w"), ca.SX.sym("theta", loop.theta.size)
     matrices = loop_matrices(loop.structure)(theta)
-    for f in (ca.Function("delta", [w, theta], [ca.vertcat(*loop_functions(
-                  loop.structure)["delta"](w, theta))]),
-              ca.Function("loop", [w, theta], [ca.densify(ca.vertcat(*map(ca.vec, matrices)))])):
+    for out in (ca.vertcat(*loop_functions(loop.structure)["delta"](w, theta)),
+                ca.densify(ca.vertcat(*map(ca.vec, matrices)))):
+        f = ca.Function("f", [w, theta], [out])
+        J = ca.Function("J", [w, theta], [ca.densify(ca.jacobian(out, w)),
+                                          ca.densify(ca.jacobian(ca.jacobian(out, w), w))])
         prog = program(f)
         for _ in range(5):
             x = [np.array([10 ** rng.uniform(-3, 4)]),
                  loop.theta * (1 + 0.2 * rng.standard_normal(loop.theta.size))]
-            balls = run(prog, [[arb(float(v)) for v in a] for a in x])
-            for ball, value in zip(balls, np.asarray(f(*x)).ravel(), strict=True):
-                assert ball.contains(float(value)), (f.name(), ball, value)
+            balls = [[arb(float(v)) for v in a] for a in x]
+            for ball, value in zip(run(prog, balls), np.asarray(f(*x)).ravel(), strict=True):
+                assert ball.contains(float(value)), (ball, value)
                 assert float(ball.rad()) <= 1e-6 * abs(float(value)) + 1e-300
+            found = [derivatives(y, 1) for y in run(prog, balls, 2)]
+            for (_, (rate,), ((bend,),)), one, two in zip(found, *(
+                    np.asarray(d).ravel() for d in J(*x)), strict=True):
+                assert abs(float(rate.mid()) - one) <= 1e-6 * abs(one) + 1e-12, (rate, one)
+                assert abs(float(bend.mid()) - two) <= 1e-6 * abs(two) + 1e-12, (bend, two)
         # over a box of inputs: the float value at a point inside lies in the ball
         box = [[arb(2.0).union(arb(2.5))],
                [arb(float(v)).union(arb(float(v) * 1.01)) for v in loop.theta]]
         for ball, value in zip(run(prog, box), np.asarray(f(2.2, loop.theta * 1.005)).ravel(),
                                strict=True):
             assert ball.contains(float(value))
+        point = [arb(float(v)) for v in loop.theta]
+        ends = [run(prog, [[arb(e)], point]) for e in (2.0, 2.5)]
+        for y, a, b in zip(run(prog, [[arb(2.0).union(arb(2.5))], point], 1), *ends,
+                           strict=True):
+            assert derivatives(y, 1)[1][0].overlaps((b - a) / 0.5)
 
 
 def test_the_continuous_determinant_equals_the_sampled_loop_at_random_frequencies():
@@ -78,7 +94,7 @@ def test_the_continuous_determinant_equals_the_sampled_loop_at_random_frequencie
     for sc in (load_scenario(None), scenario):
         pose = np.array([0.4, 1.2])
         prover = rigorous.Prover(sc, None, path=False, pose=pose)
-        t, loop = terms(prover.model, []), coupled_loop(sc, pose)
+        t, loop = terms(prover.model, [])[0], coupled_loop(sc, pose)
         nx, n = loop.A.shape[0], loop.n
         lam1, lam2 = sc.controller.orders
         for w in 10 ** np.random.default_rng(4).uniform(-3, 7, 8):
@@ -159,14 +175,17 @@ def test_a_bad_worker_count_is_one_line_naming_it(tmp_path, capsys):
     assert len(err) == 1 and "--workers" in err[0]
 
 
-def test_a_changed_parameter_is_rejected(proved, tmp_path):
+def _kp_index() -> int:
+    """Where Kp of joint 1 is in θ."""
     scenario = load_scenario(None)
     changed = linear_loop(scenario.updated({"controller.Kp": 0.11})).theta != \
         linear_loop(scenario).theta
-    index = int(np.flatnonzero(changed)[0])  # Kp of joint 1 in θ
+    return int(np.flatnonzero(changed)[0])
 
+
+def test_a_changed_parameter_is_rejected(proved, tmp_path):
     def kp(cert):
-        cert["theta"][index] *= 1.1
+        cert["theta"][_kp_index()] *= 1.1
 
     def domain(cert):
         cert["domain"][0][1] = 0.25
@@ -209,14 +228,15 @@ def _code_lines(text: str) -> int:
                if i not in docs and line.strip() and not line.strip().startswith("#"))
 
 
-CHECKER = ["check.py", "disks.py", "loop.py"]
+CHECKER = ["balls.py", "check.py", "disks.py", "loop.py"]
 
 
 def test_the_checker_stays_small():
-    """Its code (docstrings, comments and blank lines aside) must not grow: 366 lines now,
-    where the rigorous-certificate issue asks for 300."""
+    """Its code (docstrings, comments and blank lines aside) must not grow: 441 lines now,
+    90 of them the programs on balls with their forward derivatives (the file carries no
+    derivative to trust), where the rigorous-certificate issue asks for 300."""
     assert sum(_code_lines((ROOT / "sim" / "prove" / name).read_text())
-               for name in CHECKER) <= 366
+               for name in CHECKER) <= 441
 
 
 @pytest.mark.parametrize("name", CHECKER)
@@ -228,7 +248,7 @@ def test_the_checker_imports_nothing_of_fracjoint(name):
               and not n.level]
     own = {n.module or a.name for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)
            and n.level for a in n.names}
-    assert own <= {"check", "disks", "loop"}, own  # the checker's own files
+    assert own <= {"balls", "check", "disks", "loop"}, own  # the checker's own files
     assert names and not any(name.startswith("fracjoint") or not name for name in names), names
 
 
@@ -274,7 +294,7 @@ def test_the_digital_determinant_equals_the_sampled_loop_at_random_frequencies()
     scenario = load_scenario(None)
     pose = np.array([0.4, 1.2])
     prover = rigorous.Prover(scenario, None, path=False, pose=pose, digital=True)
-    t = terms(prover.model, [])
+    t = terms(prover.model, [])[0]
     loop = coupled_loop(scenario, pose, digital=True)
     h, d, n, nx = scenario.dt, scenario.delay_steps, loop.n, loop.A.shape[0]
     big = np.zeros((nx + n, nx + n))
@@ -311,10 +331,17 @@ def test_a_tampered_digital_file_is_rejected(digital_proved, tmp_path):
         cert["cells"][60]["enclosure"][0] = [lo + (hi - lo) / 4, hi - (hi - lo) / 4]
 
     def gain(cert):
-        cert["theta"][cert["gains"]["Kp"][0]] *= 1.5
+        cert["theta"][_kp_index()] *= 1.5
 
     def delay(cert):
         cert["delay_steps"] = 3
+
+    def endless(cert):  # a last cell to ∞ in a digital file, which needs an end of ∞
+        cert["end"] = math.inf
+        cert["cells"][-1]["omega"][1] = None
+
+    def orders(cert):  # 1 + s^λ vanishes in Re s > 0 for λ > 2: a count would be wrong
+        cert["orders"] = [2.5, 0.5]
 
     def beyond(cert):  # the count must read Φ̂ at π/dt inside its last cell
         last = max(cert["spine"], key=lambda c: c["omega"][0])
@@ -326,6 +353,8 @@ def test_a_tampered_digital_file_is_rejected(digital_proved, tmp_path):
                                              lambda cert: cert["cells"].pop(60)))
     assert _tampered(digital_proved, tmp_path, gain)
     assert _tampered(digital_proved, tmp_path, delay)
+    assert any("orders" in e for e in _tampered(digital_proved, tmp_path, endless))
+    assert any("orders" in e for e in _tampered(digital_proved, tmp_path, orders))
     assert any("does not hold π/dt" in e for e in _tampered(digital_proved, tmp_path, beyond))
 
 
@@ -434,7 +463,7 @@ def test_the_cell_enclosure_holds_phi_at_random_points_of_the_cell(digital):
     top = [(3000.0, prover.end)] if digital else [(3000.0, 1e4), (1e6, None)]
     omegas = [(0.0, 1e-3), (2.0, 2.5), (40.0, 45.0), *top]
     for cell in ([[0.9, 1.1]], [[1.0, 1.0125]]):
-        t = terms(prover.model, cell)
+        t = terms(prover.model, cell)[0]
         for (lo, hi), (form, weights, got) in zip(omegas, enclosure(prover.model.c, t, omegas),
                                                   strict=True):
             value = sum((c * w for c, w in zip(form, weights, strict=True)), flint.acb(0))
@@ -442,7 +471,7 @@ def test_the_cell_enclosure_holds_phi_at_random_points_of_the_cell(digital):
             tight += not whole.contains(0)
             ws = rng.uniform(lo, hi, 3) if hi else lo / rng.uniform(1e-9, 1, 3)
             for x, w in zip(rng.uniform(*cell[0], 3), ws, strict=True):
-                point = phi(prover.model, terms(prover.model, [[float(x)] * 2]), float(w))
+                point = phi(prover.model, terms(prover.model, [[float(x)] * 2])[0], float(w))
                 assert whole.contains(point), (cell, lo, hi, x, w)
     assert tight >= 4  # the narrow cells' enclosures exclude 0: the test has teeth
 

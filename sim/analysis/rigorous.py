@@ -15,8 +15,9 @@ seven coefficients c_k, polynomials in three frequency variables:
   closed loop in Re s >= 0 (principal sheet).
 
 The matrices C_k come from one CasADi program of the cell coordinate x (the box's keys,
-θ affine in them, then the time on the path: the pose of the two-link inverse kinematics)
-evaluated on python-flint balls (:mod:`.balls`). The proof has two parts (:func:`prove`):
+θ affine in them, then the time on the path: the pose of the two-link inverse kinematics),
+written out as data (:mod:`.balls`) and evaluated, with its derivatives in x, on
+python-flint balls by the checker's own runner. The proof has two parts (:func:`prove`):
 
 - **the count at one point**, the domain's centre (the *spine*): frequency cells whose
   enclosures of Φ lie in open half-planes through 0; their argument increments give
@@ -93,7 +94,7 @@ class Prover:
     The cell coordinates x are the box's ranges (scenario units), then the time on the path.
     One program maps (x, θ_0, directions, lo, hi) to the blocks of the C_k, with
     θ = θ_0 + Σ_r (x_r - lo_r)/(hi_r - lo_r) d_r and the pose q(t) of the inverse
-    kinematics; a second gives its Jacobian in x, a third the Jacobian's.
+    kinematics; the checker differentiates it in x itself.
     """
 
     def __init__(self, scenario: Scenario, box: Box | None, path: bool = True,
@@ -137,21 +138,16 @@ class Prover:
         if path:
             q, at = _reference(scenario)(x[m - 1]), lay.slice("q")
             theta = ca.vertcat(theta[:at.start], q, theta[at.stop:])
-        inputs, out = [x, theta0, dirs, lo, hi], self._outputs(theta, structure)
-        self.values = program(ca.Function("values", inputs, [out], {"cse": True}))
-        slopes = ca.densify(ca.jacobian(out, x))
-        self.slopes = program(ca.Function("slopes", inputs, [slopes], {"cse": True}))
-        self.curvature = program(ca.Function("curvature", inputs, [ca.densify(ca.jacobian(
-            slopes, x))], {"cse": True}))
-        n, k = structure.n, lay.slice("k").start
+        self.values = program(ca.Function("values", [x, theta0, dirs, lo, hi],
+                                          [self._outputs(theta, structure)], {"cse": True}))
+        n = structure.n
+        self.shape = [5 * n, n]
         self.orders = [float(self.theta[lay.slice(b).start]) for b in ("lambda1", "lambda2")]
-        self.disk, self.delay_floor, self.gains = disk, delay, {"Kp": list(range(k, k + n)),
-                                                                "Ki": list(range(k + n, k + 2 * n))}
+        self.disk, self.delay_floor = disk, delay
         self.floors = [f"{name} of channel {j + 1}" for name in _floor_names(disk, delay)
                        for j in range(n)] + [f"{name} of all channels at once" for name in
                                              _floor_names(disk, delay) if n == 2]
         self.model = Model(self.header())  # the checker's view of the certificate
-        self.variants = self.model.variants
         self._memo: dict[str, Any] = {}
 
     @property
@@ -183,11 +179,9 @@ class Prover:
         from fracjoint.prove.check import FORMAT
 
         return {"format": FORMAT, "precision": PREC, "values": self.values,
-                "slopes": self.slopes, "curvature": self.curvature,
                 "theta": self.theta.tolist(), "ranges": self.ranges, "domain": self.span,
-                "disk": self.disk, "delay": self.delay_floor, "gains": self.gains,
-                "dt": self.h, "delay_steps": self.delay, "orders": self.orders,
-                "shape": [self.theta.size and 5 * len(self.gains["Kp"]), len(self.gains["Kp"])],
+                "disk": self.disk, "delay": self.delay_floor, "dt": self.h,
+                "delay_steps": self.delay, "orders": self.orders, "shape": self.shape,
                 "end": self.end}
 
     def prepared(self, box: list[list[float]]) -> list[dict]:
@@ -201,7 +195,7 @@ class Prover:
         if found is None:
             if len(self._memo) >= MEMO:
                 self._memo.pop(next(iter(self._memo)))
-            found = [terms(self.model, box, v) for v in range(len(self.variants))]
+            found = terms(self.model, box)
         self._memo[key] = found
         return found
 

@@ -26,7 +26,8 @@ import sys
 
 from flint import acb, arb, ctx
 
-from .loop import Model, enclosure, scale, span, terms, up
+from .balls import span, up
+from .loop import Model, enclosure, scale, terms
 
 FORMAT = "fracjoint-rigorous-2"
 
@@ -107,9 +108,9 @@ def phi(model: Model, t: dict, w) -> acb:
 def count(model: Model, cells: list) -> str | None:
     """The spine's zeros: -Δarg Φ/π over ω from 0 to the end, the increments summed over
     cells that each lie in an open half-plane through 0."""
-    cert, t, winding = model.c, terms(model, cells[0]["box"]), arb(0)
+    cert, t, winding = model.c, terms(model, cells[0]["box"])[0], arb(0)
     end = None if cert["dt"] is None else arb.pi() / arb(cert["dt"])
-    if end is not None and not (arb(cert["end"]) >= end and arb(cells[-1]["omega"][0]) < end):
+    if end is not None and not arb(cells[-1]["omega"][0]) < end:
         return "the last frequency cell does not hold π/dt"
     values = [phi(model, t, c["omega"][0]) for c in cells] + [phi(model, t, end)]
     for cell, va, vb in zip(cells, values[:-1], values[1:], strict=True):
@@ -162,7 +163,12 @@ def check(cert: dict) -> list[str]:
     if cert.get("format") != FORMAT:
         return [f"not a {FORMAT} certificate"]
     ctx.prec = cert["precision"]
-    domain, spine, model = cert["domain"], cert["spine"], Model(cert)
+    domain, spine, model, (dt, end, k) = cert["domain"], cert["spine"], Model(cert), (
+        cert["dt"], cert["end"], cert["delay_steps"])
+    if not all(0 < e < 2 for e in cert["orders"]) or ((end, k) != (None, 0) if dt is None else not (
+            type(k) is int and k >= 0 and 0 < dt < math.inf and math.isfinite(end)
+            and arb.pi() / dt <= arb(end) < 2 * arb.pi() / dt)):
+        return ["the orders are not in (0, 2), or dt, the delay steps or the end are wrong"]
     if domain[:len(cert["ranges"])] != [[r["lo"], r["hi"]] for r in cert["ranges"]] or not all(
             lo < hi for lo, hi in domain):
         return ["the domain does not match the ranges of the parameter map"]
@@ -181,10 +187,15 @@ def check(cert: dict) -> list[str]:
     for cell in cert["cells"]:
         groups.setdefault(json.dumps(cell["box"]), []).append(cell)
     for cells in groups.values():
-        box = cells[0]["box"]
-        variants = [terms(model, box, v) for v in range(len(model.variants))]
-        errors += [f"cell {box}: {why}" for why in tests(model, variants, cells) if why]
+        errors += [f"cell {cells[0]['box']}: {why}"
+                   for why in tests(model, terms(model, cells[0]["box"]), cells) if why]
     return errors
+
+
+def finite(text: str) -> float:
+    if not math.isfinite(x := float(text)):
+        raise ValueError(f"{text} is not a finite number")
+    return x
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -193,8 +204,8 @@ def main(argv: list[str] | None = None) -> int:
         print("usage: python -m fracjoint.prove.check CERTIFICATE.json", file=sys.stderr)
         return 2
     try:
-        with open(args[0]) as f:
-            cert = json.load(f)
+        with open(args[0]) as f:  # numbers that are not finite (1e999, NaN) are refused
+            cert = json.load(f, parse_float=finite, parse_constant=finite)
         errors = check(cert)
     except Exception as exc:  # a file it cannot read is a certificate that does not hold
         errors = [f"unreadable certificate: {exc!r}"]

@@ -9,77 +9,37 @@ s^λ2)), s = jω, which keeps M bounded up to ω = ∞. Part of the checker (:mo
 from __future__ import annotations
 
 import math
-import operator
 
 import numpy as np
 from flint import acb, acb_mat, arb, arb_mat
 
+from .balls import derivatives, run, span, up
 from .disks import EPS, Disk, ball, disk, grow, invert, lin, mul
-
-OPS = {"neg": operator.neg, "twice": lambda a: 2 * a, "inv": lambda a: 1 / a, "fabs": abs,
-       "assign": lambda a: a, "sq": lambda a: a * a if not a.contains(0) else arb(0).union(
-           abs(a).upper() ** 2), "add": operator.add, "sub": operator.sub, "mul": operator.mul,
-       "div": operator.truediv, "atan2": arb.atan2, "fmin": arb.min, "fmax": arb.max,
-       "hypot": lambda a, b: (a * a + b * b).sqrt(), "pow": lambda a, b: power(a, b),
-       "constpow": lambda a, b: power(a, b)}
-
-
-def run(prog: dict, inputs: list[list]) -> list:
-    """The file's straight-line program on arb balls (its first output)."""
-    work, out = {}, [arb(0)] * prog["outputs"][0]
-    for op, at, *args in prog["ops"]:
-        if op == "const":
-            work[at] = arb(float.fromhex(args[0]))
-        elif op == "input":
-            work[at] = inputs[args[0]][args[1]]
-        elif op == "output":
-            out[args[0]] = work[args[1]] if at == 0 else out[args[0]]
-        else:  # an operation of OPS, else an arb method (exp, sin, sqrt, ...)
-            work[at] = (OPS.get(op) or getattr(arb, op))(*(work[i] for i in args))
-    return out
-
-
-def power(x, y):
-    if x > 0 or y.is_integer():
-        return x ** y
-    return arb(0).union(x.upper() ** y.lower()).union(x.upper() ** y.upper()) \
-        if x >= 0 and y > 0 else arb.nan()
-
-
-def span(lo, hi):
-    return arb(lo).union(arb(hi))
-
-
-def up(x) -> float:
-    hi = x.upper()
-    return math.nextafter(float(hi.mid()) + float(hi.rad()) * (1 + 2**-50), math.inf)
 
 
 class Model:
-    """The certificate with its θ variants (:func:`margin_tests`) as program inputs."""
+    """The certificate with its program inputs (θ_0, the directions, the ranges' ends), the
+    variants of the margin tests and the tests (:func:`margin_tests`)."""
 
     def __init__(self, cert: dict):
         self.c, ranges = cert, cert["ranges"]
-        self.variants, self.tests = margin_tests(cert["gains"], cert["disk"], cert["delay"])
-        ends = [[arb(r["lo"]) for r in ranges], [arb(r["hi"]) for r in ranges]]
-        self.data = [[[arb(v * dict(variant).get(i % len(cert["theta"]), 1)) for i, v in
-                       enumerate(vec)] for vec in (cert["theta"], [
-                           x for r in ranges for x in r["direction"]])] + ends
-                     for variant in self.variants]
+        self.variants, self.tests = margin_tests(cert["shape"][1], cert["disk"], cert["delay"])
+        self.data = [[arb(v) for v in cert["theta"]], [arb(x) for r in ranges
+                                                        for x in r["direction"]],
+                     [arb(r["lo"]) for r in ranges], [arb(r["hi"]) for r in ranges]]
 
 
-def margin_tests(gains: dict, disk: float | None, delay: float | None) -> tuple[list, list]:
-    """θ variants (channel j's gains zero, all zero, all negated) and the floors' tests
-    (region, τ, [P_0, P_1, ...]): Σ P_k x^k ≠ 0 over the region, each P a combination
-    [(weight, variant)] of the variants' determinants (Φ; Φ_j, Φ_0, Φ_-1). Disk α, |x| <= 1:
-    2Φ + αx(Φ - 2Φ_j); 4Φ + 4αx((Φ + Φ_-1)/2 - 2Φ_0) + α²x²Φ_-1. Delay τ, x = e^(-jφ),
-    0 <= φ <= ωτ: Φ_j + x(Φ - Φ_j); Φ_0 + x(Φ - Φ_-1)/2 + x²((Φ + Φ_-1)/2 - Φ_0)."""
+def margin_tests(n: int, disk: float | None, delay: float | None) -> tuple[list, list]:
+    """The variants (the gains of channel j scaled by 0, of all channels by 0 and by -1, as
+    [(channel, factor)]) and the floors' tests (region, τ, [P_0, P_1, ...]): Σ P_k x^k ≠ 0
+    over the region, each P a combination [(weight, variant)] of the variants' Φ (Φ; Φ_j,
+    Φ_0, Φ_-1). Disk α, |x| <= 1: 2Φ + αx(Φ - 2Φ_j); 4Φ + 4αx((Φ + Φ_-1)/2 - 2Φ_0) +
+    α²x²Φ_-1. Delay τ, x = e^(-jφ), 0 <= φ <= ωτ: Φ_j + x(Φ - Φ_j);
+    Φ_0 + x(Φ - Φ_-1)/2 + x²((Φ + Φ_-1)/2 - Φ_0)."""
     if not (disk or delay):
         return [[]], []
-    kp, ki = gains["Kp"], gains["Ki"]
-    n = len(kp)
-    variants = [[]] + [[[kp[j], 0.0], [ki[j], 0.0]] for j in range(n)] + (
-        [[[i, 0.0] for i in kp + ki], [[i, -1.0] for i in kp + ki]] if n == 2 else [])
+    variants = [[]] + [[(j, 0.0)] for j in range(n)] + (
+        [[(0, 0.0), (1, 0.0)], [(0, -1.0), (1, -1.0)]] if n == 2 else [])
     tests = [("disk", None, [[(2.0, 0)], [(disk, 0), (-2.0 * disk, j + 1)]])
              for j in range(n) if disk]
     tests += [("arc", delay, [[(1.0, j + 1)], [(1.0, 0), (-1.0, j + 1)]])
@@ -166,20 +126,32 @@ def centred(at, whole, rates: list, box: list, mid: list):
     return v.intersection(whole) if v.overlaps(whole) else v
 
 
-def terms(model: Model, box: list, variant: int = 0) -> dict:
-    """A variant's C_k at the parameter cell's midpoint and over it, and their slopes in
-    each coordinate (as disks, stacked on the first axis)."""
-    data, c = model.data[variant], model.c
+def terms(model: Model, box: list) -> list[dict]:
+    """The C_k at the parameter cell's midpoint and over it, and their slopes in each
+    coordinate (disks, stacked on the first axis), for each variant: the controller rows
+    of channel j (C_3 ... C_6, less the identity block) scaled by its factor, u_j = f v_j."""
+    (nx, n), c, m = model.c["shape"], model.c, len(box)
     balls, mid = [span(lo, hi) for lo, hi in box], [(lo + hi) / 2 for lo, hi in box]
-    at, at_slope = (run(c[k], [[arb(v) for v in mid], *data]) for k in ("values", "slopes"))
-    over, slope, curv = (run(c[k], [balls, *data]) for k in ("values", "slopes", "curvature"))
-    size, m = len(at), len(box)
-    over = [centred(at[k], over[k], slope[k::size], balls, mid) for k in range(size)]
-    rows = [[centred(at_slope[k + size * i], slope[k + size * i], curv[k + size * i::size * m],
-                     balls, mid) for k in range(size)] for i in range(m)]
-    slopes = [matrices(c, over, row) for row in rows]
-    return {"mid": disk(matrices(c, at)), "over": disk(matrices(c, over)), "box": balls,
-            "x_mid": mid, "d": disk([[C[k] for C in slopes] for k in range(7)]) if m else None}
+    at = [derivatives(x, m) for x in run(c["values"], [[arb(v) for v in mid], *model.data], 1)]
+    over = [derivatives(x, m) for x in run(c["values"], [balls, *model.data], 2)]
+    values = [centred(a[0], o[0], o[1], balls, mid) for a, o in zip(at, over, strict=True)]
+    slopes = [matrices(c, values, [centred(a[1][i], o[1][i], o[2][i], balls, mid)
+                                   for a, o in zip(at, over, strict=True)]) for i in range(m)]
+    base = {"mid": disk(matrices(c, [a[0] for a in at])), "over": disk(matrices(c, values)),
+            "d": disk([[C[k] for C in slopes] for k in range(7)]) if box else None}
+    out = []
+    for variant in model.variants:
+        w = np.ones((7, nx + n, nx + n))
+        for j, f in variant:
+            w[3:, nx + j, :nx] = f
+        out.append({"box": balls, "x_mid": mid, **{k: scaled(X, w) for k, X in base.items()}})
+    return out
+
+
+def scaled(X: Disk | None, w: np.ndarray) -> Disk | None:
+    """Disks of the C_k (or of their slopes: one more axis) weighted entrywise by w."""
+    v = w if X is None or X.m.ndim == 3 else w[:, None]
+    return X and Disk(X.m * v, X.r * abs(v))
 
 
 def frequencies(cert: dict, lo, hi) -> tuple[list, list]:
