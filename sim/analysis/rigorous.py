@@ -176,7 +176,7 @@ class Prover:
 
     def header(self) -> dict:
         """Everything but the cells: what the checker needs to re-evaluate them."""
-        from fracjoint.prove.check import FORMAT
+        from fracjoint.prove.check import FORMAT  # python-flint, required in __init__
 
         return {"format": FORMAT, "precision": PREC, "values": self.values,
                 "theta": self.theta.tolist(), "ranges": self.ranges, "domain": self.span,
@@ -188,7 +188,7 @@ class Prover:
         """The variants' terms of a parameter cell, kept for the cells used last (the cover
         revisits a cell for each of its frequency intervals, and a halved cell after its
         halves)."""
-        from fracjoint.prove.loop import terms
+        from fracjoint.prove.loop import terms  # python-flint, required in __init__
 
         key = json.dumps(box)
         found = self._memo.pop(key, None)
@@ -208,7 +208,7 @@ class Prover:
     def spine(self, point: list[list[float]]) -> tuple[list[dict], int | None, dict | None]:
         """Frequency cells at one point whose enclosures of Φ lie in half-planes through 0,
         halved until they do, and its count of unstable modes."""
-        from fracjoint.prove.check import half, judge, phi
+        from fracjoint.prove.check import half, judge, phi  # python-flint, required in __init__
 
         arb, acb = self.arb, self.acb
         t = self.prepared(point)[0]
@@ -242,7 +242,7 @@ class Prover:
         """Each cell box x [a, b] of ``omegas`` (all at once) if N and every margin test
         exclude 0 there, else None, the coordinate to halve (None: the frequency interval)
         and why."""
-        from fracjoint.prove.check import judge
+        from fracjoint.prove.check import judge  # python-flint, required in __init__
 
         out = []
         for (a, b), (value, why, got) in zip(omegas, judge(self.model, self.prepared(box),
