@@ -37,6 +37,9 @@ Proved: the frozen-pose linearisation, for every parameter of the box and every 
 the path (or at one pose), every ω; with disk- and delay-margin floors, the perturbed
 determinants too. Not proved: the time-varying nonlinear loop (see the robust-design
 guide, docs/robust.md).
+
+It imports python-flint (the ``[prove]`` extra) and the checker at once: its callers
+(:mod:`fracjoint.sim.studies.proof`) import it after ``require`` has found them.
 """
 
 from __future__ import annotations
@@ -51,11 +54,15 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
+from flint import acb, arb, ctx
 
 from fracjoint.derive import layout
-from fracjoint.derive.errors import InputError, require
+from fracjoint.derive.errors import InputError
 from fracjoint.derive.kinematics import Circle, _circle_functions
 from fracjoint.derive.operators import FilterOperator, GLOperator
+from fracjoint.prove.balls import up
+from fracjoint.prove.check import FORMAT, half, judge, phi
+from fracjoint.prove.loop import Model, terms
 
 from ..core.batch import map_chunks
 from ..core.closed_loop import operators
@@ -100,16 +107,12 @@ class Prover:
     def __init__(self, scenario: Scenario, box: Box | None, path: bool = True,
                  pose: np.ndarray | None = None, disk: float | None = None,
                  delay: float | None = None, digital: bool = False):
-        self.flint = require("flint", "prove")
-        from fracjoint.prove.loop import Model  # python-flint is there now
-
-        self.flint.ctx.prec = PREC
-        self.arb, self.acb = self.flint.arb, self.flint.acb
+        ctx.prec = PREC
         if digital:
             _check_loop(scenario)
         self.h = float(scenario.dt) if digital else None
         self.delay = int(scenario.delay_steps) if digital else 0
-        self.end = up(self.arb.pi() / self.h) if digital else None
+        self.end = up(arb.pi() / self.h) if digital else None
         structure = scenario.model.structure
         lay = layout.loop_params(structure)
         ranges = box.ranges if box else ()
@@ -141,7 +144,7 @@ class Prover:
         self.values = program(ca.Function("values", [x, theta0, dirs, lo, hi],
                                           [self._outputs(theta, structure)], {"cse": True}))
         n = structure.n
-        self.shape = [5 * n, n]
+        self.shape = [layout.state(n).size, n]
         self.orders = [float(self.theta[lay.slice(b).start]) for b in ("lambda1", "lambda2")]
         self.disk, self.delay_floor = disk, delay
         self.floors = [f"{name} of channel {j + 1}" for name in _floor_names(disk, delay)
@@ -176,8 +179,6 @@ class Prover:
 
     def header(self) -> dict:
         """Everything but the cells: what the checker needs to re-evaluate them."""
-        from fracjoint.prove.check import FORMAT  # python-flint, required in __init__
-
         return {"format": FORMAT, "precision": PREC, "values": self.values,
                 "theta": self.theta.tolist(), "ranges": self.ranges, "domain": self.span,
                 "disk": self.disk, "delay": self.delay_floor, "dt": self.h,
@@ -188,8 +189,6 @@ class Prover:
         """The variants' terms of a parameter cell, kept for the cells used last (the cover
         revisits a cell for each of its frequency intervals, and a halved cell after its
         halves)."""
-        from fracjoint.prove.loop import terms  # python-flint, required in __init__
-
         key = json.dumps(box)
         found = self._memo.pop(key, None)
         if found is None:
@@ -208,9 +207,6 @@ class Prover:
     def spine(self, point: list[list[float]]) -> tuple[list[dict], int | None, dict | None]:
         """Frequency cells at one point whose enclosures of Φ lie in half-planes through 0,
         halved until they do, and its count of unstable modes."""
-        from fracjoint.prove.check import half, judge, phi  # python-flint, required in __init__
-
-        arb, acb = self.arb, self.acb
         t = self.prepared(point)[0]
         stack = [(a, b, 0) for a, b in itertools.pairwise(self.edges())][::-1]
         values = {0.0: phi(self.model, t, 0.0)}
@@ -221,8 +217,10 @@ class Prover:
             r = acb(float(va.real.mid()), -float(va.imag.mid()))
             value, why, _ = judge(self.model, [t], [(a, b)], False, r)[0]
             if why is None:
-                vb = values.get(b) or values.setdefault(b, phi(
-                    self.model, t, arb.pi() / self.h if self.h and b == self.end else b))
+                if b not in values:
+                    values[b] = phi(self.model, t, arb.pi() / self.h if self.h and b == self.end
+                                    else b)
+                vb = values[b]
                 winding += half(vb * r) - half(va * r)
                 out.append({"box": point, "omega": [a, b], "enclosure": rectangle(value)})
                 continue
@@ -242,8 +240,6 @@ class Prover:
         """Each cell box x [a, b] of ``omegas`` (all at once) if N and every margin test
         exclude 0 there, else None, the coordinate to halve (None: the frequency interval)
         and why."""
-        from fracjoint.prove.check import judge  # python-flint, required in __init__
-
         out = []
         for (a, b), (value, why, got) in zip(omegas, judge(self.model, self.prepared(box),
                                                            omegas), strict=True):
@@ -329,12 +325,6 @@ def down(x) -> float:
     """A float <= every point of the ball x."""
     lo = x.lower()
     return math.nextafter(float(lo.mid()) - float(lo.rad()) * (1 + 2**-50), -math.inf)
-
-
-def up(x) -> float:
-    """A float >= every point of the ball x."""
-    hi = x.upper()
-    return math.nextafter(float(hi.mid()) + float(hi.rad()) * (1 + 2**-50), math.inf)
 
 
 def rectangle(z) -> list[list[float]]:

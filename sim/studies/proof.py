@@ -96,7 +96,8 @@ def prove_design(scenario: Scenario, box: Box | None, out: Path, pose: np.ndarra
         ``floors_not_proved``, ``not_proved`` and
         the ``certificate`` path.
     """
-    from ..analysis import rigorous  # python-flint: the [prove] extra
+    require("flint", "prove")
+    from ..analysis import rigorous  # python-flint is there now
 
     start = time.perf_counter()
     prover = rigorous.Prover(scenario, box, path=pose is None, pose=pose, disk=disk,
