@@ -86,6 +86,34 @@ def test_the_ball_evaluator_contains_casadi_at_random_points(coarse_balls):
             assert derivatives(y, 1)[1][0].overlaps((b - a) / 0.5)
 
 
+def test_every_operation_differentiates_as_casadi_does_in_two_coordinates(coarse_balls):
+    """Each operation the runner knows (but inv: CasADi writes 1/b as a div), in expressions
+    of two coordinates: values, gradient and the whole Hessian (the mixed term too) on balls
+    agree with CasADi's at points."""
+    x = ca.SX.sym("x", 2)
+    a, b = x[0], x[1]
+    parts = [-a, 2 * a, a * a, 1 / b, a + b, a - b, a * b, a / b, ca.atan2(b, a),
+             ca.sqrt(a * a + b * b), a ** b, a ** 2.5, ca.sqrt(a), ca.exp(a), ca.log(b),
+             ca.sin(a * b), ca.cos(a), ca.tan(b), ca.asin(a / 4), ca.acos(b / 4), ca.atan(a)]
+    out = ca.vertcat(*[p * (1 + b) for p in parts])  # each part times b: mixed terms
+    f = ca.Function("f", [x], [out], {"cse": True})
+    H = ca.Function("H", [x], [ca.densify(ca.jacobian(out, x)),
+                                ca.densify(ca.vertcat(*(ca.vec(ca.hessian(out[i], x)[0])
+                                                        for i in range(out.numel()))))])
+    prog = program(f)
+    assert {op for op, *_ in prog["ops"]} >= {"neg", "twice", "sq", "add", "sub", "mul",
+                                               "div", "atan2", "pow", "constpow", "sqrt", "exp",
+                                               "log", "sin", "cos", "tan", "asin", "acos", "atan"}
+    for point in ([0.7, 1.3], [2.1, 0.4], [1.5, 2.9]):
+        grad, hess = (np.asarray(m) for m in H(point))
+        for i, y in enumerate(run(prog, [[flint.arb(v) for v in point]], 2)):
+            value, rates, bends = derivatives(y, 2)
+            assert value.contains(float(f(point)[i]))
+            for got, want in zip([*rates, *(h for row in bends for h in row)],
+                                 [*grad[i], *hess[4 * i:4 * i + 4].ravel()], strict=True):
+                assert abs(float(got.mid()) - want) <= 1e-9 * (1 + abs(want)), (i, got, want)
+
+
 def test_the_continuous_determinant_equals_the_sampled_loop_at_random_frequencies():
     """Φ on balls (the CasADi graph walked on arb balls) against an independent float
     evaluation of det(sI - A - B K(s)), K(s) = (Kp + Ki s^-λ2)(M0 + M1 s^-λ1), scaled as the
@@ -232,11 +260,11 @@ CHECKER = ["balls.py", "check.py", "disks.py", "loop.py"]
 
 
 def test_the_checker_stays_small():
-    """Its code (docstrings, comments and blank lines aside) must not grow: 441 lines now,
-    90 of them the programs on balls with their forward derivatives (the file carries no
+    """Its code (docstrings, comments and blank lines aside) must not grow: 440 lines now,
+    76 of them the programs on balls with their forward derivatives (the file carries no
     derivative to trust), where the rigorous-certificate issue asks for 300."""
     assert sum(_code_lines((ROOT / "sim" / "prove" / name).read_text())
-               for name in CHECKER) <= 441
+               for name in CHECKER) <= 440
 
 
 @pytest.mark.parametrize("name", CHECKER)
@@ -467,7 +495,7 @@ def test_the_cell_enclosure_holds_phi_at_random_points_of_the_cell(digital):
         for (lo, hi), (form, weights, got) in zip(omegas, enclosure(prover.model.c, t, omegas),
                                                   strict=True):
             value = sum((c * w for c, w in zip(form, weights, strict=True)), flint.acb(0))
-            whole = value * scale(got["G"])
+            whole = value * scale(got["det"])
             tight += not whole.contains(0)
             ws = rng.uniform(lo, hi, 3) if hi else lo / rng.uniform(1e-9, 1, 3)
             for x, w in zip(rng.uniform(*cell[0], 3), ws, strict=True):

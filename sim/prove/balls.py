@@ -14,79 +14,60 @@ from flint import arb
 class Jet:
     """A value v with its derivatives d in the cell coordinates, for forward differentiation
     on balls (over a cell: enclosures of the derivatives over it, the mean value's); v and d
-    may be Jets themselves (second derivatives). Exact zeros stay the int 0."""
+    may be Jets themselves (second derivatives). Every operation is :func:`apply`'s."""
 
     def __init__(self, v, d: list):
         self.v, self.d = v, d
 
-    def _lift(self, o) -> Jet:
-        return o if isinstance(o, Jet) else Jet(o, [0] * len(self.d))
-
-    def chain(self, value, rate) -> Jet:
-        return Jet(value, [rate * x for x in self.d])
-
-    def __add__(self, o) -> Jet:
-        o = self._lift(o)
-        return Jet(self.v + o.v, [x + y for x, y in zip(self.d, o.d, strict=True)])
-
-    def __mul__(self, o) -> Jet:
-        o = self._lift(o)
-        return Jet(self.v * o.v, [self.v * y + o.v * x for x, y in zip(self.d, o.d, strict=True)])
-
-    def __truediv__(self, o) -> Jet:
-        o = self._lift(o)
-        q = self.v / o.v
-        return Jet(q, [(x - q * y) / o.v for x, y in zip(self.d, o.d, strict=True)])
-
-    __radd__, __rmul__ = __add__, __mul__
-
     def __neg__(self) -> Jet:
-        return self.chain(-self.v, -1)
+        return apply("neg", self)
 
-    def __sub__(self, o) -> Jet:
-        return self + -o
 
-    def __rsub__(self, o) -> Jet:
-        return -self + o
-
-    def __rtruediv__(self, o) -> Jet:
-        return self._lift(o) / self
+for _op, _name in (("add", "add"), ("sub", "sub"), ("mul", "mul"), ("div", "truediv")):
+    setattr(Jet, f"__{_name}__", lambda a, b, op=_op: apply(op, a, b))
+    setattr(Jet, f"__r{_name}__", lambda a, b, op=_op: apply(op, b, a))
 
 
 def sq(a):
-    return a * a if isinstance(a, Jet) or not a.contains(0) else arb(0).union(
-        abs(a).upper() ** 2)
+    return apply("sq", a)
 
 
-def atan2(y, x):
-    if not isinstance(y, Jet) and not isinstance(x, Jet):
-        return arb.atan2(y, x)
-    y, x = (y if isinstance(y, Jet) else x._lift(y)), (x if isinstance(x, Jet) else y._lift(x))
-    r = sq(x.v) + sq(y.v)
-    return Jet(atan2(y.v, x.v), [(x.v * b - y.v * a) / r for a, b in zip(x.d, y.d, strict=True)])
-
-
-RATES = {"sqrt": lambda v, r: 1 / (2 * r), "exp": lambda v, r: r, "log": lambda v, r: 1 / v,
-         "sin": lambda v, r: call("cos", v), "cos": lambda v, r: -call("sin", v),
-         "tan": lambda v, r: 1 + sq(r), "asin": lambda v, r: 1 / call("sqrt", 1 - sq(v)),
-         "acos": lambda v, r: -1 / call("sqrt", 1 - sq(v)),
-         "atan": lambda v, r: 1 / (1 + sq(v))}  # f' from v and r = f(v)
-
-
-def call(f: str, a):
-    """The function f of RATES (an arb method) on a ball or a Jet."""
-    if not isinstance(a, Jet):
-        return getattr(a, f)()
-    r = call(f, a.v)
-    return a.chain(r, RATES[f](a.v, r))
-
-
-# the operations of the file's programs, on balls and on Jets of balls
-OPS = {"assign": lambda a: a, "neg": operator.neg, "twice": lambda a: 2 * a, "sq": sq,
+# the operations of the file's programs on balls (UNARY: arb methods), and their partial
+# derivatives from the arguments and the value r (on balls, or on Jets for second ones)
+UNARY = ("sqrt", "exp", "log", "sin", "cos", "tan", "asin", "acos", "atan")
+OPS = {"assign": lambda a: a, "neg": operator.neg, "twice": lambda a: 2 * a,
+       "sq": lambda a: a * a if not a.contains(0) else arb(0).union(abs(a).upper() ** 2),
        "inv": lambda a: 1 / a, "add": operator.add, "sub": operator.sub, "mul": operator.mul,
-       "div": operator.truediv, "atan2": atan2, "hypot": lambda a, b: call("sqrt", sq(a) + sq(b)),
-       "pow": lambda a, b: power(a, b), "constpow": lambda a, b: power(a, b),
-       **{f: lambda a, f=f: call(f, a) for f in RATES}}
+       "div": operator.truediv, "atan2": arb.atan2, "pow": lambda a, b: power(a, b),
+       "constpow": lambda a, b: power(a, b), "hypot": lambda a, b: (sq(a) + sq(b)).sqrt(),
+       **{f: lambda a, f=f: getattr(a, f)() for f in UNARY}}
+RATES = {"assign": lambda a, r: (1,), "neg": lambda a, r: (-1,), "twice": lambda a, r: (2,),
+         "sq": lambda a, r: (2 * a,), "inv": lambda a, r: (-sq(r),),
+         "add": lambda a, b, r: (1, 1), "sub": lambda a, b, r: (1, -1),
+         "mul": lambda a, b, r: (b, a), "div": lambda a, b, r: (1 / b, -r / b),
+         "atan2": lambda y, x, r: (x / (sq(x) + sq(y)), -y / (sq(x) + sq(y))),
+         "hypot": lambda a, b, r: (a / r, b / r),
+         "pow": lambda a, b, r: (b * apply("pow", a, b - 1), apply("log", a) * r),
+         "sqrt": lambda a, r: (1 / (2 * r),), "exp": lambda a, r: (r,),
+         "log": lambda a, r: (1 / a,), "sin": lambda a, r: (apply("cos", a),),
+         "cos": lambda a, r: (-apply("sin", a),), "tan": lambda a, r: (1 + sq(r),),
+         "asin": lambda a, r: (1 / apply("sqrt", 1 - sq(a)),),
+         "acos": lambda a, r: (-1 / apply("sqrt", 1 - sq(a)),),
+         "atan": lambda a, r: (1 / (1 + sq(a)),)}
+RATES["constpow"] = RATES["pow"]
+
+
+def apply(op: str, *args):
+    """The operation op on balls, or on Jets by the chain rule (a Jet's value and partials
+    are taken one level down, so Jets of Jets carry second derivatives)."""
+    jets = [a for a in args if isinstance(a, Jet)]
+    if not jets:
+        return OPS[op](*args)
+    values = [a.v if isinstance(a, Jet) else a for a in args]
+    r = apply(op, *values)
+    rates = RATES[op](*values, r)
+    return Jet(r, [sum((p * a.d[i] for p, a in zip(rates, args, strict=True)
+                        if isinstance(a, Jet)), 0) for i in range(len(jets[0].d))])
 
 
 def run(prog: dict, inputs: list[list], order: int = 0) -> list:
@@ -104,7 +85,7 @@ def run(prog: dict, inputs: list[list], order: int = 0) -> list:
         elif op == "output":
             out[args[0]] = work[args[1]] if at == 0 else out[args[0]]
         else:  # an operation of OPS; any other name fails the certificate
-            work[at] = OPS[op](*(work[i] for i in args))
+            work[at] = apply(op, *(work[i] for i in args))
     return out
 
 
@@ -120,10 +101,6 @@ def derivatives(x, m: int) -> tuple:
 
 
 def power(x, y):
-    if isinstance(y, Jet):
-        return call("exp", y * call("log", x))
-    if isinstance(x, Jet):
-        return x.chain(power(x.v, y), y * power(x.v, y - 1))
     if x > 0 or y.is_integer():
         return x ** y
     return arb(0).union(x.upper() ** y.lower()).union(x.upper() ** y.upper()) \

@@ -78,11 +78,11 @@ def judge(model: Model, variants: list, omegas: list, margins: bool = True,
     found = [enclosure(model.c, t, omegas) for t in (variants if checks else variants[:1])]
     for k, (_, b) in enumerate(omegas):
         form, weights, got = found[0][k]
-        value = bound(form, weights) * (1 if facing is None else scale(got["G"]))
+        value = bound(form, weights) * (1 if facing is None else scale(got["det"]))
         why = "in no half-plane" if facing is not None and not (value * facing).real > 0 \
             else "Φ may vanish" if value.contains(0) else None
         if why is None and checks:
-            phi = [[scale(f[k][2]["G"]) * x for x in f[k][0]] for f in found]
+            phi = [[scale(f[k][2]["det"]) * x for x in f[k][0]] for f in found]
             if not all(holds(x, [[sum((w * phi[v][i] for w, v in p), acb(0)) for i in range(
                     len(form))] for p in x[2]], weights, b) for x in checks):
                 why = "a margin test fails"
@@ -102,7 +102,7 @@ def tests(model: Model, variants: list, cells: list, margins: bool = True,
 def phi(model: Model, t: dict, w) -> acb:
     """Φ at the parameter cell's midpoint for ω = w (a float, a ball, None: ∞)."""
     form, weights, got = enclosure(model.c, t, [(w, w)])[0]
-    return bound(form, weights) * scale(got["G"])
+    return bound(form, weights) * scale(got["det"])
 
 
 def count(model: Model, cells: list) -> str | None:

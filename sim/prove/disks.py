@@ -60,9 +60,22 @@ def mul(A: Disk, B: Disk) -> Disk:
     return Disk(A.m @ B.m, grow(am @ B.r + A.r @ (bm + B.r) + EPS * (am @ bm)))
 
 
-def invert(X: np.ndarray) -> np.ndarray:
-    """A float inverse (any matrix does: NaN where X is singular)."""
-    try:
-        return np.linalg.inv(X)
-    except np.linalg.LinAlgError:
-        return np.full(X.shape, np.nan)
+def preconditioner(X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Float factors U, P of a G = U P with G X ≈ I, for each matrix of X (batched): U upper
+    triangular, P a unit lower triangular matrix with its columns permuted, both inverses of
+    a float LU of X with row pivoting; det G = det P Π diag U = ±Π diag U exactly (the sign
+    returned). Any G is sound; where X is singular or not finite, G = I."""
+    size, b = X.shape[-1], np.arange(len(X))
+    bad = ~np.isfinite(X).all((1, 2))
+    A, perm, sign = np.where(bad[:, None, None], np.eye(size), X), np.tile(np.arange(size), (
+        len(X), 1)), np.ones(len(X))
+    for k in range(size):  # A = L U in place, rows swapped as perm says
+        p = k + np.argmax(abs(A[:, k:, k]), axis=1)
+        A[b, k], A[b, p], perm[b, k], perm[b, p] = A[b, p], A[b, k], perm[b, p], perm[b, k]
+        sign, zero = np.where(p == k, sign, -sign), A[:, k, k] == 0
+        A[zero, k, k] = 1.0
+        A[:, k + 1:, k] /= A[:, k, k, None]
+        A[:, k + 1:, k + 1:] -= A[:, k + 1:, k, None] * A[:, None, k, k + 1:]
+    lower = np.tril(np.linalg.inv(np.tril(A, -1) + np.eye(size)), -1) + np.eye(size)
+    upper = np.triu(np.linalg.inv(np.triu(A)))
+    return upper, np.take_along_axis(lower, np.argsort(perm)[:, None, :], axis=2), sign

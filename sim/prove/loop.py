@@ -11,10 +11,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from flint import acb, acb_mat, arb, arb_mat
+from flint import acb, arb, arb_mat
 
 from .balls import derivatives, run, span, up
-from .disks import EPS, Disk, ball, disk, grow, invert, lin, mul
+from .disks import EPS, Disk, ball, disk, grow, lin, mul, preconditioner
 
 
 class Model:
@@ -170,7 +170,8 @@ def frequencies(cert: dict, lo, hi) -> tuple[list, list]:
 def enclosure(cert: dict, t: dict, omegas: list) -> list[tuple[list, list, dict]]:
     """For each [lo, hi] of ``omegas`` x the parameter cell: N = det(G M) as a first-order
     form, the terms [1, tr E, tr G D_v ..., e_2 + R] of the weights [1, 1, δ_v ..., 1]
-    (:mod:`.check`), and G with each coordinate's share of the width (for the prover)."""
+    (:mod:`.check`), and det G (its sign and diag U) with each coordinate's share of the
+    width (for the prover)."""
     found = [frequencies(cert, lo, hi) for lo, hi in omegas]
     c = disk([coefficients(cert, *over) for over, _ in found])
     box = [acb(x - xm) for x, xm in zip(t["box"], t["x_mid"], strict=True)]
@@ -179,15 +180,19 @@ def enclosure(cert: dict, t: dict, omegas: list) -> list[tuple[list, list, dict]
     reach, (n, v) = np.array([[up(abs(x)) for x in row] for row in deltas]), np.shape(deltas)
     M = lin(disk([coefficients(cert, *at)[0] for _, at in found]), t["mid"])
     with np.errstate(all="ignore"):
-        G = np.array([invert(x) for x in M.m])
-        size = G.shape[-1]
-        E = mul(Disk(G, np.zeros(G.shape)), M)
-        g = Disk(G[:, None], np.zeros(G[:, None].shape))
+        U, P, sign = preconditioner(M.m)
+        size = U.shape[-1]
+
+        def g(X: Disk) -> Disk:  # G X for the exact G = U P
+            u, p = (x.reshape(len(x), *[1] * (X.m.ndim - 3), size, size) for x in (U, P))
+            return mul(Disk(u, np.zeros(u.shape)), mul(Disk(p, np.zeros(p.shape)), X))
+
+        E = g(M)
         D = [Disk((E.m - np.eye(size))[:, None],
                   grow(E.r + EPS * (abs(E.m) + np.eye(size)))[:, None])]
         if t["d"] is not None:
-            D.append(mul(g, lin(Disk(c.m[:, 0], c.r[:, 0]), t["d"])))
-        D.append(mul(g, lin(Disk(c.m[:, 1:], c.r[:, 1:]), t["over"])))
+            D.append(g(lin(Disk(c.m[:, 0], c.r[:, 0]), t["d"])))
+        D.append(g(lin(Disk(c.m[:, 1:], c.r[:, 1:]), t["over"])))
         F = Disk(*(np.concatenate(x, axis=1) for x in zip(*D, strict=True)))  # E, G D_v ...
         trace = Disk(np.trace(F.m, axis1=2, axis2=3),
                      grow(np.trace(F.r + EPS * abs(F.m), axis1=2, axis2=3)))
@@ -221,10 +226,10 @@ def enclosure(cert: dict, t: dict, omegas: list) -> list[tuple[list, list, dict]
         rad = arb(0, float(rest[k]))
         out.append(([acb(1), *tr, (linear * linear - ball(quad.m[k, 0, 0], quad.r[k, 0, 0])) / 2
                      + acb(rad, rad)], [acb(1), *row, acb(1)],
-                    {"G": G[k], "shares": shares[k, 1:].tolist()}))
+                    {"det": (sign[k], np.diagonal(U[k])), "shares": shares[k, 1:].tolist()}))
     return out
 
 
-def scale(G: np.ndarray):
-    """1/det G (Φ = N/det G), exactly for the float matrix G."""
-    return 1 / acb_mat([[acb(z.real, z.imag) for z in row] for row in G]).det()
+def scale(det: tuple) -> acb:
+    """1/det G (Φ = N/det G), exactly for the float factors of G: ±Π diag U."""
+    return 1 / math.prod((acb(z.real, z.imag) for z in det[1]), start=acb(det[0]))
