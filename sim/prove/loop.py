@@ -181,18 +181,14 @@ def enclosure(cert: dict, t: dict, omegas: list) -> list[tuple[list, list, dict]
     M = lin(disk([coefficients(cert, *at)[0] for _, at in found]), t["mid"])
     with np.errstate(all="ignore"):
         U, P, sign = preconditioner(M.m)
-        size = U.shape[-1]
-
-        def g(X: Disk) -> Disk:  # G X for the exact G = U P
-            u, p = (x.reshape(len(x), *[1] * (X.m.ndim - 3), size, size) for x in (U, P))
-            return mul(Disk(u, np.zeros(u.shape)), mul(Disk(p, np.zeros(p.shape)), X))
-
-        E = g(M)
+        G = Disk(U @ P, grow(EPS * (abs(U) @ abs(P))))  # holds the exact G = U P
+        size, g = U.shape[-1], Disk(G.m[:, None], G.r[:, None])
+        E = mul(G, M)
         D = [Disk((E.m - np.eye(size))[:, None],
                   grow(E.r + EPS * (abs(E.m) + np.eye(size)))[:, None])]
         if t["d"] is not None:
-            D.append(g(lin(Disk(c.m[:, 0], c.r[:, 0]), t["d"])))
-        D.append(g(lin(Disk(c.m[:, 1:], c.r[:, 1:]), t["over"])))
+            D.append(mul(g, lin(Disk(c.m[:, 0], c.r[:, 0]), t["d"])))
+        D.append(mul(g, lin(Disk(c.m[:, 1:], c.r[:, 1:]), t["over"])))
         F = Disk(*(np.concatenate(x, axis=1) for x in zip(*D, strict=True)))  # E, G D_v ...
         trace = Disk(np.trace(F.m, axis1=2, axis2=3),
                      grow(np.trace(F.r + EPS * abs(F.m), axis1=2, axis2=3)))
