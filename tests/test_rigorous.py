@@ -122,7 +122,7 @@ def test_the_continuous_determinant_equals_the_sampled_loop_at_random_frequencie
     for sc in (load_scenario(None), scenario):
         pose = np.array([0.4, 1.2])
         prover = rigorous.Prover(sc, None, path=False, pose=pose)
-        t, loop = terms(prover.model, [])[0], coupled_loop(sc, pose)
+        t, loop = terms(prover.model, []), coupled_loop(sc, pose)
         nx, n = loop.A.shape[0], loop.n
         lam1, lam2 = sc.controller.orders
         for w in 10 ** np.random.default_rng(4).uniform(-3, 7, 8):
@@ -136,6 +136,41 @@ def test_the_continuous_determinant_equals_the_sampled_loop_at_random_frequencie
             assert float(ball.real.rad()) <= 1e-7 * abs(expected)
         limit = phi(prover.model, t, None)  # ω = ∞: det [[I, 0], [Kp M0, I]]
         assert limit.contains(1) and float(limit.rad()) < 1e-9
+
+
+def test_the_complementary_sensitivity_equals_the_determinant_ratios_of_the_sampled_loop():
+    """The margin tests' T (:func:`fracjoint.prove.loop.transfer`) at a point against
+    independent float determinants of the continuous loop det(sI - A - B K(s)): 1 - T_jj is
+    the ratio with channel j's gains zeroed, det(I - T) the one with every gain zeroed; and
+    over a cell (an F range and an ω interval) T holds its values at random points."""
+    sc, pose = load_scenario(None), np.array([0.4, 1.2])
+    box = make_box([f"{FACTOR}=0.9:1.1"], "test", sc)
+    prover = rigorous.Prover(sc, box, path=False, pose=pose, disk=0.3)
+    rng = np.random.default_rng(5)
+    lam1, lam2 = sc.controller.orders
+    for f, w in zip(rng.uniform(0.9, 1.1, 4), 10 ** rng.uniform(-1, 3, 4), strict=True):
+        loop = coupled_loop(sc.updated(box.assignments([f])), pose)
+        s = 1j * w
+        a, b = s**lam1, s**lam2
+        K = (loop.Kp + loop.Ki / b)[:, None] * (loop.M0 + loop.M1 / a)
+
+        def det(k: np.ndarray, s: complex = s, loop=loop) -> complex:
+            return np.linalg.det(s * np.eye(loop.A.shape[0]) - loop.A - loop.B @ k)
+        T = enclosure(prover.model.c, terms(prover.model, [[f, f]]), [(w, w)], True)[0][2]["T"]
+        t = np.array([[complex(float(x.real.mid()), float(x.imag.mid())) for x in r] for r in T])
+        for j in range(2):
+            zeroed = K.copy()
+            zeroed[j] = 0
+            assert abs(1 - t[j, j] - det(zeroed) / det(K)) <= 1e-8, (f, w, j)
+        assert abs(np.linalg.det(np.eye(2) - t) - det(0 * K) / det(K)) <= 1e-8, (f, w)
+        assert max(float(x.rad()) for r in T for x in r) <= 1e-8
+    cell, omegas = [[0.95, 1.0]], [(3.0, 3.3)]
+    T = enclosure(prover.model.c, terms(prover.model, cell), omegas, True)[0][2]["T"]
+    for f, w in zip(rng.uniform(0.95, 1.0, 5), rng.uniform(3.0, 3.3, 5), strict=True):
+        inner = enclosure(prover.model.c, terms(prover.model, [[f, f]]), [(w, w)], True)
+        for big, small in zip((x for r in T for x in r), (x for r in inner[0][2]["T"]
+                                                          for x in r), strict=True):
+            assert big.contains(small), (f, w)
 
 
 @pytest.fixture(scope="module")
@@ -260,11 +295,11 @@ CHECKER = ["balls.py", "check.py", "disks.py", "loop.py"]
 
 
 def test_the_checker_stays_small():
-    """Its code (docstrings, comments and blank lines aside) must not grow: 440 lines now,
-    76 of them the programs on balls with their forward derivatives (the file carries no
+    """Its code (docstrings, comments and blank lines aside) must not grow: 439 lines now,
+    75 of them the programs on balls with their forward derivatives (the file carries no
     derivative to trust), where the rigorous-certificate issue asks for 300."""
     assert sum(_code_lines((ROOT / "sim" / "prove" / name).read_text())
-               for name in CHECKER) <= 440
+               for name in CHECKER) <= 439
 
 
 @pytest.mark.parametrize("name", CHECKER)
@@ -322,7 +357,7 @@ def test_the_digital_determinant_equals_the_sampled_loop_at_random_frequencies()
     scenario = load_scenario(None)
     pose = np.array([0.4, 1.2])
     prover = rigorous.Prover(scenario, None, path=False, pose=pose, digital=True)
-    t = terms(prover.model, [])[0]
+    t = terms(prover.model, [])
     loop = coupled_loop(scenario, pose, digital=True)
     h, d, n, nx = scenario.dt, scenario.delay_steps, loop.n, loop.A.shape[0]
     big = np.zeros((nx + n, nx + n))
@@ -491,7 +526,7 @@ def test_the_cell_enclosure_holds_phi_at_random_points_of_the_cell(digital):
     top = [(3000.0, prover.end)] if digital else [(3000.0, 1e4), (1e6, None)]
     omegas = [(0.0, 1e-3), (2.0, 2.5), (40.0, 45.0), *top]
     for cell in ([[0.9, 1.1]], [[1.0, 1.0125]]):
-        t = terms(prover.model, cell)[0]
+        t = terms(prover.model, cell)
         for (lo, hi), (form, weights, got) in zip(omegas, enclosure(prover.model.c, t, omegas),
                                                   strict=True):
             value = sum((c * w for c, w in zip(form, weights, strict=True)), flint.acb(0))
@@ -499,7 +534,7 @@ def test_the_cell_enclosure_holds_phi_at_random_points_of_the_cell(digital):
             tight += not whole.contains(0)
             ws = rng.uniform(lo, hi, 3) if hi else lo / rng.uniform(1e-9, 1, 3)
             for x, w in zip(rng.uniform(*cell[0], 3), ws, strict=True):
-                point = phi(prover.model, terms(prover.model, [[float(x)] * 2])[0], float(w))
+                point = phi(prover.model, terms(prover.model, [[float(x)] * 2]), float(w))
                 assert whole.contains(point), (cell, lo, hi, x, w)
     assert tight >= 4  # the narrow cells' enclosures exclude 0: the test has teeth
 

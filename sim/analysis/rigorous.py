@@ -34,8 +34,9 @@ rest, the 12 x 12 algebra in verified midpoint-radius floats), so what the prove
 :mod:`fracjoint.prove.check` recomputes to the bit on the same machine from the file alone.
 
 Proved: the frozen-pose linearisation, for every parameter of the box and every pose on
-the path (or at one pose), every ω; with disk- and delay-margin floors, the perturbed
-determinants too. Not proved: the time-varying nonlinear loop (see the robust-design
+the path (or at one pose), every ω; with disk- and delay-margin floors, their tests on the
+loop's complementary sensitivity broken at the voltages (:func:`fracjoint.prove.loop.
+transfer`) too. Not proved: the time-varying nonlinear loop (see the robust-design
 guide, docs/robust.md).
 
 It imports python-flint (the ``[prove]`` extra) and the checker at once: its callers
@@ -78,7 +79,7 @@ PER_DECADE = 4  # first frequency cells per decade
 W_FIRST = 1e-3  # rad/s: the first frequency cell is [0, W_FIRST]
 W_TOP = 1e8  # rad/s: the continuous loop's last cell is [W_TOP, ∞]
 OMEGA_DEPTH = 40  # a frequency cell is halved at most this often
-CELL_DEPTH = 16  # a parameter cell is halved at most this often
+CELL_DEPTH = 22  # a parameter cell is halved at most this often
 MEMO = 256  # parameter cells whose data is kept
 PARTS = 16  # parts of the domain per worker process (enough to balance them)
 BATCH = 64  # frequency intervals of one parameter cell tested together, at most
@@ -185,8 +186,8 @@ class Prover:
                 "delay_steps": self.delay, "orders": self.orders, "shape": self.shape,
                 "end": self.end}
 
-    def prepared(self, box: list[list[float]]) -> list[dict]:
-        """The variants' terms of a parameter cell, kept for the cells used last (the cover
+    def prepared(self, box: list[list[float]]) -> dict:
+        """The terms of a parameter cell, kept for the cells used last (the cover
         revisits a cell for each of its frequency intervals, and a halved cell after its
         halves)."""
         key = json.dumps(box)
@@ -207,7 +208,7 @@ class Prover:
     def spine(self, point: list[list[float]]) -> tuple[list[dict], int | None, dict | None]:
         """Frequency cells at one point whose enclosures of Φ lie in half-planes through 0,
         halved until they do, and its count of unstable modes."""
-        t = self.prepared(point)[0]
+        t = self.prepared(point)
         stack = [(a, b, 0) for a, b in itertools.pairwise(self.edges())][::-1]
         values = {0.0: phi(self.model, t, 0.0)}
         winding, out = arb(0), []
@@ -215,7 +216,7 @@ class Prover:
             a, b, depth = stack.pop()
             va = values[a]
             r = acb(float(va.real.mid()), -float(va.imag.mid()))
-            value, why, _ = judge(self.model, [t], [(a, b)], False, r)[0]
+            value, why, _ = judge(self.model, t, [(a, b)], False, r)[0]
             if why is None:
                 if b not in values:
                     values[b] = phi(self.model, t, arb.pi() / self.h if self.h and b == self.end
@@ -248,7 +249,7 @@ class Prover:
                             None, ""))
                 continue
             # halve the coordinate that outweighs the frequency interval (or is large alone)
-            shares = got["shares"]
+            shares = got["margin shares" if why == "a margin test fails" else "shares"]
             i = self.widest(box, shares[:len(box)]) if box else None
             halve = i is not None and not shares[i] <= min(0.5, sum(shares[len(box):]))
             out.append((None, i if halve else None, why))

@@ -19,10 +19,8 @@ class Jet:
     def __init__(self, v, d: list):
         self.v, self.d = v, d
 
-    def __neg__(self) -> Jet:
-        return apply("neg", self)
 
-
+Jet.__neg__ = lambda a: apply("neg", a)
 for _op, _name in (("add", "add"), ("sub", "sub"), ("mul", "mul"), ("div", "truediv")):
     setattr(Jet, f"__{_name}__", lambda a, b, op=_op: apply(op, a, b))
     setattr(Jet, f"__r{_name}__", lambda a, b, op=_op: apply(op, b, a))

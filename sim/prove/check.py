@@ -4,12 +4,13 @@
 
 1. the cells tile the domain x [0, ω_end] (∞, or π/dt for the digital loop): cut where no
    cell straddles, recursively, down to single cells;
-2. on every cell, N = det(G M) (:func:`.loop.enclosure`, from the file's programs, G a
-   float inverse of M at the cell's centre, F = G M - I = E + Σ_v δ_v G D_v by the mean
+2. on every cell, N = det(G M) (:func:`.loop.enclosure`, from the file's programs, G ≈ M^-1
+   at the cell's centre with det G exact, F = G M - I = E + Σ_v δ_v G D_v by the mean
    value over the cell) lies in N ∈ 1 + tr F + e_2 + R, e_2 = ((tr F)² - tr F²)/2 exactly to
    second order, |R| <= Σ_(k>=3) e_k(r) (r: the rows' 2-norms of Σ|δ_v||G D_v| after a
    diagonal similarity; Hadamard): inside the stored enclosure and free of 0, and every
-   margin floor's polynomial in the variants' Φ = N/det G has no zero on its region;
+   margin floor's test holds on the loop's complementary sensitivity T at the voltages
+   (:func:`.loop.transfer`; Φ with channel gains scaled by f is Φ det(I - (1 - f) T));
 3. at the spine, one point of the domain, Φ on the frequency cells lies in open half-planes
    through 0, and the argument's increment gives Z = -Δarg Φ/π = 0 modes in Re s >= 0
    (digital: |z| >= 1).
@@ -37,25 +38,29 @@ def bound(form: list, weights: list):
     return sum((c * w for c, w in zip(form, weights, strict=True)), acb(0))
 
 
-def holds(test: tuple, forms: list, weights: list, b: float | None) -> bool:
-    """Σ P_k x^k ≠ 0 over the test's region, ω <= b (None: ∞), P_k first-order forms. Disk:
-    |P_0| > Σ |P_k|, or (degree two, Schur–Cohn) |P_0| > |P_2| and |P_0|² - |P_2|² >
-    |conj(P_0) P_1 - P_2 conj(P_1)|. Arc: balls of x = e^(-jφ) over sub-arcs."""
-    region, tau, _ = test
+def holds(test: tuple, T: list, b: float | None) -> bool:
+    """The margin test on the cell's T (:func:`.loop.transfer`), t and d the trace and the
+    determinant of its block, ω <= b (None: ∞). Disk α: the polynomial [2, α(2t - 1)], or
+    [4, 4α(t - 1), α²(4d - 2t + 1)] for two channels, has no zero in |x| <= 1: |P_0| > Σ
+    |P_k|, or (Schur–Cohn) |P_0| > |P_2| and |P_0|² - |P_2|² > |conj(P_0) P_1 - P_2 conj(P_1)|.
+    Delay τ: 1 - yt (+ y²d) ≠ 0 on balls of y = 1 - e^(-jφ) over sub-arcs of [0, ωτ]."""
+    region, size, block = test
+    t = sum((T[i][i] for i in block), acb(0))
+    d = T[0][0] * T[1][1] - T[0][1] * T[1][0] if len(block) == 2 else acb(0)
     if region == "disk":
-        q = [bound(v, weights) for v in forms]
+        a = arb(size)
+        q = [acb(2), a * (2 * t - 1)] if len(block) == 1 else [
+            acb(4), 4 * a * (t - 1), a * a * (4 * d - 2 * t + 1)]
         if abs(q[0]) - sum((abs(v) for v in q[1:]), arb(0)) > 0:
             return True
         return len(q) == 3 and abs(q[0]) > abs(q[2]) and abs(q[0]) ** 2 - abs(q[2]) ** 2 - abs(
             q[0].conjugate() * q[1] - q[2] * q[1].conjugate()) > 0
     top = up(2 * arb.pi())
-    stack = [(0.0, top if b is None else min(top, up(arb(b) * tau)), 0)]
-    while stack:  # sub-arcs of x = e^(-jφ), halved at most 10 times
+    stack = [(0.0, top if b is None else min(top, up(arb(b) * size)), 0)]
+    while stack:  # sub-arcs of φ, halved at most 10 times
         lo, hi, level = stack.pop()
-        x, value = acb(0, -span(lo, hi)).exp(), forms[-1]
-        for p in reversed(forms[:-1]):
-            value = [v * x + c for v, c in zip(value, p, strict=True)]
-        if not abs(bound(value, weights)) > 0:
+        y = 1 - acb(0, -span(lo, hi)).exp()
+        if not abs(1 - y * t + y * y * d) > 0:
             if level >= 10:
                 return False
             stack += [(lo, (lo + hi) / 2, level + 1), ((lo + hi) / 2, hi, level + 1)]
@@ -68,34 +73,30 @@ def inside(z, rect: list) -> bool:
                for part, (lo, hi) in zip((z.real, z.imag), rect, strict=True))
 
 
-def judge(model: Model, variants: list, omegas: list, margins: bool = True,
+def judge(model: Model, t: dict, omegas: list, margins: bool = True,
           facing=None) -> list[tuple]:
     """For each [a, b] of ``omegas`` x the parameter cell: N (with ``facing``: Φ), why it
     fails (None: N is free of 0, with ``facing`` in the open half-plane Re(z facing) > 0,
-    and with ``margins`` every margin test holds on the variants' Φ, combined as first-order
-    forms before their balls) and what :func:`.loop.enclosure` tells the prover."""
+    and with ``margins`` every margin test holds) and what :func:`.loop.enclosure` tells
+    the prover."""
     checks, out = model.tests if margins else [], []
-    found = [enclosure(model.c, t, omegas) for t in (variants if checks else variants[:1])]
-    for k, (_, b) in enumerate(omegas):
-        form, weights, got = found[0][k]
+    for (_, b), (form, weights, got) in zip(omegas, enclosure(model.c, t, omegas, bool(checks)),
+                                            strict=True):
         value = bound(form, weights) * (1 if facing is None else scale(got["det"]))
         why = "in no half-plane" if facing is not None and not (value * facing).real > 0 \
             else "Φ may vanish" if value.contains(0) else None
-        if why is None and checks:
-            phi = [[scale(f[k][2]["det"]) * x for x in f[k][0]] for f in found]
-            if not all(holds(x, [[sum((w * phi[v][i] for w, v in p), acb(0)) for i in range(
-                    len(form))] for p in x[2]], weights, b) for x in checks):
-                why = "a margin test fails"
+        if why is None and not all(holds(x, got["T"], b) for x in checks):
+            why = "a margin test fails"
         out.append((value, why, got))
     return out
 
 
-def tests(model: Model, variants: list, cells: list, margins: bool = True,
+def tests(model: Model, t: dict, cells: list, margins: bool = True,
           facing=None) -> list[str | None]:
     """The cells of one parameter cell by :func:`judge`, each inside its stored enclosure."""
     return [f"the stored enclosure of ω in {c['omega']} is too small" if not inside(
         value, c["enclosure"]) else why and f"{why} for ω in {c['omega']}" for c, (value, why, _)
-            in zip(cells, judge(model, variants, [c["omega"] for c in cells], margins, facing),
+            in zip(cells, judge(model, t, [c["omega"] for c in cells], margins, facing),
                    strict=True)]
 
 
@@ -108,14 +109,14 @@ def phi(model: Model, t: dict, w) -> acb:
 def count(model: Model, cells: list) -> str | None:
     """The spine's zeros: -Δarg Φ/π over ω from 0 to the end, the increments summed over
     cells that each lie in an open half-plane through 0."""
-    cert, t, winding = model.c, terms(model, cells[0]["box"])[0], arb(0)
+    cert, t, winding = model.c, terms(model, cells[0]["box"]), arb(0)
     end = None if cert["dt"] is None else arb.pi() / arb(cert["dt"])
     if end is not None and not arb(cells[-1]["omega"][0]) < end:
         return "the last frequency cell does not hold π/dt"
     values = [phi(model, t, c["omega"][0]) for c in cells] + [phi(model, t, end)]
     for cell, va, vb in zip(cells, values[:-1], values[1:], strict=True):
         r = acb(float(va.real.mid()), -float(va.imag.mid()))
-        why = tests(model, [t], [cell], False, r)[0]
+        why = tests(model, t, [cell], False, r)[0]
         if why:
             return why
         winding += half(vb * r) - half(va * r)
@@ -177,11 +178,10 @@ def check(cert: dict) -> list[str]:
             c["box"] != point for c in spine) or not all(
             d[0] <= lo == hi <= d[1] for (lo, hi), d in zip(point, domain, strict=True)):
         return ["the spine is not one point of the domain"]
-    top = None if cert["dt"] is None else cert["end"]
-    why = cover([[*c["box"], c["omega"]] for c in cert["cells"]], [*domain, [0.0, top]])
+    why = cover([[*c["box"], c["omega"]] for c in cert["cells"]], [*domain, [0.0, end]])
     errors = [f"the cells: {why}"] if why else []
     spine = sorted(spine, key=lambda c: c["omega"][0])
-    why = cover([[c["omega"]] for c in spine], [[0.0, top]]) or count(model, spine)
+    why = cover([[c["omega"]] for c in spine], [[0.0, end]]) or count(model, spine)
     errors += [f"the spine: {why}"] if why else []
     groups: dict[str, list] = {}
     for cell in cert["cells"]:

@@ -18,39 +18,26 @@ from .disks import EPS, Disk, ball, disk, grow, lin, mul, preconditioner
 
 
 class Model:
-    """The certificate with its program inputs (θ_0, the directions, the ranges' ends), the
-    variants of the margin tests and the tests (:func:`margin_tests`)."""
+    """The certificate with its program inputs (θ_0, the directions, the ranges' ends) and
+    its margin tests (:func:`margin_tests`)."""
 
     def __init__(self, cert: dict):
         self.c, ranges = cert, cert["ranges"]
-        self.variants, self.tests = margin_tests(cert["shape"][1], cert["disk"], cert["delay"])
+        self.tests = margin_tests(cert["shape"][1], cert["disk"], cert["delay"])
         self.data = [[arb(v) for v in cert["theta"]], [arb(x) for r in ranges
                                                         for x in r["direction"]],
                      [arb(r["lo"]) for r in ranges], [arb(r["hi"]) for r in ranges]]
 
 
-def margin_tests(n: int, disk: float | None, delay: float | None) -> tuple[list, list]:
-    """The variants (the gains of channel j scaled by 0, of all channels by 0 and by -1, as
-    [(channel, factor)]) and the floors' tests (region, τ, [P_0, P_1, ...]): Σ P_k x^k ≠ 0
-    over the region, each P a combination [(weight, variant)] of the variants' Φ (Φ; Φ_j,
-    Φ_0, Φ_-1). Disk α, |x| <= 1: 2Φ + αx(Φ - 2Φ_j); 4Φ + 4αx((Φ + Φ_-1)/2 - 2Φ_0) +
-    α²x²Φ_-1. Delay τ, x = e^(-jφ), 0 <= φ <= ωτ: Φ_j + x(Φ - Φ_j);
-    Φ_0 + x(Φ - Φ_-1)/2 + x²((Φ + Φ_-1)/2 - Φ_0)."""
-    if not (disk or delay):
-        return [[]], []
-    variants = [[]] + [[(j, 0.0)] for j in range(n)] + (
-        [[(0, 0.0), (1, 0.0)], [(0, -1.0), (1, -1.0)]] if n == 2 else [])
-    tests = [("disk", None, [[(2.0, 0)], [(disk, 0), (-2.0 * disk, j + 1)]])
-             for j in range(n) if disk]
-    tests += [("arc", delay, [[(1.0, j + 1)], [(1.0, 0), (-1.0, j + 1)]])
-              for j in range(n) if delay]
-    if disk and n == 2:
-        tests.append(("disk", None, [[(4.0, 0)], [(2 * disk, 0), (2 * disk, 4), (-8 * disk, 3)],
-                                     [(disk * disk, 4)]]))
-    if delay and n == 2:
-        tests.append(("arc", delay, [[(1.0, 3)], [(0.5, 0), (-0.5, 4)],
-                                     [(0.5, 0), (0.5, 4), (-1.0, 3)]]))
-    return variants, tests
+def margin_tests(n: int, disk: float | None, delay: float | None) -> list[tuple]:
+    """The floors' tests (region, α or τ, channels): channel j alone, then all at once (two
+    joints), disk before delay. Scaling the gains of the channels by f makes Φ_f/Φ =
+    det(I - (1 - f) T) over them (:mod:`.check`), so the disk floor α (f = (2 + αx)/(2 - αx),
+    |x| <= 1) asks det(2I + αx(2T - I)) ≠ 0 and the delay floor τ (f = e^(-jφ), 0 <= φ <= ωτ)
+    det(I - yT) ≠ 0, y = 1 - f."""
+    floors = [(region, x) for region, x in (("disk", disk), ("arc", delay)) if x]
+    return [(*f, [j]) for f in floors for j in range(n)] + [(*f, [0, 1]) for f in floors
+                                                            if n == 2]
 
 
 def variables(cert: dict, w, top: bool = False) -> list:
@@ -126,32 +113,19 @@ def centred(at, whole, rates: list, box: list, mid: list):
     return v.intersection(whole) if v.overlaps(whole) else v
 
 
-def terms(model: Model, box: list) -> list[dict]:
+def terms(model: Model, box: list) -> dict:
     """The C_k at the parameter cell's midpoint and over it, and their slopes in each
-    coordinate (disks, stacked on the first axis), for each variant: the controller rows
-    of channel j (C_3 ... C_6, less the identity block) scaled by its factor, u_j = f v_j."""
-    (nx, n), c, m = model.c["shape"], model.c, len(box)
+    coordinate (disks, stacked on the first axis)."""
+    c, m = model.c, len(box)
     balls, mid = [span(lo, hi) for lo, hi in box], [(lo + hi) / 2 for lo, hi in box]
     at = [derivatives(x, m) for x in run(c["values"], [[arb(v) for v in mid], *model.data], 1)]
     over = [derivatives(x, m) for x in run(c["values"], [balls, *model.data], 2)]
     values = [centred(a[0], o[0], o[1], balls, mid) for a, o in zip(at, over, strict=True)]
     slopes = [matrices(c, values, [centred(a[1][i], o[1][i], o[2][i], balls, mid)
                                    for a, o in zip(at, over, strict=True)]) for i in range(m)]
-    base = {"mid": disk(matrices(c, [a[0] for a in at])), "over": disk(matrices(c, values)),
+    return {"box": balls, "x_mid": mid, "mid": disk(matrices(c, [a[0] for a in at])),
+            "over": disk(matrices(c, values)),
             "d": disk([[C[k] for C in slopes] for k in range(7)]) if box else None}
-    out = []
-    for variant in model.variants:
-        w = np.ones((7, nx + n, nx + n))
-        for j, f in variant:
-            w[3:, nx + j, :nx] = f
-        out.append({"box": balls, "x_mid": mid, **{k: scaled(X, w) for k, X in base.items()}})
-    return out
-
-
-def scaled(X: Disk | None, w: np.ndarray) -> Disk | None:
-    """Disks of the C_k (or of their slopes: one more axis) weighted entrywise by w."""
-    v = w if X is None or X.m.ndim == 3 else w[:, None]
-    return X and Disk(X.m * v, X.r * abs(v))
 
 
 def frequencies(cert: dict, lo, hi) -> tuple[list, list]:
@@ -167,11 +141,12 @@ def frequencies(cert: dict, lo, hi) -> tuple[list, list]:
     return over, variables(cert, arb(centre))
 
 
-def enclosure(cert: dict, t: dict, omegas: list) -> list[tuple[list, list, dict]]:
+def enclosure(cert: dict, t: dict, omegas: list, margins: bool = False) -> list[tuple[
+        list, list, dict]]:
     """For each [lo, hi] of ``omegas`` x the parameter cell: N = det(G M) as a first-order
     form, the terms [1, tr E, tr G D_v ..., e_2 + R] of the weights [1, 1, δ_v ..., 1]
-    (:mod:`.check`), and det G (its sign and diag U) with each coordinate's share of the
-    width (for the prover)."""
+    (:mod:`.check`), and det G (its sign and diag U), with ``margins`` T (:func:`transfer`),
+    and each coordinate's share of the width (for the prover)."""
     found = [frequencies(cert, lo, hi) for lo, hi in omegas]
     c = disk([coefficients(cert, *over) for over, _ in found])
     box = [acb(x - xm) for x, xm in zip(t["box"], t["x_mid"], strict=True)]
@@ -212,6 +187,8 @@ def enclosure(cert: dict, t: dict, omegas: list) -> list[tuple[list, list, dict]
         finite = np.isfinite(e[:, 3:].sum(1)) & np.isfinite(abs(trace.m) + trace.r).all(1) \
             & np.isfinite(abs(quad.m) + quad.r).all((1, 2))  # else no bound at all
         rest = np.where(finite, grow(e[:, 3:].sum(1)), np.inf)
+        if margins:
+            T, tshares = transfer(cert, G, F, B, s, d, Disk(c.m[:, 0, 3], c.r[:, 0, 3]))
         one = np.abs(trace.m) + trace.r
         shares = reach * one + reach**2 * (abs(np.einsum("bvv->bv", square.m) - trace.m**2)
                                            + np.einsum("bvv->bv", square.r) + 2 * one * trace.r) / 2
@@ -220,10 +197,43 @@ def enclosure(cert: dict, t: dict, omegas: list) -> list[tuple[list, list, dict]
         tr = [ball(m, x) for m, x in zip(trace.m[k], trace.r[k], strict=True)]
         linear = sum((x * y for x, y in zip(row, tr, strict=True)), acb(0))
         rad = arb(0, float(rest[k]))
+        got = {"det": (sign[k], np.diagonal(U[k])), "shares": shares[k, 1:].tolist()}
+        if margins:
+            got["T"], got["margin shares"] = [[ball(m, x) for m, x in zip(*row, strict=True)]
+                                              for row in zip(T.m[k], T.r[k], strict=True)], \
+                tshares[k].tolist()
         out.append(([acb(1), *tr, (linear * linear - ball(quad.m[k, 0, 0], quad.r[k, 0, 0])) / 2
-                     + acb(rad, rad)], [acb(1), *row, acb(1)],
-                    {"det": (sign[k], np.diagonal(U[k])), "shares": shares[k, 1:].tolist()}))
+                     + acb(rad, rad)], [acb(1), *row, acb(1)], got))
     return out
+
+
+def transfer(cert: dict, G: Disk, F: Disk, B: np.ndarray, s: np.ndarray, d: Disk,
+             c3: Disk) -> tuple[Disk, np.ndarray]:
+    """T = I - c_3 S over each cell (and each coordinate's share of its width, for the
+    prover), S = (M^-1)_RR the block of the controller rows and the
+    input columns R, c_3 their identity block's coefficient: the loop's complementary
+    sensitivity broken at the voltages. M^-1 = (I + F)^-1 G = G - F G + F (I + F)^-1 F G,
+    so with Γ = G E_R and Y = F Γ (|Y| <= Σ_v |δ_v| |F_v Γ| =: Y+), S ∈ Γ_R - Σ_v δ_v (F_v Γ)_R
+    + Q, |Q| <= B W, W_kj = Y+_kj + ρ_k/s_k 1/(1 - β) max_i s_i Y+_ij >= |(I + F)^-1 Y|
+    (ρ_k = Σ_i s_k B_ki/s_i >= row k's sum of |F| after the similarity s, β = max ρ < 1)."""
+    nx = cert["shape"][0]
+    gm, gr = G.m[..., nx:], G.r[..., nx:]
+    X = mul(F, Disk(gm[:, None], gr[:, None]))
+    xm, xr, am = X.m[:, :, nx:], X.r[:, :, nx:], abs(d.m)
+    rows = grow((B * s[:, :, None] / s[:, None, :]).sum(2))
+    beta = rows.max(1)
+    q = np.where(beta < 1, grow(1 / (1 - beta)), np.inf)
+    Y = grow(np.einsum("bv,bvij->bij", am + d.r, abs(X.m) + X.r))
+    W = grow(Y + grow(rows / s)[:, :, None] * q[:, None, None]
+             * grow((s[:, :, None] * Y).max(1))[:, None, :])
+    rad = grow(gr[:, nx:] + np.einsum("bv,bvij->bij", am, xr) + np.einsum(
+        "bv,bvij->bij", d.r, abs(xm) + xr) + EPS * (abs(gm[:, nx:]) + np.einsum(
+            "bv,bvij->bij", am, abs(xm)))) + grow(B @ W)[:, nx:]
+    S, (cm, cr) = Disk(gm[:, nx:] - np.einsum("bv,bvij->bij", d.m, xm), rad), (
+        c3.m[:, None, None], c3.r[:, None, None])
+    return Disk(np.eye(gm.shape[-1]) - cm * S.m, grow(
+        abs(cm) * S.r + cr * (abs(S.m) + S.r) + EPS * (abs(cm * S.m) + 1))), (
+            abs(cm) * (am + d.r)[:, 1:, None] * (abs(xm) + xr)[:, 1:].max(3)).max(2)
 
 
 def scale(det: tuple) -> acb:
