@@ -50,9 +50,14 @@ def ready(scenario: Scenario, box: Box | None, digital: bool = False) -> None:
     digital : bool
         The proof will be of the digital loop.
 
-    Raises EnvironmentFailure (exit 3) without the ``[prove]`` extra, InputError where the
-    proof cannot be set up (a path without a closed-form inverse kinematics, a box the
-    loop's parameters are not affine in, an operator the digital proof does not cover).
+    Raises
+    ------
+    EnvironmentFailure
+        Without the ``[prove]`` extra (exit 3).
+    InputError
+        Where the proof cannot be set up: a path without a closed-form inverse kinematics,
+        a box the loop's parameters are not affine in, an operator the digital proof does
+        not cover.
     """
     require("flint", "prove")
     from ..analysis import rigorous  # python-flint is there now
