@@ -12,12 +12,12 @@ from flint import arb
 
 
 class Jet:
-    """A value v with its derivatives d in the cell coordinates, for forward differentiation
-    on balls (over a cell: enclosures of the derivatives over it, the mean value's); v and d
-    may be Jets themselves (second derivatives). Every operation is :func:`apply`'s."""
+    """A value v with its gradient g in the m cell coordinates and, to second order, its
+    Hessian h (m x m; None: first order), for forward differentiation on balls (over a cell:
+    enclosures of them over it, the mean value's). Every operation is :func:`apply`'s."""
 
-    def __init__(self, v, d: list):
-        self.v, self.d = v, d
+    def __init__(self, v, g: list, h: list | None = None):
+        self.v, self.g, self.h = v, g, h
 
 
 Jet.__neg__ = lambda a: apply("neg", a)
@@ -56,16 +56,20 @@ RATES["constpow"] = RATES["pow"]
 
 
 def apply(op: str, *args):
-    """The operation op on balls, or on Jets by the chain rule (a Jet's value and partials
-    are taken one level down, so Jets of Jets carry second derivatives)."""
-    jets = [a for a in args if isinstance(a, Jet)]
-    if not jets:
+    """The operation op on balls, or on Jets by the chain rule: the partials (RATES) at
+    the arguments one order down give the gradient, and their own gradients the Hessian."""
+    if not any(isinstance(a, Jet) for a in args):
         return OPS[op](*args)
-    values = [a.v if isinstance(a, Jet) else a for a in args]
-    r = apply(op, *values)
-    rates = RATES[op](*values, r)
-    return Jet(r, [sum((p * a.d[i] for p, a in zip(rates, args, strict=True)
-                        if isinstance(a, Jet)), 0) for i in range(len(jets[0].d))])
+    low = [(a.v if a.h is None else Jet(a.v, a.g)) if isinstance(a, Jet) else a for a in args]
+    r = apply(op, *low)
+    pairs = [(p, a) for p, a in zip(RATES[op](*low, r), args, strict=True)
+             if isinstance(a, Jet)]
+    m = len(pairs[0][1].g)
+    if pairs[0][1].h is None:
+        return Jet(r, [sum(p * a.g[i] for p, a in pairs) for i in range(m)])
+    return Jet(r.v, r.g, [[sum(p.v * a.h[i][j] + p.g[j] * a.g[i] if isinstance(p, Jet) else
+                               p * a.h[i][j] for p, a in pairs) for j in range(m)]
+                          for i in range(m)])
 
 
 def run(prog: dict, inputs: list[list], order: int = 0) -> list:
@@ -73,13 +77,13 @@ def run(prog: dict, inputs: list[list], order: int = 0) -> list:
     or 2, Jets in the entries of the first input (:func:`derivatives` reads them)."""
     work, out, m = {}, [arb(0)] * prog["outputs"][0], len(inputs[0])
     seeds = [[int(i == k) for k in range(m)] for i in range(m)]
+    hessian = [[0] * m for _ in range(m)] if order == 2 else None
     for op, at, *args in prog["ops"]:
         if op == "const":
             work[at] = arb(float.fromhex(args[0]))
         elif op == "input":
-            x, e = inputs[args[0]][args[1]], seeds[args[1]] if args[0] == 0 else None
-            work[at] = x if e is None or not order else Jet(x, e) if order == 1 else Jet(
-                Jet(x, e), e)
+            x = inputs[args[0]][args[1]]
+            work[at] = Jet(x, seeds[args[1]], hessian) if order and args[0] == 0 else x
         elif op == "output":
             out[args[0]] = work[args[1]] if at == 0 else out[args[0]]
         else:  # an operation of OPS; any other name fails the certificate
@@ -88,14 +92,10 @@ def run(prog: dict, inputs: list[list], order: int = 0) -> list:
 
 
 def derivatives(x, m: int) -> tuple:
-    """A run's output as its value, first derivatives (m) and second (m x m), as balls (zero
-    where the run carried none)."""
-    outer = x.d if isinstance(x, Jet) else [0] * m
-    inner = x.v if isinstance(x, Jet) else x
-    if isinstance(inner, Jet):
-        return arb(inner.v), [arb(g) for g in inner.d], [
-            [arb(h) for h in (g.d if isinstance(g, Jet) else [0] * m)] for g in outer]
-    return arb(inner), [arb(g) for g in outer], [[arb(0)] * m] * m
+    """A run's output as its value, first derivatives (m) and second (m x m; None from a
+    first-order run), as balls (zero where the run carried none)."""
+    x = x if isinstance(x, Jet) else Jet(x, [0] * m, [[0] * m] * m)
+    return arb(x.v), [arb(y) for y in x.g], x.h and [[arb(y) for y in row] for row in x.h]
 
 
 def power(x, y):
