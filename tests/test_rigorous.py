@@ -156,7 +156,7 @@ def test_the_complementary_sensitivity_equals_the_determinant_ratios_of_the_samp
 
         def det(k: np.ndarray, s: complex = s, loop=loop) -> complex:
             return np.linalg.det(s * np.eye(loop.A.shape[0]) - loop.A - loop.B @ k)
-        T = enclosure(prover.model.c, terms(prover.model, [[f, f]]), [(w, w)], True)[0][2]["T"]
+        T = enclosure(prover.model.c, [(terms(prover.model, [[f, f]]), [(w, w)])], True)[0][1]["T"]
         t = np.array([[complex(float(x.real.mid()), float(x.imag.mid())) for x in r] for r in T])
         for j in range(2):
             zeroed = K.copy()
@@ -165,10 +165,10 @@ def test_the_complementary_sensitivity_equals_the_determinant_ratios_of_the_samp
         assert abs(np.linalg.det(np.eye(2) - t) - det(0 * K) / det(K)) <= 1e-8, (f, w)
         assert max(float(x.rad()) for r in T for x in r) <= 1e-8
     cell, omegas = [[0.95, 1.0]], [(3.0, 3.3)]
-    T = enclosure(prover.model.c, terms(prover.model, cell), omegas, True)[0][2]["T"]
+    T = enclosure(prover.model.c, [(terms(prover.model, cell), omegas)], True)[0][1]["T"]
     for f, w in zip(rng.uniform(0.95, 1.0, 5), rng.uniform(3.0, 3.3, 5), strict=True):
-        inner = enclosure(prover.model.c, terms(prover.model, [[f, f]]), [(w, w)], True)
-        for big, small in zip((x for r in T for x in r), (x for r in inner[0][2]["T"]
+        inner = enclosure(prover.model.c, [(terms(prover.model, [[f, f]]), [(w, w)])], True)
+        for big, small in zip((x for r in T for x in r), (x for r in inner[0][1]["T"]
                                                           for x in r), strict=True):
             assert big.contains(small), (f, w)
 
@@ -219,8 +219,8 @@ def test_a_removed_cell_leaves_a_gap_and_is_rejected(proved, tmp_path):
 
 
 def test_a_tampered_spine_is_rejected(proved, tmp_path):
-    """The count is taken at the spine: it must be one point of the domain, its frequency
-    cells must tile the axis."""
+    """The count is taken at the spine: it must be the domain's centre, its frequency cells
+    must tile the axis."""
     def outside(cert):
         for cell in cert["spine"]:
             cell["box"] = [[0.25, 0.25]]
@@ -228,7 +228,7 @@ def test_a_tampered_spine_is_rejected(proved, tmp_path):
     def gap(cert):
         cert["spine"].pop(len(cert["spine"]) // 2)
 
-    assert any("not one point of the domain" in e for e in _tampered(proved, tmp_path, outside))
+    assert any("not at the domain's centre" in e for e in _tampered(proved, tmp_path, outside))
     assert any(e.startswith("the spine: a gap") for e in _tampered(proved, tmp_path, gap))
 
 
@@ -295,11 +295,11 @@ CHECKER = ["balls.py", "check.py", "disks.py", "loop.py"]
 
 
 def test_the_checker_stays_small():
-    """Its code (docstrings, comments and blank lines aside) must not grow: 439 lines now,
+    """Its code (docstrings, comments and blank lines aside) must not grow: 435 lines now,
     75 of them the programs on balls with their forward derivatives (the file carries no
     derivative to trust), where the rigorous-certificate issue asks for 300."""
     assert sum(_code_lines((ROOT / "sim" / "prove" / name).read_text())
-               for name in CHECKER) <= 439
+               for name in CHECKER) <= 435
 
 
 @pytest.mark.parametrize("name", CHECKER)
@@ -527,9 +527,8 @@ def test_the_cell_enclosure_holds_phi_at_random_points_of_the_cell(digital):
     omegas = [(0.0, 1e-3), (2.0, 2.5), (40.0, 45.0), *top]
     for cell in ([[0.9, 1.1]], [[1.0, 1.0125]]):
         t = terms(prover.model, cell)
-        for (lo, hi), (form, weights, got) in zip(omegas, enclosure(prover.model.c, t, omegas),
-                                                  strict=True):
-            value = sum((c * w for c, w in zip(form, weights, strict=True)), flint.acb(0))
+        for (lo, hi), (value, got) in zip(omegas, enclosure(prover.model.c, [(t, omegas)]),
+                                          strict=True):
             whole = value * scale(got["det"])
             tight += not whole.contains(0)
             ws = rng.uniform(lo, hi, 3) if hi else lo / rng.uniform(1e-9, 1, 3)

@@ -83,6 +83,8 @@ CELL_DEPTH = 22  # a parameter cell is halved at most this often
 MEMO = 256  # parameter cells whose data is kept
 PARTS = 16  # parts of the domain per worker process (enough to balance them)
 BATCH = 64  # frequency intervals of one parameter cell tested together, at most
+OMEGA_FIRST = 3  # a coordinate is halved where its width's share exceeds this many times the
+# frequency interval's, or 1 (a parameter cell's terms cost about 70 frequency tests)
 
 
 @dataclass
@@ -216,7 +218,7 @@ class Prover:
             a, b, depth = stack.pop()
             va = values[a]
             r = acb(float(va.real.mid()), -float(va.imag.mid()))
-            value, why, _ = judge(self.model, t, [(a, b)], False, r)[0]
+            value, why, _ = judge(self.model, [(t, [(a, b)])], False, r)[0]
             if why is None:
                 if b not in values:
                     values[b] = phi(self.model, t, arb.pi() / self.h if self.h and b == self.end
@@ -236,14 +238,15 @@ class Prover:
                                "why": "winding undetermined"}
         return out, int(zeros), None
 
-    def cells(self, box: list[list[float]], omegas: list) -> list[tuple[dict | None, int | None,
-                                                                     str]]:
-        """Each cell box x [a, b] of ``omegas`` (all at once) if N and every margin test
-        exclude 0 there, else None, the coordinate to halve (None: the frequency interval)
-        and why."""
+    def cells(self, groups: list[tuple[list, list]]) -> list[tuple[dict | None, int | None,
+                                                                    str]]:
+        """For each parameter cell and each [a, b] of its intervals (``groups``: pairs of
+        them, tested at once), the cell box x [a, b] if N and every margin test exclude 0
+        there, else None, the coordinate to halve (None: the frequency interval) and why."""
         out = []
-        for (a, b), (value, why, got) in zip(omegas, judge(self.model, self.prepared(box),
-                                                           omegas), strict=True):
+        found = judge(self.model, [(self.prepared(box), omegas) for box, omegas in groups])
+        for box, (a, b), (value, why, got) in zip([box for box, w in groups for _ in w], [
+                w for _, omegas in groups for w in omegas], found, strict=True):
             if why is None:
                 out.append(({"box": box, "omega": [a, b], "enclosure": rectangle(value)},
                             None, ""))
@@ -251,7 +254,8 @@ class Prover:
             # halve the coordinate that outweighs the frequency interval (or is large alone)
             shares = got["margin shares" if why == "a margin test fails" else "shares"]
             i = self.widest(box, shares[:len(box)]) if box else None
-            halve = i is not None and not shares[i] <= min(0.5, sum(shares[len(box):]))
+            halve = i is not None and not shares[i] <= min(1, OMEGA_FIRST * sum(
+                shares[len(box):]))
             out.append((None, i if halve else None, why))
         return out
 
@@ -381,38 +385,46 @@ def _cover(pr: Prover, box: list, depth: int, share: float, depth_limit: int,
     (:data:`STOPPED` once ``stop``, an event, is set)."""
     # (parameter cell, its halvings, its share of the domain, its frequency intervals with
     # their halvings in ω and shares: None before its first ones), halved only where
-    # undecided; a parameter cell's intervals are tested together (Prover.cells)
+    # undecided; the entries on top are tested together, BATCH intervals or more (Prover.cells)
     todo: list[tuple[list, int, float, list | None]] = [(box, depth, share, None)]
     cells: list[dict] = []
     while todo:
         if stop is not None and stop.is_set():
             return cells, STOPPED
-        box, depth, share, omegas = todo.pop()
-        if omegas is None:
-            parts = list(itertools.pairwise(pr.edges()))
-            omegas = [(list(w), 0, share / len(parts)) for w in parts]
-        again, halves = [], {}  # ω halves of each undecided interval, coordinate halves
-        for (w, level, part), (cell, i, why) in zip(
-                omegas, pr.cells(box, [w for w, _, _ in omegas]), strict=True):
-            if cell is not None:
-                cells.append(cell)
-                if report:
-                    report(part)
-                continue
-            a, b = w
-            mid = split(a, b)
-            if i is None and level < OMEGA_DEPTH and mid is not None:
-                again += [([a, mid], level + 1, part / 2), ([mid, b], level + 1, part / 2)]
-            elif depth >= depth_limit or not box or i is None:
-                return cells, {"box": box, "omega": w, "why": why}
-            else:
-                halves.setdefault(i, []).append((w, level, part / 2))
-        for i, ws in halves.items():
-            todo += [(half, depth + 1, 0.0, ws) for half in _halves(box, i)[::-1]]
-        # the same cell next, its data at hand, at most BATCH intervals at a time (an
-        # undecided band meets its depth limit without all its neighbours' halvings)
-        todo += [(box, depth, share, again[k:k + BATCH])
-                 for k in range(0, len(again), BATCH)][::-1]
+        batch, size = [], 0
+        while todo and size < BATCH:
+            box, depth, share, omegas = todo.pop()
+            if omegas is None:
+                parts = list(itertools.pairwise(pr.edges()))
+                omegas = [(list(w), 0, share / len(parts)) for w in parts]
+            batch.append((box, depth, omegas))
+            size += len(omegas)
+        found = iter(pr.cells([(box, [w for w, _, _ in omegas]) for box, _, omegas in batch]))
+        later: list[list] = []  # each entry's next ones, the first entry's on top
+        for box, depth, omegas in batch:
+            again, halves = [], {}  # ω halves of each undecided interval, coordinate halves
+            for (w, level, part), (cell, i, why) in zip(
+                    omegas, itertools.islice(found, len(omegas)), strict=True):
+                if cell is not None:
+                    cells.append(cell)
+                    if report:
+                        report(part)
+                    continue
+                a, b = w
+                mid = split(a, b)
+                if i is None and level < OMEGA_DEPTH and mid is not None:
+                    again += [([a, mid], level + 1, part / 2), ([mid, b], level + 1, part / 2)]
+                elif depth >= depth_limit or not box or i is None:
+                    return cells, {"box": box, "omega": w, "why": why}
+                else:
+                    halves.setdefault(i, []).append((w, level, part / 2))
+            later.append([(half, depth + 1, 0.0, ws) for i, ws in halves.items()
+                          for half in _halves(box, i)[::-1]])
+            # the same cell next, its data at hand, at most BATCH intervals at a time (an
+            # undecided band meets its depth limit without all its neighbours' halvings)
+            later[-1] += [(box, depth, 0.0, again[k:k + BATCH])
+                          for k in range(0, len(again), BATCH)][::-1]
+        todo += [entry for entries in later[::-1] for entry in entries]
     return cells, None
 
 

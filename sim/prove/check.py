@@ -11,7 +11,7 @@
    diagonal similarity; Hadamard): inside the stored enclosure and free of 0, and every
    margin floor's test holds on the loop's complementary sensitivity T at the voltages
    (:func:`.loop.transfer`; Φ with channel gains scaled by f is Φ det(I - (1 - f) T));
-3. at the spine, one point of the domain, Φ on the frequency cells lies in open half-planes
+3. at the spine, the domain's centre, Φ on the frequency cells lies in open half-planes
    through 0, and the argument's increment gives Z = -Δarg Φ/π = 0 modes in Re s >= 0
    (digital: |z| >= 1).
 
@@ -31,11 +31,6 @@ from .balls import span, up
 from .loop import Model, enclosure, scale, terms
 
 FORMAT = "fracjoint-rigorous-2"
-
-
-def bound(form: list, weights: list):
-    """Σ form_i weights_i: a first-order form's ball."""
-    return sum((c * w for c, w in zip(form, weights, strict=True)), acb(0))
 
 
 def holds(test: tuple, T: list, b: float | None) -> bool:
@@ -73,16 +68,15 @@ def inside(z, rect: list) -> bool:
                for part, (lo, hi) in zip((z.real, z.imag), rect, strict=True))
 
 
-def judge(model: Model, t: dict, omegas: list, margins: bool = True,
-          facing=None) -> list[tuple]:
-    """For each [a, b] of ``omegas`` x the parameter cell: N (with ``facing``: Φ), why it
-    fails (None: N is free of 0, with ``facing`` in the open half-plane Re(z facing) > 0,
-    and with ``margins`` every margin test holds) and what :func:`.loop.enclosure` tells
-    the prover."""
+def judge(model: Model, groups: list, margins: bool = True, facing=None) -> list[tuple]:
+    """For each parameter cell's terms t and each [a, b] of its intervals (``groups``: pairs
+    of them): N (with ``facing``: Φ), why it fails (None: N is free of 0, with ``facing``
+    in the open half-plane Re(z facing) > 0, and with ``margins`` every margin test holds)
+    and what :func:`.loop.enclosure` tells the prover."""
     checks, out = model.tests if margins else [], []
-    for (_, b), (form, weights, got) in zip(omegas, enclosure(model.c, t, omegas, bool(checks)),
-                                            strict=True):
-        value = bound(form, weights) * (1 if facing is None else scale(got["det"]))
+    for (_, b), (value, got) in zip([w for _, omegas in groups for w in omegas], enclosure(
+            model.c, groups, bool(checks)), strict=True):
+        value *= 1 if facing is None else scale(got["det"])
         why = "in no half-plane" if facing is not None and not (value * facing).real > 0 \
             else "Φ may vanish" if value.contains(0) else None
         if why is None and not all(holds(x, got["T"], b) for x in checks):
@@ -96,14 +90,14 @@ def tests(model: Model, t: dict, cells: list, margins: bool = True,
     """The cells of one parameter cell by :func:`judge`, each inside its stored enclosure."""
     return [f"the stored enclosure of ω in {c['omega']} is too small" if not inside(
         value, c["enclosure"]) else why and f"{why} for ω in {c['omega']}" for c, (value, why, _)
-            in zip(cells, judge(model, t, [c["omega"] for c in cells], margins, facing),
+            in zip(cells, judge(model, [(t, [c["omega"] for c in cells])], margins, facing),
                    strict=True)]
 
 
 def phi(model: Model, t: dict, w) -> acb:
     """Φ at the parameter cell's midpoint for ω = w (a float, a ball, None: ∞)."""
-    form, weights, got = enclosure(model.c, t, [(w, w)])[0]
-    return bound(form, weights) * scale(got["det"])
+    value, got = enclosure(model.c, [(t, [(w, w)])])[0]
+    return value * scale(got["det"])
 
 
 def count(model: Model, cells: list) -> str | None:
@@ -173,11 +167,8 @@ def check(cert: dict) -> list[str]:
     if domain[:len(cert["ranges"])] != [[r["lo"], r["hi"]] for r in cert["ranges"]] or not all(
             lo < hi for lo, hi in domain):
         return ["the domain does not match the ranges of the parameter map"]
-    point = spine[0]["box"] if spine else None
-    if point is None or len(point) != len(domain) or any(
-            c["box"] != point for c in spine) or not all(
-            d[0] <= lo == hi <= d[1] for (lo, hi), d in zip(point, domain, strict=True)):
-        return ["the spine is not one point of the domain"]
+    if not spine or any(c["box"] != [[(lo + hi) / 2] * 2 for lo, hi in domain] for c in spine):
+        return ["the spine is not at the domain's centre"]
     why = cover([[*c["box"], c["omega"]] for c in cert["cells"]], [*domain, [0.0, end]])
     errors = [f"the cells: {why}"] if why else []
     spine = sorted(spine, key=lambda c: c["omega"][0])

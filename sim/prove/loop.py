@@ -123,7 +123,8 @@ def terms(model: Model, box: list) -> dict:
     values = [centred(a[0], o[0], o[1], balls, mid) for a, o in zip(at, over, strict=True)]
     slopes = [matrices(c, values, [centred(a[1][i], o[1][i], o[2][i], balls, mid)
                                    for a, o in zip(at, over, strict=True)]) for i in range(m)]
-    return {"box": balls, "x_mid": mid, "mid": disk(matrices(c, [a[0] for a in at])),
+    return {"offsets": [acb(x - xm) for x, xm in zip(balls, mid, strict=True)],
+            "mid": disk(matrices(c, [a[0] for a in at])),
             "over": disk(matrices(c, values)),
             "d": disk([[C[k] for C in slopes] for k in range(7)]) if box else None}
 
@@ -141,19 +142,26 @@ def frequencies(cert: dict, lo, hi) -> tuple[list, list]:
     return over, variables(cert, arb(centre))
 
 
-def enclosure(cert: dict, t: dict, omegas: list, margins: bool = False) -> list[tuple[
-        list, list, dict]]:
-    """For each [lo, hi] of ``omegas`` x the parameter cell: N = det(G M) as a first-order
-    form, the terms [1, tr E, tr G D_v ..., e_2 + R] of the weights [1, 1, δ_v ..., 1]
-    (:mod:`.check`), and det G (its sign and diag U), with ``margins`` T (:func:`transfer`),
-    and each coordinate's share of the width (for the prover)."""
-    found = [frequencies(cert, lo, hi) for lo, hi in omegas]
+def enclosure(cert: dict, groups: list, margins: bool = False) -> list[tuple[acb, dict]]:
+    """For each parameter cell's terms t and each [lo, hi] of its intervals (``groups``:
+    pairs of them, enclosed together): N = det(G M) = 1 + tr F + e_2 + R as a ball
+    (:mod:`.check`; tr F = Σ_v δ_v tr G D_v, δ_0 = 1, D_0 = E), and det G (its sign and
+    diag U), with ``margins`` T (:func:`transfer`), and each coordinate's share of the
+    width (for the prover)."""
+    found = [frequencies(cert, lo, hi) for _, omegas in groups for lo, hi in omegas]
     c = disk([coefficients(cert, *over) for over, _ in found])
-    box = [acb(x - xm) for x, xm in zip(t["box"], t["x_mid"], strict=True)]
-    deltas = [[acb(1), *box, *(x - m for x, m in zip(over, at, strict=True))]
-              for over, at in found]
+    deltas = [[acb(1), *t["offsets"], *(x - m for x, m in zip(over, at, strict=True))]
+              for t, (over, at) in zip([t for t, w in groups for _ in w], found, strict=True)]
     reach, (n, v) = np.array([[up(abs(x)) for x in row] for row in deltas]), np.shape(deltas)
-    M = lin(disk([coefficients(cert, *at)[0] for _, at in found]), t["mid"])
+    cuts = np.cumsum([len(omegas) for _, omegas in groups])[:-1]
+
+    def each(c: Disk, key: str) -> Disk:
+        """:func:`.disks.lin` of c's rows with their own cell's C_k (t[key])."""
+        parts = [lin(Disk(m, r), t[key]) for (t, _), m, r in zip(
+            groups, np.split(c.m, cuts), np.split(c.r, cuts), strict=True)]
+        return Disk(*(np.concatenate(x) for x in zip(*parts, strict=True)))
+
+    M = each(disk([coefficients(cert, *at)[0] for _, at in found]), "mid")
     with np.errstate(all="ignore"):
         U, P, sign = preconditioner(M.m)
         G = Disk(U @ P, grow(EPS * (abs(U) @ abs(P))))  # holds the exact G = U P
@@ -161,9 +169,9 @@ def enclosure(cert: dict, t: dict, omegas: list, margins: bool = False) -> list[
         E = mul(G, M)
         D = [Disk((E.m - np.eye(size))[:, None],
                   grow(E.r + EPS * (abs(E.m) + np.eye(size)))[:, None])]
-        if t["d"] is not None:
-            D.append(mul(g, lin(Disk(c.m[:, 0], c.r[:, 0]), t["d"])))
-        D.append(mul(g, lin(Disk(c.m[:, 1:], c.r[:, 1:]), t["over"])))
+        if groups[0][0]["d"] is not None:
+            D.append(mul(g, each(Disk(c.m[:, 0], c.r[:, 0]), "d")))
+        D.append(mul(g, each(Disk(c.m[:, 1:], c.r[:, 1:]), "over")))
         F = Disk(*(np.concatenate(x, axis=1) for x in zip(*D, strict=True)))  # E, G D_v ...
         trace = Disk(np.trace(F.m, axis1=2, axis2=3),
                      grow(np.trace(F.r + EPS * abs(F.m), axis1=2, axis2=3)))
@@ -184,9 +192,7 @@ def enclosure(cert: dict, t: dict, omegas: list, margins: bool = False) -> list[
         d = disk(deltas)
         quad = mul(Disk(d.m[:, None], d.r[:, None]), mul(square, Disk(d.m[..., None],
                                                                       d.r[..., None])))
-        finite = np.isfinite(e[:, 3:].sum(1)) & np.isfinite(abs(trace.m) + trace.r).all(1) \
-            & np.isfinite(abs(quad.m) + quad.r).all((1, 2))  # else no bound at all
-        rest = np.where(finite, grow(e[:, 3:].sum(1)), np.inf)
+        rest = grow(e[:, 3:].sum(1))  # not finite: a ball of every number (flint), no bound
         if margins:
             T, tshares = transfer(cert, G, F, B, s, d, Disk(c.m[:, 0, 3], c.r[:, 0, 3]))
         one = np.abs(trace.m) + trace.r
@@ -202,8 +208,8 @@ def enclosure(cert: dict, t: dict, omegas: list, margins: bool = False) -> list[
             got["T"], got["margin shares"] = [[ball(m, x) for m, x in zip(*row, strict=True)]
                                               for row in zip(T.m[k], T.r[k], strict=True)], \
                 tshares[k].tolist()
-        out.append(([acb(1), *tr, (linear * linear - ball(quad.m[k, 0, 0], quad.r[k, 0, 0])) / 2
-                     + acb(rad, rad)], [acb(1), *row, acb(1)], got))
+        out.append((1 + linear + (linear * linear - ball(quad.m[k, 0, 0], quad.r[k, 0, 0])) / 2
+                    + acb(rad, rad), got))
     return out
 
 
