@@ -538,6 +538,27 @@ def test_the_cell_enclosure_holds_phi_at_random_points_of_the_cell(digital):
     assert tight >= 4  # the narrow cells' enclosures exclude 0: the test has teeth
 
 
+def test_cells_enclosed_together_are_enclosed_as_each_alone():
+    """The prover encloses the cells on top of its stack together, across parameter cells,
+    where the checker encloses one parameter cell at a time: each interval must get its own
+    cell's enclosure and T either way (the same balls up to the floats' order of summation)."""
+    scenario = load_scenario(None)
+    box = make_box([f"{FACTOR}=0.9:1.1"], "--box", scenario)
+    prover = rigorous.Prover(scenario, box, pose=np.array([0.4, 1.2]), digital=True,
+                             disk=0.3, delay=0.002)
+    groups = [(terms(prover.model, [[0.9, 0.95], [4.0, 4.1]]), [(2.0, 2.5), (40.0, 45.0)]),
+              (terms(prover.model, [[1.05, 1.1], [0.0, 0.1]]), [(0.0, 1e-3)]),
+              (terms(prover.model, [[1.0, 1.0], [6.0, 6.0]]), [(2.0, 2.5), (5.0, 5.5)])]
+    together = enclosure(prover.model.c, groups, True)
+    alone = [x for group in groups for x in enclosure(prover.model.c, [group], True)]
+    for (n, got), (m, want) in zip(together, alone, strict=True):
+        for a, b in [(n, m), *zip((x for r in got["T"] for x in r),
+                                  (x for r in want["T"] for x in r), strict=True)]:
+            assert abs(complex(a.mid()) - complex(b.mid())) <= 1e-12 * (1 + abs(complex(b.mid())))
+            assert abs(float(a.rad()) - float(b.rad())) <= 1e-9 * (1e-12 + float(b.rad()))
+    assert len({complex(n.mid()) for n, _ in alone}) == len(alone)  # different cells
+
+
 @pytest.mark.parametrize("workers", [1, 2])
 def test_the_progress_reports_add_up_to_the_whole_domain(workers):
     """One process reports each cell, worker processes each part of the domain; either

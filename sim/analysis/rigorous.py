@@ -81,8 +81,9 @@ W_TOP = 1e8  # rad/s: the continuous loop's last cell is [W_TOP, ∞]
 OMEGA_DEPTH = 40  # a frequency cell is halved at most this often
 CELL_DEPTH = 22  # a parameter cell is halved at most this often
 MEMO = 256  # parameter cells whose data is kept
-PARTS = 16  # parts of the domain per worker process (enough to balance them)
-BATCH = 64  # frequency intervals of one parameter cell tested together, at most
+PARTS = 64  # parts of the domain per worker process (enough to balance them)
+BATCH = 64  # frequency intervals tested together: entries of the stack until they hold as
+# many; an entry holds at most as many of one parameter cell's
 OMEGA_FIRST = 3  # a coordinate is halved where its width's share exceeds this many times the
 # frequency interval's, or 1 (a parameter cell's terms cost about 70 frequency tests)
 
