@@ -252,7 +252,8 @@ class Prover:
                 out.append(({"box": box, "omega": [a, b], "enclosure": rectangle(value)},
                             None, ""))
                 continue
-            # halve the coordinate that outweighs the frequency interval (or is large alone)
+            # halve the coordinate whose share outweighs OMEGA_FIRST times the frequency
+            # interval's (or is large alone)
             shares = got["margin shares" if why == "a margin test fails" else "shares"]
             i = self.widest(box, shares[:len(box)]) if box else None
             halve = i is not None and not shares[i] <= min(1, OMEGA_FIRST * sum(
